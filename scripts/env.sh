@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Set up (once) and enter the project's environment, then run the given command in it.
+#
+#   bash scripts/env.sh python scripts/run_demo.py     # the closed-loop demo
+#   bash scripts/env.sh python -m pytest               # the test suite
+#
+# Creates .venv at the repository root, installs the pinned dependencies from constraints.txt
+# and both packages (editable), and reinstalls only when what an install depends on changed.
+# Every ROS process it starts stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)
+# and, unless ROS_DOMAIN_ID is already set, on a domain of its own.
+set -euo pipefail
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+venv="$root/.venv"
+python=${PYTHON:-python3}
+
+if [ ! -x "$venv/bin/python" ]; then
+  echo "[env] creating $venv" >&2
+  "$python" -m venv "$venv"
+fi
+pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
+# pip install, without the noise of this machine's local mirror warnings.
+pipi() { "${pip[@]}" install "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; return "${PIPESTATUS[0]}"; }
+
+# Dependencies: reinstall when constraints.txt or requirements change.
+deps_stamp="$venv/.deps-stamp"
+deps_hash=$(cat "$root/constraints.txt" "$root/requirements.txt" | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$deps_stamp" 2>/dev/null)" != "$deps_hash" ]; then
+  echo "[env] installing dependencies (constraints.txt)" >&2
+  pipi -c "$root/constraints.txt" setuptools
+  pipi -c "$root/constraints.txt" -r "$root/requirements.txt"
+  echo "$deps_hash" > "$deps_stamp"
+fi
+
+# Our packages, editable: Python edits need no reinstall; packaging, config and the set of
+# executables do.
+pkg_stamp="$venv/.pkg-stamp"
+pkg_hash=$(cd "$root" && find ibvs_ilqg_ros ibvs_sim_ros -maxdepth 2 \( -name setup.py -o -name setup.cfg \
+  -o -name package.xml -o -path '*/resource/*' -o -path '*/config/*.yaml' -o -name '*_node.py' \) \
+  -type f | sort | while read -r f; do echo "$f"; cat "$f"; done | sha256sum | cut -d' ' -f1)
+if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
+  echo "[env] installing ibvs_ilqg_ros and ibvs_sim_ros (editable)" >&2
+  pipi -c "$root/constraints.txt" --no-deps --no-build-isolation \
+    -e "$root/ibvs_ilqg_ros" -e "$root/ibvs_sim_ros"
+  echo "$pkg_hash" > "$pkg_stamp"
+fi
+
+export VIRTUAL_ENV="$venv"
+export PATH="$venv/bin:$PATH"
+export AMENT_PREFIX_PATH="$venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+export RMW_IMPLEMENTATION=${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(( ($$ % 100) + 1 ))}
+export PYTHONUNBUFFERED=1
+cd "$root"
+[ "$#" -gt 0 ] || set -- bash
+exec "$@"

@@ -1,0 +1,31 @@
+"""Test isolation: every run stays on this machine and on a ROS domain of its own.
+
+``scripts/env.sh`` sets both already; this covers a bare ``pytest`` in an activated venv.
+The ``rclpy_context`` fixture gives a test its own rclpy context and shuts it down.
+"""
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('ROS_DOMAIN_ID', str(os.getpid() % 100 + 1))
+os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def rclpy_context():
+    """A fresh rclpy context for one test; every node made on it must be destroyed by the test."""
+    import rclpy
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        rclpy.shutdown(context=context)
