@@ -5,7 +5,7 @@
 #   bash scripts/env.sh python -m pytest               # the test suite
 #
 # Creates .venv at the repository root, installs the pinned dependencies from constraints.txt
-# and both packages (editable), and reinstalls only when what an install depends on changed.
+# and both packages, and reinstalls only what changed since the last run.
 # Every ROS process it starts stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)
 # and, unless ROS_DOMAIN_ID is already set, on a domain of its own.
 set -euo pipefail
@@ -31,18 +31,23 @@ if [ "$(cat "$deps_stamp" 2>/dev/null)" != "$deps_hash" ]; then
   echo "$deps_hash" > "$deps_stamp"
 fi
 
-# Our packages, editable: Python edits need no reinstall; packaging, config and the set of
-# executables do.
+# Our packages, installed as a user's pip install would (data files and executables in
+# share/<pkg> and lib/<pkg>, which an editable install does not provide); reinstalled only when
+# a file of theirs changed. A lock keeps concurrent invocations from installing at once.
 pkg_stamp="$venv/.pkg-stamp"
-pkg_hash=$(cd "$root" && find ibvs_ilqg_ros ibvs_sim_ros -maxdepth 2 \( -name setup.py -o -name setup.cfg \
-  -o -name package.xml -o -path '*/resource/*' -o -path '*/config/*.yaml' -o -name '*_node.py' \) \
-  -type f | sort | while read -r f; do echo "$f"; cat "$f"; done | sha256sum | cut -d' ' -f1)
+exec 9>"$venv/.install-lock"
+flock 9
+pkg_hash=$(cd "$root" && find ibvs_ilqg_ros ibvs_sim_ros \( -name build -o -name '*.egg-info' \
+  -o -name __pycache__ \) -prune -o -type f -print | sort | while read -r f; do echo "$f"; cat "$f"; done \
+  | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
-  echo "[env] installing ibvs_ilqg_ros and ibvs_sim_ros (editable)" >&2
-  pipi -c "$root/constraints.txt" --no-deps --no-build-isolation \
-    -e "$root/ibvs_ilqg_ros" -e "$root/ibvs_sim_ros"
+  echo "[env] installing ibvs_ilqg_ros and ibvs_sim_ros" >&2
+  rm -rf "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info  # no stale modules from an earlier build
+  pipi -c "$root/constraints.txt" --no-deps --no-build-isolation --force-reinstall \
+    "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros"
   echo "$pkg_hash" > "$pkg_stamp"
 fi
+flock -u 9
 
 export VIRTUAL_ENV="$venv"
 export PATH="$venv/bin:$PATH"
