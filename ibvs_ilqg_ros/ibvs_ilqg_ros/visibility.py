@@ -1,0 +1,187 @@
+"""Keeping the feature in the image: pixel-bound state constraints for the iLQG (issue 4).
+
+The paper (SPEC 6) lets the feature leave the 640 x 480 image during its manoeuvre; a real
+camera then loses it. Here every predicted state must see the feature inside the image with a
+margin, through eq (1) with the intrinsics the node gets from CameraInfo::
+
+    margin <= px <= width - margin,   margin <= py <= height - margin,   y >= y_min
+
+written as ``c(X) <= 0`` in pixels (the last row scaled by ``|fy|``). ``y_min > 0`` keeps the
+depth ``zc = h / y`` finite, which the pixel bounds alone do not: with either sign of the focal
+length they allow ``y <= 0``. The constraints
+are linear in the state ``(x, y, theta)``, so the Jacobian is constant and the Gauss-Newton
+Hessians below are exact. Everything is vectorised over the horizon: states ``(M, 3)``.
+
+Two ways to hand them to iLQG are provided, both as a cost term with gradient and Hessian that
+the backward pass adds to ``l_e`` / ``l_ee``:
+
+- augmented Lagrangian as in ALTRO (Howell, Jackson, Manchester, IROS 2019):
+  ``lam' c + 1/2 c' I_mu c`` with ``I_mu = mu`` on active rows (``c > 0`` or ``lam > 0``),
+  multiplier update ``lam <- max(0, lam + mu c)``, penalty update ``mu <- phi mu``;
+- relaxed log barrier (Hauser and Saccon 2006; Feller and Ebenbauer 2017): ``-log(-c)`` for
+  ``-c > delta``, a quadratic extension below, so infeasible warm starts stay finite.
+
+No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
+
+N_CONSTRAINTS = 5
+CONSTRAINT_NAMES = ('px_min', 'px_max', 'py_min', 'py_max', 'y_min')
+
+
+@dataclass(frozen=True)
+class ImageBounds:
+    """Intrinsics (eq 1, focal lengths of either sign), image size and margin, all in pixels.
+
+    ``y_min`` (normalised) bounds the depth ``zc = h / y <= h / y_min``.
+    """
+
+    fx: float = -542.5
+    fy: float = -542.5
+    cx: float = 320.0
+    cy: float = 240.0
+    width: float = 640.0
+    height: float = 480.0
+    margin: float = 10.0
+    y_min: float = 0.02
+
+    def __post_init__(self) -> None:
+        for name in ('fx', 'fy', 'cx', 'cy', 'width', 'height', 'margin', 'y_min'):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f'ImageBounds.{name} must be finite, got {getattr(self, name)}')
+        for name in ('fx', 'fy'):
+            if abs(getattr(self, name)) < 1e-9:
+                raise ValueError(f'ImageBounds.{name} must be non-zero, got {getattr(self, name)}')
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(
+                f'ImageBounds width, height must be > 0, got {self.width}, {self.height}'
+            )
+        if not 0.0 <= self.margin < 0.5 * min(self.width, self.height):
+            raise ValueError(
+                f'ImageBounds.margin must be in [0, {0.5 * min(self.width, self.height)}) px, '
+                f'got {self.margin}'
+            )
+        if self.y_min <= 0.0:
+            raise ValueError(f'ImageBounds.y_min must be > 0 (finite depth), got {self.y_min}')
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 camera matrix."""
+        return camera_matrix(self.fx, self.fy, self.cx, self.cy)
+
+
+def pixels(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
+    """Pixel coordinates ``(M, 2)`` of paper states ``(M, 3)``, eq (1) (one state: ``(2,)``)."""
+    s = np.asarray(states, dtype=float)
+    px, py = normalized_to_pixel(s[..., 0], s[..., 1], bounds.K)
+    return np.stack((px, py), axis=-1)
+
+
+def constraints(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
+    """``c(X)`` in px, shape ``(M, 5)`` (one state: ``(5,)``); feasible where all entries <= 0."""
+    s = np.asarray(states, dtype=float)
+    p = pixels(s, bounds)
+    m = bounds.margin
+    return np.stack(
+        (
+            m - p[..., 0],
+            p[..., 0] - (bounds.width - m),
+            m - p[..., 1],
+            p[..., 1] - (bounds.height - m),
+            abs(bounds.fy) * (bounds.y_min - s[..., 1]),
+        ),
+        axis=-1,
+    )
+
+
+def jacobian(bounds: ImageBounds) -> np.ndarray:
+    """``dc/dX`` ``(5, 3)``, the same at every state (the constraints are linear in X)."""
+    fx, fy = bounds.fx, bounds.fy
+    return np.array(
+        [[-fx, 0.0, 0.0], [fx, 0.0, 0.0], [0.0, -fy, 0.0], [0.0, fy, 0.0], [0.0, -abs(fy), 0.0]]
+    )
+
+
+def max_violation(states: np.ndarray, bounds: ImageBounds) -> float:
+    """Largest pixel-bound excess (px) over the states; <= 0 when all are inside the margin."""
+    return float(np.max(constraints(np.atleast_2d(states), bounds)))
+
+
+def in_view(state: np.ndarray, bounds: ImageBounds, margin: float = 0.0) -> bool:
+    """True when the feature of one state is inside the image (with ``margin`` px) in front."""
+    s = np.asarray(state, dtype=float)
+    if not (np.all(np.isfinite(s)) and s[1] > 0.0):
+        return False
+    px, py = pixels(s, bounds)
+    return bool(margin <= px <= bounds.width - margin and margin <= py <= bounds.height - margin)
+
+
+# --- augmented Lagrangian (ALTRO) -----------------------------------------------------------
+
+
+def al_penalty(
+    states: np.ndarray, lam: np.ndarray, mu: float | np.ndarray, bounds: ImageBounds
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Augmented-Lagrangian term per state: value ``(M,)``, gradient ``(M, 3)``, Hessian.
+
+    ``lam' c + 1/2 mu sum_active c_i^2`` (Howell et al. 2019, eq 14), active rows being
+    ``c_i > 0`` or ``lam_i > 0``; ``lam`` is ``(M, 5)`` and ``>= 0``, ``mu > 0`` a scalar or
+    ``(M, 5)``. The Hessian ``C' I_mu C`` is exact here (linear constraints) and PSD.
+    """
+    c = constraints(np.atleast_2d(states), bounds)
+    lam = np.broadcast_to(np.asarray(lam, dtype=float), c.shape)
+    imu = np.where((c > 0.0) | (lam > 0.0), 1.0, 0.0) * np.broadcast_to(mu, c.shape)
+    C = jacobian(bounds)
+    value = np.sum(lam * c + 0.5 * imu * c * c, axis=1)
+    grad = (lam + imu * c) @ C
+    hess = np.einsum('mi,ij,ik->mjk', imu, C, C)
+    return value, grad, hess
+
+
+def al_update(
+    states: np.ndarray, lam: np.ndarray, mu: float | np.ndarray, bounds: ImageBounds
+) -> np.ndarray:
+    """Dual ascent of ALTRO: ``lam <- max(0, lam + mu c(X))`` (the new multipliers, ``(M, 5)``)."""
+    c = constraints(np.atleast_2d(states), bounds)
+    return np.maximum(0.0, np.asarray(lam, dtype=float) + np.asarray(mu) * c)
+
+
+# --- relaxed log barrier --------------------------------------------------------------------
+
+
+def _relaxed_log(z: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``-log z`` for ``z > delta``, its C2 quadratic extension below; value, B', B''."""
+    safe = np.maximum(z, delta)
+    quad = z <= delta
+    ext = 0.5 * (((z - 2.0 * delta) / delta) ** 2 - 1.0) - math.log(delta)
+    b = np.where(quad, ext, -np.log(safe))
+    db = np.where(quad, (z - 2.0 * delta) / delta**2, -1.0 / safe)
+    ddb = np.where(quad, 1.0 / delta**2, 1.0 / safe**2)
+    return b, db, ddb
+
+
+def barrier_penalty(
+    states: np.ndarray, weight: float, delta: float, bounds: ImageBounds
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Relaxed log barrier ``weight * sum_i B(-c_i)``: value ``(M,)``, gradient, exact Hessian.
+
+    ``delta`` (px) is the slack below which the log is replaced by a quadratic, so the term is
+    finite and convex for infeasible states too.
+    """
+    if weight < 0.0 or delta <= 0.0:
+        raise ValueError(f'barrier weight must be >= 0 and delta > 0, got {weight}, {delta}')
+    c = constraints(np.atleast_2d(states), bounds)
+    b, db, ddb = _relaxed_log(-c, delta)
+    C = jacobian(bounds)
+    value = weight * np.sum(b, axis=1)
+    grad = -weight * db @ C
+    hess = weight * np.einsum('mi,ij,ik->mjk', ddb, C, C)
+    return value, grad, hess
