@@ -1,0 +1,225 @@
+"""Record topics of a running ROS 2 graph into a rosbag2 bag, without rosbag2.
+
+``ros2 bag`` is not available here, so this module does its job with ``rosbags``: it attaches
+raw (still serialised) subscriptions to a node, discovers topics periodically, and writes every
+message as received into an MCAP (default) or sqlite3 rosbag2 bag. Each connection carries the
+message definition and RIHS01 type hash that ``ros2 bag`` and the MCAP tools need to decode the
+bag without our code, and the publishers' offered QoS profiles go into ``metadata.yaml``.
+Writing is serialised by a lock, so any executor may call the callbacks; :meth:`close` is
+idempotent and leaves a complete, readable bag.
+"""
+
+from __future__ import annotations
+
+import importlib
+import threading
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+)
+from rosbags.interfaces import (
+    Connection,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+# Version 9 is what Jazzy's rosbag2 (0.26) writes; 8 is accepted for older readers.
+BAG_VERSIONS = (8, 9)
+# Deep enough that a burst (images, lock-step bursts) is not dropped while the writer is busy.
+SUBSCRIPTION_DEPTH = 500
+
+
+def _qos_time(d: Duration) -> QosTime:
+    ns = d.nanoseconds
+    return QosTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+
+def qos_to_rosbags(p: QoSProfile) -> Qos:
+    """An rclpy QoS profile as the rosbags ``Qos`` that goes into ``offered_qos_profiles``.
+
+    rclpy's and rosbag2's enum values are both the rmw ones, so the values map one to one.
+    """
+    return Qos(
+        history=QosHistory(int(p.history)),
+        depth=int(p.depth),
+        reliability=QosReliability(int(p.reliability)),
+        durability=QosDurability(int(p.durability)),
+        deadline=_qos_time(p.deadline),
+        lifespan=_qos_time(p.lifespan),
+        liveliness=QosLiveliness(int(p.liveliness)),
+        liveliness_lease_duration=_qos_time(p.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(p.avoid_ros_namespace_conventions),
+    )
+
+
+def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
+    """A QoS compatible with every offered profile, keeping as much as they all give.
+
+    Like rosbag2's adaptive QoS: reliable only when every publisher is reliable (a reliable
+    reader does not match a best-effort writer), transient-local only when every publisher is.
+    """
+    reliable = bool(offered) and all(p.reliability == ReliabilityPolicy.RELIABLE for p in offered)
+    latched = bool(offered) and all(
+        p.durability == DurabilityPolicy.TRANSIENT_LOCAL for p in offered
+    )
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=SUBSCRIPTION_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def message_class(type_name: str) -> type:
+    """The Python class of a ROS type name such as ``sensor_msgs/msg/Image``."""
+    pkg, kind, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+class BagRecorder:
+    """Records topics seen by ``node`` into a new rosbag2 bag at ``path``.
+
+    ``topics``: names to record (relative names are resolved in the node's namespace) or
+    ``None`` for every topic discovered; ``exclude``: names never recorded. ``stamp_ns``
+    gives each message's bag timestamp (default: system time at reception, as ``ros2 bag``).
+    Topics are re-discovered every ``discovery_period_s`` seconds of wall time.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        path: str | Path,
+        *,
+        topics: Iterable[str] | None = None,
+        exclude: Iterable[str] = (),
+        storage: str = 'mcap',
+        version: int = 9,
+        discovery_period_s: float = 0.5,
+        stamp_ns: Callable[[], int] | None = None,
+    ) -> None:
+        if storage not in STORAGES:
+            raise ValueError(f'storage {storage!r}: must be one of {tuple(STORAGES)}')
+        if version not in BAG_VERSIONS:
+            raise ValueError(f'bag version {version}: must be one of {BAG_VERSIONS}')
+        if not discovery_period_s > 0.0:
+            raise ValueError(f'discovery_period_s = {discovery_period_s}: must be > 0')
+        self.node = node
+        self.path = Path(path)
+        self.storage = storage
+        self._wanted = None if topics is None else {node.resolve_topic_name(t) for t in topics}
+        self._exclude = {node.resolve_topic_name(t) for t in exclude}
+        self._stamp_ns = stamp_ns or time.time_ns
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._subs: dict[str, object] = {}
+        self._connections: dict[str, Connection] = {}
+        self._skipped: set[str] = set()
+        self.counts: dict[str, int] = {}
+        self.types: dict[str, str] = {}
+        self._writer = Writer(self.path, version=version, storage_plugin=STORAGES[storage])
+        self._writer.open()
+        self._timer = node.create_timer(
+            discovery_period_s, self.discover, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        self.discover()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def topics(self) -> list[str]:
+        """Topics subscribed so far."""
+        with self._lock:
+            return sorted(self._connections)
+
+    def discover(self) -> None:
+        """Subscribe to every wanted topic that has a publisher and is not yet recorded."""
+        if self._closed:
+            return
+        for topic, types in self.node.get_topic_names_and_types():
+            if topic in self._subs or topic in self._skipped or topic in self._exclude:
+                continue
+            if self._wanted is not None and topic not in self._wanted:
+                continue
+            if len(types) != 1:
+                self._skip(topic, f'has {len(types)} types {types}')
+                continue
+            infos = self.node.get_publishers_info_by_topic(topic)
+            if not infos:
+                continue  # only subscribers so far: nothing to record yet
+            self._subscribe(topic, types[0], [i.qos_profile for i in infos])
+
+    def _skip(self, topic: str, why: str) -> None:
+        self._skipped.add(topic)
+        self.node.get_logger().warning(f'not recording {topic}: {why}')
+
+    def _subscribe(self, topic: str, type_name: str, offered: list[QoSProfile]) -> None:
+        try:
+            cls = message_class(type_name)
+            msgdef, _ = self._typestore.generate_msgdef(type_name, ros_version=2)
+            rihs01 = self._typestore.hash_rihs01(type_name)
+        except Exception as e:  # an unknown type must not stop the other topics
+            self._skip(topic, f'type {type_name} unavailable ({e})')
+            return
+        with self._lock:
+            if self._closed:
+                return
+            conn = self._writer.add_connection(
+                topic,
+                type_name,
+                msgdef=msgdef,
+                rihs01=rihs01,
+                offered_qos_profiles=[qos_to_rosbags(p) for p in offered],
+            )
+            self._connections[topic] = conn
+            self.counts[topic] = 0
+            self.types[topic] = type_name
+        self._subs[topic] = self.node.create_subscription(
+            cls, topic, lambda data, t=topic: self._on_message(t, data),
+            subscription_qos(offered), raw=True,
+        )
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        stamp = self._stamp_ns()
+        with self._lock:
+            if self._closed:
+                return
+            self._writer.write(self._connections[topic], stamp, data)
+            self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Stop recording and finish the bag (index, metadata.yaml); safe to call again."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._writer.close()
+        try:
+            self.node.destroy_timer(self._timer)
+            for sub in self._subs.values():
+                self.node.destroy_subscription(sub)
+        except Exception:  # the node may already be destroyed; the bag is closed anyway
+            pass
+
+    def __enter__(self) -> BagRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
