@@ -1,0 +1,165 @@
+"""The controller's configuration: every parameter of SPEC 2-6 with its documented default.
+
+One frozen dataclass, validated on construction, so a bad value is refused where it is made
+(``ValueError`` naming the field and the allowed range) and a running solver never sees it.
+The defaults are the paper's values (section 4 of the paper) and the choices of SPEC:
+``T = 0.15 s`` (SPEC 6: shorter periods leave no path to the target within N T seconds).
+No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+COSTS = ('lorentzian', 'quadratic')
+CONSTRAINTS = ('box', 'dual')
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Parameters of the iLQG-NMPC (SPEC 2-6); see docs/controller.md for each choice."""
+
+    N: int = 20  # prediction steps
+    T: float = 0.15  # sampling period (s), SPEC 6 choice
+    h: float = 1.0  # camera height above the feature plane (m)
+    cost: str = 'lorentzian'  # or 'quadratic' (eq 10)
+    W1: tuple[float, float, float] = (1.0, 3.0, 0.5)  # diagonal of W1 (Lorentzian)
+    Rw: tuple[float, float] = (0.05, 0.05)  # diagonal of Rw (both costs)
+    W2: float = 0.01  # weight of the stage log term
+    r: float = 0.001  # offset inside the log
+    WN: float = 2.0  # weight of the terminal log term
+    Qw: tuple[float, float, float] = (2.0, 2.0, 2.0)  # quadratic cost, diagonal
+    Pw: tuple[float, float, float] = (1.0, 1.0, 1.0)  # quadratic terminal, diagonal
+    constraints: str = 'box'  # 'box' (projected Newton) or 'dual' (the paper's eqs 11-15)
+    L1: int = 2  # dual: iLQG iterations per dual update
+    L2: int = 5  # dual: dual updates per control step
+    dual_rate: float = 0.1  # 'a' of the dual update (SPEC 5 choice)
+    u_min: tuple[float, float] = (-1.0, -1.0)  # (v, w) lower bounds (m/s, rad/s)
+    u_max: tuple[float, float] = (1.0, 1.0)  # (v, w) upper bounds
+    target: tuple[float, float, float] = (0.0, 0.35, math.pi / 4)  # (x*, y*, theta*)
+    # Solver settings (SPEC 4: what the paper leaves out).
+    max_iterations: int = 10  # box: iLQG iterations per control step (upper bound, = L1 * L2)
+    tol_cost: float = 1e-9  # stop when the relative cost reduction falls below this
+    tol_grad: float = 1e-6  # stop when max |k| / (1 + max |u|) falls below this
+    mu_init: float = 0.0  # Levenberg-Marquardt regularisation of Q_uu at a cold start
+    mu_min: float = 1e-6  # below this mu is set to 0 (Tassa's schedule)
+    mu_max: float = 1e10  # above this the solve fails
+    mu_factor: float = 1.6  # growth factor of the regularisation step
+    line_search_factor: float = 0.5  # step shrink factor of the backtracking line search
+    line_search_steps: int = 10  # number of trial steps (1, f, f^2, ...)
+    accept_ratio: float = 0.1  # accept a step when actual / expected reduction exceeds this
+    second_order: bool = False  # True: iLQG with the model's second derivatives (SPEC 4)
+    warm_start: bool = True  # start from the previous solution shifted by one step
+
+    def __post_init__(self) -> None:
+        _check_int(self, 'N', 1, 10_000)
+        _check_float(self, 'T', 0.0, math.inf, open_low=True)
+        _check_float(self, 'h', 0.0, math.inf, open_low=True)
+        _check_choice(self, 'cost', COSTS)
+        _check_choice(self, 'constraints', CONSTRAINTS)
+        _check_vector(self, 'W1', 3, 0.0, open_low=False)  # positive semidefinite
+        _check_vector(self, 'Rw', 2, 0.0, open_low=True)  # positive definite: Q_uu needs it
+        _check_float(self, 'W2', 0.0, math.inf)
+        _check_float(self, 'r', 0.0, math.inf, open_low=True)
+        _check_float(self, 'WN', 0.0, math.inf)
+        _check_vector(self, 'Qw', 3, 0.0, open_low=False)
+        _check_vector(self, 'Pw', 3, 0.0, open_low=False)
+        _check_int(self, 'L1', 1, 1000)
+        _check_int(self, 'L2', 1, 1000)
+        _check_float(self, 'dual_rate', 0.0, math.inf, open_low=True)
+        _check_vector(self, 'u_min', 2, -math.inf, open_low=True)
+        _check_vector(self, 'u_max', 2, -math.inf, open_low=True)
+        for i, (lo, hi) in enumerate(zip(self.u_min, self.u_max, strict=True)):
+            if lo > hi:
+                raise ValueError(
+                    f'u_min[{i}] = {lo} exceeds u_max[{i}] = {hi}: need u_min <= u_max'
+                )
+        _check_vector(self, 'target', 3, -math.inf, open_low=True)
+        if not self.target[1] > 0.0:
+            raise ValueError(
+                f'target[1] (y*) = {self.target[1]} must be > 0 (feature below the horizon)'
+            )
+        _check_int(self, 'max_iterations', 1, 100_000)
+        _check_float(self, 'tol_cost', 0.0, math.inf)
+        _check_float(self, 'tol_grad', 0.0, math.inf)
+        _check_float(self, 'mu_init', 0.0, math.inf)
+        _check_float(self, 'mu_min', 0.0, math.inf, open_low=True)
+        _check_float(self, 'mu_max', self.mu_min, math.inf, open_low=True)
+        if self.mu_init > self.mu_max:
+            raise ValueError(f'mu_init = {self.mu_init} must be <= mu_max = {self.mu_max}')
+        _check_float(self, 'mu_factor', 1.0, math.inf, open_low=True)
+        _check_float(self, 'line_search_factor', 0.0, 1.0, open_low=True, open_high=True)
+        _check_int(self, 'line_search_steps', 1, 100)
+        _check_float(self, 'accept_ratio', 0.0, 1.0, open_high=True)
+        for name in ('second_order', 'warm_start'):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f'{name} must be a bool, got {getattr(self, name)!r}')
+
+    def replace(self, **changes: object) -> ControllerConfig:
+        """A validated copy with some fields changed (unknown names raise ValueError)."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f'unknown ControllerConfig field(s): {", ".join(unknown)}')
+        return replace(self, **changes)
+
+
+def _value_error(name: str, value: object, allowed: str) -> ValueError:
+    return ValueError(f'{name} = {value!r} is invalid: allowed {allowed}')
+
+
+def _range_text(low: float, high: float, open_low: bool, open_high: bool) -> str:
+    return f'{"(" if open_low else "["}{low}, {high}{")" if open_high else "]"}'
+
+
+def _in_range(v: float, low: float, high: float, open_low: bool, open_high: bool) -> bool:
+    above = v > low if open_low else v >= low
+    below = v < high if open_high else v <= high
+    return math.isfinite(v) and above and below
+
+
+def _check_float(
+    cfg: ControllerConfig,
+    name: str,
+    low: float,
+    high: float,
+    open_low: bool = False,
+    open_high: bool = False,
+) -> None:
+    v = getattr(cfg, name)
+    ok = isinstance(v, int | float) and not isinstance(v, bool)
+    if not ok or not _in_range(float(v), low, high, open_low, open_high):
+        raise _value_error(name, v, 'a finite number in ' + _range_text(low, high, open_low,
+                                                                       open_high))
+    object.__setattr__(cfg, name, float(v))
+
+
+def _check_int(cfg: ControllerConfig, name: str, low: int, high: int) -> None:
+    v = getattr(cfg, name)
+    if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high:
+        raise _value_error(name, v, f'an integer in [{low}, {high}]')
+
+
+def _check_choice(cfg: ControllerConfig, name: str, choices: tuple[str, ...]) -> None:
+    v = getattr(cfg, name)
+    if v not in choices:
+        raise _value_error(name, v, 'one of ' + ', '.join(repr(c) for c in choices))
+
+
+def _check_vector(
+    cfg: ControllerConfig, name: str, size: int, low: float, open_low: bool
+) -> None:
+    v = getattr(cfg, name)
+    allowed = (f'{size} finite numbers, each ' + ('>' if open_low else '>=') + f' {low}'
+               if math.isfinite(low) else f'{size} finite numbers')
+    try:
+        values = tuple(float(x) for x in v)
+    except (TypeError, ValueError):
+        raise _value_error(name, v, allowed) from None
+    if len(values) != size or any(isinstance(x, bool) for x in v):
+        raise _value_error(name, v, allowed)
+    for x in values:
+        if not _in_range(x, low, math.inf, open_low, True):
+            raise _value_error(name, v, allowed)
+    object.__setattr__(cfg, name, values)

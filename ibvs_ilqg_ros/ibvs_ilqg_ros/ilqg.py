@@ -1,0 +1,441 @@
+"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (SPEC 4, paper eqs 16-23).
+
+Textbook structure (Tassa, Erez, Todorov IROS 2012; Tassa, Mansard, Todorov ICRA 2014): a
+backward pass computing gains from the value function's expansion, a forward pass applying them
+with a line-search step ``alpha``, Levenberg-Marquardt regularisation of ``Q_uu``, stopping
+tolerances. What is not sequential (model Jacobians, cost derivatives) is evaluated over the
+whole horizon at once by the model and cost objects; the sequential passes are unrolled into
+plain-float arithmetic, because numpy calls on 3x3 arrays cost more than the arithmetic itself.
+The 2-D box QP on ``Q_uu`` is solved exactly by enumerating its active sets.
+
+The solver knows the model and the cost only through their interfaces (``ErrorModel``,
+``cost.Cost``), so extra cost terms or constraint penalties join without changing the passes.
+No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
+from .model import ErrorModel
+
+INF = math.inf
+
+
+@dataclass(frozen=True)
+class IlqgSettings:
+    """Solver settings; the controller fills them from ``ControllerConfig`` (one source)."""
+
+    max_iterations: int
+    tol_cost: float
+    tol_grad: float
+    mu_min: float
+    mu_max: float
+    mu_factor: float
+    line_search_factor: float
+    line_search_steps: int
+    accept_ratio: float
+    second_order: bool
+
+
+@dataclass
+class BackwardResult:
+    """Gains and expected reduction of one backward pass (plain lists, for the forward pass).
+
+    ``k[j] = (k0, k1)``, ``K[j] = (K00, K01, K02, K10, K11, K12)``; ``dV = (sum k'Q_u,
+    sum k'Q_uu k / 2)`` gives the expected reduction ``-(alpha dV[0] + alpha^2 dV[1])``.
+    ``Vx``, ``Vxx`` are the value function's gradient and Hessian at the first step.
+    """
+
+    k: list[tuple[float, float]]
+    K: list[tuple[float, ...]]
+    dV: tuple[float, float]
+    Vx: np.ndarray
+    Vxx: np.ndarray
+    n_clamped: int
+
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """Feed-forward ``k`` (N, 2) and feedback ``K`` (N, 2, 3) as arrays."""
+        return np.array(self.k), np.array(self.K).reshape(-1, 2, 3)
+
+
+@dataclass
+class IlqgResult:
+    """Outcome of :func:`solve`: the optimised trajectory and what happened on the way."""
+
+    states: np.ndarray  # (N+1, 3) errors e
+    inputs: np.ndarray  # (N, 2)
+    cost: float
+    iterations: int  # backward passes run
+    accepted: int  # accepted iterations
+    mu: float  # regularisation at exit (warm start for the next solve)
+    delta: float  # regularisation step at exit
+    converged: bool
+    success: bool
+    message: str
+    costs: list[float] = field(default_factory=list)  # cost after each accepted iteration
+
+
+def rollout(model: ErrorModel, e0: np.ndarray, us: np.ndarray) -> np.ndarray:
+    """States (N+1, 3) of eq (9) from ``e0`` under inputs ``us`` (N, 2)."""
+    step = model.step_scalar
+    x0, x1, x2 = (float(v) for v in e0)
+    out = [(x0, x1, x2)]
+    for v, w in us.tolist():
+        x0, x1, x2 = step(x0, x1, x2, v, w)
+        out.append((x0, x1, x2))
+    return np.array(out)
+
+
+def _box_qp(
+    h00: float, h01: float, h11: float, g0: float, g1: float,
+    lo0: float, hi0: float, lo1: float, hi1: float,
+) -> tuple[float, float, bool, bool]:
+    """Exact minimiser of ``d'Hd/2 + g'd`` over the box (2-D, ``H`` positive definite).
+
+    The optimum is the unconstrained one if feasible; otherwise one coordinate sits on a bound
+    and the other is its clipped 1-D minimiser: four candidates. Returns (d0, d1, free0, free1).
+    """
+    det = h00 * h11 - h01 * h01
+    d0 = (h01 * g1 - h11 * g0) / det
+    d1 = (h01 * g0 - h00 * g1) / det
+    if lo0 <= d0 <= hi0 and lo1 <= d1 <= hi1:
+        return d0, d1, True, True
+    best = INF
+    b0 = b1 = 0.0
+    f0 = f1 = False
+    for b in (lo0, hi0):
+        if math.isinf(b):
+            continue
+        c1 = min(max(-(g1 + h01 * b) / h11, lo1), hi1)
+        val = 0.5 * (h00 * b * b + 2.0 * h01 * b * c1 + h11 * c1 * c1) + g0 * b + g1 * c1
+        if val < best:
+            best, b0, b1, f0, f1 = val, b, c1, False, lo1 < c1 < hi1
+    for b in (lo1, hi1):
+        if math.isinf(b):
+            continue
+        c0 = min(max(-(g0 + h01 * b) / h00, lo0), hi0)
+        val = 0.5 * (h00 * c0 * c0 + 2.0 * h01 * c0 * b + h11 * b * b) + g0 * c0 + g1 * b
+        if val < best:
+            best, b0, b1, f0, f1 = val, c0, b, lo0 < c0 < hi0, False
+    return b0, b1, f0, f1
+
+
+def backward_pass(
+    fe: np.ndarray,
+    fu: np.ndarray,
+    stage: StageDerivatives,
+    terminal: TerminalDerivatives,
+    mu: float,
+    us: np.ndarray | None = None,
+    u_min: tuple[float, float] | None = None,
+    u_max: tuple[float, float] | None = None,
+    fee: np.ndarray | None = None,
+    fue: np.ndarray | None = None,
+) -> BackwardResult | None:
+    """Eqs (16)-(22) from the last step down; None when ``Q_uu + mu I`` is not positive definite.
+
+    With bounds (``us`` and ``u_min``/``u_max`` given), the step ``k`` solves the box QP on the
+    regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014). The value
+    update uses the form valid for any gains,
+    ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
+    ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
+    """
+    n = fe.shape[0]
+    A_l = fe.reshape(n, 9).tolist()
+    B_l = fu.reshape(n, 6).tolist()
+    lx_l = stage.le.tolist()
+    lu_l = stage.lu.tolist()
+    lxx_l = stage.lee.reshape(n, 9).tolist()
+    luu_l = stage.luu.reshape(n, 4).tolist()
+    lux_l = stage.lue.reshape(n, 6).tolist()
+    boxed = us is not None and u_min is not None and u_max is not None
+    if boxed:
+        u_l = us.tolist()
+        umin0, umin1 = float(u_min[0]), float(u_min[1])
+        umax0, umax1 = float(u_max[0]), float(u_max[1])
+    second = fee is not None and fue is not None
+    if second:
+        F_l = fee.reshape(n, 27).tolist()
+        G_l = fue.reshape(n, 18).tolist()
+    v0, v1, v2 = (float(x) for x in terminal.le)
+    P = terminal.lee
+    V00, V01, V02 = float(P[0, 0]), float(P[0, 1]), float(P[0, 2])
+    V11, V12, V22 = float(P[1, 1]), float(P[1, 2]), float(P[2, 2])
+    ks: list[tuple[float, float]] = [(0.0, 0.0)] * n
+    Ks: list[tuple[float, ...]] = [(0.0,) * 6] * n
+    dV1 = dV2 = 0.0
+    n_clamped = 0
+    for j in range(n - 1, -1, -1):
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = A_l[j]
+        b00, b01, b10, b11, b20, b21 = B_l[j]
+        lx0, lx1, lx2 = lx_l[j]
+        lu0, lu1 = lu_l[j]
+        l00, l01, l02, _, l11, l12, _, _, l22 = lxx_l[j]
+        r00, r01, _, r11 = luu_l[j]
+        c00, c01, c02, c10, c11, c12 = lux_l[j]
+        # Q_e, Q_u (eqs 16, 17)
+        qx0 = lx0 + a00 * v0 + a10 * v1 + a20 * v2
+        qx1 = lx1 + a01 * v0 + a11 * v1 + a21 * v2
+        qx2 = lx2 + a02 * v0 + a12 * v1 + a22 * v2
+        qu0 = lu0 + b00 * v0 + b10 * v1 + b20 * v2
+        qu1 = lu1 + b01 * v0 + b11 * v1 + b21 * v2
+        # M = V_ee' f_e
+        m00 = V00 * a00 + V01 * a10 + V02 * a20
+        m01 = V00 * a01 + V01 * a11 + V02 * a21
+        m02 = V00 * a02 + V01 * a12 + V02 * a22
+        m10 = V01 * a00 + V11 * a10 + V12 * a20
+        m11 = V01 * a01 + V11 * a11 + V12 * a21
+        m12 = V01 * a02 + V11 * a12 + V12 * a22
+        m20 = V02 * a00 + V12 * a10 + V22 * a20
+        m21 = V02 * a01 + V12 * a11 + V22 * a21
+        m22 = V02 * a02 + V12 * a12 + V22 * a22
+        # Q_ee = l_ee + f_e' M, Q_ue = l_ue + f_u' M (eqs 18, 20)
+        q00 = l00 + a00 * m00 + a10 * m10 + a20 * m20
+        q01 = l01 + a00 * m01 + a10 * m11 + a20 * m21
+        q02 = l02 + a00 * m02 + a10 * m12 + a20 * m22
+        q11 = l11 + a01 * m01 + a11 * m11 + a21 * m21
+        q12 = l12 + a01 * m02 + a11 * m12 + a21 * m22
+        q22 = l22 + a02 * m02 + a12 * m12 + a22 * m22
+        s00 = c00 + b00 * m00 + b10 * m10 + b20 * m20
+        s01 = c01 + b00 * m01 + b10 * m11 + b20 * m21
+        s02 = c02 + b00 * m02 + b10 * m12 + b20 * m22
+        s10 = c10 + b01 * m00 + b11 * m10 + b21 * m20
+        s11 = c11 + b01 * m01 + b11 * m11 + b21 * m21
+        s12 = c12 + b01 * m02 + b11 * m12 + b21 * m22
+        # Q_uu = l_uu + f_u' V_ee' f_u (eq 19)
+        p00 = V00 * b00 + V01 * b10 + V02 * b20
+        p01 = V00 * b01 + V01 * b11 + V02 * b21
+        p10 = V01 * b00 + V11 * b10 + V12 * b20
+        p11 = V01 * b01 + V11 * b11 + V12 * b21
+        p20 = V02 * b00 + V12 * b10 + V22 * b20
+        p21 = V02 * b01 + V12 * b11 + V22 * b21
+        u00 = r00 + b00 * p00 + b10 * p10 + b20 * p20
+        u01 = r01 + b00 * p01 + b10 * p11 + b20 * p21
+        u11 = r11 + b01 * p01 + b11 * p11 + b21 * p21
+        if second:
+            F = F_l[j]
+            G = G_l[j]
+            q00 += v0 * F[0] + v1 * F[9] + v2 * F[18]
+            q01 += v0 * F[1] + v1 * F[10] + v2 * F[19]
+            q02 += v0 * F[2] + v1 * F[11] + v2 * F[20]
+            q11 += v0 * F[4] + v1 * F[13] + v2 * F[22]
+            q12 += v0 * F[5] + v1 * F[14] + v2 * F[23]
+            q22 += v0 * F[8] + v1 * F[17] + v2 * F[26]
+            s00 += v0 * G[0] + v1 * G[6] + v2 * G[12]
+            s01 += v0 * G[1] + v1 * G[7] + v2 * G[13]
+            s02 += v0 * G[2] + v1 * G[8] + v2 * G[14]
+            s10 += v0 * G[3] + v1 * G[9] + v2 * G[15]
+            s11 += v0 * G[4] + v1 * G[10] + v2 * G[16]
+            s12 += v0 * G[5] + v1 * G[11] + v2 * G[17]
+        # regularised Q_uu must be positive definite
+        h00 = u00 + mu
+        h11 = u11 + mu
+        det = h00 * h11 - u01 * u01
+        if not (h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)):
+            return None
+        if boxed:
+            uj0, uj1 = u_l[j]
+            k0, k1, free0, free1 = _box_qp(
+                h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
+            )
+        else:
+            k0 = (u01 * qu1 - h11 * qu0) / det
+            k1 = (u01 * qu0 - h00 * qu1) / det
+            free0 = free1 = True
+        if free0 and free1:
+            i00, i01, i11 = h11 / det, -u01 / det, h00 / det
+            K00 = -(i00 * s00 + i01 * s10)
+            K01 = -(i00 * s01 + i01 * s11)
+            K02 = -(i00 * s02 + i01 * s12)
+            K10 = -(i01 * s00 + i11 * s10)
+            K11 = -(i01 * s01 + i11 * s11)
+            K12 = -(i01 * s02 + i11 * s12)
+        else:
+            n_clamped += 1
+            K00 = K01 = K02 = K10 = K11 = K12 = 0.0
+            if free0:
+                K00, K01, K02 = -s00 / h00, -s01 / h00, -s02 / h00
+            elif free1:
+                K10, K11, K12 = -s10 / h11, -s11 / h11, -s12 / h11
+        ks[j] = (k0, k1)
+        Ks[j] = (K00, K01, K02, K10, K11, K12)
+        # value function update with the unregularised Q_uu (eqs 21, 22 in general form)
+        t0 = u00 * k0 + u01 * k1
+        t1 = u01 * k0 + u11 * k1
+        dV1 += k0 * qu0 + k1 * qu1
+        dV2 += 0.5 * (k0 * t0 + k1 * t1)
+        z0 = t0 + qu0
+        z1 = t1 + qu1
+        v0 = qx0 + K00 * z0 + K10 * z1 + s00 * k0 + s10 * k1
+        v1 = qx1 + K01 * z0 + K11 * z1 + s01 * k0 + s11 * k1
+        v2 = qx2 + K02 * z0 + K12 * z1 + s02 * k0 + s12 * k1
+        # W = Q_uu K + Q_ue; V_ee[a, b] = Q_ee[a, b] + sum_i K[i, a] W[i, b] + Q_ue[i, a] K[i, b]
+        w00 = u00 * K00 + u01 * K10 + s00
+        w01 = u00 * K01 + u01 * K11 + s01
+        w02 = u00 * K02 + u01 * K12 + s02
+        w10 = u01 * K00 + u11 * K10 + s10
+        w11 = u01 * K01 + u11 * K11 + s11
+        w12 = u01 * K02 + u11 * K12 + s12
+        V00 = q00 + K00 * w00 + K10 * w10 + s00 * K00 + s10 * K10
+        V01 = q01 + K00 * w01 + K10 * w11 + s00 * K01 + s10 * K11
+        V02 = q02 + K00 * w02 + K10 * w12 + s00 * K02 + s10 * K12
+        V11 = q11 + K01 * w01 + K11 * w11 + s01 * K01 + s11 * K11
+        V12 = q12 + K01 * w02 + K11 * w12 + s01 * K02 + s11 * K12
+        V22 = q22 + K02 * w02 + K12 * w12 + s02 * K02 + s12 * K12
+    Vxx = np.array([[V00, V01, V02], [V01, V11, V12], [V02, V12, V22]])
+    return BackwardResult(ks, Ks, (dV1, dV2), np.array([v0, v1, v2]), Vxx, n_clamped)
+
+
+def forward_pass(
+    model: ErrorModel,
+    e0: np.ndarray,
+    es: list[list[float]],
+    us: list[list[float]],
+    bp: BackwardResult,
+    alpha: float,
+    u_min: tuple[float, float] | None = None,
+    u_max: tuple[float, float] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq (23): ``u_k <- u_k + alpha k_k + K_k (e_new_k - e_k)``, clamped when bounded."""
+    step = model.step_scalar
+    x0, x1, x2 = (float(v) for v in e0)
+    xs = [(x0, x1, x2)]
+    uo = []
+    bounded = u_min is not None and u_max is not None
+    if bounded:
+        lo0, lo1 = float(u_min[0]), float(u_min[1])
+        hi0, hi1 = float(u_max[0]), float(u_max[1])
+    for (r0, r1, r2), (w0, w1), (k0, k1), (K00, K01, K02, K10, K11, K12) in zip(
+        es, us, bp.k, bp.K, strict=False
+    ):
+        d0, d1, d2 = x0 - r0, x1 - r1, x2 - r2
+        a = w0 + alpha * k0 + K00 * d0 + K01 * d1 + K02 * d2
+        b = w1 + alpha * k1 + K10 * d0 + K11 * d1 + K12 * d2
+        if bounded:
+            a = lo0 if a < lo0 else (hi0 if a > hi0 else a)
+            b = lo1 if b < lo1 else (hi1 if b > hi1 else b)
+        uo.append((a, b))
+        x0, x1, x2 = step(x0, x1, x2, a, b)
+        xs.append((x0, x1, x2))
+    return np.array(xs), np.array(uo)
+
+
+class _Regularization:
+    """Tassa's Levenberg-Marquardt schedule: quadratic growth of mu, reset to 0 below mu_min."""
+
+    def __init__(self, s: IlqgSettings, mu: float, delta: float) -> None:
+        self.s, self.mu, self.delta = s, mu, delta
+
+    def increase(self) -> bool:
+        """Grow mu; False once it exceeds mu_max."""
+        f = self.s.mu_factor
+        self.delta = max(f, self.delta * f)
+        self.mu = max(self.s.mu_min, self.mu * self.delta)
+        return self.mu <= self.s.mu_max
+
+    def decrease(self) -> None:
+        f = self.s.mu_factor
+        self.delta = min(1.0 / f, self.delta / f)
+        self.mu = self.mu * self.delta if self.mu * self.delta > self.s.mu_min else 0.0
+
+
+def solve(
+    model: ErrorModel,
+    cost: Cost,
+    e0: np.ndarray,
+    us: np.ndarray,
+    settings: IlqgSettings,
+    mu: float = 0.0,
+    delta: float = 1.0,
+    u_min: tuple[float, float] | None = None,
+    u_max: tuple[float, float] | None = None,
+) -> IlqgResult:
+    """Minimise ``J = sum l_k + l_N`` (SPEC 3) over inputs from the initial guess ``us`` (N, 2).
+
+    With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
+    Stops after ``settings.max_iterations`` backward passes or earlier on convergence: relative
+    cost reduction below ``tol_cost``, step below ``tol_grad`` or no expected reduction left.
+    An accepted iteration never increases the cost.
+    """
+    s = settings
+    bounded = u_min is not None and u_max is not None
+    us = np.array(us, dtype=float)
+    if bounded:
+        us = np.clip(us, u_min, u_max)
+    e0 = np.asarray(e0, dtype=float)
+    es = rollout(model, e0, us)
+    if not model.valid(es):
+        return IlqgResult(es, us, INF, 0, 0, mu, delta, False, False,
+                          'initial rollout is not finite or leaves y > 0')
+    J = trajectory_cost(cost, es, us)
+    if not math.isfinite(J):
+        return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
+    reg = _Regularization(s, mu, delta)
+    alphas = [s.line_search_factor**i for i in range(s.line_search_steps)]
+    costs: list[float] = [J]
+    iterations = accepted = 0
+    converged = False
+    message = 'maximum iterations'
+    fresh = True
+    while iterations < s.max_iterations:
+        if fresh:
+            ex = es[:-1]
+            fe, fu = model.jacobians(ex, us)
+            st = cost.stage(ex, us)
+            tm = cost.terminal(es[-1])
+            fee = fue = None
+            if s.second_order:
+                fee, fue = model.hessians(ex, us)
+            es_l, us_l = es.tolist(), us.tolist()
+            fresh = False
+        iterations += 1
+        bp = backward_pass(fe, fu, st, tm, reg.mu, us if bounded else None, u_min, u_max, fee, fue)
+        if bp is None:
+            if not reg.increase():
+                message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
+                break
+            continue
+        dV1, dV2 = bp.dV
+        # step size relative to the inputs (Tassa's gradient-norm test)
+        g = max(max(abs(k0) / (1.0 + abs(u[0])), abs(k1) / (1.0 + abs(u[1])))
+                for (k0, k1), u in zip(bp.k, us_l, strict=True))
+        if g < s.tol_grad or -dV1 < s.tol_cost * max(abs(J), 1e-12):
+            converged = True
+            message = 'converged (step below tol_grad or no expected reduction)'
+            break
+        ok = False
+        for alpha in alphas:
+            es_n, us_n = forward_pass(model, e0, es_l, us_l, bp, alpha, u_min, u_max)
+            if not model.valid(es_n):
+                continue
+            J_n = trajectory_cost(cost, es_n, us_n)
+            expected = -(alpha * dV1 + alpha * alpha * dV2)
+            actual = J - J_n
+            if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
+                ok = True
+                break
+        if ok:
+            reg.decrease()
+            accepted += 1
+            rel = (J - J_n) / max(abs(J), 1e-12)
+            es, us, J = es_n, us_n, J_n
+            costs.append(J)
+            fresh = True
+            if rel < s.tol_cost:
+                converged = True
+                message = 'converged (relative cost reduction below tol_cost)'
+                break
+        elif not reg.increase():
+            message = 'line search failed up to mu_max'
+            break
+    finite = bool(np.all(np.isfinite(es)) and np.all(np.isfinite(us)) and math.isfinite(J))
+    success = finite and (accepted > 0 or converged)
+    if not success and finite and message == 'maximum iterations':
+        message = 'no accepted step within max_iterations'
+    return IlqgResult(es, us, J, iterations, accepted, reg.mu, reg.delta, converged, success,
+                      message, costs)

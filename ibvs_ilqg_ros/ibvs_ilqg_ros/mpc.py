@@ -1,0 +1,211 @@
+"""The receding-horizon controller (SPEC 4-5): one iLQG solve per control step, warm started.
+
+``MpcController.solve(state)`` takes the current paper state ``(x, y, theta)``, optimises the
+inputs over the next N steps towards the configured target and returns the first input,
+clamped to ``[u_min, u_max]`` (a real robot must never see more), with the predicted trajectory
+and solve statistics. Input constraints: ``box`` (box-constrained iLQG, the default) or
+``dual`` (the paper's dual-gradient scheme, eqs 11-15, kept to reproduce it). No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .config import ControllerConfig
+from .conventions import wrap_angle
+from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost
+from .ilqg import IlqgResult, IlqgSettings, solve
+from .model import ErrorModel, check_state
+
+
+@dataclass
+class MpcResult:
+    """One control step's answer (see the package docs, docs/controller.md)."""
+
+    u: np.ndarray  # (2,) input (v, w) to apply, clamped, always finite (zero on a failed solve)
+    u_unclamped: np.ndarray  # (2,) before clamping
+    states: np.ndarray  # (N+1, 3) predicted paper states (x, y, theta), states[0] = current
+    inputs: np.ndarray  # (N, 2) planned inputs
+    cost: float
+    iterations: int
+    regularization: float
+    max_violation: float  # largest bound excess of the plan before clamping
+    converged: bool
+    success: bool  # False on a failed solve: then u is a safe stop, not the plan
+    solve_time_s: float
+    message: str
+
+
+def make_cost(config: ControllerConfig) -> Cost:
+    """The configured performance index (SPEC 3)."""
+    if config.cost == 'quadratic':
+        return QuadraticCost(config.Qw, config.Rw, config.Pw)
+    return LorentzianCost(config.W1, config.Rw, config.W2, config.r, config.WN)
+
+
+def make_settings(config: ControllerConfig, max_iterations: int | None = None) -> IlqgSettings:
+    """Solver settings from the configuration (``max_iterations`` overrides, for the dual)."""
+    return IlqgSettings(
+        max_iterations=config.max_iterations if max_iterations is None else max_iterations,
+        tol_cost=config.tol_cost,
+        tol_grad=config.tol_grad,
+        mu_min=config.mu_min,
+        mu_max=config.mu_max,
+        mu_factor=config.mu_factor,
+        line_search_factor=config.line_search_factor,
+        line_search_steps=config.line_search_steps,
+        accept_ratio=config.accept_ratio,
+        second_order=config.second_order,
+    )
+
+
+def violation(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
+    """Largest excess of any planned input over its bounds (0 when all are inside)."""
+    lo = np.asarray(u_min, dtype=float)
+    hi = np.asarray(u_max, dtype=float)
+    if inputs.size == 0:
+        return 0.0
+    return float(max(0.0, np.max(inputs - hi), np.max(lo - inputs)))
+
+
+class MpcController:
+    """Receding-horizon iLQG-NMPC; keeps the warm start (inputs, duals, mu) between solves."""
+
+    def __init__(self, config: ControllerConfig | None = None) -> None:
+        self._config = ControllerConfig() if config is None else config
+        self._pending: ControllerConfig | None = None
+        self._build()
+
+    @property
+    def config(self) -> ControllerConfig:
+        """The configuration in use (a pending ``set_config`` applies at the next solve)."""
+        return self._config if self._pending is None else self._pending
+
+    def set_config(self, config: ControllerConfig) -> None:
+        """Use ``config`` from the next solve on; the warm start survives if N is unchanged."""
+        if not isinstance(config, ControllerConfig):
+            raise ValueError(f'config must be a ControllerConfig, got {type(config).__name__}')
+        self._pending = config
+
+    def reset(self) -> None:
+        """Forget the warm start (planned inputs, dual variables, regularisation)."""
+        N = self._config.N
+        self._us = np.zeros((N, 2))
+        self._lam = np.zeros((N, 2))
+        self._eta = np.zeros((N, 2))
+        self._mu = self._config.mu_init
+        self._delta = 1.0
+
+    def _build(self) -> None:
+        c = self._config
+        self._model = ErrorModel(c.T, c.h, c.target)
+        self._cost = make_cost(c)
+        self._target = np.asarray(c.target, dtype=float)
+        self.reset()
+
+    def _apply_pending(self) -> None:
+        if self._pending is None:
+            return
+        old_us, old_N = self._us, self._config.N
+        old_lam, old_eta = self._lam, self._eta
+        self._config, self._pending = self._pending, None
+        self._build()
+        if old_N == self._config.N and self._config.warm_start:
+            self._us, self._lam, self._eta = old_us, old_lam, old_eta
+
+    def error(self, state: ArrayLike) -> np.ndarray:
+        """``e = X - X*`` with the heading error wrapped to [-pi, pi)."""
+        s = check_state(state)
+        e = s - self._target
+        e[2] = wrap_angle(float(e[2]))
+        return e
+
+    def solve(self, state: ArrayLike) -> MpcResult:
+        """One control step from the current paper state ``(x, y, theta)``.
+
+        Raises ValueError if the state is not 3 finite numbers with ``y > 0``.
+        """
+        t0 = time.perf_counter()
+        self._apply_pending()
+        c = self._config
+        e0 = self.error(state)
+        if c.constraints == 'box':
+            res = solve(self._model, self._cost, e0, self._us, make_settings(c),
+                        self._mu, self._delta, c.u_min, c.u_max)
+            iterations = res.iterations
+        else:
+            res, iterations = self._solve_dual(e0)
+        if not res.success:
+            # a cold start from zero inputs is always a valid rollout (e stays put)
+            self.reset()
+            if c.constraints == 'box':
+                res = solve(self._model, self._cost, e0, self._us, make_settings(c),
+                            self._mu, self._delta, c.u_min, c.u_max)
+                iterations += res.iterations
+            else:
+                res, more = self._solve_dual(e0)
+                iterations += more
+        u_plan = res.inputs[0].copy() if res.inputs.shape[0] else np.zeros(2)
+        if res.success and np.all(np.isfinite(u_plan)):
+            u = np.clip(u_plan, c.u_min, c.u_max)
+            self._us = np.vstack((res.inputs[1:], res.inputs[-1:])) if c.warm_start else \
+                np.zeros_like(res.inputs)
+            if c.constraints == 'dual' and c.warm_start:
+                self._lam = np.vstack((self._lam[1:], self._lam[-1:]))
+                self._eta = np.vstack((self._eta[1:], self._eta[-1:]))
+            self._mu, self._delta = res.mu, res.delta
+        else:
+            u = np.zeros(2)
+            self.reset()
+        states = res.states + self._target
+        return MpcResult(
+            u=u,
+            u_unclamped=u_plan,
+            states=states,
+            inputs=res.inputs.copy(),
+            cost=float(res.cost),
+            iterations=int(iterations),
+            regularization=float(res.mu),
+            max_violation=violation(res.inputs, c.u_min, c.u_max),
+            converged=bool(res.converged),
+            success=bool(res.success and np.all(np.isfinite(u_plan))),
+            solve_time_s=time.perf_counter() - t0,
+            message=res.message,
+        )
+
+    def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
+        """The paper's scheme (SPEC 5): L2 dual updates, each after up to L1 iLQG iterations.
+
+        The inner problem is unconstrained with the dual term of eq (12); then
+        ``lambda <- max(0, lambda + a (u_min - u))``, ``eta <- max(0, eta + a (u - u_max))``.
+        """
+        c = self._config
+        lo = np.asarray(c.u_min, dtype=float)
+        hi = np.asarray(c.u_max, dtype=float)
+        term = InputDualTerm(self._lam, self._eta, lo, hi)
+        cost = SumCost(self._cost, term)
+        settings = make_settings(c, max_iterations=c.L1)
+        us, mu, delta = self._us, self._mu, self._delta
+        iterations = 0
+        res: IlqgResult | None = None
+        for _ in range(c.L2):
+            res = solve(self._model, cost, e0, us, settings, mu, delta)
+            iterations += res.iterations
+            if not res.success:
+                break
+            us, mu, delta = res.inputs, res.mu, res.delta
+            np.maximum(0.0, term.lam + c.dual_rate * (lo - us), out=term.lam)
+            np.maximum(0.0, term.eta + c.dual_rate * (us - hi), out=term.eta)
+        assert res is not None
+        if res.success:
+            # report the base cost of the plan, without the dual term
+            res.cost = float(np.sum(self._cost.stage_value(res.states[:-1], res.inputs))
+                             + self._cost.terminal_value(res.states[-1]))
+            if not math.isfinite(res.cost):
+                res.success = False
+        return res, iterations
