@@ -1,0 +1,19 @@
+# Defaults of perception_node (the only place they are written); descriptions and ranges are
+# declared in ibvs_ilqg_ros/perception_node.py, the perception section of msg_conventions.md
+# explains them.
+perception_node:
+  ros__parameters:
+    threshold_mode: fixed      # fixed | otsu (per searched region)
+    threshold: 128             # grey level; bright blob: > threshold, dark blob: <= threshold
+    polarity: bright           # bright | dark blob on its background
+    min_area: 20.0             # px, smallest accepted blob (thresholded pixels)
+    max_area: 40000.0          # px, largest accepted blob
+    min_circularity: 0.6       # 4 pi A / P^2 of the blob's outline (1 = disc)
+    min_contrast: 40.0         # grey levels between a blob's mean and its surroundings
+    roi_half_size: 40          # px, window searched around the last detection; 0 = whole frame
+    coarse_factor: 4           # max-pooling factor of the whole-frame search; 1 = none
+    reject_border: true        # a blob cut by the image edge is not a detection (biased centroid)
+    publish_debug_image: false # annotated bgr8 image on feature/debug_image
+    warn_period_s: 2.0         # s, throttle of repeated warnings
+    diagnostic_period_s: 1.0   # s, period of the /diagnostics status (also sent on change)
+    image_timeout_s: 2.0       # s without an image before the status says so
