@@ -1,0 +1,254 @@
+"""The optimality reference: the controller's receding-horizon OCP in CasADi + IPOPT (issue 9).
+
+The same problem the iLQG solves at each control step (SPEC 2-5), transcribed by multiple
+shooting: decision variables ``e_0..e_N`` and ``u_0..u_{N-1}``, ``e_0`` fixed to the current
+error, the Euler model eq (9) ``e_{k+1} = e_k + T Lcob(e_k + X*) u_k`` (depth ``zc = h / y``)
+as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of issue 4
+(``margin <= px <= width - margin``, ``margin <= py <= height - margin``, ``y >= y_min``,
+through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: SPEC 3 exactly, the
+stage sum over ``k = 0..N-1`` plus the terminal term.
+
+Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
+eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the core's cost terms), and every
+IPOPT solution is scored with it too. CasADi is a benchmark-only extra: nothing in the packages
+imports this file.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from ibvs_ilqg_ros.cost import LorentzianCost, QuadraticCost, trajectory_cost
+from ibvs_ilqg_ros.model import ErrorModel, check_state
+from ibvs_ilqg_ros.visibility import ImageBounds
+
+from ibvs_ilqg_ros.config import ControllerConfig
+
+IPOPT_OPTIONS = {
+    'ipopt.tol': 1e-10,
+    'ipopt.acceptable_iter': 0,  # no early "acceptable" exit: converge to tol
+    'ipopt.max_iter': 500,
+    'ipopt.print_level': 0,
+    'ipopt.sb': 'yes',
+    'print_time': False,
+}
+
+
+def core_cost(config: ControllerConfig) -> LorentzianCost | QuadraticCost:
+    """The core's cost object for ``config`` (SPEC 3)."""
+    if config.cost == 'quadratic':
+        return QuadraticCost(config.Qw, config.Rw, config.Pw)
+    return LorentzianCost(config.W1, config.Rw, config.W2, config.r, config.WN)
+
+
+def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """Errors ``e_0..e_N`` (N+1, 3) of eq (9) from ``state`` (paper state) under ``inputs``."""
+    model = ErrorModel(config.T, config.h, config.target)
+    u = np.asarray(inputs, dtype=float)
+    e = np.empty((len(u) + 1, 3))
+    e[0] = check_state(state) - model.target
+    for k in range(len(u)):
+        e[k + 1] = model.step(e[k], u[k])
+    return e
+
+
+def plan_cost(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> float:
+    """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum SPEC 3's terms."""
+    return trajectory_cost(core_cost(config), rollout(config, state, inputs), np.asarray(inputs))
+
+
+def relative_gap(j: float, j_ref: float) -> float:
+    """``(J - J_ref) / max(|J_ref|, 1)``: > 0 when the reference is better.
+
+    The Lorentzian cost is negative near the target (``log(q + r)`` with ``r = 1e-3``), so the
+    scale is ``|J_ref|`` floored at 1 to keep a near-zero ``J_ref`` from inflating the ratio.
+    """
+    return (j - j_ref) / max(abs(j_ref), 1.0)
+
+
+@dataclass
+class IpoptSolution:
+    """One IPOPT solve: plan, OUR cost of it, timing and IPOPT's status."""
+
+    inputs: np.ndarray  # (N, 2)
+    errors: np.ndarray  # (N+1, 3), IPOPT's shooting states
+    cost: float  # plan_cost of inputs (not IPOPT's objective, though equal to ~1e-10)
+    objective: float  # IPOPT's objective value
+    solve_time_s: float  # wall time of the call, CasADi overhead included
+    iterations: int
+    success: bool
+    status: str
+    start: str = ''  # which initial guess produced it
+
+
+class IpoptReference:
+    """The receding-horizon OCP for one configuration, built once, solved at many states."""
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        image_bounds: ImageBounds | None = None,
+        options: dict | None = None,
+    ) -> None:
+        self.config = config
+        self.image_bounds = image_bounds
+        self.N = config.N
+        self._model = ErrorModel(config.T, config.h, config.target)
+        self._build(dict(IPOPT_OPTIONS, **(options or {})))
+        self._warm: np.ndarray | None = None  # previous solution's inputs, for warm starts
+
+    def _build(self, options: dict) -> None:
+        cfg, N = self.config, self.N
+        xs, ys, _ = cfg.target
+        E = ca.SX.sym('E', 3, N + 1)
+        U = ca.SX.sym('U', 2, N)
+        e0 = ca.SX.sym('e0', 3)
+        W1, Rw = cfg.W1, cfg.Rw
+        J = 0
+        g = [E[:, 0] - e0]
+        for k in range(N):
+            e, u = E[:, k], U[:, k]
+            x, y = e[0] + xs, e[1] + ys
+            # eq (9) with Lcob of eqs (6)-(8), x / zc = x y / h, y / zc = y^2 / h
+            nxt = ca.vertcat(
+                e[0] + cfg.T * (x * y / cfg.h * u[0] - (1 + x * x) * u[1]),
+                e[1] + cfg.T * (y * y / cfg.h * u[0] - x * y * u[1]),
+                e[2] + cfg.T * u[1],
+            )
+            g.append(E[:, k + 1] - nxt)
+            J += Rw[0] * u[0] ** 2 + Rw[1] * u[1] ** 2
+            if cfg.cost == 'quadratic':
+                J += sum(cfg.Qw[i] * e[i] ** 2 for i in range(3))
+            else:
+                q = sum(W1[i] * e[i] ** 2 for i in range(3))
+                J += q + cfg.W2 * ca.log(q + cfg.r)
+        eN = E[:, N]
+        if cfg.cost == 'quadratic':
+            J += sum(cfg.Pw[i] * eN[i] ** 2 for i in range(3))
+        else:
+            q = sum(W1[i] * eN[i] ** 2 for i in range(3))
+            J += q + cfg.WN * ca.log(q + cfg.r)
+        w = ca.vertcat(ca.vec(E), ca.vec(U))  # column-major: e_0, e_1, ..., u_0, u_1, ...
+        self._nE = 3 * (N + 1)
+        self._solver = ca.nlpsol(
+            'ocp', 'ipopt', {'x': w, 'p': e0, 'f': J, 'g': ca.vertcat(*g)}, options
+        )
+        lbx = -np.inf * np.ones(w.shape[0])
+        ubx = np.inf * np.ones(w.shape[0])
+        lbu = np.tile(np.asarray(cfg.u_min), N)
+        ubu = np.tile(np.asarray(cfg.u_max), N)
+        lbx[self._nE:], ubx[self._nE:] = lbu, ubu
+        if self.image_bounds is not None:
+            (xl, xu), (yl, yu) = self._pixel_box(self.image_bounds)
+            for k in range(1, N + 1):  # e_0 is the measurement, not a decision
+                lbx[3 * k], ubx[3 * k] = xl - xs, xu - xs
+                lbx[3 * k + 1], ubx[3 * k + 1] = yl - ys, yu - ys
+        self._lbx, self._ubx = lbx, ubx
+        self._ng = 3 * (N + 1)
+
+    @staticmethod
+    def _pixel_box(b: ImageBounds) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Normalised ``(x, y)`` intervals of the pixel bounds (eq 1, either focal sign)."""
+        xa, xb = (b.margin - b.cx) / b.fx, (b.width - b.margin - b.cx) / b.fx
+        ya, yb = (b.margin - b.cy) / b.fy, (b.height - b.margin - b.cy) / b.fy
+        return (min(xa, xb), max(xa, xb)), (max(min(ya, yb), b.y_min), max(ya, yb))
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._warm = None
+
+    def solve(
+        self, state: np.ndarray, init_inputs: np.ndarray | None = None, start: str = ''
+    ) -> IpoptSolution:
+        """Solve at paper ``state``, from ``init_inputs`` (N, 2) or from zero inputs.
+
+        The initial shooting states are the rollout of the initial inputs, so the guess is
+        dynamically feasible (the input guess is clipped into the box first).
+        """
+        cfg, N = self.config, self.N
+        s = check_state(state)
+        u0 = np.zeros((N, 2)) if init_inputs is None else np.asarray(init_inputs, dtype=float)
+        if u0.shape != (N, 2):
+            raise ValueError(f'init_inputs must have shape ({N}, 2), got {u0.shape}')
+        u0 = np.clip(u0, cfg.u_min, cfg.u_max)
+        e_init = rollout(cfg, s, u0)
+        if not np.all(np.isfinite(e_init)):
+            e_init = np.tile(s - self._model.target, (N + 1, 1))
+        x0 = np.concatenate((e_init.reshape(-1), u0.reshape(-1)))
+        p = s - self._model.target
+        t0 = time.perf_counter()
+        out = self._solver(
+            x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=np.zeros(self._ng), ubg=np.zeros(self._ng)
+        )
+        elapsed = time.perf_counter() - t0
+        stats = self._solver.stats()
+        w = np.asarray(out['x']).reshape(-1)
+        errors = w[: self._nE].reshape(N + 1, 3)
+        inputs = np.clip(w[self._nE:].reshape(N, 2), cfg.u_min, cfg.u_max)
+        cost = plan_cost(cfg, s, inputs)
+        ok = bool(stats.get('success', False)) and math.isfinite(cost)
+        return IpoptSolution(
+            inputs, errors, cost, float(out['f']), elapsed, int(stats.get('iter_count', -1)),
+            ok, str(stats.get('return_status', '')), start,
+        )
+
+    def solve_warm(self, state: np.ndarray) -> IpoptSolution:
+        """Receding-horizon use: warm start from the previous solution shifted by one step."""
+        init = None
+        if self._warm is not None:
+            init = np.vstack((self._warm[1:], self._warm[-1:]))
+        sol = self.solve(state, init, start='warm' if init is not None else 'zero')
+        if sol.success:
+            self._warm = sol.inputs
+        else:
+            self._warm = None
+        return sol
+
+    def polish(self, state: np.ndarray, inputs: np.ndarray) -> IpoptSolution:
+        """IPOPT started from a given plan (e.g. ours): how much a local solver still gains."""
+        return self.solve(state, inputs, start='polish')
+
+    def feasible(self, state: np.ndarray, inputs: np.ndarray, tol: float = 1e-6) -> bool:
+        """True when the plan meets the input box and, if set, the pixel bounds (to ``tol``)."""
+        u = np.asarray(inputs)
+        if np.any(u < np.asarray(self.config.u_min) - tol):
+            return False
+        if np.any(u > np.asarray(self.config.u_max) + tol):
+            return False
+        e = rollout(self.config, state, u)
+        lo, hi = self._lbx[3: self._nE], self._ubx[3: self._nE]
+        flat = e[1:].reshape(-1)
+        return bool(np.all(flat >= lo - tol) and np.all(flat <= hi + tol))
+
+    def best_of_starts(
+        self,
+        state: np.ndarray,
+        guesses: dict[str, np.ndarray] | None = None,
+        n_random: int = 3,
+        seed: int = 0,
+    ) -> IpoptSolution:
+        """The best (lowest OUR-cost, feasible) of IPOPT runs from several initial guesses.
+
+        Starts: zero inputs, each of ``guesses`` (e.g. ours, the warm start), and ``n_random``
+        plans drawn uniformly in the input box with ``seed``.
+        """
+        cfg, N = self.config, self.N
+        starts: dict[str, np.ndarray | None] = {'zero': None}
+        starts.update(guesses or {})
+        rng = np.random.default_rng(seed)
+        for i in range(n_random):
+            starts[f'random{i}'] = rng.uniform(cfg.u_min, cfg.u_max, size=(N, 2))
+        best: IpoptSolution | None = None
+        for name, guess in starts.items():
+            sol = self.solve(state, guess, start=name)
+            if not (sol.success and self.feasible(state, sol.inputs)):
+                continue
+            if best is None or sol.cost < best.cost:
+                best = sol
+        if best is None:  # nothing converged: report the zero start's failure
+            best = self.solve(state, None, start='zero')
+        return best
