@@ -1,0 +1,150 @@
+"""What the controller node does around the solve: stale input, goal hysteresis, fallback plans.
+
+The iLQG core only maps a state to a plan. A node driving a robot must also decide when not to
+trust its input (a feature or an odometry message older than a timeout, or none yet), when the
+goal is reached (with hysteresis, so pixel noise does not toggle the robot between stopping and
+moving), and what to send when a solve fails (the previous plan's next input while it is still
+valid, else zero; issue 7). Those decisions live here, as plain Python that tests can drive
+without ROS. Times are seconds on the node's clock (simulated time when ``use_sim_time``).
+No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Why the node holds (sends zero) instead of solving; also the diagnostic message.
+NO_CAMERA_INFO = 'no camera_info yet'
+NO_FEATURE = 'no feature yet'
+NO_ODOM = 'no odometry yet'
+STALE_FEATURE = 'feature stale (lost)'
+STALE_ODOM = 'odometry stale'
+
+
+def input_problem(
+    now: float,
+    feature_time: float | None,
+    odom_time: float | None,
+    have_camera_info: bool,
+    feature_timeout: float,
+    odom_timeout: float,
+) -> str | None:
+    """The reason not to solve now, or None when every input is present and fresh.
+
+    Ages are ``now`` minus the arrival time; a negative age (clock reset, e.g. a restarted
+    simulation) counts as fresh rather than as stale forever.
+    """
+    if not have_camera_info:
+        return NO_CAMERA_INFO
+    if feature_time is None:
+        return NO_FEATURE
+    if now - feature_time > feature_timeout:
+        return STALE_FEATURE
+    if odom_time is None:
+        return NO_ODOM
+    if now - odom_time > odom_timeout:
+        return STALE_ODOM
+    return None
+
+
+class HoldLatch:
+    """Sends one zero command when a hold starts, then stays quiet until fresh input returns."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+
+    def enter(self, reason: str) -> bool:
+        """Record a hold for ``reason``; True when this starts it (a zero must be sent now)."""
+        first = self.reason is None
+        self.reason = reason
+        return first
+
+    def release(self) -> bool:
+        """Input is fresh again; True when a hold just ended (the warm start is then stale)."""
+        was = self.reason is not None
+        self.reason = None
+        return was
+
+
+@dataclass(frozen=True)
+class GoalTolerance:
+    """Goal test with hysteresis: stop inside (px, deg), resume only beyond (resume_px, deg)."""
+
+    px: float = 0.5
+    deg: float = 0.15
+    resume_px: float = 3.0
+    resume_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ('px', 'deg', 'resume_px', 'resume_deg'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f'goal tolerance {name} = {v!r}: must be finite and >= 0')
+        if self.resume_px < self.px or self.resume_deg < self.deg:
+            raise ValueError(
+                f'resume tolerances ({self.resume_px} px, {self.resume_deg} deg) must be >= '
+                f'the goal tolerances ({self.px} px, {self.deg} deg)'
+            )
+
+
+class GoalLatch:
+    """Whether the robot is at the goal, from the pixel and heading errors (issue 4 hysteresis)."""
+
+    def __init__(self, tolerance: GoalTolerance) -> None:
+        self.tolerance = tolerance
+        self.at_goal = False
+
+    def update(self, error_px: float, error_deg: float) -> bool:
+        """Feed |pixel error| (px) and |heading error| (deg); returns the new at-goal state."""
+        t = self.tolerance
+        if self.at_goal:
+            self.at_goal = error_px <= t.resume_px and error_deg <= t.resume_deg
+        else:
+            self.at_goal = error_px <= t.px and error_deg <= t.deg
+        return self.at_goal
+
+
+class PlanFallback:
+    """The last successful plan, to fall back on when a solve fails.
+
+    The plan's input ``k`` was meant for ``k T`` seconds after the plan was made, so after a
+    failure the node applies the input at ``round(age / T)`` (at least 1: input 0 was already
+    sent). Past the horizon, or with no plan, there is nothing valid and the node sends zero.
+    """
+
+    def __init__(self) -> None:
+        self._inputs: np.ndarray | None = None
+        self._time = 0.0
+        self._T = 1.0
+
+    def store(self, inputs: np.ndarray, time: float, T: float) -> None:
+        """Keep a successful plan (N, 2), made at ``time`` with sampling period ``T``."""
+        inputs = np.asarray(inputs, dtype=float)
+        if inputs.ndim != 2 or inputs.shape[1] != 2 or not np.all(np.isfinite(inputs)):
+            self._inputs = None
+            return
+        self._inputs, self._time, self._T = inputs.copy(), float(time), float(T)
+
+    def clear(self) -> None:
+        """Forget the plan (after a hold: it was made for a situation that is gone)."""
+        self._inputs = None
+
+    def next_input(self, now: float, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray | None:
+        """The plan's input for ``now``, clamped to the bounds; None when no valid one exists."""
+        if self._inputs is None:
+            return None
+        k = max(1, round((now - self._time) / self._T))
+        if k >= len(self._inputs):
+            return None
+        return np.clip(self._inputs[k], u_min, u_max)
+
+
+def safe_command(u: np.ndarray, u_min: np.ndarray, u_max: np.ndarray) -> np.ndarray | None:
+    """``u`` clamped to the bounds, or None when it is not a finite 2-vector."""
+    u = np.asarray(u, dtype=float)
+    if u.shape != (2,) or not np.all(np.isfinite(u)):
+        return None
+    return np.clip(u, u_min, u_max)

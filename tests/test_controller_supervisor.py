@@ -1,0 +1,114 @@
+"""The controller node's ROS-free decisions: stale input, goal hysteresis, fallback, plan path."""
+
+import math
+
+import numpy as np
+import pytest
+from ibvs_ilqg_ros.plan_path import arc, plan_poses
+from ibvs_sim_ros.world import Pose, integrate_unicycle, odom_pose
+
+from ibvs_ilqg_ros import supervisor as sv
+
+U_MIN, U_MAX = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+
+
+def problem(now, feature_time, odom_time, camera=True):
+    return sv.input_problem(now, feature_time, odom_time, camera, 0.5, 0.3)
+
+
+def test_input_problem_names_the_first_missing_or_stale_input():
+    assert problem(10.0, 9.9, 9.9) is None
+    assert problem(10.0, 9.9, 9.9, camera=False) == sv.NO_CAMERA_INFO
+    assert problem(10.0, None, 9.9) == sv.NO_FEATURE
+    assert problem(10.0, 9.4, 9.9) == sv.STALE_FEATURE
+    assert problem(10.0, 9.9, None) == sv.NO_ODOM
+    assert problem(10.0, 9.9, 9.6) == sv.STALE_ODOM  # odom timeout 0.3 < feature timeout
+    assert problem(10.0, 9.55, 9.75) is None  # just inside both timeouts
+    assert problem(1.0, 5.0, 5.0) is None  # clock went back (restarted sim): not stale forever
+
+
+def test_hold_latch_sends_one_zero_per_hold():
+    latch = sv.HoldLatch()
+    assert not latch.release()
+    assert latch.enter(sv.STALE_FEATURE)
+    assert not latch.enter(sv.STALE_FEATURE)
+    assert not latch.enter(sv.STALE_ODOM)  # another reason, same hold
+    assert latch.reason == sv.STALE_ODOM
+    assert latch.release()
+    assert not latch.release()
+    assert latch.enter(sv.STALE_ODOM)
+
+
+def test_goal_latch_hysteresis():
+    latch = sv.GoalLatch(sv.GoalTolerance(px=0.5, deg=0.15, resume_px=3.0, resume_deg=1.0))
+    assert not latch.update(1.0, 0.1)  # pixel error too large
+    assert not latch.update(0.4, 0.2)  # heading error too large
+    assert latch.update(0.4, 0.1)
+    assert latch.update(2.9, 0.9)  # inside the resume band: stays at the goal
+    assert not latch.update(3.1, 0.0)  # beyond resume_px
+    assert not latch.update(2.0, 0.1)  # not back below the goal tolerance yet
+    assert latch.update(0.1, 0.0)
+    assert not latch.update(0.0, 1.5)  # beyond resume_deg
+
+
+def test_goal_tolerance_refuses_inconsistent_values():
+    with pytest.raises(ValueError, match='resume'):
+        sv.GoalTolerance(px=2.0, deg=0.1, resume_px=1.0, resume_deg=1.0)
+    with pytest.raises(ValueError, match='deg'):
+        sv.GoalTolerance(px=1.0, deg=float('nan'), resume_px=1.0, resume_deg=1.0)
+    with pytest.raises(ValueError, match='px'):
+        sv.GoalTolerance(px=-1.0)
+
+
+def test_fallback_uses_the_plan_input_for_the_elapsed_time():
+    fb = sv.PlanFallback()
+    assert fb.next_input(0.0, U_MIN, U_MAX) is None  # no plan yet
+    plan = np.column_stack((np.arange(5) * 0.1, -np.arange(5) * 0.1))
+    fb.store(plan, time=10.0, T=0.15)
+    np.testing.assert_allclose(fb.next_input(10.0, U_MIN, U_MAX), plan[1])  # input 0 was sent
+    np.testing.assert_allclose(fb.next_input(10.15, U_MIN, U_MAX), plan[1])
+    np.testing.assert_allclose(fb.next_input(10.31, U_MIN, U_MAX), plan[2])
+    np.testing.assert_allclose(fb.next_input(10.6, U_MIN, U_MAX), plan[4])
+    assert fb.next_input(10.75, U_MIN, U_MAX) is None  # past the horizon: nothing valid
+    fb.clear()
+    assert fb.next_input(10.0, U_MIN, U_MAX) is None
+
+
+def test_fallback_clamps_and_refuses_non_finite_plans():
+    fb = sv.PlanFallback()
+    fb.store(np.array([[0.0, 0.0], [3.0, -2.0], [0.0, 0.0]]), time=0.0, T=0.1)
+    np.testing.assert_allclose(fb.next_input(0.0, U_MIN, U_MAX), [1.0, -1.0])
+    fb.store(np.array([[0.0, 0.0], [np.nan, 0.0]]), time=0.0, T=0.1)
+    assert fb.next_input(0.0, U_MIN, U_MAX) is None
+
+
+def test_safe_command():
+    np.testing.assert_allclose(sv.safe_command(np.array([2.0, -0.5]), U_MIN, U_MAX), [1.0, -0.5])
+    assert sv.safe_command(np.array([np.inf, 0.0]), U_MIN, U_MAX) is None
+    assert sv.safe_command(np.array([np.nan, 0.0]), U_MIN, U_MAX) is None
+    assert sv.safe_command(np.zeros(3), U_MIN, U_MAX) is None
+
+
+@pytest.mark.parametrize('v, w', [(0.5, 0.0), (0.4, 0.8), (-0.3, -1.0), (0.0, 0.5), (0.7, 1e-12)])
+def test_plan_path_arcs_match_the_simulator_world(v, w):
+    """The odom-frame arcs equal world.integrate_unicycle seen through world.odom_pose."""
+    origin = Pose(1.0, -2.0, 0.0)
+    pose = Pose(0.3, -1.5, 0.4)
+    inputs = np.array([[v, w]] * 6)
+    poses = plan_poses(*odom_pose(pose, origin), inputs, 0.15)
+    for k in range(len(inputs)):
+        pose = integrate_unicycle(pose, v, w, 0.15)
+        x, y, yaw = odom_pose(pose, origin)
+        np.testing.assert_allclose(poses[k + 1, :2], (x, y), atol=1e-12)
+        assert math.isclose(math.remainder(poses[k + 1, 2] - yaw, 2 * math.pi), 0.0,
+                            abs_tol=1e-12)
+
+
+def test_plan_path_signs():
+    """Paper w > 0 turns clockwise seen from above: yaw decreases, the path bends to the right."""
+    x, y, yaw = arc(0.0, 0.0, 0.0, 1.0, 0.0, 1.0)
+    assert (x, y, yaw) == (1.0, 0.0, 0.0)
+    poses = plan_poses(0.0, 0.0, 0.0, np.array([[0.5, 0.5]] * 4), 0.2)
+    assert np.all(np.diff(poses[:, 2]) < 0.0)
+    assert np.all(poses[1:, 1] < 0.0)
+    assert poses.shape == (5, 3)
