@@ -1,0 +1,231 @@
+"""The ROS-free feature extraction on the simulator's rendered images (issue 6).
+
+Accuracy is measured against the pixel the renderer projects the point to (cv2.projectPoints,
+eq (1)), across the image, with the paper's negative and a real camera's positive focal lengths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO
+from ibvs_ilqg_ros.conventions import camera_matrix, pixel_to_normalized
+from ibvs_ilqg_ros.feature import (
+    Blob,
+    DetectorConfig,
+    FeatureTracker,
+    ImageFormatError,
+    detect,
+    find_feature,
+    to_gray,
+)
+from ibvs_sim_ros.render import render
+
+PAPER_K = camera_matrix(-542.5, -542.5, 320.0, 240.0)
+REAL_K = camera_matrix(525.0, 520.0, 319.5, 239.5)
+
+
+def default_config(**changes) -> DetectorConfig:
+    """The node's defaults, read from the one file that holds them."""
+    text = (REPO / 'ibvs_ilqg_ros' / 'config' / 'perception.yaml').read_text()
+    values = yaml.safe_load(text)['perception_node']['ros__parameters']
+    return dataclasses.replace(DetectorConfig.from_dict(values), **changes)
+
+
+def point_at_pixel(px: float, py: float, K: np.ndarray, depth: float = 3.0) -> np.ndarray:
+    """A camera-frame point that projects to (px, py)."""
+    x, y = pixel_to_normalized(px, py, K)
+    return np.array([x * depth, y * depth, depth])
+
+
+def pixels_across_image(rng: np.random.Generator) -> list[tuple[float, float]]:
+    """A 7 x 5 grid over the image (8 px from the edges) with random sub-pixel offsets."""
+    us = np.linspace(14.0, 626.0, 7)
+    vs = np.linspace(14.0, 466.0, 5)
+    return [(u + rng.uniform(-0.5, 0.5), v + rng.uniform(-0.5, 0.5)) for u in us for v in vs]
+
+
+def errors(K, noise_sigma, config, rng, **render_kw) -> np.ndarray:
+    out = []
+    for px, py in pixels_across_image(rng):
+        img = render(point_at_pixel(px, py, K), K, noise_sigma=noise_sigma, rng=rng, **render_kw)
+        blob = detect(img, config)
+        assert blob is not None, f'not found at ({px:.2f}, {py:.2f}), noise {noise_sigma}'
+        out.append(np.hypot(blob.u - px, blob.v - py))
+    return np.array(out)
+
+
+@pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])
+def test_centroid_error_below_0_1_px_without_noise(K):
+    err = errors(K, 0.0, default_config(), np.random.default_rng(1))
+    assert err.max() < 0.1, err.max()
+
+
+@pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])
+def test_centroid_error_below_0_5_px_with_noise_sigma_5(K):
+    rng = np.random.default_rng(2)
+    err = np.concatenate([errors(K, 5.0, default_config(), rng) for _ in range(3)])
+    assert err.max() < 0.5, err.max()
+
+
+def test_accuracy_holds_for_small_discs_otsu_and_dark_blobs():
+    rng = np.random.default_rng(3)
+    assert errors(PAPER_K, 5.0, default_config(), rng, radius_px=3.0).max() < 0.5
+    assert errors(PAPER_K, 5.0, default_config(threshold_mode='otsu'), rng).max() < 0.5
+    dark = default_config(polarity='dark')
+    assert errors(PAPER_K, 5.0, dark, rng, background=255, foreground=0).max() < 0.5
+
+
+def test_area_is_the_disc_area_in_pixels():
+    img = render(point_at_pixel(300.3, 200.6, PAPER_K), PAPER_K, radius_px=10.0)
+    blob = detect(img, default_config())
+    assert blob.area == pytest.approx(np.pi * 10.0**2, rel=0.05)
+    assert blob.circularity > 0.85
+
+
+@pytest.mark.parametrize('encoding', ['bgr8', 'rgb8'])
+def test_colour_encodings_give_the_mono8_answer(encoding):
+    point = point_at_pixel(123.4, 321.7, REAL_K)
+    mono = detect(render(point, REAL_K), default_config())
+    colour = render(point, REAL_K, encoding=encoding)
+    colour[:, :, 0] = colour[:, :, 0] // 2  # channels differ: the conversion must be used
+    blob = find_feature(colour, encoding, default_config(min_contrast=20.0))
+    assert blob is not None
+    assert abs(blob.u - mono.u) < 0.1 and abs(blob.v - mono.v) < 0.1
+
+
+def test_unsupported_encoding_is_refused_naming_it():
+    img = np.zeros((480, 640), np.uint8)
+    with pytest.raises(ImageFormatError, match='mono16'):
+        find_feature(img, 'mono16', default_config())
+    with pytest.raises(ImageFormatError, match='bgr8 needs'):
+        to_gray(img, 'bgr8')  # a mono array claimed to be colour
+
+
+@pytest.mark.parametrize('mode', ['fixed', 'otsu'])
+@pytest.mark.parametrize('polarity', ['bright', 'dark'])
+def test_not_found_on_empty_and_noise_only_images(mode, polarity):
+    config = default_config(threshold_mode=mode, polarity=polarity)
+    rng = np.random.default_rng(4)
+    images = {
+        'black': np.zeros((480, 640), np.uint8),
+        'white': np.full((480, 640), 255, np.uint8),
+        'grey': np.full((480, 640), 128, np.uint8),
+        'noise_sigma_5_on_0': render(np.zeros((0, 3)), PAPER_K, noise_sigma=5.0, rng=rng),
+        'noise_sigma_5_on_128': render(
+            np.zeros((0, 3)), PAPER_K, background=128, noise_sigma=5.0, rng=rng
+        ),
+        'uniform_noise': rng.integers(0, 256, (480, 640)).astype(np.uint8),
+    }
+    for name, img in images.items():
+        assert detect(img, config) is None, name
+
+
+def two_blob_image(a: tuple[float, float], b: tuple[float, float], rb: float) -> np.ndarray:
+    ia = render(point_at_pixel(*a, REAL_K), REAL_K, radius_px=6.0)
+    ib = render(point_at_pixel(*b, REAL_K), REAL_K, radius_px=rb)
+    return np.maximum(ia, ib)
+
+
+def test_two_blobs_nearest_to_previous_else_largest():
+    a, b = (200.2, 150.7), (420.6, 330.1)
+    img = two_blob_image(a, b, rb=9.0)
+    config = default_config()
+    largest = detect(img, config)
+    assert np.hypot(largest.u - b[0], largest.v - b[1]) < 0.1
+    near_a = Blob(a[0] + 20.0, a[1] - 15.0, 113.0, 1.0, 255.0, (int(a[0]) - 6, int(a[1]) - 6, 13, 13))
+    chosen = detect(img, config, previous=near_a)
+    assert np.hypot(chosen.u - a[0], chosen.v - a[1]) < 0.1
+    # a previous detection far from both, outside any window: the whole frame decides by distance
+    near_b = dataclasses.replace(near_a, u=600.0, v=470.0)
+    chosen = detect(img, config, previous=near_b)
+    assert np.hypot(chosen.u - b[0], chosen.v - b[1]) < 0.1
+
+
+def test_tracker_keeps_the_feature_when_a_larger_blob_appears():
+    a, b = (300.0, 240.0), (330.0, 250.0)  # b within a's search window
+    tracker = FeatureTracker(default_config())
+    first = tracker.update(render(point_at_pixel(*a, REAL_K), REAL_K))
+    assert np.hypot(first.u - a[0], first.v - a[1]) < 0.1
+    second = tracker.update(two_blob_image((a[0] + 1.5, a[1]), b, rb=10.0))
+    assert np.hypot(second.u - a[0] - 1.5, second.v - a[1]) < 0.1
+    # the feature jumps far outside the window: the whole-frame search finds it again
+    third = tracker.update(render(point_at_pixel(600.0, 50.0, REAL_K), REAL_K))
+    assert np.hypot(third.u - 600.0, third.v - 50.0) < 0.1
+
+
+@pytest.mark.parametrize('coarse_factor', [1, 2, 4, 8])
+def test_window_and_coarse_search_agree_with_a_plain_full_frame_search(coarse_factor):
+    rng = np.random.default_rng(5)
+    plain = default_config(roi_half_size=0, coarse_factor=1)
+    fast = default_config(coarse_factor=coarse_factor)
+    tracker = FeatureTracker(fast)
+    for px, py in pixels_across_image(rng):
+        for step in range(3):  # a jump to a new place, then small moves inside the window
+            u, v = px + 1.3 * step, py - 0.7 * step
+            other = (float(np.clip(u + rng.uniform(-40, 40), 10, 630)), v + 12.0)
+            img = two_blob_image((u, v), other, rb=5.0)
+            previous = tracker.previous
+            got = tracker.update(img)
+            want = detect(img, plain, previous=previous)
+            assert got is not None and want is not None
+            assert (got.u, got.v, got.area) == pytest.approx((want.u, want.v, want.area))
+
+
+def test_area_circularity_and_border_bounds_reject():
+    config = default_config()
+    tiny = render(point_at_pixel(320.0, 240.0, REAL_K), REAL_K, radius_px=1.5)
+    assert detect(tiny, config) is None  # area about 7 px < min_area
+    big = render(point_at_pixel(320.0, 240.0, REAL_K), REAL_K, radius_px=60.0)
+    assert detect(big, config) is not None
+    assert detect(big, default_config(max_area=5000.0)) is None
+    line = np.zeros((480, 640), np.uint8)
+    cv2.rectangle(line, (100, 200), (400, 203), 255, -1)  # 1200 px, circularity about 0.04
+    assert detect(line, config) is None
+    assert detect(line, default_config(min_circularity=0.0)) is not None
+    cut = render(point_at_pixel(2.0, 240.0, REAL_K), REAL_K, radius_px=8.0)
+    assert detect(cut, config) is None  # a disc cut by the image edge: biased centroid
+    assert detect(cut, default_config(reject_border=False)) is not None
+
+
+def test_low_contrast_blob_is_rejected():
+    img = render(point_at_pixel(320.0, 240.0, REAL_K), REAL_K, background=100, foreground=130)
+    assert detect(img, default_config(threshold=115)) is None  # contrast 30 < 40
+    assert detect(img, default_config(threshold=115, min_contrast=20.0)) is not None
+
+
+def test_detect_refuses_a_non_image():
+    config = default_config()
+    with pytest.raises(ImageFormatError, match='2-D uint8'):
+        detect(np.zeros((10, 10), np.float32), config)
+    with pytest.raises(ImageFormatError, match='empty'):
+        detect(np.zeros((0, 10), np.uint8), config)
+
+
+@pytest.mark.parametrize(
+    ('field', 'value'),
+    [
+        ('threshold_mode', 'adaptive'),
+        ('polarity', 'grey'),
+        ('threshold', 255),
+        ('min_area', 0.0),
+        ('max_area', 10.0),
+        ('min_circularity', 1.5),
+        ('min_contrast', -1.0),
+        ('roi_half_size', -1),
+        ('coarse_factor', 0),
+    ],
+)
+def test_bad_settings_are_refused_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        default_config(**{field: value})
+
+
+def test_config_from_dict_names_missing_fields():
+    with pytest.raises(KeyError, match='coarse_factor'):
+        DetectorConfig.from_dict({'threshold': 1})
