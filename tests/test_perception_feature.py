@@ -12,7 +12,6 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-
 from conftest import REPO
 from ibvs_ilqg_ros.conventions import camera_matrix, pixel_to_normalized
 from ibvs_ilqg_ros.feature import (
@@ -138,7 +137,8 @@ def test_two_blobs_nearest_to_previous_else_largest():
     config = default_config()
     largest = detect(img, config)
     assert np.hypot(largest.u - b[0], largest.v - b[1]) < 0.1
-    near_a = Blob(a[0] + 20.0, a[1] - 15.0, 113.0, 1.0, 255.0, (int(a[0]) - 6, int(a[1]) - 6, 13, 13))
+    box = (int(a[0]) - 6, int(a[1]) - 6, 13, 13)
+    near_a = Blob(a[0] + 20.0, a[1] - 15.0, 113.0, 1.0, 255.0, box)
     chosen = detect(img, config, previous=near_a)
     assert np.hypot(chosen.u - a[0], chosen.v - a[1]) < 0.1
     # a previous detection far from both, outside any window: the whole frame decides by distance

@@ -1,4 +1,4 @@
-"""sensor_msgs/Image fields -> array: every well-formed layout read right, every malformed one refused.
+"""sensor_msgs/Image fields -> array: each good layout read right, each malformed one refused.
 
 ``image_from_fields`` is rclpy-free; the node test checks it is what the node uses.
 """
@@ -9,7 +9,6 @@ import array
 
 import numpy as np
 import pytest
-
 from ibvs_ilqg_ros.feature import ImageFormatError, image_from_fields, to_gray
 
 
