@@ -1,0 +1,57 @@
+# Defaults of controller_node, the only place they are written (ibvs_ilqg_ros/controller_node.py
+# declares each with a description and a range). Core parameters carry the names of
+# ControllerConfig's fields (ibvs_ilqg_ros/config.py) and the paper's values (Wu et al. 2020,
+# section 4; SPEC.md 6), with T = 0.15 s, the choice of SPEC 6.
+controller_node:
+  ros__parameters:
+    # --- the iLQG-NMPC core (SPEC 2-6) ---
+    N: 20                      # prediction steps
+    T: 0.15                    # sampling period (s), SPEC 6 choice
+    h: 1.0                     # camera height above the feature plane (m)
+    cost: lorentzian           # lorentzian | quadratic (eq 10)
+    W1: [1.0, 3.0, 0.5]        # diagonal of W1 (Lorentzian cost)
+    Rw: [0.05, 0.05]           # diagonal of Rw
+    W2: 0.01                   # weight of the stage log term
+    r: 0.001                   # offset inside the log
+    WN: 2.0                    # weight of the terminal log term
+    Qw: [2.0, 2.0, 2.0]        # quadratic cost, diagonal of Qw
+    Pw: [1.0, 1.0, 1.0]        # quadratic cost, diagonal of Pw
+    constraints: box           # box (projected Newton) | dual (the paper's eqs 11-15)
+    L1: 2                      # dual: iLQG iterations per dual update
+    L2: 5                      # dual: dual updates per control step
+    dual_rate: 0.1             # 'a' of the dual update (SPEC 5 choice)
+    u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
+    u_max: [1.0, 1.0]          # upper bounds of (v, w)
+    max_iterations: 10         # iLQG iterations per control step (= L1 * L2)
+    tol_cost: 1.0e-9           # stop on a relative cost reduction below this
+    tol_grad: 1.0e-6           # stop on a feedforward step below this
+    mu_init: 0.0               # Levenberg-Marquardt regularisation at a cold start
+    mu_min: 1.0e-6             # regularisation below this is set to 0
+    mu_max: 1.0e+10            # regularisation above this fails the solve
+    mu_factor: 1.6             # growth factor of the regularisation step
+    line_search_factor: 0.5    # shrink factor of the backtracking line search
+    line_search_steps: 10      # trial steps of the line search
+    accept_ratio: 0.1          # accept a step when actual / expected reduction exceeds this
+    second_order: false        # true: iLQG with the model's second derivatives
+    warm_start: true           # start each solve from the previous plan shifted by one step
+    # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
+    target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
+    target_x: 0.0
+    target_y: 0.35
+    target_px: 320.0           # pixel target, through CameraInfo K (paper K: (0, 0.35))
+    target_py: 50.125
+    target_theta: 0.7853981633974483   # theta* (rad, paper convention), pi/4
+    yaw0: 0.0                  # odometry yaw of the paper's theta = 0 (SPEC 7)
+    # --- the node ---
+    input: pixels              # pixels: subscribe feature | normalized: feature/normalized
+    trigger: on_feature        # on_feature: one solve and one cmd_vel per feature | timer
+    rate: 10.0                 # solve rate with trigger = timer (Hz)
+    feature_timeout: 0.5       # s without a feature: the feature is lost, send zero and hold
+    odom_timeout: 0.5          # s without odometry: send zero and hold
+    odom_sync_timeout: 0.05    # s to wait for odometry as new as the feature (0: do not wait)
+    stop_at_goal: true         # hold still inside the goal tolerance (else keep regulating)
+    goal_tolerance_px: 0.5     # goal reached below this pixel error ...
+    goal_tolerance_deg: 0.15   # ... and this heading error (deg)
+    resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
+    resume_tolerance_deg: 1.0  # ... or this heading error (deg)
+    diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged

@@ -1,0 +1,513 @@
+"""controller_node: the iLQG-NMPC (issues 3 and 4) as a ROS 2 node (issue 7).
+
+Feature (pixels or normalised) + odometry heading -> paper state (SPEC 7) -> ``MpcController.solve``
+-> clamped ``cmd_vel``. The solve runs on a worker thread that always takes the latest input, so
+a slow solve never backs up the subscriptions, with any executor (a SingleThreadedExecutor
+in-process included). What to do on stale input, at the goal or on a failed solve is decided
+by :mod:`ibvs_ilqg_ros.supervisor`; the node only moves data between ROS and the core.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, PoseStamped, Twist
+from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.time import Time
+from sensor_msgs.msg import CameraInfo
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, ControllerConfig
+from ibvs_ilqg_ros.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.plan_path import plan_poses
+from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
+from ibvs_ilqg_ros.supervisor import (
+    STALE_FEATURE,
+    GoalLatch,
+    GoalTolerance,
+    HoldLatch,
+    PlanFallback,
+    input_problem,
+    safe_command,
+)
+
+NODE_NAME = 'controller_node'
+BIG = 1e6
+
+# Parameters named like a ControllerConfig field are passed to the core as they are, so a new
+# core field (e.g. issue 4's mode) needs one line here and one in config/controller.yaml.
+CORE_PARAMS = [
+    Param('N', 'prediction steps', 1, 1000),
+    Param('T', 'sampling period (s)', 1e-4, 10.0),
+    Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
+    Param('cost', 'stage and terminal cost (SPEC 3)', choices=COSTS),
+    Param('W1', 'diagonal of W1, Lorentzian cost, 3 values', 0.0, BIG),
+    Param('Rw', 'diagonal of Rw, 2 values > 0', 1e-12, BIG),
+    Param('W2', 'weight of the stage log term', 0.0, BIG),
+    Param('r', 'offset inside the log', 1e-12, BIG),
+    Param('WN', 'weight of the terminal log term', 0.0, BIG),
+    Param('Qw', 'quadratic cost: diagonal of Qw, 3 values', 0.0, BIG),
+    Param('Pw', 'quadratic cost: diagonal of Pw, 3 values', 0.0, BIG),
+    Param('constraints', 'input constraint method (SPEC 5)', choices=CONSTRAINTS),
+    Param('L1', 'dual: iLQG iterations per dual update', 1, 1000),
+    Param('L2', 'dual: dual updates per control step', 1, 1000),
+    Param('dual_rate', "'a' of the dual update", 1e-12, BIG),
+    Param('u_min', 'lower bounds of (v, w) (m/s, rad/s), <= u_max', -BIG, BIG),
+    Param('u_max', 'upper bounds of (v, w) (m/s, rad/s), >= u_min', -BIG, BIG),
+    Param('max_iterations', 'iLQG iterations per control step', 1, 100_000),
+    Param('tol_cost', 'stop on a relative cost reduction below this', 0.0, BIG),
+    Param('tol_grad', 'stop on a feedforward step below this', 0.0, BIG),
+    Param('mu_init', 'LM regularisation at a cold start', 0.0, 1e300),
+    Param('mu_min', 'LM regularisation floor', 1e-300, 1e300),
+    Param('mu_max', 'LM regularisation ceiling: above it the solve fails', 1e-300, 1e300),
+    Param('mu_factor', 'LM growth factor, > 1', 1.0 + 1e-12, BIG),
+    Param('line_search_factor', 'line search shrink factor, in (0, 1)', 1e-12, 1.0 - 1e-12),
+    Param('line_search_steps', 'line search trial steps', 1, 100),
+    Param('accept_ratio', 'accept a step above this actual / expected reduction', 0.0, 1.0),
+    Param('second_order', 'iLQG with the second derivatives of the model'),
+    Param('warm_start', 'start from the previous plan shifted by one step'),
+]
+NODE_PARAMS = [
+    Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
+    Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
+    Param('target_y', 'target normalised y* > 0 (target_type normalized)', 1e-9, 100.0),
+    Param('target_px', 'target pixel column (target_type pixel)', -1e5, 1e5),
+    Param('target_py', 'target pixel row (target_type pixel)', -1e5, 1e5),
+    Param('target_theta', 'target heading theta* (rad, paper convention)', -math.pi, math.pi),
+    Param('yaw0', 'odometry yaw of the paper theta = 0 (rad)', -math.pi, math.pi),
+    Param('input', 'feature topic to use', choices=('pixels', 'normalized'), read_only=True),
+    Param('trigger', 'when to solve', choices=('on_feature', 'timer'), read_only=True),
+    Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
+    Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
+    Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
+    Param('odom_sync_timeout', 'wait for odometry as new as the feature (s)', 0.0, 1.0),
+    Param('stop_at_goal', 'hold still inside the goal tolerance'),
+    Param('goal_tolerance_px', 'goal pixel error (px)', 0.0, 1e4),
+    Param('goal_tolerance_deg', 'goal heading error (deg)', 0.0, 180.0),
+    Param('resume_tolerance_px', 'pixel error that ends a goal hold (px)', 0.0, 1e4),
+    Param('resume_tolerance_deg', 'heading error that ends a goal hold (deg)', 0.0, 180.0),
+    Param('diagnostics_period', 'seconds between unchanged /diagnostics', 0.01, 60.0),
+]
+PARAMS = CORE_PARAMS + NODE_PARAMS
+_SPECS = {p.name: p for p in PARAMS}
+_CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
+
+
+def build_config(values: dict[str, Any], K: np.ndarray | None) -> ControllerConfig:
+    """ControllerConfig from parameter values; ValueError names the bad field.
+
+    A pixel target needs K; before CameraInfo arrives the normalised target stands in (the node
+    does not solve without K anyway).
+    """
+    changes = {
+        name: tuple(v) if not isinstance(v, (str, bool, int, float)) else v
+        for name, v in values.items()
+        if name in _CORE_FIELDS
+    }
+    x, y = values['target_x'], values['target_y']
+    if values['target_type'] == 'pixel' and K is not None:
+        x, y = cv.pixel_to_normalized(values['target_px'], values['target_py'], K)
+    changes['target'] = (float(x), float(y), float(values['target_theta']))
+    try:
+        return ControllerConfig(**changes)
+    except ValueError as exc:
+        if values['target_type'] == 'pixel' and 'target' in str(exc):
+            raise ValueError(
+                f'target pixel ({values["target_px"]}, {values["target_py"]}) gives {exc}'
+            ) from None
+        raise
+
+
+def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
+    """The goal test's tolerances from parameter values; ValueError on an inconsistent set."""
+    return GoalTolerance(
+        values['goal_tolerance_px'],
+        values['goal_tolerance_deg'],
+        values['resume_tolerance_px'],
+        values['resume_tolerance_deg'],
+    )
+
+
+@dataclass(frozen=True)
+class _Feature:
+    stamp: Time
+    arrival: float
+    a: float  # px or normalised x, as received
+    b: float
+
+
+@dataclass(frozen=True)
+class _Odom:
+    stamp: Time
+    arrival: float
+    x: float
+    y: float
+    yaw: float
+
+
+class ControllerNode(Node):
+    """Subscribes feature, camera_info and odom; publishes cmd_vel, the plan, error, diagnostics."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        declare(self, PARAMS, load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME))
+        self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+        config = build_config(self._values, None)
+        self._goal = GoalLatch(goal_tolerance(self._values))
+        self._mpc = MpcController(config)
+        self._hold = HoldLatch()
+        self._fallback = PlanFallback()
+        self._lock = threading.Condition()
+        self._feature: _Feature | None = None
+        self._odom: _Odom | None = None
+        self._K: np.ndarray | None = None
+        self._config_dirty = False  # parameters or K changed: rebuild the config before solving
+        self._config_error: str | None = None
+        self._want_solve = False
+        self._want_check = False
+        self._stop = False
+        self._diag_last = (-math.inf, None)
+
+        latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        topic = cv.FEATURE if self._values['input'] == 'pixels' else cv.FEATURE_NORMALIZED
+        self.create_subscription(PointStamped, topic, self._on_feature, latest)
+        self.create_subscription(CameraInfo, cv.CAMERA_INFO, self._on_camera_info, latest)
+        self.create_subscription(Odometry, cv.ODOM, self._on_odom, latest)
+        self._cmd_pub = self.create_publisher(Twist, cv.CMD_VEL, 10)
+        self._path_pub = self.create_publisher(Path, cv.PREDICTED_PATH, 10)
+        self._error_pub = self.create_publisher(Float64MultiArray, cv.ERROR, 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, cv.DIAGNOSTICS, 10)
+        if self._values['trigger'] == 'timer':
+            self.create_timer(1.0 / self._values['rate'], self._on_tick)
+        else:  # features drive the solves; this notices when they stop coming
+            timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
+            self.create_timer(min(max(timeout / 4.0, 0.01), 0.25), self._on_watchdog)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
+            f'N={config.N}, T={config.T}, cost {config.cost}, constraints {config.constraints}'
+        )
+
+    # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_feature(self, msg: PointStamped) -> None:
+        f = _Feature(Time.from_msg(msg.header.stamp), self._now(), msg.point.x, msg.point.y)
+        with self._lock:
+            self._feature = f
+            if self._values['trigger'] == 'on_feature':
+                self._want_solve = True
+            self._lock.notify_all()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        yaw = cv.yaw_from_quaternion(q.x, q.y, q.z, q.w)
+        o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw)
+        if not all(math.isfinite(v) for v in (o.x, o.y, o.yaw)):
+            self._warn(f'ignoring odometry with non-finite pose ({o.x}, {o.y}, yaw {o.yaw})')
+            return
+        with self._lock:
+            self._odom = o
+            self._lock.notify_all()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        K = np.array(msg.k, dtype=float).reshape(3, 3)
+        if not (np.all(np.isfinite(K)) and K[0, 0] != 0.0 and K[1, 1] != 0.0):
+            self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
+            return
+        with self._lock:
+            if self._K is None or not np.array_equal(K, self._K):
+                self._K = K
+                self._config_dirty = True
+
+    def _on_tick(self) -> None:
+        with self._lock:
+            self._want_solve = True
+            self._lock.notify_all()
+
+    def _on_watchdog(self) -> None:
+        with self._lock:
+            self._want_check = True
+            self._lock.notify_all()
+
+    def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
+        """Validate a change as a whole (ranges, then the core config); reject with the reason."""
+        with self._lock:
+            values, K = dict(self._values), self._K
+        for p in params:
+            if p.name not in _SPECS:
+                continue
+            try:
+                check(_SPECS[p.name], p.value)
+            except ValueError as exc:
+                return SetParametersResult(successful=False, reason=str(exc))
+            values[p.name] = p.value
+        try:
+            build_config(values, K)
+            goal_tolerance(values)
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        with self._lock:
+            self._values = values
+            self._config_dirty = True
+        return SetParametersResult(successful=True)
+
+    # --- the worker: one cycle per wake-up, always on the latest input ---
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                while not (self._want_solve or self._want_check or self._stop):
+                    self._lock.wait()
+                if self._stop:
+                    return
+                solve, self._want_solve, self._want_check = self._want_solve, False, False
+            try:
+                self._cycle(solve)
+            except Exception as exc:  # a message must never kill the controller
+                self._warn(f'controller cycle failed: {type(exc).__name__}: {exc}')
+                self._publish_cmd(np.zeros(2))
+                self._diagnose(DiagnosticStatus.ERROR, f'internal error, sent zero: {exc}', {})
+
+    def _cycle(self, solve: bool) -> None:
+        with self._lock:
+            feature, K, values = self._feature, self._K, self._values
+            dirty, self._config_dirty = self._config_dirty, False
+        if dirty:
+            self._apply_config(values, K)
+        odom = self._odom_for(feature) if solve else self._odom
+        now = self._now()
+        problem = self._config_error or input_problem(
+            now,
+            None if feature is None else feature.arrival,
+            None if odom is None else odom.arrival,
+            K is not None,
+            values['feature_timeout'],
+            values['odom_timeout'],
+        )
+        if problem is not None:
+            if solve or problem == STALE_FEATURE:
+                self._enter_hold(problem, answer=solve, values=values)
+            else:  # watchdog: nothing was commanded yet, or each feature gets its own answer
+                self._diagnose(DiagnosticStatus.WARN, f'waiting: {problem}', {'mode': self._mode()})
+            return
+        if not solve:
+            return
+        if self._hold.release():  # fresh input after a hold: the old plan is for another state
+            self._mpc.reset()
+            self._fallback.clear()
+            self.get_logger().info('input fresh again, controlling')
+        self._control(feature, odom, K, values, now)
+
+    def _apply_config(self, values: dict[str, Any], K: np.ndarray | None) -> None:
+        try:
+            self._mpc.set_config(build_config(values, K))
+            self._goal = GoalLatch(goal_tolerance(values))
+            self._config_error = None
+        except ValueError as exc:  # only a pixel target that K maps above the horizon
+            self._config_error = f'invalid configuration: {exc}'
+
+    def _odom_for(self, feature: _Feature | None) -> _Odom | None:
+        """The odometry as new as the feature, waiting briefly for it (lock-step determinism)."""
+        deadline = time.monotonic() + self._values['odom_sync_timeout']
+        with self._lock:
+            while feature is not None and not self._stop:
+                odom = self._odom
+                left = deadline - time.monotonic()
+                if (odom is not None and odom.stamp >= feature.stamp) or left <= 0.0:
+                    break
+                self._lock.wait(left)
+            return self._odom
+
+    def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
+        """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
+        first = self._hold.enter(reason)
+        if first or (answer and values['trigger'] == 'on_feature'):
+            self._publish_cmd(np.zeros(2))
+        if first:
+            self._warn(f'holding (zero cmd_vel): {reason}')
+        self._diagnose(DiagnosticStatus.WARN, f'holding: {reason}', {'mode': self._mode()})
+
+    def _control(
+        self, f: _Feature, odom: _Odom, K: np.ndarray, values: dict[str, Any], now: float
+    ) -> None:
+        cfg = self._mpc.config
+        u_min, u_max = np.array(cfg.u_min), np.array(cfg.u_max)
+        if values['input'] == 'pixels':
+            x, y = cv.pixel_to_normalized(f.a, f.b, K)
+        else:
+            x, y = f.a, f.b
+        target = np.array(cfg.target)
+        theta_raw = cv.theta_from_yaw(odom.yaw, values['yaw0'])
+        theta = target[2] + cv.wrap_angle(theta_raw - target[2])  # e_theta in [-pi, pi)
+        state = np.array([x, y, theta], dtype=float)
+        if not (np.all(np.isfinite(state)) and y > 0.0):
+            reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
+            self._warn(reason + ', sent zero')
+            self._publish_cmd(np.zeros(2))
+            self._diagnose(DiagnosticStatus.WARN, reason, {'mode': self._mode()})
+            return
+        e = state - target
+        e_px = np.array([K[0, 0] * e[0], K[1, 1] * e[1]])  # eq (1) is affine: dpx = fx dx
+        err_px, err_deg = float(np.hypot(*e_px)), math.degrees(abs(e[2]))
+        info = {
+            'error': f'({e[0]:.6f}, {e[1]:.6f}, {e[2]:.6f})',
+            'error_px': f'{err_px:.3f}',
+            'error_deg': f'{err_deg:.4f}',
+            'mode': self._mode(),
+        }
+        at_goal = self._goal.update(err_px, err_deg)
+        if at_goal and values['stop_at_goal']:
+            self._publish_cmd(np.zeros(2))
+            self._publish_error(f.stamp, e, e_px, 0.0, -1.0, 0)
+            self._diagnose(DiagnosticStatus.OK, 'goal reached, holding', info)
+            return
+
+        t0 = time.perf_counter()
+        result: MpcResult | None = None
+        try:
+            result = self._mpc.solve(state)
+            failure = None if result.success else f'solve failed: {result.message}'
+        except Exception as exc:  # the core refuses a state or breaks: same fallback path
+            failure = f'solve raised {type(exc).__name__}: {exc}'
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        u = safe_command(result.u, u_min, u_max) if failure is None else None
+        if failure is None and u is None:
+            failure = f'solve returned a non-finite input {result.u}'
+        if u is None:
+            u = self._fallback.next_input(now, u_min, u_max)
+            used = 'the previous plan' if u is not None else 'zero'
+            u = np.zeros(2) if u is None else u
+            self._warn(f'{failure}; applying {used}')
+            self._publish_cmd(u)
+            info.update(fallback=f'{failure}; applied {used}', solve_ms=f'{solve_ms:.3f}')
+            self._publish_error(f.stamp, e, e_px, solve_ms, -1.0, 0)
+            self._diagnose(DiagnosticStatus.WARN, f'fallback to {used}', info)
+            return
+        self._fallback.store(result.inputs, now, cfg.T)
+        self._publish_cmd(u)
+        self._publish_path(f.stamp, odom, result.inputs, cfg.T)
+        cost = result.cost if math.isfinite(result.cost) else -1.0
+        self._publish_error(f.stamp, e, e_px, solve_ms, cost, result.iterations)
+        info.update(
+            cost=f'{result.cost:.6g}',
+            iterations=str(result.iterations),
+            solve_ms=f'{solve_ms:.3f}',
+            converged=str(result.converged),
+            u=f'({u[0]:.4f}, {u[1]:.4f})',
+        )
+        if at_goal:
+            self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
+        else:
+            self._diagnose(DiagnosticStatus.OK, 'controlling', info)
+
+    # --- output ---
+    def _mode(self) -> str:
+        cfg = self._mpc.config
+        return str(getattr(cfg, 'mode', f'{cfg.cost}/{cfg.constraints}'))
+
+    def _warn(self, text: str) -> None:
+        self.get_logger().warning(text, throttle_duration_sec=2.0)
+
+    def _publish_cmd(self, u: np.ndarray) -> None:
+        cfg = self._mpc.config
+        u = safe_command(u, np.array(cfg.u_min), np.array(cfg.u_max))
+        if u is None:  # unreachable by construction; never let NaN out
+            u = np.zeros(2)
+        msg = Twist()
+        msg.linear.x, msg.angular.z = cv.twist_from_u(u[0], u[1])
+        self._cmd_pub.publish(msg)
+
+    def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:
+        poses = plan_poses(odom.x, odom.y, odom.yaw, inputs, T)
+        if not np.all(np.isfinite(poses)):
+            return
+        msg = Path()
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = cv.ODOM_FRAME
+        for k, (x, y, yaw) in enumerate(poses):
+            p = PoseStamped()
+            p.header.stamp = Time(nanoseconds=stamp.nanoseconds + round(k * T * 1e9)).to_msg()
+            p.header.frame_id = cv.ODOM_FRAME
+            p.pose.position.x, p.pose.position.y = float(x), float(y)
+            qx, qy, qz, qw = cv.quaternion_from_yaw(float(yaw))
+            o = p.pose.orientation
+            o.x, o.y, o.z, o.w = qx, qy, qz, qw
+            msg.poses.append(p)
+        self._path_pub.publish(msg)
+
+    def _publish_error(
+        self, stamp: Time, e: np.ndarray, e_px: np.ndarray, solve_ms: float, cost: float,
+        iterations: int,
+    ) -> None:
+        data = [stamp.nanoseconds * 1e-9, *e, *e_px, solve_ms, cost, float(iterations)]
+        if not all(math.isfinite(v) for v in data):
+            return
+        msg = Float64MultiArray()
+        n = len(cv.ERROR_FIELDS)
+        msg.layout.dim = [MultiArrayDimension(label=','.join(cv.ERROR_FIELDS), size=n, stride=n)]
+        msg.data = [float(v) for v in data]
+        self._error_pub.publish(msg)
+
+    def _diagnose(self, level: bytes, message: str, values: dict[str, str]) -> None:
+        """Publish on a change of level or message, else at most every diagnostics_period."""
+        now = time.monotonic()
+        last_time, last_key = self._diag_last
+        key = (level, message)
+        if key == last_key and now - last_time < self._values['diagnostics_period']:
+            return
+        self._diag_last = (now, key)
+        status = DiagnosticStatus(
+            level=level, name=f'{self.get_name()}: control', message=message, hardware_id=''
+        )
+        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [status]
+        self._diag_pub.publish(msg)
+
+    def destroy_node(self) -> None:
+        """Stop the worker before the publishers go away."""
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        if self._worker.is_alive() and self._worker is not threading.current_thread():
+            self._worker.join(timeout=5.0)
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = ControllerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, KeyError, ParameterException) as exc:
+        print(f'{NODE_NAME}: {exc}', flush=True)
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,410 @@
+"""controller_node in-process with test publishers: outputs, safety, fallback, parameters, signs."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped, Twist
+from ibvs_ilqg_ros.controller_node import PARAMS, ControllerNode, build_config
+from ibvs_ilqg_ros.mpc import MpcResult
+from ibvs_ilqg_ros.ros_params import load_defaults
+from nav_msgs.msg import Odometry, Path
+from rclpy.exceptions import ParameterException
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CameraInfo
+from std_msgs.msg import Float64MultiArray
+
+from ibvs_ilqg_ros import conventions as cv
+
+PAPER_K = (-542.5, -542.5, 320.0, 240.0)
+TARGET = (0.0, 0.35, math.pi / 4)
+START = (0.5, 0.1, 0.0)
+
+
+class Rig:
+    """The node under test plus a test node that plays camera, perception and robot base."""
+
+    def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
+        params = [Parameter(k, value=v) for k, v in (overrides or {}).items()]
+        self.node = ControllerNode(context=ctx, parameter_overrides=params)
+        self.io = rclpy.create_node('controller_test_io', context=ctx)
+        self.K = cv.camera_matrix(*K)
+        self.info_pub = self.io.create_publisher(CameraInfo, cv.CAMERA_INFO, 10)
+        self.odom_pub = self.io.create_publisher(Odometry, cv.ODOM, 10)
+        self.feature_pub = self.io.create_publisher(PointStamped, cv.FEATURE, 10)
+        self.norm_pub = self.io.create_publisher(PointStamped, cv.FEATURE_NORMALIZED, 10)
+        self.cmds: list[Twist] = []
+        self.paths: list[Path] = []
+        self.errors: list[Float64MultiArray] = []
+        self.diags: list[DiagnosticArray] = []
+        self.io.create_subscription(Twist, cv.CMD_VEL, self.cmds.append, 100)
+        self.io.create_subscription(Path, cv.PREDICTED_PATH, self.paths.append, 100)
+        self.io.create_subscription(Float64MultiArray, cv.ERROR, self.errors.append, 100)
+        self.io.create_subscription(DiagnosticArray, cv.DIAGNOSTICS, self.diags.append, 100)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.io)
+        self.stamp_ns = 1_000_000_000
+
+    def spin_until(self, done, timeout: float = 5.0) -> bool:
+        end = time.monotonic() + timeout
+        while not done() and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+        return done()
+
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
+    def camera_info(self) -> None:
+        msg = CameraInfo()
+        msg.width, msg.height = 640, 480
+        msg.k = [float(v) for v in self.K.ravel()]
+        self.info_pub.publish(msg)
+        assert self.spin_until(lambda: self.node._K is not None)
+
+    def stamp(self):
+        """The io node's clock: arrival ages are measured against it, stamps only ordered."""
+        return self.io.get_clock().now().to_msg()
+
+    def odom(self, yaw: float, stamp=None, x: float = 0.0, y: float = 0.0) -> None:
+        msg = Odometry()
+        msg.header.stamp = stamp or self.stamp()
+        msg.header.frame_id = cv.ODOM_FRAME
+        msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+        q = msg.pose.pose.orientation
+        q.x, q.y, q.z, q.w = cv.quaternion_from_yaw(yaw)
+        self.odom_pub.publish(msg)
+
+    def feature(self, x: float, y: float, stamp=None, normalized: bool = False) -> None:
+        msg = PointStamped()
+        msg.header.stamp = stamp or self.stamp()
+        msg.header.frame_id = cv.CAMERA_FRAME
+        if normalized:
+            msg.point.x, msg.point.y = x, y
+            self.norm_pub.publish(msg)
+        else:
+            msg.point.x, msg.point.y = cv.normalized_to_pixel(x, y, self.K)
+            self.feature_pub.publish(msg)
+
+    def step(self, state, normalized: bool = False, with_odom: bool = True) -> Twist:
+        """Odometry and feature for a paper state, one stamp; returns the answering cmd_vel."""
+        n = len(self.cmds)
+        stamp = self.stamp()
+        if with_odom:
+            self.odom(cv.yaw_from_theta(state[2]), stamp)
+        self.feature(state[0], state[1], stamp, normalized)
+        assert self.spin_until(lambda: len(self.cmds) > n), 'no cmd_vel answered the feature'
+        self.spin_for(0.02)  # let path, error and diagnostics arrive too
+        assert len(self.cmds) == n + 1, 'exactly one cmd_vel per feature'
+        return self.cmds[-1]
+
+    def last_status(self):
+        return self.diags[-1].status[0]
+
+    def close(self) -> None:
+        self.executor.remove_node(self.node)
+        self.executor.remove_node(self.io)
+        self.node.destroy_node()
+        self.io.destroy_node()
+        self.executor.shutdown()
+
+
+@pytest.fixture
+def rig(rclpy_context, request):
+    overrides = getattr(request, 'param', None)
+    r = Rig(rclpy_context, overrides)
+    yield r
+    r.close()
+
+
+def u_of(cmd: Twist) -> np.ndarray:
+    return np.array(cv.u_from_twist(cmd.linear.x, cmd.angular.z))
+
+
+def assert_safe(cmd: Twist) -> None:
+    for v in (cmd.linear.x, cmd.linear.y, cmd.linear.z, cmd.angular.x, cmd.angular.y,
+              cmd.angular.z):
+        assert math.isfinite(v)
+    assert abs(cmd.linear.x) <= 1.0 and abs(cmd.angular.z) <= 1.0
+    assert cmd.linear.y == cmd.linear.z == cmd.angular.x == cmd.angular.y == 0.0
+
+
+def test_defaults_are_the_papers():
+    defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
+    assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
+    cfg = build_config(defaults, None)
+    assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
+    assert cfg.W1 == (1.0, 3.0, 0.5) and cfg.Rw == (0.05, 0.05)
+    assert (cfg.W2, cfg.r, cfg.WN) == (0.01, 0.001, 2.0)
+    assert cfg.Qw == (2.0, 2.0, 2.0) and cfg.Pw == (1.0, 1.0, 1.0)
+    assert cfg.u_min == (-1.0, -1.0) and cfg.u_max == (1.0, 1.0)
+    assert cfg.target == pytest.approx(TARGET)
+    from ibvs_ilqg_ros.config import ControllerConfig
+
+    assert cfg == ControllerConfig(), 'config/controller.yaml disagrees with the core defaults'
+    # the pixel target of the config file is the normalised one through the paper's K
+    pixel = build_config({**defaults, 'target_type': 'pixel'}, cv.camera_matrix(*PAPER_K))
+    assert pixel.target == pytest.approx(TARGET, abs=1e-12)
+
+
+def test_startup_refuses_bad_parameters(rclpy_context):
+    with pytest.raises(ParameterException, match='T out of range'):  # the descriptor's range
+        ControllerNode(context=rclpy_context, parameter_overrides=[Parameter('T', value=-0.1)])
+    with pytest.raises(ValueError, match='trigger'):  # choices, by ros_params.check
+        ControllerNode(context=rclpy_context,
+                       parameter_overrides=[Parameter('trigger', value='sometimes')])
+    with pytest.raises(ValueError, match='u_min'):  # each in range, inconsistent together
+        ControllerNode(context=rclpy_context,
+                       parameter_overrides=[Parameter('u_min', value=[0.5, -1.0]),
+                                            Parameter('u_max', value=[0.2, 1.0])])
+
+
+def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
+    rig.camera_info()
+    for _ in range(3):
+        cmd = rig.step(START)
+        assert_safe(cmd)
+    assert cmd.linear.x > 0.1, 'the paper start needs the robot to move towards the feature'
+    path = rig.paths[-1]
+    assert path.header.frame_id == cv.ODOM_FRAME and len(path.poses) == 21
+    p0 = path.poses[0].pose.position
+    assert (p0.x, p0.y) == (0.0, 0.0)
+    assert path.poses[1].pose.position.x > 0.0  # moving forward first
+    err = rig.errors[-1]
+    assert err.layout.dim[0].label == ','.join(cv.ERROR_FIELDS)
+    assert len(err.data) == len(cv.ERROR_FIELDS) and all(map(math.isfinite, err.data))
+    np.testing.assert_allclose(err.data[1:4], np.subtract(START, TARGET), atol=1e-9)
+    np.testing.assert_allclose(err.data[4:6], [-542.5 * 0.5, -542.5 * -0.25], atol=1e-6)
+    assert err.data[0] == pytest.approx(
+        path.header.stamp.sec + path.header.stamp.nanosec * 1e-9, abs=1e-6)
+    assert err.data[8] >= 1 and err.data[6] > 0.0
+    status = rig.last_status()
+    assert status.level == DiagnosticStatus.OK and status.message == 'controlling'
+    keys = {kv.key for kv in status.values}
+    assert {'error', 'cost', 'iterations', 'solve_ms', 'mode'} <= keys
+
+
+@pytest.mark.parametrize(
+    'state',
+    [(-1.5, 0.9, -3.0), (1.5, 0.01, 3.1), (0.0, 5.0, 0.0), (0.59, 0.44, 2.0), (-0.6, 0.001, -2.5),
+     (0.0, 0.35, math.pi / 4 + math.pi)],
+)
+def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state):
+    rig = Rig(rclpy_context)
+    try:
+        rig.camera_info()
+        for _ in range(2):
+            assert_safe(rig.step(state))
+    finally:
+        rig.close()
+
+
+def test_bad_features_give_zero_without_crashing(rig):
+    rig.camera_info()
+    rig.step(START)
+    for state in [(0.1, -0.2, 0.0), (float('nan'), 0.2, 0.0), (0.1, float('inf'), 0.0),
+                  (0.1, 0.0, 0.0)]:
+        cmd = rig.step(state)
+        assert_safe(cmd)
+        assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+        assert 'bad feature' in rig.last_status().message
+    assert_safe(rig.step(START))
+    assert rig.cmds[-1].linear.x > 0.0, 'recovers on a good feature'
+
+
+@pytest.mark.parametrize('K', [PAPER_K, (542.5, 542.5, 320.0, 240.0)])
+def test_feature_to_the_right_turns_the_robot_right(rclpy_context, K):
+    """Camera x > 0 is to the robot's right; turning right is paper w > 0, angular.z < 0."""
+    rig = Rig(rclpy_context, K=K)
+    try:
+        rig.camera_info()
+        right = rig.step((0.15, TARGET[1], TARGET[2]))
+        rig.node._mpc.reset()
+        left = rig.step((-0.15, TARGET[1], TARGET[2]))
+        assert right.angular.z < -0.05 and left.angular.z > 0.05
+        if K[0] > 0:  # the usual camera: the feature right of the centre column
+            assert cv.normalized_to_pixel(0.15, 0.35, rig.K)[0] > K[2]
+    finally:
+        rig.close()
+
+
+def test_normalized_input(rclpy_context):
+    rig = Rig(rclpy_context, {'input': 'normalized'})
+    try:
+        rig.camera_info()
+        cmd = rig.step(START, normalized=True)
+        assert_safe(cmd)
+        assert cmd.linear.x > 0.1
+        np.testing.assert_allclose(rig.errors[-1].data[1:4], np.subtract(START, TARGET),
+                                   atol=1e-12)
+    finally:
+        rig.close()
+
+
+def test_zero_without_camera_info_or_odometry(rig):
+    cmd = rig.step(START, with_odom=False)  # neither camera_info nor odometry yet
+    assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    assert 'camera_info' in rig.last_status().message
+    rig.camera_info()
+    cmd = rig.step(START, with_odom=False)
+    assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    assert 'odometry' in rig.last_status().message
+    assert rig.step(START).linear.x > 0.0
+
+
+@pytest.mark.parametrize('rig', [{'odom_timeout': 0.2, 'odom_sync_timeout': 0.0}], indirect=True)
+def test_stale_odometry_gives_zero_and_recovers(rig):
+    rig.camera_info()
+    assert rig.step(START).linear.x > 0.0
+    rig.spin_for(0.3)  # odometry ages past its timeout; features keep coming
+    for _ in range(2):
+        n = len(rig.cmds)
+        rig.feature(*START[:2])
+        assert rig.spin_until(lambda n=n: len(rig.cmds) > n)
+        cmd = rig.cmds[-1]
+        assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    status = rig.last_status()
+    assert status.level == DiagnosticStatus.WARN and 'odometry stale' in status.message
+    assert rig.step(START).linear.x > 0.0, 'fresh odometry: controlling again'
+    assert rig.last_status().message == 'controlling'
+
+
+@pytest.mark.parametrize('rig', [{'feature_timeout': 0.2}], indirect=True)
+def test_feature_loss_sends_one_zero_then_holds_until_it_returns(rig):
+    rig.camera_info()
+    rig.step(START)
+    assert rig.cmds[-1].linear.x > 0.0
+    n = len(rig.cmds)
+    rig.spin_for(0.6)  # no feature: lost after 0.2 s
+    assert len(rig.cmds) == n + 1, 'one zero command when the feature is lost, then silence'
+    assert (rig.cmds[-1].linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
+    assert 'feature stale' in rig.last_status().message
+    cmd = rig.step(START)
+    assert cmd.linear.x > 0.0, 'controls again when the feature returns'
+
+
+def failing_result(N: int = 20) -> MpcResult:
+    nan = np.full(2, np.nan)
+    return MpcResult(u=np.zeros(2), u_unclamped=nan, states=np.full((N + 1, 3), np.nan),
+                     inputs=np.full((N, 2), np.nan), cost=math.inf, iterations=3,
+                     regularization=1e10, max_violation=0.0, converged=False, success=False,
+                     solve_time_s=0.001, message='forced failure (test)')
+
+
+def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
+    rig.camera_info()
+    rig.step(START)
+    plan = rig.node._fallback._inputs.copy()
+    assert np.all(np.isfinite(plan))
+    rig.node._mpc.solve = lambda state: failing_result()
+    cmd = rig.step(START)
+    np.testing.assert_allclose(u_of(cmd), np.clip(plan[1], -1.0, 1.0), atol=1e-12)
+    status = rig.last_status()
+    assert status.level == DiagnosticStatus.WARN and 'previous plan' in status.message
+    assert 'forced failure' in {kv.key: kv.value for kv in status.values}['fallback']
+    assert all(map(math.isfinite, rig.errors[-1].data))
+
+    def boom(state):
+        raise RuntimeError('solver exploded')
+
+    rig.node._mpc.solve = boom
+    rig.node._fallback.clear()  # no valid plan left: zero
+    cmd = rig.step(START)
+    assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    assert 'zero' in rig.last_status().message
+    assert 'solver exploded' in {kv.key: kv.value for kv in rig.last_status().values}['fallback']
+
+
+def test_non_finite_success_is_treated_as_failure(rig):
+    rig.camera_info()
+    bad = failing_result()
+    bad.success, bad.u = True, np.array([np.nan, 0.3])
+    rig.node._mpc.solve = lambda state: bad
+    cmd = rig.step(START)
+    assert_safe(cmd)
+    assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    assert 'non-finite' in {kv.key: kv.value for kv in rig.last_status().values}['fallback']
+
+
+def test_runtime_parameter_changes(rig):
+    rig.camera_info()
+    rig.step(START)
+    # accepted: the target moves at the next solve
+    res = rig.node.set_parameters([Parameter('target_theta', value=0.3),
+                                   Parameter('target_x', value=0.1)])
+    assert all(r.successful for r in res)
+    rig.step(START)
+    assert rig.node._mpc.config.target == pytest.approx((0.1, 0.35, 0.3))
+    np.testing.assert_allclose(rig.errors[-1].data[1:4], np.subtract(START, (0.1, 0.35, 0.3)),
+                               atol=1e-12)
+    # rejected with a reason, nothing changes
+    for name, value, why in [('N', 0, 'N'), ('target_y', -0.2, 'target_y'),
+                             ('u_max', [-2.0, 1.0], 'u_min'), ('Rw', [0.05], 'Rw'),
+                             ('cost', 'cubic', 'cost'), ('resume_tolerance_px', 0.1, 'resume')]:
+        res = rig.node.set_parameters([Parameter(name, value=value)])
+        assert not res[0].successful and why in res[0].reason, (name, res[0].reason)
+    res = rig.node.set_parameters([Parameter('input', value='normalized')])
+    assert not res[0].successful  # read-only
+    rig.step(START)
+    cfg = rig.node._mpc.config
+    assert (cfg.N, cfg.u_max, cfg.Rw, cfg.cost) == (20, (1.0, 1.0), (0.05, 0.05), 'lorentzian')
+    assert rig.node.get_parameter('N').value == 20
+    # a horizon change is valid and shows in the plan's length
+    assert rig.node.set_parameters([Parameter('N', value=8)])[0].successful
+    rig.step(START)
+    assert len(rig.paths[-1].poses) == 9
+
+
+@pytest.mark.parametrize('rig', [{'target_type': 'pixel', 'target_px': 300.0,
+                                  'target_py': 100.0}], indirect=True)
+def test_pixel_target_through_camera_info(rig):
+    rig.camera_info()
+    rig.step(START)
+    x, y = cv.pixel_to_normalized(300.0, 100.0, rig.K)
+    assert rig.node._mpc.config.target == pytest.approx((x, y, math.pi / 4))
+    assert rig.errors[-1].data[4] == pytest.approx(cv.normalized_to_pixel(*START[:2], rig.K)[0]
+                                                   - 300.0)
+    # a pixel target above the horizon is refused with the reason
+    res = rig.node.set_parameters([Parameter('target_py', value=400.0)])
+    assert not res[0].successful and 'target' in res[0].reason
+
+
+def test_goal_reached_holds_and_reports(rig):
+    rig.camera_info()
+    cmd = rig.step(TARGET)
+    assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+    status = rig.last_status()
+    assert status.level == DiagnosticStatus.OK and 'goal reached' in status.message
+    near = (TARGET[0] + 2.0 / 542.5, TARGET[1], TARGET[2])  # 2 px: inside the resume band
+    assert (rig.step(near).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
+    far = (TARGET[0] + 10.0 / 542.5, TARGET[1], TARGET[2])  # 10 px: resumes
+    assert rig.step(far).angular.z != 0.0
+    assert rig.last_status().message == 'controlling'
+
+
+@pytest.mark.parametrize('rig', [{'stop_at_goal': False}], indirect=True)
+def test_keep_regulating_at_the_goal(rig):
+    rig.camera_info()
+    rig.step(TARGET)
+    assert 'goal reached, regulating' in rig.last_status().message
+    assert rig.errors[-1].data[8] >= 1  # it solved
+
+
+@pytest.mark.parametrize('rig', [{'trigger': 'timer', 'rate': 20.0}], indirect=True)
+def test_timer_trigger(rig):
+    rig.camera_info()
+    stamp = rig.stamp()
+    rig.odom(cv.yaw_from_theta(START[2]), stamp)
+    rig.feature(*START[:2], stamp)
+    rig.spin_for(0.4)  # inside the 0.5 s feature timeout
+    moving = [c for c in rig.cmds if c.linear.x > 0.0]
+    assert 4 <= len(moving) <= 10, f'{len(moving)} commands in 0.4 s at 20 Hz'
+    assert all(math.isfinite(c.linear.x) and abs(c.linear.x) <= 1.0 for c in rig.cmds)
