@@ -1,0 +1,255 @@
+"""The iLQG solver (SPEC 4-5): LQ backward pass = Riccati, monotone cost, box QP and bounds."""
+
+import math
+
+import numpy as np
+import pytest
+from ibvs_ilqg_ros.cost import LorentzianCost, StageDerivatives, TerminalDerivatives
+from ibvs_ilqg_ros.ilqg import _box_qp, backward_pass, forward_pass, rollout, solve
+from ibvs_ilqg_ros.model import ErrorModel
+from ibvs_ilqg_ros.mpc import make_cost, make_settings
+
+from ibvs_ilqg_ros.config import ControllerConfig
+
+CFG = ControllerConfig()
+
+
+class LinearModel:
+    """x' = A x + B u, for the linear-quadratic checks."""
+
+    nx, nu = 3, 2
+
+    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
+        self.A, self.B = A, B
+
+    def step(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return e @ self.A.T + u @ self.B.T
+
+    def step_scalar(self, e0: float, e1: float, e2: float, v: float, w: float) -> tuple:
+        return tuple((self.A @ np.array([e0, e1, e2]) + self.B @ np.array([v, w])).tolist())
+
+    def valid(self, e: np.ndarray) -> bool:
+        return bool(np.all(np.isfinite(e)))
+
+    def jacobians(self, e: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = e.shape[0]
+        return np.broadcast_to(self.A, (n, 3, 3)).copy(), np.broadcast_to(self.B, (n, 3, 2)).copy()
+
+
+class QuadraticTest:
+    """l = x'Qx + u'Ru + 2u'Sx + q'x + r'u, l_N = x'Px (full matrices, cross term)."""
+
+    def __init__(self, Q, R, S, q, r, P) -> None:
+        self.Q, self.R, self.S, self.q, self.r, self.P = Q, R, S, q, r, P
+
+    def stage_value(self, e, u):
+        return (np.einsum('ki,ij,kj->k', e, self.Q, e) + np.einsum('ki,ij,kj->k', u, self.R, u)
+                + 2 * np.einsum('ki,ij,kj->k', u, self.S, e) + e @ self.q + u @ self.r)
+
+    def terminal_value(self, e):
+        return float(e @ self.P @ e)
+
+    def stage(self, e, u):
+        n = e.shape[0]
+        return StageDerivatives(
+            self.stage_value(e, u),
+            2 * e @ self.Q + 2 * u @ self.S + self.q,
+            2 * u @ self.R + 2 * e @ self.S.T + self.r,
+            np.broadcast_to(2 * self.Q, (n, 3, 3)).copy(),
+            np.broadcast_to(2 * self.R, (n, 2, 2)).copy(),
+            np.broadcast_to(2 * self.S, (n, 2, 3)).copy(),
+        )
+
+    def terminal(self, e):
+        return TerminalDerivatives(self.terminal_value(e), 2 * self.P @ e, 2 * self.P)
+
+
+def lq_problem(seed: int):
+    rng = np.random.default_rng(seed)
+    A = np.eye(3) + 0.2 * rng.normal(size=(3, 3))
+    B = 0.5 * rng.normal(size=(3, 2))
+    M = rng.normal(size=(5, 5))
+    H = M @ M.T + 0.5 * np.eye(5)  # joint [x; u] Hessian, positive definite
+    Q, S, R = H[:3, :3], H[3:, :3], H[3:, 3:]
+    Pm = rng.normal(size=(3, 3))
+    return A, B, QuadraticTest(Q, R, S, rng.normal(size=3), rng.normal(size=2), Pm @ Pm.T)
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_lq_backward_pass_equals_discrete_riccati(seed: int) -> None:
+    A, B, c = lq_problem(seed)
+    c.q[:] = 0.0
+    c.r[:] = 0.0
+    N = 15
+    e, u = np.zeros((N + 1, 3)), np.zeros((N, 2))
+    bp = backward_pass(
+        np.broadcast_to(A, (N, 3, 3)).copy(), np.broadcast_to(B, (N, 3, 2)).copy(),
+        c.stage(e[:-1], u), c.terminal(e[-1]), mu=0.0,
+    )
+    assert bp is not None
+    _, K = bp.gains()
+    P = c.P
+    for k in range(N - 1, -1, -1):
+        G = c.R + B.T @ P @ B
+        F = c.S + B.T @ P @ A
+        K_lqr = -np.linalg.solve(G, F)
+        np.testing.assert_allclose(K[k], K_lqr, rtol=1e-9, atol=1e-11)
+        P = c.Q + A.T @ P @ A - F.T @ np.linalg.solve(G, F)
+    np.testing.assert_allclose(bp.Vxx, 2 * P, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize('seed', [3, 4])
+def test_one_iteration_solves_an_lq_problem_exactly(seed: int) -> None:
+    """With linear terms: the Newton step of iLQG is the stacked QP's exact minimiser."""
+    A, B, c = lq_problem(seed)
+    N = 8
+    model = LinearModel(A, B)
+    e0 = np.array([0.3, -0.2, 0.5])
+    settings = make_settings(CFG.replace(max_iterations=1))
+    res = solve(model, c, e0, np.zeros((N, 2)), settings)
+    assert res.success and res.accepted == 1
+    # stacked form: x = Phi x0 + Gam U, J = U' H U + 2 g'U + const
+    Phi = np.zeros((N + 1, 3, 3))
+    Gam = np.zeros((N + 1, 3, N, 2))
+    Phi[0] = np.eye(3)
+    for k in range(N):
+        Phi[k + 1] = A @ Phi[k]
+        Gam[k + 1] = np.einsum('ij,jkl->ikl', A, Gam[k])
+        Gam[k + 1][:, k, :] += B
+    Gam = Gam.reshape(N + 1, 3, 2 * N)
+    Hs = np.zeros((2 * N, 2 * N))
+    gs = np.zeros(2 * N)
+    for k in range(N):
+        Ek = np.zeros((2, 2 * N))
+        Ek[:, 2 * k:2 * k + 2] = np.eye(2)
+        X, x0 = Gam[k], Phi[k] @ e0
+        Hs += X.T @ c.Q @ X + Ek.T @ c.R @ Ek + Ek.T @ c.S @ X + X.T @ c.S.T @ Ek
+        gs += X.T @ c.Q @ x0 + Ek.T @ c.S @ x0 + 0.5 * (X.T @ c.q + Ek.T @ c.r)
+    X, x0 = Gam[N], Phi[N] @ e0
+    Hs += X.T @ c.P @ X
+    gs += X.T @ c.P @ x0
+    U = -np.linalg.solve(Hs, gs)
+    np.testing.assert_allclose(res.inputs.reshape(-1), U, rtol=1e-8, atol=1e-10)
+
+
+def paper_problem(N: int = 20) -> tuple[ErrorModel, object]:
+    return ErrorModel(CFG.T, CFG.h, CFG.target), make_cost(CFG.replace(N=N))
+
+
+def random_states(seed: int, n: int) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    X = np.column_stack((rng.uniform(-0.6, 0.6, n), rng.uniform(0.1, 0.6, n),
+                         rng.uniform(-1.5, 1.5, n)))
+    return [x - np.array(CFG.target) for x in X]
+
+
+@pytest.mark.parametrize('bounded', [True, False])
+def test_accepted_iterations_never_increase_the_cost(bounded: bool) -> None:
+    model, cost = paper_problem()
+    settings = make_settings(CFG.replace(max_iterations=30, tol_cost=0.0, tol_grad=0.0))
+    rng = np.random.default_rng(5)
+    bounds = (CFG.u_min, CFG.u_max) if bounded else (None, None)
+    for e0 in random_states(6, 8):
+        us = rng.uniform(-0.5, 0.5, (20, 2))
+        res = solve(model, cost, e0, us, settings, 0.0, 1.0, *bounds)
+        assert res.success
+        assert len(res.costs) == res.accepted + 1 >= 2
+        assert np.all(np.diff(res.costs) < 0.0)
+        assert res.cost == pytest.approx(res.costs[-1])
+        assert res.cost <= res.costs[0]
+
+
+def test_box_plans_respect_the_bounds() -> None:
+    model, cost = paper_problem()
+    rng = np.random.default_rng(7)
+    boxes = [((-1.0, -1.0), (1.0, 1.0)), ((-0.2, -0.3), (0.4, 0.1)), ((0.0, 0.0), (0.5, 0.5))]
+    for lo, hi in boxes:
+        for e0 in random_states(8, 5):
+            us = rng.uniform(-3, 3, (20, 2))  # the guess starts outside the box
+            res = solve(model, cost, e0, us, make_settings(CFG), 0.0, 1.0, lo, hi)
+            assert res.success
+            assert np.all(res.inputs >= np.array(lo) - 1e-12)
+            assert np.all(res.inputs <= np.array(hi) + 1e-12)
+
+
+def test_box_reaches_a_lower_cost_than_clipping_the_unconstrained_plan() -> None:
+    """Box iLQG optimises within the bounds; clipping an unconstrained plan does not."""
+    model, cost = paper_problem()
+    e0 = np.array([0.5, 0.1, 0.0]) - np.array(CFG.target)
+    settings = make_settings(CFG.replace(max_iterations=100))
+    free = solve(model, cost, e0, np.zeros((20, 2)), settings)
+    boxed = solve(model, cost, e0, np.zeros((20, 2)), settings, 0.0, 1.0, CFG.u_min, CFG.u_max)
+    assert np.max(np.abs(free.inputs)) > 1.0  # the bounds matter here
+    clipped = np.clip(free.inputs, -1.0, 1.0)
+    es = rollout(model, e0, clipped)
+    j_clipped = float(np.sum(cost.stage_value(es[:-1], clipped)) + cost.terminal_value(es[-1]))
+    assert boxed.cost < j_clipped
+
+
+def test_box_qp_satisfies_the_kkt_conditions() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        M = rng.normal(size=(2, 2))
+        H = M @ M.T + 0.05 * np.eye(2)
+        g = rng.normal(size=2) * 3
+        lo = -rng.uniform(0, 1, 2)
+        hi = rng.uniform(0, 1, 2)
+        d0, d1, f0, f1 = _box_qp(H[0, 0], H[0, 1], H[1, 1], g[0], g[1], lo[0], hi[0], lo[1], hi[1])
+        d = np.array([d0, d1])
+        grad = H @ d + g
+        assert np.all(d >= lo - 1e-12) and np.all(d <= hi + 1e-12)
+        for i, free in enumerate((f0, f1)):
+            if free:
+                assert abs(grad[i]) < 1e-9
+            elif abs(d[i] - lo[i]) < 1e-12:
+                assert grad[i] >= -1e-9
+            else:
+                assert abs(d[i] - hi[i]) < 1e-12 and grad[i] <= 1e-9
+
+
+def test_forward_pass_with_zero_step_reproduces_the_trajectory() -> None:
+    model, cost = paper_problem()
+    e0 = random_states(12, 1)[0]
+    us = np.random.default_rng(12).uniform(-1, 1, (20, 2))
+    es = rollout(model, e0, us)
+    bp = backward_pass(*model.jacobians(es[:-1], us), cost.stage(es[:-1], us),
+                       cost.terminal(es[-1]), mu=1.0)
+    assert bp is not None
+    es2, us2 = forward_pass(model, e0, es.tolist(), us.tolist(), bp, 0.0)
+    np.testing.assert_allclose(es2, es, atol=1e-14)
+    np.testing.assert_allclose(us2, us, atol=1e-14)
+
+
+def test_indefinite_q_uu_is_refused_then_regularised() -> None:
+    """A concave input cost makes Q_uu indefinite: mu = 0 is refused, the solver recovers."""
+    model, _ = paper_problem()
+    cost = LorentzianCost(CFG.W1, CFG.Rw, CFG.W2, CFG.r, CFG.WN)
+    e0 = np.array([0.1, 0.05, 0.2])
+    us = np.zeros((20, 2))
+    es = rollout(model, e0, us)
+    st = cost.stage(es[:-1], us)
+    st.luu[:] = -2.0 * np.eye(2)
+    assert backward_pass(*model.jacobians(es[:-1], us), st, cost.terminal(es[-1]), 0.0) is None
+    assert backward_pass(*model.jacobians(es[:-1], us), st, cost.terminal(es[-1]), 1e3) is not None
+
+
+def test_second_order_ilqg_reaches_the_same_optimum_as_ilqr() -> None:
+    model, cost = paper_problem(N=10)
+    e0 = np.array([0.2, 0.2, -0.3]) - np.array(CFG.target)
+    us = np.zeros((10, 2))
+    out = []
+    for second in (False, True):
+        s = make_settings(CFG.replace(N=10, max_iterations=200, second_order=second,
+                                      tol_cost=1e-14, tol_grad=1e-10))
+        out.append(solve(model, cost, e0, us, s, 0.0, 1.0, CFG.u_min, CFG.u_max))
+    assert all(r.success for r in out)
+    assert out[0].cost == pytest.approx(out[1].cost, rel=1e-7)
+    np.testing.assert_allclose(out[0].inputs, out[1].inputs, atol=1e-4)
+
+
+def test_invalid_initial_rollout_is_reported_not_integrated() -> None:
+    model, cost = paper_problem()
+    e0 = np.array([10.0, 0.1, 0.0]) - np.array(CFG.target)
+    us = np.tile([0.0, 1.0], (20, 1))  # Euler step y (1 - T x w) < 0: beyond the horizon
+    res = solve(model, cost, e0, us, make_settings(CFG))
+    assert not res.success and not math.isfinite(res.cost)
