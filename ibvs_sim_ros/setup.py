@@ -53,7 +53,10 @@ setup(
     zip_safe=True,
     maintainer='ibvs_sim_ros maintainers',
     maintainer_email='maintainers@example.org',
-    description='Simulated unicycle robot and forward camera for IBVS (images, camera info, odometry, clock).',
+    description=(
+        'Simulated unicycle robot and forward camera for IBVS '
+        '(images, camera info, odometry, clock).'
+    ),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [f'{n} = {package_name}.{n}:main' for n in nodes],

@@ -1,0 +1,36 @@
+# sim_node defaults: the paper's scenario (SPEC 6). The only place these defaults are written;
+# ranges and descriptions are in ibvs_sim_ros/sim_node.py, documented in msg_conventions.md.
+sim_node:
+  ros__parameters:
+    # stepping
+    mode: realtime            # realtime | simtime | lockstep
+    rate: 6.666666666666667   # Hz, 1/T with the controller's T = 0.15 s: one sim period per control step
+    speed: 0.0                # simtime: multiple of real time (0 = as fast as possible)
+    lockstep_timeout: 2.0     # lockstep: wall s to wait for the answer to an image, then use the last command
+    cmd_timeout: 0.5          # s (node clock; sim time in simtime/lockstep): no command for longer stops the robot
+    # initial state
+    initial_state_source: paper   # paper: initial_state (x, y, theta) | pose: initial_pose (X, Z, theta)
+    initial_state: [0.5, 0.1, 0.0]
+    initial_pose: [-5.0, -10.0, 0.0]
+    # world
+    features: [0.0, 0.0]      # ground points X, Z (m), flattened pairs; the first one is the ground truth's
+    camera_height: 1.0        # m above the feature plane
+    # camera (SPEC 1)
+    fx: -542.5
+    fy: -542.5
+    cx: 320.0
+    cy: 240.0
+    width: 640
+    height: 480
+    encoding: mono8           # mono8 | bgr8 | rgb8
+    disc_radius_px: 6.0       # px, when disc_radius_m is 0
+    disc_radius_m: 0.0        # m, > 0: draw a ground disc of this radius (shrinks with distance)
+    background: 0
+    foreground: 255
+    noise_sigma: 0.0          # grey levels, Gaussian pixel noise
+    seed: 0                   # noise seed; -1 = unseeded
+    # hardware limits (SPEC 5: |v| <= 1 m/s, |w| <= 1 rad/s)
+    v_max: 1.0
+    w_max: 1.0
+    a_max: 0.0                # m/s^2, 0 = unlimited
+    alpha_max: 0.0            # rad/s^2, 0 = unlimited

@@ -1,0 +1,95 @@
+"""The simulated robot base's safety layer: hardware limits, bad commands, command watchdog.
+
+A real base protects itself from its controller (issue 5): a command with a NaN or infinite
+field is ignored, one beyond the hardware limits is clamped, and with no command for longer than
+``timeout`` the robot stops. Optional acceleration limits shape the applied velocity from step
+to step, as a motor controller would. Commands are the paper's ``(v, w)`` (SPEC 2). No rclpy.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Hardware limits: ``|v| <= v_max`` (m/s), ``|w| <= w_max`` (rad/s); accelerations
+    ``a_max`` (m/s^2) and ``alpha_max`` (rad/s^2), where 0 means unlimited."""
+
+    v_max: float = 1.0
+    w_max: float = 1.0
+    a_max: float = 0.0
+    alpha_max: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ('v_max', 'w_max', 'a_max', 'alpha_max'):
+            val = getattr(self, name)
+            if not (math.isfinite(val) and val >= 0.0):
+                raise ValueError(f'{name} must be finite and >= 0, got {val}')
+
+
+def clamp_to_limits(v: float, w: float, limits: Limits) -> tuple[float, float, bool]:
+    """Clamp ``(v, w)`` into the velocity limits; the flag says whether anything changed."""
+    vc = min(max(v, -limits.v_max), limits.v_max)
+    wc = min(max(w, -limits.w_max), limits.w_max)
+    return vc, wc, (vc != v or wc != w)
+
+
+def rate_limit(
+    v: float, w: float, v_prev: float, w_prev: float, limits: Limits, dt: float
+) -> tuple[float, float]:
+    """The velocity reachable from ``(v_prev, w_prev)`` within one step under the
+    acceleration limits (held constant over the step, so the exact arc still applies)."""
+    if limits.a_max > 0.0:
+        dv = limits.a_max * dt
+        v = min(max(v, v_prev - dv), v_prev + dv)
+    if limits.alpha_max > 0.0:
+        dw = limits.alpha_max * dt
+        w = min(max(w, w_prev - dw), w_prev + dw)
+    return v, w
+
+
+class Verdict(enum.Enum):
+    """What :meth:`CommandFilter.receive` did with a command."""
+
+    ACCEPTED = 'accepted'
+    CLAMPED = 'clamped'
+    REJECTED = 'rejected'
+
+
+class CommandFilter:
+    """The last valid command, clamped to the limits, and its age for the watchdog.
+
+    Times are in seconds of whatever clock the caller steps with (wall or simulated).
+    """
+
+    def __init__(self, limits: Limits, timeout: float) -> None:
+        self.limits = limits
+        self.timeout = timeout
+        self.v = 0.0
+        self.w = 0.0
+        self.stamp: float | None = None
+
+    def receive(self, v: float, w: float, now: float) -> Verdict:
+        """Take a command arriving at ``now``; a non-finite one is ignored (REJECTED)."""
+        if not (math.isfinite(v) and math.isfinite(w)):
+            return Verdict.REJECTED
+        self.v, self.w, clamped = clamp_to_limits(v, w, self.limits)
+        self.stamp = now
+        return Verdict.CLAMPED if clamped else Verdict.ACCEPTED
+
+    def timed_out(self, now: float) -> bool:
+        """True when a command was received once but none for longer than ``timeout``."""
+        return self.stamp is not None and now - self.stamp > self.timeout
+
+    def command(self, now: float) -> tuple[float, float]:
+        """The command to apply at ``now``: zero before the first and after a timeout.
+
+        Clamped again to the current limits, which may have changed since it arrived.
+        """
+        if self.stamp is None or self.timed_out(now):
+            return 0.0, 0.0
+        v, w, _ = clamp_to_limits(self.v, self.w, self.limits)
+        return v, w

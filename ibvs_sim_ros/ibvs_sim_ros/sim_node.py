@@ -1,0 +1,448 @@
+"""sim_node: the simulated robot and camera, publishing what real hardware would.
+
+A thin ROS wrapper around :class:`ibvs_sim_ros.simulator.Simulator` (issue 5): ``cmd_vel`` in
+(SPEC 7 signs via ``conventions``), camera image, camera info, odometry, ground truth and, in
+simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
+``simtime`` publishes ``/clock`` and steps on a steady timer at ``rate * speed`` (``speed`` 0:
+as fast as possible); ``lockstep`` steps once per answered image (or after
+``lockstep_timeout`` wall seconds with the last command), after the image publisher and the
+``cmd_vel`` subscription have both found a peer. Every message of one step has the same stamp.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from typing import Any
+
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped, Twist
+from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
+from nav_msgs.msg import Odometry
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import CameraInfo, Image
+
+from ibvs_ilqg_ros import conventions as cv
+from ibvs_sim_ros.robot import CommandFilter, Limits, Verdict
+from ibvs_sim_ros.simulator import Camera, Simulator
+from ibvs_sim_ros.world import Pose, pose_from_paper_state
+
+NODE_NAME = 'sim_node'
+MODES = ('realtime', 'simtime', 'lockstep')
+# Sim time of the first step (ns): 0 reads as "no clock yet" to a node with use_sim_time.
+SIM_START_NS = 1_000_000_000
+WARN_PERIOD_S = 1.0
+DIAG_PERIOD_S = 1.0
+CONNECT_POLL_S = 0.05
+
+PARAMS = [
+    Param('mode', 'stepping: realtime (wall timer), simtime (/clock), lockstep (one step per '
+          'answered image)', choices=MODES, read_only=True),
+    Param('rate', 'step rate 1/T (Hz) of simulated time', 0.01, 1000.0, read_only=True),
+    Param('speed', 'simtime: multiple of real time, 0 = as fast as possible', 0.0, 1000.0),
+    Param('lockstep_timeout', 'lockstep: wall seconds to wait for the answer to an image',
+          0.001, 3600.0),
+    Param('cmd_timeout', 'seconds without a command after which the robot stops (sim time in '
+          'simtime/lockstep)', 0.001, 3600.0),
+    Param('initial_state_source', 'which start to use: paper (initial_state) or pose '
+          '(initial_pose)', choices=('paper', 'pose'), read_only=True),
+    Param('initial_state', "paper state (x, y, theta) of the first feature at the start, y > 0",
+          -100.0, 100.0, read_only=True),
+    Param('initial_pose', 'world pose (X, Z, theta) at the start (m, m, rad)', -1e6, 1e6,
+          read_only=True),
+    Param('features', 'ground feature points X, Z (m) as flattened pairs; the first is the '
+          "ground truth's", -1e6, 1e6, read_only=True),
+    Param('camera_height', 'camera height h above the feature plane (m)', 1e-3, 100.0,
+          read_only=True),
+    Param('fx', 'focal length x (px), non-zero; negative in the paper', -1e5, 1e5, read_only=True),
+    Param('fy', 'focal length y (px), non-zero; negative in the paper', -1e5, 1e5, read_only=True),
+    Param('cx', 'principal point x (px)', -1e5, 1e5, read_only=True),
+    Param('cy', 'principal point y (px)', -1e5, 1e5, read_only=True),
+    Param('width', 'image width (px)', 1, 8192, read_only=True),
+    Param('height', 'image height (px)', 1, 8192, read_only=True),
+    Param('encoding', 'image encoding', choices=('mono8', 'bgr8', 'rgb8'), read_only=True),
+    Param('disc_radius_px', 'feature disc radius (px) when disc_radius_m is 0', 0.1, 1000.0),
+    Param('disc_radius_m', 'radius (m) of a ground disc drawn in perspective; 0 = fixed px disc',
+          0.0, 100.0),
+    Param('background', 'background grey level', 0, 255),
+    Param('foreground', 'feature grey level', 0, 255),
+    Param('noise_sigma', 'Gaussian pixel noise (grey levels)', 0.0, 255.0),
+    Param('seed', 'noise seed; -1 = unseeded', -1, 2**31 - 1, read_only=True),
+    Param('v_max', 'hardware limit |v| (m/s)', 0.0, 100.0),
+    Param('w_max', 'hardware limit |w| (rad/s)', 0.0, 100.0),
+    Param('a_max', 'linear acceleration limit (m/s^2), 0 = unlimited', 0.0, 1000.0),
+    Param('alpha_max', 'angular acceleration limit (rad/s^2), 0 = unlimited', 0.0, 1000.0),
+]
+BY_NAME = {p.name: p for p in PARAMS}
+
+
+def validate(cfg: dict[str, Any]) -> None:
+    """Checks beyond ranges, raising ValueError that names the parameter."""
+    for name in ('fx', 'fy'):
+        if cfg[name] == 0.0:
+            raise ValueError(f'parameter {name!r} = 0.0: must be non-zero')
+    for name in ('initial_state', 'initial_pose'):
+        if len(cfg[name]) != 3:
+            raise ValueError(f'parameter {name!r} = {cfg[name]!r}: needs 3 values')
+    f = cfg['features']
+    if len(f) < 2 or len(f) % 2:
+        raise ValueError(f'parameter features = {f!r}: needs X, Z pairs (an even count >= 2)')
+    if cfg['initial_state_source'] == 'paper' and not cfg['initial_state'][1] > 0.0:
+        raise ValueError(
+            f'parameter initial_state = {cfg["initial_state"]!r}: y must be > 0 '
+            '(the feature below the horizon, SPEC 1)'
+        )
+
+
+def build_simulator(cfg: dict[str, Any]) -> Simulator:
+    """The Simulator a validated parameter set describes."""
+    validate(cfg)
+    features = [cfg['features'][i : i + 2] for i in range(0, len(cfg['features']), 2)]
+    h = cfg['camera_height']
+    if cfg['initial_state_source'] == 'paper':
+        pose = pose_from_paper_state(cfg['initial_state'], features[0], h)
+    else:
+        pose = Pose(*(float(v) for v in cfg['initial_pose']))
+    camera = Camera(
+        K=cv.camera_matrix(cfg['fx'], cfg['fy'], cfg['cx'], cfg['cy']),
+        width=cfg['width'], height=cfg['height'], encoding=cfg['encoding'],
+    )
+    sim = Simulator(pose, features, h, camera, limits_from(cfg), seed=cfg['seed'])
+    apply_camera_settings(sim.camera, cfg)
+    return sim
+
+
+def limits_from(cfg: dict[str, Any]) -> Limits:
+    """Hardware limits from the parameters."""
+    return Limits(cfg['v_max'], cfg['w_max'], cfg['a_max'], cfg['alpha_max'])
+
+
+def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
+    """The camera settings that may change at run time."""
+    camera.radius_px = float(cfg['disc_radius_px'])
+    camera.disc_radius_m = float(cfg['disc_radius_m'])
+    camera.background = int(cfg['background'])
+    camera.foreground = int(cfg['foreground'])
+    camera.noise_sigma = float(cfg['noise_sigma'])
+
+
+def to_time_msg(ns: int) -> Time:
+    """builtin_interfaces/Time of a nanosecond count."""
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+class SimNode(Node):
+    """Publishes camera, odometry and ground truth of the simulated robot; obeys cmd_vel."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        declare(self, PARAMS, load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME))
+        self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+        self.sim = build_simulator(self.cfg)
+        self.mode: str = self.cfg['mode']
+        self.period_ns = round(1e9 / self.cfg['rate'])
+        self.dt = self.period_ns * 1e-9
+        self.t_ns = SIM_START_NS
+        self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
+        self.started = False
+        self.counts = {'steps': 0, 'rejected': 0, 'clamped': 0, 'lockstep_timeouts': 0}
+        self.events: dict[str, tuple[int, str]] = {}
+        self.last_diag = -math.inf
+        self.last_diag_key: tuple = ()
+        self.reported_timeouts = 0
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        latched = QoSProfile(
+            depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+        self.pub_image = self.create_publisher(Image, cv.IMAGE, QoSProfile(depth=5))
+        self.pub_info = self.create_publisher(CameraInfo, cv.CAMERA_INFO, latched)
+        self.pub_odom = self.create_publisher(Odometry, cv.ODOM, reliable)
+        self.pub_truth = self.create_publisher(PointStamped, cv.GROUND_TRUTH, reliable)
+        self.pub_diag = self.create_publisher(DiagnosticArray, cv.DIAGNOSTICS, reliable)
+        self.pub_clock = (
+            self.create_publisher(ClockMsg, cv.CLOCK, reliable) if self.mode != 'realtime' else None
+        )
+        self.sub_cmd = self.create_subscription(Twist, cv.CMD_VEL, self.on_cmd, reliable)
+        self.info_msg = self.camera_info()
+
+        self.step_timer = None
+        self.timeout_timer = None
+        self.connect_timer = None
+        if self.mode == 'realtime':
+            self.step_timer = self.create_timer(self.dt, self.tick)
+        elif self.mode == 'simtime':
+            self.make_simtime_timer()
+        else:
+            self.make_timeout_timer()
+            self.connect_timer = self.create_timer(CONNECT_POLL_S, self.poll_connect,
+                                                   clock=self.steady)
+            self.get_logger().info('lockstep: waiting for an image subscriber and a cmd_vel '
+                                   'publisher')
+        self.add_on_set_parameters_callback(self.on_set_parameters)
+        self.add_post_set_parameters_callback(self.after_set_parameters)
+        x, z, th = self.sim.pose.X, self.sim.pose.Z, self.sim.pose.theta
+        self.get_logger().info(
+            f'{self.mode} at {self.cfg["rate"]:.4g} Hz, start pose (X, Z, theta) = '
+            f'({x:.4f}, {z:.4f}, {th:.4f}), ground truth {self.sim.ground_truth()}'
+        )
+
+    # --- time ---------------------------------------------------------------------------
+    def now_ns(self) -> int:
+        """The stamp of the current step: sim time, or the node clock in realtime."""
+        return self.get_clock().now().nanoseconds if self.mode == 'realtime' else self.t_ns
+
+    def make_simtime_timer(self) -> None:
+        """(Re)create the steady timer that steps simulated time at rate * speed."""
+        if self.step_timer is not None:
+            self.destroy_timer(self.step_timer)
+        speed = self.cfg['speed']
+        period = self.dt / speed if speed > 0.0 else 0.0
+        self.step_timer = self.create_timer(period, self.tick, clock=self.steady)
+
+    def make_timeout_timer(self) -> None:
+        """(Re)create the lock-step timeout timer, started only once stepping has begun."""
+        if self.timeout_timer is not None:
+            self.destroy_timer(self.timeout_timer)
+        self.timeout_timer = self.create_timer(
+            self.cfg['lockstep_timeout'], self.on_lockstep_timeout, clock=self.steady,
+            autostart=self.started,
+        )
+
+    # --- stepping -----------------------------------------------------------------------
+    def tick(self) -> None:
+        """Timer step (realtime, simtime): advance by one period, then publish."""
+        if self.started:
+            self.advance()
+        self.started = True
+        self.publish_step()
+
+    def poll_connect(self) -> None:
+        """Lock-step starts once the image has a subscriber and cmd_vel a publisher."""
+        if self.pub_image.get_subscription_count() and self.sub_cmd.get_publisher_count():
+            self.destroy_timer(self.connect_timer)
+            self.connect_timer = None
+            self.started = True
+            self.publish_step()
+            self.timeout_timer.reset()
+
+    def on_lockstep_timeout(self) -> None:
+        """No answer within lockstep_timeout: advance with the last command."""
+        self.counts['lockstep_timeouts'] += 1
+        self.get_logger().warning(
+            f'lockstep: no cmd_vel within {self.cfg["lockstep_timeout"]} s, stepping with the '
+            'last command', throttle_duration_sec=WARN_PERIOD_S)
+        self.lockstep_step()
+
+    def lockstep_step(self) -> None:
+        """Advance, publish, and restart the answer timeout."""
+        self.advance()
+        self.publish_step()
+        self.timeout_timer.reset()
+
+    def advance(self) -> None:
+        """Integrate one period with the filtered command (zero after cmd_timeout)."""
+        now_s = self.now_ns() * 1e-9
+        if self.filter.timed_out(now_s):
+            self.event('command', DiagnosticStatus.WARN,
+                       f'no cmd_vel for more than {self.filter.timeout} s: stopped')
+            self.get_logger().warning(
+                f'no cmd_vel for more than {self.filter.timeout} s: robot stopped',
+                throttle_duration_sec=WARN_PERIOD_S)
+        v, w = self.filter.command(now_s)
+        self.sim.step(v, w, self.dt)
+        self.counts['steps'] += 1
+        if self.mode != 'realtime':
+            self.t_ns += self.period_ns
+
+    def on_cmd(self, msg: Twist) -> None:
+        """Take a command; in lock-step it answers the current image and triggers a step."""
+        v, w = cv.u_from_twist(msg.linear.x, msg.angular.z)
+        verdict = self.filter.receive(v, w, self.now_ns() * 1e-9)
+        lim = self.filter.limits
+        if verdict is Verdict.REJECTED:
+            self.counts['rejected'] += 1
+            self.event('command', DiagnosticStatus.WARN,
+                       'non-finite cmd_vel ignored, last command kept')
+            self.get_logger().warning(
+                f'cmd_vel with a non-finite field (linear.x={msg.linear.x}, '
+                f'angular.z={msg.angular.z}) ignored', throttle_duration_sec=WARN_PERIOD_S)
+            return
+        if verdict is Verdict.CLAMPED:
+            self.counts['clamped'] += 1
+            self.event('command', DiagnosticStatus.WARN,
+                       f'cmd_vel beyond |v| <= {lim.v_max}, |w| <= {lim.w_max}: clamped')
+            self.get_logger().warning(
+                f'cmd_vel (v={v:.4g}, w={w:.4g}) beyond the limits |v| <= {lim.v_max}, '
+                f'|w| <= {lim.w_max}: clamped', throttle_duration_sec=WARN_PERIOD_S)
+        else:
+            self.event('command', DiagnosticStatus.OK, 'ok')
+        if self.mode == 'lockstep' and self.started:
+            self.lockstep_step()
+
+    # --- publishing ---------------------------------------------------------------------
+    def publish_step(self) -> None:
+        """Clock, camera info, image, odometry and ground truth, all with one stamp."""
+        ns = self.now_ns()
+        stamp = to_time_msg(ns)
+        if self.pub_clock is not None:
+            self.pub_clock.publish(ClockMsg(clock=stamp))
+        self.info_msg.header.stamp = stamp
+        self.pub_info.publish(self.info_msg)
+        self.pub_image.publish(self.image_msg(stamp))
+        self.pub_odom.publish(self.odom_msg(stamp))
+        truth = self.sim.ground_truth()
+        if truth is None:
+            self.event('feature', DiagnosticStatus.WARN, 'feature behind the camera')
+        else:
+            msg = PointStamped()
+            msg.header.stamp = stamp
+            msg.header.frame_id = cv.CAMERA_FRAME
+            msg.point.x, msg.point.y, msg.point.z = (float(c) for c in truth)
+            self.pub_truth.publish(msg)
+            if self.sim.feature_in_image():
+                self.event('feature', DiagnosticStatus.OK, 'feature in the image')
+            else:
+                self.event('feature', DiagnosticStatus.WARN, 'feature outside the image')
+        self.publish_diagnostics()
+
+    def camera_info(self) -> CameraInfo:
+        """CameraInfo of the simulated camera: K, plumb_bob with zero distortion, P = [K | 0]."""
+        c = self.sim.camera
+        K = c.K
+        msg = CameraInfo()
+        msg.header.frame_id = cv.CAMERA_FRAME
+        msg.width, msg.height = c.width, c.height
+        msg.distortion_model = 'plumb_bob'
+        msg.d = [0.0] * 5
+        msg.k = [float(v) for v in K.ravel()]
+        msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        msg.p = [K[0, 0], 0.0, K[0, 2], 0.0, 0.0, K[1, 1], K[1, 2], 0.0, 0.0, 0.0, 1.0, 0.0]
+        return msg
+
+    def image_msg(self, stamp: Time) -> Image:
+        """The current camera image as sensor_msgs/Image."""
+        img = self.sim.image()
+        c = self.sim.camera
+        msg = Image()
+        msg.header.stamp = stamp
+        msg.header.frame_id = cv.CAMERA_FRAME
+        msg.height, msg.width = c.height, c.width
+        msg.encoding = c.encoding
+        msg.is_bigendian = 0
+        msg.step = c.width * c.channels
+        msg.data = img.tobytes()
+        return msg
+
+    def odom_msg(self, stamp: Time) -> Odometry:
+        """Odometry in odom (fixed at the start pose), twist in base_link (SPEC 7)."""
+        x, y, yaw = self.sim.odometry()
+        msg = Odometry()
+        msg.header.stamp = stamp
+        msg.header.frame_id = cv.ODOM_FRAME
+        msg.child_frame_id = cv.BASE_FRAME
+        msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
+        q = cv.quaternion_from_yaw(yaw)
+        o = msg.pose.pose.orientation
+        o.x, o.y, o.z, o.w = q
+        msg.twist.twist.linear.x, msg.twist.twist.angular.z = cv.twist_from_u(
+            self.sim.v, self.sim.w)
+        return msg
+
+    # --- diagnostics --------------------------------------------------------------------
+    def event(self, concern: str, level: int, message: str) -> None:
+        """Record the current state of one concern for /diagnostics."""
+        self.events[concern] = (level, message)
+
+    def publish_diagnostics(self) -> None:
+        """One DiagnosticStatus per concern, on a change or every DIAG_PERIOD_S wall seconds.
+
+        ``stepping`` is WARN when a lock-step timeout happened since the last report.
+        """
+        timeouts = self.counts['lockstep_timeouts']
+        warn = timeouts > self.reported_timeouts
+        stepping = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
+        key = (tuple(sorted(self.events.items())), stepping)
+        wall = time.monotonic()
+        if key == self.last_diag_key and wall - self.last_diag < DIAG_PERIOD_S:
+            return
+        self.last_diag, self.last_diag_key = wall, key
+        self.reported_timeouts = timeouts
+        arr = DiagnosticArray()
+        arr.header.stamp = to_time_msg(self.now_ns())
+        for concern, (level, message) in sorted(self.events.items()):
+            arr.status.append(DiagnosticStatus(
+                level=level, name=f'{NODE_NAME}: {concern}', message=message,
+                hardware_id='ibvs_sim'))
+        values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
+        values.append(KeyValue(key='sim_time_s', value=f'{self.now_ns() * 1e-9:.6f}'))
+        arr.status.append(DiagnosticStatus(
+            level=stepping, name=f'{NODE_NAME}: stepping', hardware_id='ibvs_sim',
+            message=f'{self.mode}, step {self.counts["steps"]}', values=values))
+        self.pub_diag.publish(arr)
+
+    # --- parameters ---------------------------------------------------------------------
+    def on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Refuse read-only, out-of-range or invalid runtime changes, with a reason."""
+        for prm in params:
+            p = BY_NAME.get(prm.name)
+            if p is None:
+                continue  # e.g. use_sim_time, handled by rclpy
+            if p.read_only:
+                return SetParametersResult(
+                    successful=False, reason=f'parameter {p.name!r} is read-only at run time')
+            try:
+                check(p, prm.value)
+            except ValueError as e:
+                return SetParametersResult(successful=False, reason=str(e))
+        return SetParametersResult(successful=True)
+
+    def after_set_parameters(self, params: list[Parameter]) -> None:
+        """Apply accepted runtime changes."""
+        for prm in params:
+            if prm.name in BY_NAME:
+                self.cfg[prm.name] = prm.value
+        self.sim.limits = self.filter.limits = limits_from(self.cfg)
+        self.filter.timeout = self.cfg['cmd_timeout']
+        apply_camera_settings(self.sim.camera, self.cfg)
+        names = {prm.name for prm in params}
+        if 'speed' in names and self.mode == 'simtime':
+            self.make_simtime_timer()
+        if 'lockstep_timeout' in names and self.mode == 'lockstep':
+            self.make_timeout_timer()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run sim_node until SIGINT/SIGTERM; exit 1 on an invalid parameter at start-up."""
+    rclpy.init(args=args)
+    node = None
+    rc = 0
+    try:
+        node = SimNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as e:
+        rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid parameter: {e}')
+        rc = 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if rc:
+        sys.exit(rc)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,121 @@
+"""The simulated world as one object: robot pose, ground features, camera and its images.
+
+Stepping integrates the unicycle exactly (``world.integrate_unicycle``) with the command held
+over the period, after the acceleration limits; observing renders the camera image
+(``render.render``) and the ground truth of the first feature (SPEC 1: ``(x, y, theta)``).
+Noise comes from one seeded generator drawn in a fixed order, so a run with the same seed and
+the same commands is reproducible bit for bit. No rclpy import: ``sim_node`` is a thin wrapper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from ibvs_ilqg_ros.conventions import normalized_to_pixel, wrap_angle
+
+from ibvs_sim_ros.render import ENCODINGS, render
+from ibvs_sim_ros.robot import Limits, rate_limit
+from ibvs_sim_ros.world import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
+
+
+@dataclass
+class Camera:
+    """Intrinsics and image settings; ``disc_radius_m > 0`` draws ground discs of that size."""
+
+    K: np.ndarray
+    width: int = 640
+    height: int = 480
+    encoding: str = 'mono8'
+    radius_px: float = 6.0
+    disc_radius_m: float = 0.0
+    background: int = 0
+    foreground: int = 255
+    noise_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, dtype=float)
+        if self.K.shape != (3, 3) or self.K[0, 0] == 0.0 or self.K[1, 1] == 0.0:
+            raise ValueError(f'K must be 3x3 with non-zero focal lengths, got {self.K.tolist()}')
+        if self.encoding not in ENCODINGS:
+            raise ValueError(f'encoding must be one of {ENCODINGS}, got {self.encoding!r}')
+
+    @property
+    def channels(self) -> int:
+        """Bytes per pixel of the encoding."""
+        return 1 if self.encoding == 'mono8' else 3
+
+
+@dataclass
+class Simulator:
+    """The world state and its time step; ``features``: ground points ``(X, Z)``, shape (n, 2)."""
+
+    pose: Pose
+    features: np.ndarray
+    h: float
+    camera: Camera
+    limits: Limits = field(default_factory=Limits)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.features = np.atleast_2d(np.asarray(self.features, dtype=float))
+        f = self.features
+        if f.ndim != 2 or f.shape[1] not in (2, 3) or not len(f):
+            raise ValueError(f'features must have shape (n, 2), got {self.features.shape}')
+        if not self.h > 0.0:
+            raise ValueError(f'camera height must be > 0, got {self.h}')
+        self.origin = self.pose
+        self.v = 0.0
+        self.w = 0.0
+        self.steps = 0
+        self.rng = np.random.default_rng(self.seed if self.seed >= 0 else None)
+
+    def step(self, v_cmd: float, w_cmd: float, dt: float) -> tuple[float, float]:
+        """Advance by ``dt`` under a (limit-checked) command; returns the applied ``(v, w)``."""
+        v, w = rate_limit(v_cmd, w_cmd, self.v, self.w, self.limits, dt)
+        self.pose = integrate_unicycle(self.pose, v, w, dt)
+        self.v, self.w = v, w
+        self.steps += 1
+        return v, w
+
+    def camera_points(self) -> np.ndarray:
+        """Camera-frame coordinates (n, 3) of every feature."""
+        return np.atleast_2d(camera_point(self.pose, self.features, self.h))
+
+    def image(self) -> np.ndarray:
+        """The camera image now; draws the noise of this frame from the run's generator."""
+        c = self.camera
+        return render(
+            self.camera_points(),
+            c.K,
+            width=c.width,
+            height=c.height,
+            radius_px=c.radius_px,
+            encoding=c.encoding,
+            background=c.background,
+            foreground=c.foreground,
+            noise_sigma=c.noise_sigma,
+            rng=self.rng,
+            disc_radius_m=c.disc_radius_m if c.disc_radius_m > 0.0 else None,
+        )
+
+    def ground_truth(self) -> np.ndarray | None:
+        """The paper's state ``(x, y, theta)`` of the first feature, theta wrapped to
+        [-pi, pi) as the controller derives it from odometry; None when it is behind."""
+        s = paper_state(self.pose, self.features[0], self.h)
+        if s is None:
+            return None
+        s[2] = wrap_angle(s[2])
+        return s
+
+    def feature_in_image(self) -> bool:
+        """Whether the first feature's centre projects inside the image."""
+        s = self.ground_truth()
+        if s is None:
+            return False
+        px, py = normalized_to_pixel(s[0], s[1], self.camera.K)
+        return bool(0.0 <= px <= self.camera.width - 1 and 0.0 <= py <= self.camera.height - 1)
+
+    def odometry(self) -> tuple[float, float, float]:
+        """REP 103 ``(x, y, yaw)`` in the odom frame fixed at the start pose."""
+        return odom_pose(self.pose, self.origin)
