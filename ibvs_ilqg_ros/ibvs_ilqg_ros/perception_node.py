@@ -74,9 +74,14 @@ class PerceptionNode(Node):
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        defaults = load_defaults('ibvs_ilqg_ros', 'perception.yaml', NODE_NAME)
-        declare(self, DETECTOR_PARAMS + NODE_PARAMS, defaults)
-        self.tracker = FeatureTracker(DetectorConfig.from_dict(self._values(DETECTOR_PARAMS)))
+        try:  # a bad parameter stops the start-up with its name; leave no half-made node
+            defaults = load_defaults('ibvs_ilqg_ros', 'perception.yaml', NODE_NAME)
+            declare(self, DETECTOR_PARAMS + NODE_PARAMS, defaults)
+            config = DetectorConfig.from_dict(self._values(DETECTOR_PARAMS))
+        except Exception:
+            self.destroy_node()
+            raise
+        self.tracker = FeatureTracker(config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.K: np.ndarray | None = None
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'

@@ -1,0 +1,253 @@
+"""perception_node in-process: a test publisher's images in, feature and diagnostics out.
+
+Checks the outputs' values against the rendered pixel, the headers (stamp and frame copied from
+the image), both QoS reliabilities on the image, and that bad input only changes the status.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PointStamped
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_sim_ros.render import render
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image
+
+from ibvs_ilqg_ros import conventions
+
+PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
+REAL_K = conventions.camera_matrix(525.0, 520.0, 319.5, 239.5)
+FRAME = 'test_camera_frame'
+
+
+def image_msg(img: np.ndarray, encoding: str, sec: int, nanosec: int) -> Image:
+    msg = Image(height=img.shape[0], width=img.shape[1], encoding=encoding)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+    msg.header.frame_id = FRAME
+    msg.step = img.shape[1] * (1 if img.ndim == 2 else 3)
+    msg.data = img.tobytes()
+    return msg
+
+
+def info_msg(K: np.ndarray) -> CameraInfo:
+    msg = CameraInfo(width=640, height=480, distortion_model='plumb_bob')
+    msg.header.frame_id = FRAME
+    msg.k = [float(v) for v in K.ravel()]
+    return msg
+
+
+def feature_image(px: float, py: float, K: np.ndarray, **kw) -> np.ndarray:
+    x, y = conventions.pixel_to_normalized(px, py, K)
+    return render(np.array([2.0 * x, 2.0 * y, 2.0]), K, **kw)
+
+
+class Rig:
+    """The node under test, a publisher node and everything received, on one executor."""
+
+    def __init__(self, context, image_qos=qos_profile_sensor_data, overrides=()):
+        self.node = PerceptionNode(context=context, parameter_overrides=list(overrides))
+        self.peer = rclpy.create_node('perception_test_peer', context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.peer)
+        self.pub_image = self.peer.create_publisher(Image, conventions.IMAGE, image_qos)
+        self.pub_info = self.peer.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
+        self.got: dict[str, list] = {'feature': [], 'normalized': [], 'debug': [], 'diag': []}
+        for kind, topic, typ, qos in (
+            ('feature', conventions.FEATURE, PointStamped, 10),
+            ('normalized', conventions.FEATURE_NORMALIZED, PointStamped, 10),
+            ('debug', conventions.FEATURE_DEBUG_IMAGE, Image, qos_profile_sensor_data),
+            ('diag', conventions.DIAGNOSTICS, DiagnosticArray, 10),
+        ):
+            self.peer.create_subscription(typ, topic, lambda m, k=kind: self.got[k].append(m), qos)
+        self.spin_until(lambda: self.pub_image.get_subscription_count() > 0, 5.0)
+        self.spin_until(lambda: self.node.count_publishers(conventions.IMAGE) > 0, 5.0)
+
+    def spin_until(self, done, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if done():
+                return True
+            self.executor.spin_once(timeout_sec=0.02)
+        return done()
+
+    def send(self, msg: Image, kind: str = 'feature', timeout: float = 3.0) -> bool:
+        """Publish until the node has processed the image (the first may precede discovery)."""
+        before = self.node.frames
+        for _ in range(int(timeout / 0.25)):
+            self.pub_image.publish(msg)
+            if self.spin_until(lambda: self.node.frames > before, 0.25):
+                break
+        return self.spin_until(lambda: self.node.frames > before, 0.5)
+
+    def statuses(self) -> list[DiagnosticStatus]:
+        mine = f'{self.node.get_name()}: feature'
+        return [s for a in self.got['diag'] for s in a.status if s.name == mine]
+
+    def wait_status(self, level: int, text: str, timeout: float = 3.0) -> DiagnosticStatus:
+        def found():
+            return any(s.level == level and text in s.message for s in self.statuses())
+
+        assert self.spin_until(found, timeout), [(s.level, s.message) for s in self.statuses()]
+        return next(s for s in self.statuses() if s.level == level and text in s.message)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+
+
+@pytest.fixture
+def rig(rclpy_context):
+    r = Rig(rclpy_context)
+    yield r
+    r.close()
+
+
+@pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])
+def test_feature_and_normalized_carry_the_image_header_and_the_right_values(rig, K):
+    rig.pub_info.publish(info_msg(K))
+    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    targets = [(101.3, 77.8, 11, 5), (320.6, 240.2, 12, 250_000_000), (555.1, 400.9, 13, 999)]
+    for px, py, sec, ns in targets:
+        assert rig.send(image_msg(feature_image(px, py, K), 'mono8', sec, ns))
+    assert rig.spin_until(lambda: len(rig.got['normalized']) >= 3, 3.0)
+    by_stamp = {(m.header.stamp.sec, m.header.stamp.nanosec): m for m in rig.got['feature']}
+    norm = {(m.header.stamp.sec, m.header.stamp.nanosec): m for m in rig.got['normalized']}
+    for px, py, sec, ns in targets:
+        f, n = by_stamp[(sec, ns)], norm[(sec, ns)]
+        assert f.header.frame_id == FRAME and n.header.frame_id == FRAME
+        assert abs(f.point.x - px) < 0.1 and abs(f.point.y - py) < 0.1
+        assert f.point.z == pytest.approx(np.pi * 36.0, rel=0.1)  # radius 6 px disc
+        x, y = conventions.pixel_to_normalized(px, py, K)
+        assert n.point.x == pytest.approx(x, abs=0.1 / abs(K[0, 0]))
+        assert n.point.y == pytest.approx(y, abs=0.1 / abs(K[1, 1]))
+        assert n.point.z == f.point.z
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
+
+
+@pytest.mark.parametrize('reliability', [ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT])
+def test_image_publishers_of_either_reliability_are_heard(rclpy_context, reliability):
+    r = Rig(rclpy_context, image_qos=QoSProfile(depth=5, reliability=reliability))
+    try:
+        assert r.send(image_msg(feature_image(200.0, 100.0, REAL_K, encoding='bgr8'), 'bgr8', 1, 2))
+        assert r.spin_until(lambda: r.got['feature'], 2.0)
+        assert abs(r.got['feature'][-1].point.x - 200.0) < 0.1
+    finally:
+        r.close()
+
+
+def test_without_camera_info_only_pixels_are_published(rig):
+    assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
+    assert rig.spin_until(lambda: rig.got['feature'], 2.0)
+    rig.spin_until(lambda: False, 0.3)
+    assert rig.got['normalized'] == []
+    rig.wait_status(DiagnosticStatus.WARN, 'no CameraInfo')
+    bad = info_msg(REAL_K)
+    bad.k = [0.0] * 9  # an uncalibrated camera's CameraInfo
+    rig.pub_info.publish(bad)
+    assert rig.spin_until(lambda: 'zero focal length' in rig.node.info_problem, 3.0)
+    assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 4, 0))
+    rig.wait_status(DiagnosticStatus.WARN, 'zero focal length')
+    assert rig.got['normalized'] == []
+
+
+def test_feature_lost_warns_and_recovers(rig):
+    rig.pub_info.publish(info_msg(PAPER_K))
+    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    assert rig.send(image_msg(feature_image(320.0, 240.0, PAPER_K), 'mono8', 1, 0))
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
+    n_feature = len(rig.got['feature'])
+    assert rig.send(image_msg(np.zeros((480, 640), np.uint8), 'mono8', 2, 0))
+    rig.wait_status(DiagnosticStatus.WARN, 'feature not found')
+    assert len(rig.got['feature']) == n_feature  # nothing published for the empty frame
+    rig.got['diag'].clear()
+    assert rig.send(image_msg(feature_image(330.0, 250.0, PAPER_K), 'mono8', 3, 0))
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
+    assert rig.got['feature'][-1].header.stamp.sec == 3
+
+
+def malformed() -> list[tuple[str, Image]]:
+    good = feature_image(320.0, 240.0, REAL_K)
+    cases = []
+    m = image_msg(good, 'mono8', 1, 0)
+    m.step = 600  # shorter than a row
+    cases.append(('shorter than a row', m))
+    m = image_msg(good, 'mono8', 1, 0)
+    m.step = 700  # rows and data length disagree
+    cases.append(('data length', m))
+    m = image_msg(good, 'mono8', 1, 0)
+    m.data = good.tobytes()[:-640]  # a row missing
+    cases.append(('data length', m))
+    m = Image(encoding='mono8')  # empty
+    cases.append(('empty image', m))
+    m = image_msg(good, 'mono16', 1, 0)
+    cases.append(("unsupported encoding 'mono16'", m))
+    m = image_msg(good, 'mono8', 1, 0)
+    m.encoding = 'bgr8'  # claims 3 channels, carries 1
+    cases.append(('shorter than a row', m))
+    return cases
+
+
+def test_every_malformed_image_gives_an_error_status_and_the_node_carries_on(rig):
+    rig.pub_info.publish(info_msg(REAL_K))
+    for text, msg in malformed():
+        assert rig.send(msg), text
+        rig.wait_status(DiagnosticStatus.ERROR, text)
+    assert rig.got['feature'] == [] and rig.got['normalized'] == []
+    assert rig.send(image_msg(feature_image(320.0, 240.0, REAL_K), 'mono8', 9, 0))
+    assert rig.spin_until(lambda: rig.got['feature'], 2.0)
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
+
+
+def test_status_is_repeated_periodically(rig):
+    assert rig.spin_until(lambda: len(rig.statuses()) >= 2, 3.0)
+    assert rig.statuses()[-1].level == DiagnosticStatus.WARN  # no image yet
+    assert 'waiting for images' in rig.statuses()[-1].message
+
+
+def test_debug_image_when_enabled(rclpy_context):
+    r = Rig(rclpy_context, overrides=[Parameter('publish_debug_image', value=True)])
+    try:
+        assert r.send(image_msg(feature_image(250.0, 260.0, REAL_K), 'mono8', 5, 6))
+        assert r.spin_until(lambda: r.got['debug'], 2.0)
+        d = r.got['debug'][-1]
+        assert (d.encoding, d.height, d.width, d.step) == ('bgr8', 480, 640, 1920)
+        assert (d.header.stamp.sec, d.header.stamp.nanosec, d.header.frame_id) == (5, 6, FRAME)
+        pixels = np.frombuffer(d.data, np.uint8).reshape(480, 640, 3)
+        assert tuple(pixels[260, 254]) == (0, 0, 255)  # the red cross on the disc
+    finally:
+        r.close()
+
+
+def test_bad_parameters_are_refused_naming_them(rclpy_context):
+    with pytest.raises(ValueError, match='threshold_mode'):
+        PerceptionNode(
+            context=rclpy_context,
+            parameter_overrides=[Parameter('threshold_mode', value='adaptive')],
+        )
+    with pytest.raises(ValueError, match='max_area'):
+        PerceptionNode(
+            context=rclpy_context,
+            parameter_overrides=[
+                Parameter('min_area', value=500.0),
+                Parameter('max_area', value=100.0),
+            ],
+        )
+    node = PerceptionNode(context=rclpy_context)
+    try:
+        result = node.set_parameters([Parameter('max_area', value=5.0)])[0]
+        assert not result.successful and 'max_area' in result.reason
+        result = node.set_parameters([Parameter('polarity', value='grey')])[0]
+        assert not result.successful and 'polarity' in result.reason
+        assert node.set_parameters([Parameter('polarity', value='dark')])[0].successful
+        assert node.tracker.config.polarity == 'dark'
+    finally:
+        node.destroy_node()
