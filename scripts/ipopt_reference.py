@@ -9,9 +9,9 @@ through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: SPEC 3 ex
 stage sum over ``k = 0..N-1`` plus the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
-eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the core's cost terms), and every
-IPOPT solution is scored with it too. CasADi is a benchmark-only extra: nothing in the packages
-imports this file.
+eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of ``mpc.make_cost``), and
+every IPOPT solution is scored with it too. CasADi is a benchmark-only extra: nothing in the
+packages imports this file.
 """
 
 from __future__ import annotations
@@ -22,8 +22,10 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-from ibvs_ilqg_ros.cost import LorentzianCost, QuadraticCost, trajectory_cost
+from ibvs_ilqg_ros.conventions import wrap_angle
+from ibvs_ilqg_ros.cost import trajectory_cost
 from ibvs_ilqg_ros.model import ErrorModel, check_state
+from ibvs_ilqg_ros.mpc import make_cost, violation
 from ibvs_ilqg_ros.visibility import ImageBounds
 
 from ibvs_ilqg_ros.config import ControllerConfig
@@ -38,11 +40,11 @@ IPOPT_OPTIONS = {
 }
 
 
-def core_cost(config: ControllerConfig) -> LorentzianCost | QuadraticCost:
-    """The core's cost object for ``config`` (SPEC 3)."""
-    if config.cost == 'quadratic':
-        return QuadraticCost(config.Qw, config.Rw, config.Pw)
-    return LorentzianCost(config.W1, config.Rw, config.W2, config.r, config.WN)
+def initial_error(config: ControllerConfig, state: np.ndarray) -> np.ndarray:
+    """``e_0 = X - X*`` with the heading error wrapped to [-pi, pi), as the controller does."""
+    e = check_state(state) - np.asarray(config.target, dtype=float)
+    e[2] = wrap_angle(float(e[2]))
+    return e
 
 
 def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> np.ndarray:
@@ -50,7 +52,7 @@ def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> 
     model = ErrorModel(config.T, config.h, config.target)
     u = np.asarray(inputs, dtype=float)
     e = np.empty((len(u) + 1, 3))
-    e[0] = check_state(state) - model.target
+    e[0] = initial_error(config, state)
     for k in range(len(u)):
         e[k + 1] = model.step(e[k], u[k])
     return e
@@ -58,7 +60,7 @@ def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> 
 
 def plan_cost(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> float:
     """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum SPEC 3's terms."""
-    return trajectory_cost(core_cost(config), rollout(config, state, inputs), np.asarray(inputs))
+    return trajectory_cost(make_cost(config), rollout(config, state, inputs), np.asarray(inputs))
 
 
 def relative_gap(j: float, j_ref: float) -> float:
@@ -82,6 +84,7 @@ class IpoptSolution:
     iterations: int
     success: bool
     status: str
+    max_violation: float  # largest input-bound excess of IPOPT's raw plan, before clipping
     start: str = ''  # which initial guess produced it
 
 
@@ -97,7 +100,6 @@ class IpoptReference:
         self.config = config
         self.image_bounds = image_bounds
         self.N = config.N
-        self._model = ErrorModel(config.T, config.h, config.target)
         self._build(dict(IPOPT_OPTIONS, **(options or {})))
         self._warm: np.ndarray | None = None  # previous solution's inputs, for warm starts
 
@@ -177,9 +179,9 @@ class IpoptReference:
         u0 = np.clip(u0, cfg.u_min, cfg.u_max)
         e_init = rollout(cfg, s, u0)
         if not np.all(np.isfinite(e_init)):
-            e_init = np.tile(s - self._model.target, (N + 1, 1))
+            e_init = np.tile(initial_error(cfg, s), (N + 1, 1))
         x0 = np.concatenate((e_init.reshape(-1), u0.reshape(-1)))
-        p = s - self._model.target
+        p = initial_error(cfg, s)
         t0 = time.perf_counter()
         out = self._solver(
             x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=np.zeros(self._ng), ubg=np.zeros(self._ng)
@@ -188,12 +190,13 @@ class IpoptReference:
         stats = self._solver.stats()
         w = np.asarray(out['x']).reshape(-1)
         errors = w[: self._nE].reshape(N + 1, 3)
-        inputs = np.clip(w[self._nE:].reshape(N, 2), cfg.u_min, cfg.u_max)
+        raw = w[self._nE:].reshape(N, 2)
+        inputs = np.clip(raw, cfg.u_min, cfg.u_max)
         cost = plan_cost(cfg, s, inputs)
         ok = bool(stats.get('success', False)) and math.isfinite(cost)
         return IpoptSolution(
             inputs, errors, cost, float(out['f']), elapsed, int(stats.get('iter_count', -1)),
-            ok, str(stats.get('return_status', '')), start,
+            ok, str(stats.get('return_status', '')), violation(raw, cfg.u_min, cfg.u_max), start,
         )
 
     def solve_warm(self, state: np.ndarray) -> IpoptSolution:

@@ -1,0 +1,49 @@
+"""Smoke test of scripts/bench_solver.py (issue 9): quick mode, JSON schema, IPOPT polishing.
+
+Checks the figures' shape, not their speed (timing assertions do not belong in tests): the
+JSON has the issue's schema, and IPOPT started from our plan never ends above our cost, i.e.
+the reference is at least as good as what it is compared with.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
+    out, md = tmp_path / 'bench.json', tmp_path / 'bench.md'
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / 'scripts' / 'bench_solver.py'), '--quick', '--no-robust',
+         '--per-state', '--json', str(out), '--markdown', str(md)],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res['states'] == {'trajectory': 1, 'random': 1, 'seed': 0}
+    assert set(res['solvers']) >= {'ilqg_dual', 'ilqg_box', 'ipopt'}
+    for name, solver in res['solvers'].items():
+        entry = solver['N']['20']
+        for key in ('median', 'p95', 'max'):
+            assert math.isfinite(entry['solve_ms'][key]) and entry['solve_ms'][key] > 0.0, name
+        assert entry['solve_ms']['median'] <= entry['solve_ms']['p95'] <= entry['solve_ms']['max']
+        assert math.isfinite(entry['ratio_to_ipopt']) and entry['ratio_to_ipopt'] > 0.0
+        assert 0.0 <= entry['local_gap_ok_rate'] <= 1.0
+        assert entry['n_states'] == 2
+        assert len(entry['per_state']['cost']) == 2
+    assert res['solvers']['ipopt']['N']['20']['ratio_to_ipopt'] == pytest.approx(1.0)
+    for name in ('ilqg_dual', 'ilqg_box'):
+        gaps = res['solvers'][name]['N']['20']['per_state']['gap_local']
+        # gap = (J_ours - J_polished) / max(|J_polished|, 1) >= 0 up to solver tolerance
+        assert all(g is not None and g >= -1e-7 for g in gaps), (name, gaps)
+        best = res['solvers'][name]['N']['20']['per_state']['gap_best']
+        assert all(b >= g - 1e-9 for b, g in zip(best, gaps, strict=True)), (name, best, gaps)
+    # the box plan respects the input bounds before clamping; the table was written
+    assert res['solvers']['ilqg_box']['N']['20']['max_violation_before_clamp'] <= 1e-9
+    text = md.read_text()
+    assert '<!-- solver:begin -->' in text and '| 20 | ilqg_box |' in text
