@@ -145,12 +145,17 @@ def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
     executor.add_node(pub_node)
     executor.add_node(rec_node)
     try:
-        rec = BagRecorder(rec_node, tmp_path / 'bag', exclude=['/disc/b'], discovery_period_s=0.05)
+        rec = BagRecorder(rec_node, tmp_path / 'bag', exclude=['/disc/b'], discovery_period_s=0.05,
+                          expected={'/disc/early': 'geometry_msgs/msg/Twist'})
+        assert '/disc/early' in rec.topics()  # subscribed before any publisher exists
         pub_node.create_publisher(Twist, '/disc/a', 10)  # appears after the recorder started
         pub_node.create_publisher(Twist, '/disc/b', 10)
-        assert _spin_until(executor, lambda: '/disc/a' in rec.topics())
+        early = pub_node.create_publisher(Twist, '/disc/early', 10)
+        assert _spin_until(executor, lambda: '/disc/a' in rec.topics() and rec.caught_up())
         _spin_until(executor, lambda: False, timeout=0.3)
         assert '/disc/b' not in rec.topics()
+        early.publish(Twist())
+        assert _spin_until(executor, lambda: rec.counts['/disc/early'] == 1)
         rec.close()
     finally:
         executor.shutdown()
@@ -158,6 +163,10 @@ def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
         rec_node.destroy_node()
     with Reader(tmp_path / 'bag') as reader:
         assert '/disc/a' in reader.topics and '/disc/b' not in reader.topics
+        (conn,) = [c for c in reader.connections if c.topic == '/disc/early']
+        assert conn.msgcount == 1
+        # The offered QoS, known only once the publisher appeared, is in the metadata.
+        assert [q.reliability.name for q in conn.ext.offered_qos_profiles] == ['RELIABLE']
 
 
 def test_rejects_bad_arguments(rclpy_context, tmp_path):

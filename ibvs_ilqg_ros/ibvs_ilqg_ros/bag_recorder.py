@@ -96,9 +96,12 @@ class BagRecorder:
     """Records topics seen by ``node`` into a new rosbag2 bag at ``path``.
 
     ``topics``: names to record (relative names are resolved in the node's namespace) or
-    ``None`` for every topic discovered; ``exclude``: names never recorded. ``stamp_ns``
-    gives each message's bag timestamp (default: system time at reception, as ``ros2 bag``).
-    Topics are re-discovered every ``discovery_period_s`` seconds of wall time.
+    ``None`` for every topic discovered; ``exclude``: names never recorded. ``expected``
+    ({topic: type}) are subscribed at once, reliable, before any publisher exists, so that a
+    publisher's very first message is not lost to discovery; their connection (with the offered
+    QoS) is added at the first message. ``stamp_ns`` gives each message's bag timestamp
+    (default: system time at reception, as ``ros2 bag``). Other topics are (re-)discovered
+    every ``discovery_period_s`` seconds of wall time.
     """
 
     def __init__(
@@ -108,6 +111,7 @@ class BagRecorder:
         *,
         topics: Iterable[str] | None = None,
         exclude: Iterable[str] = (),
+        expected: dict[str, str] | None = None,
         storage: str = 'mcap',
         version: int = 9,
         discovery_period_s: float = 0.5,
@@ -138,6 +142,10 @@ class BagRecorder:
         self._timer = node.create_timer(
             discovery_period_s, self.discover, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
+        for topic, type_name in (expected or {}).items():
+            topic = node.resolve_topic_name(topic)
+            if topic not in self._exclude:
+                self._subscribe(topic, type_name, None)
         self.discover()
 
     @property
@@ -147,7 +155,21 @@ class BagRecorder:
     def topics(self) -> list[str]:
         """Topics subscribed so far."""
         with self._lock:
-            return sorted(self._connections)
+            return sorted(self._subs)
+
+    def caught_up(self) -> bool:
+        """Every wanted topic with a publisher in the graph is subscribed and matched."""
+        for topic, _ in self.node.get_topic_names_and_types():
+            if topic in self._skipped or topic in self._exclude:
+                continue
+            if self._wanted is not None and topic not in self._wanted:
+                continue
+            if not self.node.count_publishers(topic):
+                continue
+            sub = self._subs.get(topic)
+            if sub is None or not sub.get_publisher_count():
+                return False
+        return True
 
     def discover(self) -> None:
         """Subscribe to every wanted topic that has a publisher and is not yet recorded."""
@@ -170,37 +192,47 @@ class BagRecorder:
         self._skipped.add(topic)
         self.node.get_logger().warning(f'not recording {topic}: {why}')
 
-    def _subscribe(self, topic: str, type_name: str, offered: list[QoSProfile]) -> None:
+    def _subscribe(self, topic: str, type_name: str, offered: list[QoSProfile] | None) -> None:
+        """Subscribe; the connection is added now, or at the first message if not ``offered``."""
         try:
             cls = message_class(type_name)
-            msgdef, _ = self._typestore.generate_msgdef(type_name, ros_version=2)
-            rihs01 = self._typestore.hash_rihs01(type_name)
+            self._typestore.generate_msgdef(type_name, ros_version=2)
         except Exception as e:  # an unknown type must not stop the other topics
             self._skip(topic, f'type {type_name} unavailable ({e})')
             return
         with self._lock:
             if self._closed:
                 return
-            conn = self._writer.add_connection(
-                topic,
-                type_name,
-                msgdef=msgdef,
-                rihs01=rihs01,
-                offered_qos_profiles=[qos_to_rosbags(p) for p in offered],
-            )
-            self._connections[topic] = conn
             self.counts[topic] = 0
             self.types[topic] = type_name
+            if offered is not None:
+                self._add_connection(topic, offered)
+        qos = subscription_qos(offered) if offered is not None else QoSProfile(
+            depth=SUBSCRIPTION_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
         self._subs[topic] = self.node.create_subscription(
-            cls, topic, lambda data, t=topic: self._on_message(t, data),
-            subscription_qos(offered), raw=True,
+            cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True,
+        )
+
+    def _add_connection(self, topic: str, offered: list[QoSProfile]) -> None:
+        type_name = self.types[topic]
+        self._connections[topic] = self._writer.add_connection(
+            topic,
+            type_name,
+            msgdef=self._typestore.generate_msgdef(type_name, ros_version=2)[0],
+            rihs01=self._typestore.hash_rihs01(type_name),
+            offered_qos_profiles=[qos_to_rosbags(p) for p in offered],
         )
 
     def _on_message(self, topic: str, data: bytes) -> None:
         stamp = self._stamp_ns()
+        offered = None
+        if topic not in self._connections:  # an expected topic's first message
+            offered = [i.qos_profile for i in self.node.get_publishers_info_by_topic(topic)]
         with self._lock:
             if self._closed:
                 return
+            if topic not in self._connections:
+                self._add_connection(topic, offered or [])
             self._writer.write(self._connections[topic], stamp, data)
             self.counts[topic] += 1
 
