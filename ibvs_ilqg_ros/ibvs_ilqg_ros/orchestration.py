@@ -1,0 +1,343 @@
+"""What a launch file would do, in Python (no ROS 2 launch here): parameters, processes, a monitor.
+
+Used by ``scripts/run_demo.py``. Parameters of each node come from its package's installed
+``config/*.yaml``, then ``--params`` files, then ``--set node.param=value``; the merged set is
+written to ``<out>/params/<node>.yaml`` and passed with ``--ros-args --params-file``, so a run
+can be repeated from its folder. A node runs either as its own process (:class:`NodeProcess`,
+output prefixed with its name and saved to ``<out>/logs/<node>.log``) or in this process
+(:func:`create_in_process`). :class:`Monitor` is this process's node: it records the bag and
+follows ``ibvs/error``, ``cmd_vel`` and ``/clock`` to tell when the run is done.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import yaml
+from geometry_msgs.msg import Twist
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Float64MultiArray
+
+from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.bag_io import absolute
+from ibvs_ilqg_ros.bag_recorder import BagRecorder
+from ibvs_ilqg_ros.ros_params import config_path
+from ibvs_ilqg_ros.run_summary import Goal, GoalWatch
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the system: its name (also its module and executable), package, config file."""
+
+    name: str
+    package: str
+    config: str
+
+    @property
+    def module(self) -> str:
+        return f'{self.package}.{self.name}'
+
+
+# In start order: the controller last, since its cmd_vel publisher starts a lock-step simulator.
+DEMO_NODES = (
+    NodeSpec('sim_node', 'ibvs_sim_ros', 'sim.yaml'),
+    NodeSpec('perception_node', 'ibvs_ilqg_ros', 'perception.yaml'),
+    NodeSpec('controller_node', 'ibvs_ilqg_ros', 'controller.yaml'),
+)
+# The controller's outputs, subscribed before it starts so that its first messages are recorded.
+CONTROLLER_OUTPUTS = {
+    cv.CMD_VEL: 'geometry_msgs/msg/Twist',
+    cv.ERROR: 'std_msgs/msg/Float64MultiArray',
+    cv.PREDICTED_PATH: 'nav_msgs/msg/Path',
+}
+
+
+def _section(data: dict, node: str) -> dict[str, Any]:
+    """The ``ros__parameters`` of ``node`` in a params-file dict (own key, then ``/**``)."""
+    out: dict[str, Any] = {}
+    for key in ('/**', node, f'/{node}'):
+        section = (data or {}).get(key) or {}
+        out.update(section.get('ros__parameters', {}) or {})
+    return out
+
+
+def parse_sets(items: Iterable[str], nodes: Iterable[NodeSpec]) -> dict[str, dict[str, Any]]:
+    """``node.param=value`` strings -> {node: {param: value}}; values are read as YAML."""
+    names = {n.name for n in nodes}
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        lhs, sep, value = item.partition('=')
+        node, dot, param = lhs.strip().partition('.')
+        if not (sep and dot and param):
+            raise ValueError(f'--set {item!r}: expected node.param=value')
+        if node not in names:
+            raise ValueError(f'--set {item!r}: unknown node {node!r} (one of {sorted(names)})')
+        out.setdefault(node, {})[param] = yaml.safe_load(value)
+    return out
+
+
+def node_params(spec: NodeSpec, params_files: Iterable[Path] = (),
+                sets: dict[str, Any] | None = None,
+                base: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Defaults from the installed config, then ``base``, params files, ``--set``, in that order.
+
+    A name that is not in the node's config file is refused here: a node would silently
+    ignore an undeclared parameter.
+    """
+    defaults = _section(yaml.safe_load(config_path(spec.package, spec.config).read_text()),
+                        spec.name)
+    params = dict(defaults)
+    overrides: list[tuple[str, dict[str, Any]]] = [('defaults of the run', base or {})]
+    overrides += [
+        (str(f), _section(yaml.safe_load(Path(f).read_text()), spec.name)) for f in params_files
+    ]
+    overrides.append(('--set', sets or {}))
+    for origin, values in overrides:
+        for k, v in values.items():
+            if k not in defaults and k != 'use_sim_time':
+                raise ValueError(f'{origin}: {spec.name} has no parameter {k!r} '
+                                 f'(see {spec.package}/config/{spec.config})')
+            params[k] = v
+    return params
+
+
+def write_params(path: Path, params: dict[str, Any]) -> Path:
+    """A params file for one node; ``/**`` so that it applies under any namespace."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump({'/**': {'ros__parameters': params}}, sort_keys=False))
+    return path
+
+
+def ros_args(params_file: Path, *, use_sim_time: bool, namespace: str = '',
+             remaps: Iterable[str] = ()) -> list[str]:
+    """The ``--ros-args`` of one node."""
+    args = ['--ros-args', '--params-file', str(params_file)]
+    if use_sim_time:
+        args += ['-p', 'use_sim_time:=true']
+    if namespace:
+        args += ['-r', f'__ns:=/{namespace.strip("/")}']
+    for r in remaps:
+        if ':=' not in r:
+            raise ValueError(f'remap {r!r}: expected from:=to')
+        args += ['-r', r]
+    return args
+
+
+def node_command(spec: NodeSpec) -> list[str]:
+    """The installed executable ``<prefix>/lib/<pkg>/<exe>``, else ``python -m <pkg>.<exe>``."""
+    exe = Path(sys.prefix) / 'lib' / spec.package / spec.name
+    if exe.is_file() and os.access(exe, os.X_OK):
+        return [str(exe)]
+    return [sys.executable, '-m', spec.module]
+
+
+class Console:
+    """Serialises output lines and the live progress line (rewritten in place on a terminal)."""
+
+    def __init__(self, stream: IO[str] = sys.stdout) -> None:
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._lock = threading.Lock()
+        self._status = ''
+
+    def line(self, text: str) -> None:
+        with self._lock:
+            if self.tty and self._status:
+                self.stream.write('\r\033[K')
+            self.stream.write(text.rstrip('\n') + '\n')
+            if self.tty and self._status:
+                self.stream.write(self._status)
+            self.stream.flush()
+
+    def status(self, text: str) -> None:
+        """The progress line: in place on a terminal, else a plain line."""
+        if not self.tty:
+            self.line(text)
+            return
+        with self._lock:
+            self._status = text
+            self.stream.write('\r\033[K' + text)
+            self.stream.flush()
+
+    def end_status(self) -> None:
+        with self._lock:
+            if self.tty and self._status:
+                self.stream.write('\n')
+                self.stream.flush()
+            self._status = ''
+
+
+class NodeProcess:
+    """A node in its own process, its output prefixed with its name and saved to a log file."""
+
+    def __init__(self, spec: NodeSpec, args: list[str], log_dir: Path, console: Console) -> None:
+        self.spec = spec
+        self.stopping = False
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.log_path = log_dir / f'{spec.name}.log'
+        self._log = self.log_path.open('w')
+        self._console = console
+        cmd = node_command(spec) + args
+        self._log.write('$ ' + ' '.join(cmd) + '\n')
+        self._log.flush()
+        # A session of its own: Ctrl-C in the terminal reaches us, and we stop the nodes in order.
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+            env={**os.environ, 'PYTHONUNBUFFERED': '1'}, start_new_session=True,
+        )
+        self._pump = threading.Thread(target=self._read, name=f'{spec.name}-output', daemon=True)
+        self._pump.start()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for text in self.proc.stdout:
+            self._log.write(text)
+            self._log.flush()
+            self._console.line(f'[{self.spec.name}] {text}')
+
+    def poll(self) -> int | None:
+        return self.proc.poll()
+
+    def crashed(self) -> bool:
+        """Exited although nobody asked it to."""
+        return not self.stopping and self.proc.poll() is not None
+
+    def send_stop(self) -> None:
+        self.stopping = True
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+
+    def wait_stopped(self, grace_s: float = 5.0, term_s: float = 3.0) -> int:
+        """SIGINT (already sent), then SIGTERM after ``grace_s``, then SIGKILL after ``term_s``."""
+        self.send_stop()
+        for sig, wait in ((signal.SIGTERM, grace_s), (signal.SIGKILL, term_s)):
+            try:
+                self.proc.wait(timeout=wait)
+                break
+            except subprocess.TimeoutExpired:
+                self._console.line(f'[run_demo] {self.spec.name} still running: {sig.name}')
+                self.proc.send_signal(sig)
+        rc = self.proc.wait()
+        self._pump.join(timeout=2.0)
+        self._log.close()
+        return rc
+
+
+def node_class(spec: NodeSpec) -> type[Node]:
+    """The Node subclass defined in a node module (thin nodes define exactly one)."""
+    module = importlib.import_module(spec.module)
+    found = [c for _, c in inspect.getmembers(module, inspect.isclass)
+             if issubclass(c, Node) and c is not Node and c.__module__ == module.__name__]
+    if len(found) != 1:
+        raise RuntimeError(f'{spec.module}: expected one Node subclass, found {found}')
+    return found[0]
+
+
+def create_in_process(spec: NodeSpec, args: list[str], context: Any) -> Node:
+    """The node in this process, with the same ``--ros-args`` a process would get."""
+    return node_class(spec)(context=context, cli_args=args)
+
+
+class Monitor:
+    """This process's node: records the bag and follows the run (error, command, clock).
+
+    Runs on system time (never ``use_sim_time``) so that it works before ``/clock`` exists.
+    """
+
+    def __init__(self, node: Node, bag: Path, goal: Goal, *, storage: str = 'mcap',
+                 namespace: str = '', exclude: Iterable[str] = ()) -> None:
+        self.node = node
+
+        def name(topic: str) -> str:
+            return absolute(topic, namespace)
+
+        self.recorder = BagRecorder(
+            node, bag, storage=storage, exclude=[name(t) for t in exclude],
+            expected={name(t): m for t, m in CONTROLLER_OUTPUTS.items()}, discovery_period_s=0.1)
+        self.watch = GoalWatch(goal)
+        self._lock = threading.Lock()
+        self.sim_time = math.nan
+        self.sim_start = math.nan
+        self.error: tuple[float, ...] | None = None
+        self.cmd: tuple[float, float] | None = None
+        self.errors = 0
+        node.create_subscription(Float64MultiArray, name(cv.ERROR), self._on_error, 100)
+        node.create_subscription(Twist, name(cv.CMD_VEL), self._on_cmd, 100)
+        node.create_subscription(Clock, cv.CLOCK, self._on_clock, 100)
+
+    def _on_error(self, msg: Float64MultiArray) -> None:
+        d = list(msg.data)
+        if len(d) < len(cv.ERROR_FIELDS):
+            return
+        row = dict(zip(cv.ERROR_FIELDS, d, strict=False))
+        with self._lock:
+            self.error = tuple(d[: len(cv.ERROR_FIELDS)])
+            self.errors += 1
+            self.watch.update(row['stamp_s'], row['ex_px'], row['ey_px'], row['etheta'])
+
+    def _on_cmd(self, msg: Twist) -> None:
+        with self._lock:
+            self.cmd = cv.u_from_twist(msg.linear.x, msg.angular.z)
+
+    def _on_clock(self, msg: Clock) -> None:
+        with self._lock:
+            self.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
+            if not math.isfinite(self.sim_start):
+                self.sim_start = self.sim_time
+
+    @property
+    def sim_elapsed(self) -> float:
+        """Simulated seconds since the first ``/clock`` (0 before it)."""
+        with self._lock:
+            return self.sim_time - self.sim_start if math.isfinite(self.sim_start) else 0.0
+
+    @property
+    def held(self) -> bool:
+        with self._lock:
+            return self.watch.held
+
+    def progress(self) -> str:
+        """One line: simulated time, error, command, solve time."""
+        with self._lock:
+            parts = [f't={self.sim_time:7.2f} s' if math.isfinite(self.sim_time) else 't=   -   ']
+            if self.error is not None:
+                e = dict(zip(cv.ERROR_FIELDS, self.error, strict=True))
+                parts.append(f'e=({e["ex_px"]:+8.2f}, {e["ey_px"]:+8.2f}) px '
+                             f'{math.degrees(e["etheta"]):+7.2f} deg')
+                parts.append(f'solve {e["solve_ms"]:6.1f} ms')
+            if self.cmd is not None:
+                parts.append(f'u=({self.cmd[0]:+.3f} m/s, {self.cmd[1]:+.3f} rad/s)')
+            parts.append(f'steps {self.errors}')
+        return '  '.join(parts)
+
+    def nodes_up(self, names: Iterable[str], namespace: str = '') -> list[str]:
+        """The names among ``names`` not yet in the ROS graph."""
+        ns = '/' + namespace.strip('/')
+        present = {(n, s) for n, s in self.node.get_node_names_and_namespaces()}
+        return [n for n in names if (n, ns) not in present]
+
+
+def wait_for(cond: Callable[[], bool], timeout_s: float, period_s: float = 0.05) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(period_s)
+    return cond()
