@@ -134,8 +134,15 @@ def run_lockstep(ctx, steps: int, **overrides):
         drv.node.destroy_node()
     images = [bytes(m.data) for m in drv.got['image'][:steps]]
     odom = [
-        (stamp_ns(m), m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.orientation.z,
-         m.pose.pose.orientation.w, m.twist.twist.linear.x, m.twist.twist.angular.z)
+        (
+            stamp_ns(m),
+            m.pose.pose.position.x,
+            m.pose.pose.position.y,
+            m.pose.pose.orientation.z,
+            m.pose.pose.orientation.w,
+            m.twist.twist.linear.x,
+            m.twist.twist.angular.z,
+        )
         for m in drv.got['odom'][:steps]
     ]
     return images, odom, counts
@@ -164,12 +171,19 @@ def test_bad_commands_ignored_or_clamped(rclpy_context):
     nan.linear.x = math.nan
     inf.angular.z = -math.inf
     script = [twist(0.5, 0.2), nan, inf, twist(5.0, -3.0)]
-    sim = SimNode(context=rclpy_context, parameter_overrides=params(
-        mode='lockstep', lockstep_timeout=0.2, cmd_timeout=0.5, v_max=1.0, w_max=1.0))
+    sim = SimNode(
+        context=rclpy_context,
+        parameter_overrides=params(
+            mode='lockstep', lockstep_timeout=0.2, cmd_timeout=0.5, v_max=1.0, w_max=1.0
+        ),
+    )
     drv = Driver(rclpy_context, answer=lambda n: script[n] if n < len(script) else None)
     try:
-        spin_until(rclpy_context, [sim, drv.node], lambda: len(drv.got['odom']) >= 5 and any(
-            'clamped' in s.message for s in drv.diag))
+        spin_until(
+            rclpy_context,
+            [sim, drv.node],
+            lambda: len(drv.got['odom']) >= 5 and any('clamped' in s.message for s in drv.diag),
+        )
         counts = dict(sim.counts)
     finally:
         sim.destroy_node()
@@ -189,12 +203,17 @@ def test_bad_commands_ignored_or_clamped(rclpy_context):
 
 def test_command_timeout_stops_the_robot(rclpy_context):
     """One command, then silence: after cmd_timeout (sim time) the robot stops."""
-    sim = SimNode(context=rclpy_context, parameter_overrides=params(
-        mode='lockstep', lockstep_timeout=0.05, cmd_timeout=0.4))
+    sim = SimNode(
+        context=rclpy_context,
+        parameter_overrides=params(mode='lockstep', lockstep_timeout=0.05, cmd_timeout=0.4),
+    )
     drv = Driver(rclpy_context, answer=lambda n: twist(0.5, 0.0) if n == 0 else None)
     try:
-        spin_until(rclpy_context, [sim, drv.node], lambda: len(drv.got['odom']) >= 7 and any(
-            'stopped' in s.message for s in drv.diag))
+        spin_until(
+            rclpy_context,
+            [sim, drv.node],
+            lambda: len(drv.got['odom']) >= 7 and any('stopped' in s.message for s in drv.diag),
+        )
     finally:
         sim.destroy_node()
         drv.node.destroy_node()
@@ -206,11 +225,20 @@ def test_command_timeout_stops_the_robot(rclpy_context):
     assert any('stopped' in s.message and s.level == DiagnosticStatus.WARN for s in drv.diag)
 
 
-@pytest.mark.parametrize('name, value', [
-    ('rate', 0.0), ('mode', 'fast'), ('fx', 0.0), ('features', [1.0]),
-    ('initial_state', [0.5, -0.1, 0.0]), ('encoding', 'mono16'), ('width', 0),
-    ('v_max', -1.0), ('initial_pose', [1.0, 2.0]),
-])
+@pytest.mark.parametrize(
+    'name, value',
+    [
+        ('rate', 0.0),
+        ('mode', 'fast'),
+        ('fx', 0.0),
+        ('features', [1.0]),
+        ('initial_state', [0.5, -0.1, 0.0]),
+        ('encoding', 'mono16'),
+        ('width', 0),
+        ('v_max', -1.0),
+        ('initial_pose', [1.0, 2.0]),
+    ],
+)
 def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):
     with pytest.raises(Exception, match=name):
         SimNode(context=rclpy_context, parameter_overrides=params(**{name: value}))
@@ -219,7 +247,9 @@ def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):
 def test_invalid_parameter_exits_with_message():
     proc = subprocess.run(
         [sys.executable, '-m', 'ibvs_sim_ros.sim_node', '--ros-args', '-p', 'camera_height:=-1.0'],
-        capture_output=True, text=True, timeout=30,
+        capture_output=True,
+        text=True,
+        timeout=30,
     )
     assert proc.returncode == 1
     assert 'camera_height' in proc.stderr + proc.stdout
@@ -228,8 +258,13 @@ def test_invalid_parameter_exits_with_message():
 def test_runtime_parameter_changes_validated(rclpy_context):
     sim = SimNode(context=rclpy_context)
     try:
-        for name, value in [('v_max', -0.5), ('noise_sigma', math.nan), ('mode', 'simtime'),
-                            ('fx', 100.0), ('background', 300)]:
+        for name, value in [
+            ('v_max', -0.5),
+            ('noise_sigma', math.nan),
+            ('mode', 'simtime'),
+            ('fx', 100.0),
+            ('background', 300),
+        ]:
             (res,) = sim.set_parameters([Parameter(name, value=value)])
             assert not res.successful and res.reason, name
         assert sim.sim.limits.v_max == 1.0

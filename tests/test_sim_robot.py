@@ -16,7 +16,9 @@ def test_clamp_to_limits():
 def test_rate_limit_zero_means_unlimited():
     assert rate_limit(1.0, 1.0, 0.0, 0.0, Limits(), 0.1) == (1.0, 1.0)
     assert rate_limit(1.0, -1.0, 0.0, 0.0, Limits(a_max=1.0, alpha_max=2.0), 0.1) == (
-        pytest.approx(0.1), pytest.approx(-0.2))
+        pytest.approx(0.1),
+        pytest.approx(-0.2),
+    )
 
 
 @pytest.mark.parametrize('bad', [math.nan, math.inf, -math.inf])

@@ -24,6 +24,7 @@ from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -45,24 +46,56 @@ DIAG_PERIOD_S = 1.0
 CONNECT_POLL_S = 0.05
 
 PARAMS = [
-    Param('mode', 'stepping: realtime (wall timer), simtime (/clock), lockstep (one step per '
-          'answered image)', choices=MODES, read_only=True),
+    Param(
+        'mode',
+        'stepping: realtime (wall timer), simtime (/clock), lockstep (one step per answered image)',
+        choices=MODES,
+        read_only=True,
+    ),
     Param('rate', 'step rate 1/T (Hz) of simulated time', 0.01, 1000.0, read_only=True),
     Param('speed', 'simtime: multiple of real time, 0 = as fast as possible', 0.0, 1000.0),
-    Param('lockstep_timeout', 'lockstep: wall seconds to wait for the answer to an image',
-          0.001, 3600.0),
-    Param('cmd_timeout', 'seconds without a command after which the robot stops (sim time in '
-          'simtime/lockstep)', 0.001, 3600.0),
-    Param('initial_state_source', 'which start to use: paper (initial_state) or pose '
-          '(initial_pose)', choices=('paper', 'pose'), read_only=True),
-    Param('initial_state', "paper state (x, y, theta) of the first feature at the start, y > 0",
-          -100.0, 100.0, read_only=True),
-    Param('initial_pose', 'world pose (X, Z, theta) at the start (m, m, rad)', -1e6, 1e6,
-          read_only=True),
-    Param('features', 'ground feature points X, Z (m) as flattened pairs; the first is the '
-          "ground truth's", -1e6, 1e6, read_only=True),
-    Param('camera_height', 'camera height h above the feature plane (m)', 1e-3, 100.0,
-          read_only=True),
+    Param(
+        'lockstep_timeout',
+        'lockstep: wall seconds to wait for the answer to an image',
+        0.001,
+        3600.0,
+    ),
+    Param(
+        'cmd_timeout',
+        'seconds without a command after which the robot stops (sim time in simtime/lockstep)',
+        0.001,
+        3600.0,
+    ),
+    Param(
+        'initial_state_source',
+        'which start to use: paper (initial_state) or pose (initial_pose)',
+        choices=('paper', 'pose'),
+        read_only=True,
+    ),
+    Param(
+        'initial_state',
+        'paper state (x, y, theta) of the first feature at the start, y > 0',
+        -100.0,
+        100.0,
+        read_only=True,
+    ),
+    Param(
+        'initial_pose',
+        'world pose (X, Z, theta) at the start (m, m, rad)',
+        -1e6,
+        1e6,
+        read_only=True,
+    ),
+    Param(
+        'features',
+        "ground feature points X, Z (m) as flattened pairs; the first is the ground truth's",
+        -1e6,
+        1e6,
+        read_only=True,
+    ),
+    Param(
+        'camera_height', 'camera height h above the feature plane (m)', 1e-3, 100.0, read_only=True
+    ),
     Param('fx', 'focal length x (px), non-zero; negative in the paper', -1e5, 1e5, read_only=True),
     Param('fy', 'focal length y (px), non-zero; negative in the paper', -1e5, 1e5, read_only=True),
     Param('cx', 'principal point x (px)', -1e5, 1e5, read_only=True),
@@ -71,8 +104,12 @@ PARAMS = [
     Param('height', 'image height (px)', 1, 8192, read_only=True),
     Param('encoding', 'image encoding', choices=('mono8', 'bgr8', 'rgb8'), read_only=True),
     Param('disc_radius_px', 'feature disc radius (px) when disc_radius_m is 0', 0.1, 1000.0),
-    Param('disc_radius_m', 'radius (m) of a ground disc drawn in perspective; 0 = fixed px disc',
-          0.0, 100.0),
+    Param(
+        'disc_radius_m',
+        'radius (m) of a ground disc drawn in perspective; 0 = fixed px disc',
+        0.0,
+        100.0,
+    ),
     Param('background', 'background grey level', 0, 255),
     Param('foreground', 'feature grey level', 0, 255),
     Param('noise_sigma', 'Gaussian pixel noise (grey levels)', 0.0, 255.0),
@@ -114,7 +151,9 @@ def build_simulator(cfg: dict[str, Any]) -> Simulator:
         pose = Pose(*(float(v) for v in cfg['initial_pose']))
     camera = Camera(
         K=cv.camera_matrix(cfg['fx'], cfg['fy'], cfg['cx'], cfg['cy']),
-        width=cfg['width'], height=cfg['height'], encoding=cfg['encoding'],
+        width=cfg['width'],
+        height=cfg['height'],
+        encoding=cfg['encoding'],
     )
     sim = Simulator(pose, features, h, camera, limits_from(cfg), seed=cfg['seed'])
     apply_camera_settings(sim.camera, cfg)
@@ -145,9 +184,13 @@ class SimNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare(self, PARAMS, load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME))
-        self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
-        self.sim = build_simulator(self.cfg)
+        try:
+            declare(self, PARAMS, load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME))
+            self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+            self.sim = build_simulator(self.cfg)
+        except Exception:
+            self.destroy_node()  # a half-made node must not linger in the context
+            raise
         self.mode: str = self.cfg['mode']
         self.period_ns = round(1e9 / self.cfg['rate'])
         self.dt = self.period_ns * 1e-9
@@ -163,7 +206,8 @@ class SimNode(Node):
 
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         latched = QoSProfile(
-            depth=1, reliability=ReliabilityPolicy.RELIABLE,
+            depth=1,
+            reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL,
         )
         self.pub_image = self.create_publisher(Image, cv.IMAGE, QoSProfile(depth=5))
@@ -186,10 +230,12 @@ class SimNode(Node):
             self.make_simtime_timer()
         else:
             self.make_timeout_timer()
-            self.connect_timer = self.create_timer(CONNECT_POLL_S, self.poll_connect,
-                                                   clock=self.steady)
-            self.get_logger().info('lockstep: waiting for an image subscriber and a cmd_vel '
-                                   'publisher')
+            self.connect_timer = self.create_timer(
+                CONNECT_POLL_S, self.poll_connect, clock=self.steady
+            )
+            self.get_logger().info(
+                'lockstep: waiting for an image subscriber and a cmd_vel publisher'
+            )
         self.add_on_set_parameters_callback(self.on_set_parameters)
         self.add_post_set_parameters_callback(self.after_set_parameters)
         x, z, th = self.sim.pose.X, self.sim.pose.Z, self.sim.pose.theta
@@ -216,7 +262,9 @@ class SimNode(Node):
         if self.timeout_timer is not None:
             self.destroy_timer(self.timeout_timer)
         self.timeout_timer = self.create_timer(
-            self.cfg['lockstep_timeout'], self.on_lockstep_timeout, clock=self.steady,
+            self.cfg['lockstep_timeout'],
+            self.on_lockstep_timeout,
+            clock=self.steady,
             autostart=self.started,
         )
 
@@ -242,7 +290,9 @@ class SimNode(Node):
         self.counts['lockstep_timeouts'] += 1
         self.get_logger().warning(
             f'lockstep: no cmd_vel within {self.cfg["lockstep_timeout"]} s, stepping with the '
-            'last command', throttle_duration_sec=WARN_PERIOD_S)
+            'last command',
+            throttle_duration_sec=WARN_PERIOD_S,
+        )
         self.lockstep_step()
 
     def lockstep_step(self) -> None:
@@ -255,11 +305,15 @@ class SimNode(Node):
         """Integrate one period with the filtered command (zero after cmd_timeout)."""
         now_s = self.now_ns() * 1e-9
         if self.filter.timed_out(now_s):
-            self.event('command', DiagnosticStatus.WARN,
-                       f'no cmd_vel for more than {self.filter.timeout} s: stopped')
+            self.event(
+                'command',
+                DiagnosticStatus.WARN,
+                f'no cmd_vel for more than {self.filter.timeout} s: stopped',
+            )
             self.get_logger().warning(
                 f'no cmd_vel for more than {self.filter.timeout} s: robot stopped',
-                throttle_duration_sec=WARN_PERIOD_S)
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
         v, w = self.filter.command(now_s)
         self.sim.step(v, w, self.dt)
         self.counts['steps'] += 1
@@ -273,19 +327,27 @@ class SimNode(Node):
         lim = self.filter.limits
         if verdict is Verdict.REJECTED:
             self.counts['rejected'] += 1
-            self.event('command', DiagnosticStatus.WARN,
-                       'non-finite cmd_vel ignored, last command kept')
+            self.event(
+                'command', DiagnosticStatus.WARN, 'non-finite cmd_vel ignored, last command kept'
+            )
             self.get_logger().warning(
                 f'cmd_vel with a non-finite field (linear.x={msg.linear.x}, '
-                f'angular.z={msg.angular.z}) ignored', throttle_duration_sec=WARN_PERIOD_S)
+                f'angular.z={msg.angular.z}) ignored',
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
             return
         if verdict is Verdict.CLAMPED:
             self.counts['clamped'] += 1
-            self.event('command', DiagnosticStatus.WARN,
-                       f'cmd_vel beyond |v| <= {lim.v_max}, |w| <= {lim.w_max}: clamped')
+            self.event(
+                'command',
+                DiagnosticStatus.WARN,
+                f'cmd_vel beyond |v| <= {lim.v_max}, |w| <= {lim.w_max}: clamped',
+            )
             self.get_logger().warning(
                 f'cmd_vel (v={v:.4g}, w={w:.4g}) beyond the limits |v| <= {lim.v_max}, '
-                f'|w| <= {lim.w_max}: clamped', throttle_duration_sec=WARN_PERIOD_S)
+                f'|w| <= {lim.w_max}: clamped',
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
         else:
             self.event('command', DiagnosticStatus.OK, 'ok')
         if self.mode == 'lockstep' and self.started:
@@ -357,7 +419,8 @@ class SimNode(Node):
         o = msg.pose.pose.orientation
         o.x, o.y, o.z, o.w = q
         msg.twist.twist.linear.x, msg.twist.twist.angular.z = cv.twist_from_u(
-            self.sim.v, self.sim.w)
+            self.sim.v, self.sim.w
+        )
         return msg
 
     # --- diagnostics --------------------------------------------------------------------
@@ -382,14 +445,25 @@ class SimNode(Node):
         arr = DiagnosticArray()
         arr.header.stamp = to_time_msg(self.now_ns())
         for concern, (level, message) in sorted(self.events.items()):
-            arr.status.append(DiagnosticStatus(
-                level=level, name=f'{NODE_NAME}: {concern}', message=message,
-                hardware_id='ibvs_sim'))
+            arr.status.append(
+                DiagnosticStatus(
+                    level=level,
+                    name=f'{NODE_NAME}: {concern}',
+                    message=message,
+                    hardware_id='ibvs_sim',
+                )
+            )
         values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
         values.append(KeyValue(key='sim_time_s', value=f'{self.now_ns() * 1e-9:.6f}'))
-        arr.status.append(DiagnosticStatus(
-            level=stepping, name=f'{NODE_NAME}: stepping', hardware_id='ibvs_sim',
-            message=f'{self.mode}, step {self.counts["steps"]}', values=values))
+        arr.status.append(
+            DiagnosticStatus(
+                level=stepping,
+                name=f'{NODE_NAME}: stepping',
+                hardware_id='ibvs_sim',
+                message=f'{self.mode}, step {self.counts["steps"]}',
+                values=values,
+            )
+        )
         self.pub_diag.publish(arr)
 
     # --- parameters ---------------------------------------------------------------------
@@ -401,7 +475,8 @@ class SimNode(Node):
                 continue  # e.g. use_sim_time, handled by rclpy
             if p.read_only:
                 return SetParametersResult(
-                    successful=False, reason=f'parameter {p.name!r} is read-only at run time')
+                    successful=False, reason=f'parameter {p.name!r} is read-only at run time'
+                )
             try:
                 check(p, prm.value)
             except ValueError as e:
@@ -433,7 +508,7 @@ def main(args: list[str] | None = None) -> None:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as e:
+    except (ValueError, ParameterException) as e:
         rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid parameter: {e}')
         rc = 1
     finally:
