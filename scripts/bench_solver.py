@@ -52,6 +52,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
 LOCAL_GAP_TOL = 1e-4  # the issue's threshold on the relative improvement IPOPT finds
 HORIZONS = (5, 10, 20, 30, 50)
+CONVERGED_ITERATIONS = 200
 
 
 # --- machine and document ------------------------------------------------------------------
@@ -158,7 +159,11 @@ def problems(include_robust: bool) -> list[dict]:
     """The OCPs benchmarked: the paper's (dual and box iLQG) and, when it exists, robust."""
     base = ControllerConfig()
     out = [{'name': 'paper', 'config': base, 'bounds': None, 'ipopt': 'ipopt',
-            'solvers': {'ilqg_dual': {'constraints': 'dual'}, 'ilqg_box': {'constraints': 'box'}}}]
+            'solvers': {'ilqg_dual': {'constraints': 'dual'}, 'ilqg_box': {'constraints': 'box'},
+                        # the same solver allowed to converge: separates the iteration cap
+                        # (max_iterations = L1 L2 = 10) from the quality of the local solution
+                        'ilqg_box_converged': {'constraints': 'box',
+                                               'max_iterations': CONVERGED_ITERATIONS}}}]
     if include_robust:
         rob = ControllerConfig.for_mode('robust')  # type: ignore[attr-defined]
         out.append({'name': 'robust', 'config': rob, 'bounds': image_bounds_of(rob),
@@ -348,27 +353,63 @@ def solver_markdown(res: dict, command: str) -> str:
         lines += [f'### Problem `{pname}` (cost {p["config"]["cost"]}, T = {p["config"]["T"]}, '
                   f'W2 = {p["config"]["W2"]}, WN = {p["config"]["WN"]}'
                   f'{", pixel bounds" if p["pixel_bounds"] else ""})', '',
-                  '| N | solver | median ms | p95 ms | max ms | ratio to IPOPT | local gap ok '
-                  '| local gap median / max | best gap median / max | violation | median cost |',
-                  '|---|---|---|---|---|---|---|---|---|---|---|']
+                  '| N | solver | median ms (traj / random) | p95 ms | max ms | ratio to IPOPT '
+                  '| local gap ok (traj / random) | local gap median / max '
+                  '| best gap median / max | violation | iterations median / max | median cost |',
+                  '|---|---|---|---|---|---|---|---|---|---|---|---|']
         for N in res['horizons']:
             for name in [*p['solvers'], p['ipopt']]:
                 s = res['solvers'][name]['N'][str(N)]
-                gl = s['gap_local']
-                gl_txt = '-' if gl is None else f'{gl["median"]:.1e} / {gl["max"]:.1e}'
-                ok = '-' if gl is None else f'{100 * s["local_gap_ok_rate"]:.0f} %'
-                viol = s['max_violation_before_clamp']
-                if s['max_pixel_violation_px'] is not None:
-                    viol_txt = f'{viol:.3g} (px {s["max_pixel_violation_px"]:.3g})'
-                else:
-                    viol_txt = f'{viol:.3g}'
-                lines.append(
-                    f'| {N} | {name} | {s["solve_ms"]["median"]:.2f} | {s["solve_ms"]["p95"]:.2f} '
-                    f'| {s["solve_ms"]["max"]:.2f} | {s["ratio_to_ipopt"]:.2f} | {ok} | {gl_txt} '
-                    f'| {s["gap_best"]["median"]:.1e} / {s["gap_best"]["max"]:.1e} | {viol_txt} '
-                    f'| {s["cost"]["median"]:.4g} |')
+                lines.append(_md_row(N, name, s))
         lines.append('')
+    lines += must_show(res)
     return '\n'.join(lines)
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return '-' if x is None or not math.isfinite(x) else format(x, spec)
+
+
+def _md_row(N: int, name: str, s: dict) -> str:
+    gl = s['gap_local']
+    gl_txt = '-' if gl is None else f'{_fmt(gl["median"], ".1e")} / {_fmt(gl["max"], ".1e")}'
+    if gl is None:
+        ok = '-'
+    else:
+        ok = (f'{100 * s["local_gap_ok_rate"]:.0f} % ('
+              f'{100 * s.get("trajectory_local_gap_ok_rate", math.nan):.0f} / '
+              f'{100 * s.get("random_local_gap_ok_rate", math.nan):.0f})')
+    viol = f'{s["max_violation_before_clamp"]:.3g}'
+    if s['max_pixel_violation_px'] is not None:
+        viol += f' (px {s["max_pixel_violation_px"]:.3g})'
+    ms = s['solve_ms']
+    tr, ra = s.get('trajectory_solve_ms', {}), s.get('random_solve_ms', {})
+    return (f'| {N} | {name} | {ms["median"]:.2f} ({_fmt(tr.get("median"), ".2f")} / '
+            f'{_fmt(ra.get("median"), ".2f")}) | {ms["p95"]:.2f} | {ms["max"]:.2f} '
+            f'| {s["ratio_to_ipopt"]:.2f} | {ok} | {gl_txt} '
+            f'| {_fmt(s["gap_best"]["median"], ".1e")} / {_fmt(s["gap_best"]["max"], ".1e")} '
+            f'| {viol} | {s["iterations"]["median"]:.0f} / {s["iterations"]["max"]} '
+            f'| {s["cost"]["median"]:.4g} |')
+
+
+def must_show(res: dict) -> list[str]:
+    """The issue's two targets at N = 20, stated from the figures (whatever they are)."""
+    if '20' not in {str(n) for n in res['horizons']}:
+        return []
+    out = ['### The issue\'s targets at N = 20 (from the table above)', '']
+    for name, solver in res['solvers'].items():
+        s = solver['N'].get('20')
+        if s is None or s['gap_local'] is None:
+            continue
+        ok_local = s['local_gap_ok_rate'] >= 0.95
+        ok_speed = s['ratio_to_ipopt'] <= 1.0 / 3.0
+        out.append(
+            f'- `{name}`: IPOPT polishing improves the cost by less than {LOCAL_GAP_TOL:g} '
+            f'(relative) at {100 * s["local_gap_ok_rate"]:.0f} % of the states (target >= 95 %: '
+            f'{"met" if ok_local else "NOT met"}); median solve time '
+            f'{s["ratio_to_ipopt"]:.2f} x IPOPT\'s (target <= 0.33: '
+            f'{"met" if ok_speed else "NOT met"}).')
+    return out + ['']
 
 
 # --- closed-loop comparison ----------------------------------------------------------------

@@ -30,6 +30,14 @@ from ibvs_ilqg_ros.visibility import ImageBounds
 
 from ibvs_ilqg_ros.config import ControllerConfig
 
+# Receding-horizon warm start: primal and dual values of the previous solution shifted by one
+# step, with IPOPT told to start near them (small barrier parameter and bound push).
+WARM_OPTIONS = {
+    'ipopt.warm_start_init_point': 'yes',
+    'ipopt.warm_start_bound_push': 1e-9,
+    'ipopt.warm_start_mult_bound_push': 1e-9,
+    'ipopt.mu_init': 1e-4,
+}
 IPOPT_OPTIONS = {
     'ipopt.tol': 1e-10,
     'ipopt.acceptable_iter': 0,  # no early "acceptable" exit: converge to tol
@@ -53,14 +61,18 @@ def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> 
     u = np.asarray(inputs, dtype=float)
     e = np.empty((len(u) + 1, 3))
     e[0] = initial_error(config, state)
-    for k in range(len(u)):
-        e[k + 1] = model.step(e[k], u[k])
+    with np.errstate(over='ignore', invalid='ignore'):  # a wild guess may diverge: inf, not noise
+        for k in range(len(u)):
+            e[k + 1] = model.step(e[k], u[k])
     return e
 
 
 def plan_cost(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> float:
     """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum SPEC 3's terms."""
-    return trajectory_cost(make_cost(config), rollout(config, state, inputs), np.asarray(inputs))
+    e = rollout(config, state, inputs)
+    if not np.all(np.isfinite(e)):
+        return math.inf
+    return trajectory_cost(make_cost(config), e, np.asarray(inputs))
 
 
 def relative_gap(j: float, j_ref: float) -> float:
@@ -86,6 +98,7 @@ class IpoptSolution:
     status: str
     max_violation: float  # largest input-bound excess of IPOPT's raw plan, before clipping
     start: str = ''  # which initial guess produced it
+    primal_dual: tuple = ()  # IPOPT's (x, lam_x, lam_g), for the next warm start
 
 
 class IpoptReference:
@@ -101,7 +114,7 @@ class IpoptReference:
         self.image_bounds = image_bounds
         self.N = config.N
         self._build(dict(IPOPT_OPTIONS, **(options or {})))
-        self._warm: np.ndarray | None = None  # previous solution's inputs, for warm starts
+        self._warm: IpoptSolution | None = None  # previous solution, for warm starts
 
     def _build(self, options: dict) -> None:
         cfg, N = self.config, self.N
@@ -136,9 +149,9 @@ class IpoptReference:
             J += q + cfg.WN * ca.log(q + cfg.r)
         w = ca.vertcat(ca.vec(E), ca.vec(U))  # column-major: e_0, e_1, ..., u_0, u_1, ...
         self._nE = 3 * (N + 1)
-        self._solver = ca.nlpsol(
-            'ocp', 'ipopt', {'x': w, 'p': e0, 'f': J, 'g': ca.vertcat(*g)}, options
-        )
+        nlp = {'x': w, 'p': e0, 'f': J, 'g': ca.vertcat(*g)}
+        self._solver = ca.nlpsol('ocp', 'ipopt', nlp, options)
+        self._warm_solver = ca.nlpsol('ocp_warm', 'ipopt', nlp, dict(options, **WARM_OPTIONS))
         lbx = -np.inf * np.ones(w.shape[0])
         ubx = np.inf * np.ones(w.shape[0])
         lbu = np.tile(np.asarray(cfg.u_min), N)
@@ -166,7 +179,7 @@ class IpoptReference:
     def solve(
         self, state: np.ndarray, init_inputs: np.ndarray | None = None, start: str = ''
     ) -> IpoptSolution:
-        """Solve at paper ``state``, from ``init_inputs`` (N, 2) or from zero inputs.
+        """Solve at paper ``state``, from ``init_inputs`` (N, 2) or from zero inputs (cold).
 
         The initial shooting states are the rollout of the initial inputs, so the guess is
         dynamically feasible (the input guess is clipped into the box first).
@@ -181,34 +194,54 @@ class IpoptReference:
         if not np.all(np.isfinite(e_init)):
             e_init = np.tile(initial_error(cfg, s), (N + 1, 1))
         x0 = np.concatenate((e_init.reshape(-1), u0.reshape(-1)))
+        return self._run(s, {'x0': x0}, self._solver, start)
+
+    def _run(self, s: np.ndarray, init: dict, solver: ca.Function, start: str) -> IpoptSolution:
+        cfg, N = self.config, self.N
         p = initial_error(cfg, s)
         t0 = time.perf_counter()
-        out = self._solver(
-            x0=x0, p=p, lbx=self._lbx, ubx=self._ubx, lbg=np.zeros(self._ng), ubg=np.zeros(self._ng)
-        )
+        out = solver(p=p, lbx=self._lbx, ubx=self._ubx, lbg=np.zeros(self._ng),
+                     ubg=np.zeros(self._ng), **init)
         elapsed = time.perf_counter() - t0
-        stats = self._solver.stats()
+        stats = solver.stats()
         w = np.asarray(out['x']).reshape(-1)
         errors = w[: self._nE].reshape(N + 1, 3)
         raw = w[self._nE:].reshape(N, 2)
         inputs = np.clip(raw, cfg.u_min, cfg.u_max)
         cost = plan_cost(cfg, s, inputs)
         ok = bool(stats.get('success', False)) and math.isfinite(cost)
-        return IpoptSolution(
+        sol = IpoptSolution(
             inputs, errors, cost, float(out['f']), elapsed, int(stats.get('iter_count', -1)),
             ok, str(stats.get('return_status', '')), violation(raw, cfg.u_min, cfg.u_max), start,
         )
+        sol.primal_dual = (w, np.asarray(out['lam_x']).reshape(-1),
+                           np.asarray(out['lam_g']).reshape(-1))
+        return sol
+
+    def _shifted(self, s: np.ndarray) -> dict:
+        """The previous primal-dual solution shifted by one step, ``e_0`` set to the new error."""
+        w, lam_x, lam_g = self._warm.primal_dual  # type: ignore[union-attr]
+        nE = self._nE
+
+        def shift(v: np.ndarray, block: int) -> np.ndarray:
+            return np.concatenate((v[block:], v[-block:]))
+
+        x0 = np.concatenate((shift(w[:nE], 3), shift(w[nE:], 2)))
+        x0[:3] = initial_error(self.config, s)
+        lx = np.concatenate((shift(lam_x[:nE], 3), shift(lam_x[nE:], 2)))
+        return {'x0': x0, 'lam_x0': lx, 'lam_g0': shift(lam_g, 3)}
 
     def solve_warm(self, state: np.ndarray) -> IpoptSolution:
-        """Receding-horizon use: warm start from the previous solution shifted by one step."""
-        init = None
-        if self._warm is not None:
-            init = np.vstack((self._warm[1:], self._warm[-1:]))
-        sol = self.solve(state, init, start='warm' if init is not None else 'zero')
-        if sol.success:
-            self._warm = sol.inputs
+        """Receding-horizon use: warm start (primal and dual) from the previous solution shifted
+        by one step, cold from zero inputs at the first call or after a failure."""
+        s = check_state(state)
+        if self._warm is None:
+            sol = self.solve(s, None, start='zero')
         else:
-            self._warm = None
+            sol = self._run(s, self._shifted(s), self._warm_solver, 'warm')
+            if not sol.success:  # a warm start that fails falls back to a cold one
+                sol = self.solve(s, None, start='zero')
+        self._warm = sol if sol.success else None
         return sol
 
     def polish(self, state: np.ndarray, inputs: np.ndarray) -> IpoptSolution:
