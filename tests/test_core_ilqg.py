@@ -5,7 +5,15 @@ import math
 import numpy as np
 import pytest
 from ibvs_ilqg_ros.cost import LorentzianCost, StageDerivatives, TerminalDerivatives
-from ibvs_ilqg_ros.ilqg import _box_qp, backward_pass, forward_pass, rollout, solve
+from ibvs_ilqg_ros.ilqg import (
+    BackwardResult,
+    NotPositiveDefinite,
+    _box_qp,
+    backward_pass,
+    forward_pass,
+    rollout,
+    solve,
+)
 from ibvs_ilqg_ros.model import ErrorModel
 from ibvs_ilqg_ros.mpc import make_cost, make_settings
 
@@ -86,7 +94,7 @@ def test_lq_backward_pass_equals_discrete_riccati(seed: int) -> None:
         np.broadcast_to(A, (N, 3, 3)).copy(), np.broadcast_to(B, (N, 3, 2)).copy(),
         c.stage(e[:-1], u), c.terminal(e[-1]), mu=0.0,
     )
-    assert bp is not None
+    assert isinstance(bp, BackwardResult)
     _, K = bp.gains()
     P = c.P
     for k in range(N - 1, -1, -1):
@@ -214,7 +222,7 @@ def test_forward_pass_with_zero_step_reproduces_the_trajectory() -> None:
     es = rollout(model, e0, us)
     bp = backward_pass(*model.jacobians(es[:-1], us), cost.stage(es[:-1], us),
                        cost.terminal(es[-1]), mu=1.0)
-    assert bp is not None
+    assert isinstance(bp, BackwardResult)
     es2, us2 = forward_pass(model, e0, es.tolist(), us.tolist(), bp, 0.0)
     np.testing.assert_allclose(es2, es, atol=1e-14)
     np.testing.assert_allclose(us2, us, atol=1e-14)
@@ -229,8 +237,38 @@ def test_indefinite_q_uu_is_refused_then_regularised() -> None:
     es = rollout(model, e0, us)
     st = cost.stage(es[:-1], us)
     st.luu[:] = -2.0 * np.eye(2)
-    assert backward_pass(*model.jacobians(es[:-1], us), st, cost.terminal(es[-1]), 0.0) is None
-    assert backward_pass(*model.jacobians(es[:-1], us), st, cost.terminal(es[-1]), 1e3) is not None
+    args = (*model.jacobians(es[:-1], us), st, cost.terminal(es[-1]))
+    bad = backward_pass(*args, 0.0)
+    assert isinstance(bad, NotPositiveDefinite) and bad.step == 19  # fails at the last step
+    assert bad.min_eig < 0.0
+    assert isinstance(backward_pass(*args, 1e3), BackwardResult)
+    # the solver regularises its way through a concave input cost bounded by the box
+    res = solve(model, _Concave(cost), e0, us, make_settings(CFG), 0.0, 1.0, CFG.u_min, CFG.u_max)
+    assert res.success and res.mu > -bad.min_eig and res.accepted >= 1
+    assert np.all(np.abs(res.inputs) <= 1.0)
+
+
+class _Concave:
+    """The paper's cost minus 2 u'u: Q_uu indefinite everywhere, the box keeps it bounded."""
+
+    def __init__(self, base) -> None:
+        self.base = base
+
+    def stage_value(self, e, u):
+        return self.base.stage_value(e, u) - np.sum(u * u, axis=1)
+
+    def terminal_value(self, e):
+        return self.base.terminal_value(e)
+
+    def stage(self, e, u):
+        d = self.base.stage(e, u)
+        d.value = d.value - np.sum(u * u, axis=1)
+        d.lu = d.lu - 2.0 * u
+        d.luu = d.luu - 2.0 * np.eye(2)
+        return d
+
+    def terminal(self, e):
+        return self.base.terminal(e)
 
 
 def test_second_order_ilqg_reaches_the_same_optimum_as_ilqr() -> None:

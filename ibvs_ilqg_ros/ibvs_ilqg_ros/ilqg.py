@@ -57,6 +57,7 @@ class BackwardResult:
     Vx: np.ndarray
     Vxx: np.ndarray
     n_clamped: int
+    step_norm: float  # max over steps of |k| / (1 + |u|) (u = 0 if not given): Tassa's test
 
     def gains(self) -> tuple[np.ndarray, np.ndarray]:
         """Feed-forward ``k`` (N, 2) and feedback ``K`` (N, 2, 3) as arrays."""
@@ -78,6 +79,18 @@ class IlqgResult:
     success: bool
     message: str
     costs: list[float] = field(default_factory=list)  # cost after each accepted iteration
+
+
+@dataclass
+class NotPositiveDefinite:
+    """A backward pass stopped: ``Q_uu + mu I`` at ``step`` is not positive definite.
+
+    ``min_eig`` is the smallest eigenvalue of the unregularised ``Q_uu`` there, so a
+    regularisation ``mu > -min_eig`` fixes that step (earlier steps may need more).
+    """
+
+    step: int
+    min_eig: float
 
 
 def rollout(model: ErrorModel, e0: np.ndarray, us: np.ndarray) -> np.ndarray:
@@ -136,8 +149,8 @@ def backward_pass(
     u_max: tuple[float, float] | None = None,
     fee: np.ndarray | None = None,
     fue: np.ndarray | None = None,
-) -> BackwardResult | None:
-    """Eqs (16)-(22) from the last step down; None when ``Q_uu + mu I`` is not positive definite.
+) -> BackwardResult | NotPositiveDefinite:
+    """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
 
     With bounds (``us`` and ``u_min``/``u_max`` given), the step ``k`` solves the box QP on the
     regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014). The value
@@ -154,8 +167,8 @@ def backward_pass(
     luu_l = stage.luu.reshape(n, 4).tolist()
     lux_l = stage.lue.reshape(n, 6).tolist()
     boxed = us is not None and u_min is not None and u_max is not None
+    u_l = us.tolist() if us is not None else [(0.0, 0.0)] * n
     if boxed:
-        u_l = us.tolist()
         umin0, umin1 = float(u_min[0]), float(u_min[1])
         umax0, umax1 = float(u_max[0]), float(u_max[1])
     second = fee is not None and fue is not None
@@ -168,7 +181,7 @@ def backward_pass(
     V11, V12, V22 = float(P[1, 1]), float(P[1, 2]), float(P[2, 2])
     ks: list[tuple[float, float]] = [(0.0, 0.0)] * n
     Ks: list[tuple[float, ...]] = [(0.0,) * 6] * n
-    dV1 = dV2 = 0.0
+    dV1 = dV2 = gmax = 0.0
     n_clamped = 0
     for j in range(n - 1, -1, -1):
         a00, a01, a02, a10, a11, a12, a20, a21, a22 = A_l[j]
@@ -237,16 +250,20 @@ def backward_pass(
         h11 = u11 + mu
         det = h00 * h11 - u01 * u01
         if not (h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)):
-            return None
+            half = 0.5 * (u00 + u11)
+            return NotPositiveDefinite(j, half - math.hypot(0.5 * (u00 - u11), u01))
+        k0 = (u01 * qu1 - h11 * qu0) / det
+        k1 = (u01 * qu0 - h00 * qu1) / det
+        free0 = free1 = True
+        uj0, uj1 = u_l[j]
         if boxed:
-            uj0, uj1 = u_l[j]
-            k0, k1, free0, free1 = _box_qp(
-                h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
-            )
-        else:
-            k0 = (u01 * qu1 - h11 * qu0) / det
-            k1 = (u01 * qu0 - h00 * qu1) / det
-            free0 = free1 = True
+            if not (umin0 <= uj0 + k0 <= umax0 and umin1 <= uj1 + k1 <= umax1):
+                k0, k1, free0, free1 = _box_qp(
+                    h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
+                )
+        g = max(abs(k0) / (1.0 + abs(uj0)), abs(k1) / (1.0 + abs(uj1)))
+        if g > gmax:
+            gmax = g
         if free0 and free1:
             i00, i01, i11 = h11 / det, -u01 / det, h00 / det
             K00 = -(i00 * s00 + i01 * s10)
@@ -288,7 +305,7 @@ def backward_pass(
         V12 = q12 + K01 * w02 + K11 * w12 + s01 * K02 + s11 * K12
         V22 = q22 + K02 * w02 + K12 * w12 + s02 * K02 + s12 * K12
     Vxx = np.array([[V00, V01, V02], [V01, V11, V12], [V02, V12, V22]])
-    return BackwardResult(ks, Ks, (dV1, dV2), np.array([v0, v1, v2]), Vxx, n_clamped)
+    return BackwardResult(ks, Ks, (dV1, dV2), np.array([v0, v1, v2]), Vxx, n_clamped, gmax)
 
 
 def forward_pass(
@@ -331,11 +348,11 @@ class _Regularization:
     def __init__(self, s: IlqgSettings, mu: float, delta: float) -> None:
         self.s, self.mu, self.delta = s, mu, delta
 
-    def increase(self) -> bool:
-        """Grow mu; False once it exceeds mu_max."""
+    def increase(self, floor: float = 0.0) -> bool:
+        """Grow mu (at least to ``floor`` plus a margin); False once it exceeds mu_max."""
         f = self.s.mu_factor
         self.delta = max(f, self.delta * f)
-        self.mu = max(self.s.mu_min, self.mu * self.delta)
+        self.mu = max(self.s.mu_min, self.mu * self.delta, f * floor + self.s.mu_min)
         return self.mu <= self.s.mu_max
 
     def decrease(self) -> None:
@@ -362,6 +379,21 @@ def solve(
     cost reduction below ``tol_cost``, step below ``tol_grad`` or no expected reduction left.
     An accepted iteration never increases the cost.
     """
+    with np.errstate(over='ignore', invalid='ignore'):  # a diverging trial is just rejected
+        return _solve(model, cost, e0, us, settings, mu, delta, u_min, u_max)
+
+
+def _solve(
+    model: ErrorModel,
+    cost: Cost,
+    e0: np.ndarray,
+    us: np.ndarray,
+    settings: IlqgSettings,
+    mu: float,
+    delta: float,
+    u_min: tuple[float, float] | None,
+    u_max: tuple[float, float] | None,
+) -> IlqgResult:
     s = settings
     bounded = u_min is not None and u_max is not None
     us = np.array(us, dtype=float)
@@ -394,17 +426,17 @@ def solve(
             es_l, us_l = es.tolist(), us.tolist()
             fresh = False
         iterations += 1
-        bp = backward_pass(fe, fu, st, tm, reg.mu, us if bounded else None, u_min, u_max, fee, fue)
-        if bp is None:
-            if not reg.increase():
-                message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
+        bp = backward_pass(fe, fu, st, tm, reg.mu, us, u_min, u_max, fee, fue)
+        while isinstance(bp, NotPositiveDefinite):
+            # Tassa: grow mu and redo the pass; jump at once past the failing step's deficit
+            if not (reg.increase(floor=-bp.min_eig) and math.isfinite(bp.min_eig)):
                 break
-            continue
+            bp = backward_pass(fe, fu, st, tm, reg.mu, us, u_min, u_max, fee, fue)
+        if isinstance(bp, NotPositiveDefinite):
+            message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
+            break
         dV1, dV2 = bp.dV
-        # step size relative to the inputs (Tassa's gradient-norm test)
-        g = max(max(abs(k0) / (1.0 + abs(u[0])), abs(k1) / (1.0 + abs(u[1])))
-                for (k0, k1), u in zip(bp.k, us_l, strict=True))
-        if g < s.tol_grad or -dV1 < s.tol_cost * max(abs(J), 1e-12):
+        if bp.step_norm < s.tol_grad or -dV1 < s.tol_cost * max(abs(J), 1e-12):
             converged = True
             message = 'converged (step below tol_grad or no expected reduction)'
             break

@@ -191,17 +191,26 @@ class MpcController:
         cost = SumCost(self._cost, term)
         settings = make_settings(c, max_iterations=c.L1)
         us, mu, delta = self._us, self._mu, self._delta
-        iterations = 0
+        iterations = accepted = 0
+        converged = False
         res: IlqgResult | None = None
         for _ in range(c.L2):
             res = solve(self._model, cost, e0, us, settings, mu, delta)
             iterations += res.iterations
-            if not res.success:
-                break
+            if not math.isfinite(res.cost):
+                break  # invalid rollout: a failed solve
+            # an inner solve without an accepted step keeps the plan and its grown mu
+            accepted += res.accepted
+            converged = res.converged
             us, mu, delta = res.inputs, res.mu, res.delta
             np.maximum(0.0, term.lam + c.dual_rate * (lo - us), out=term.lam)
             np.maximum(0.0, term.eta + c.dual_rate * (us - hi), out=term.eta)
         assert res is not None
+        if math.isfinite(res.cost):
+            res.success = bool(accepted > 0 or converged)
+            res.converged = converged
+            if not res.success:
+                res.message = 'no accepted step in any inner solve'
         if res.success:
             # report the base cost of the plan, without the dual term
             res.cost = float(np.sum(self._cost.stage_value(res.states[:-1], res.inputs))
