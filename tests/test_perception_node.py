@@ -251,3 +251,31 @@ def test_bad_parameters_are_refused_naming_them(rclpy_context):
         assert node.tracker.config.polarity == 'dark'
     finally:
         node.destroy_node()
+
+
+def test_camera_info_for_another_image_size_gives_pixels_only(rig):
+    info = info_msg(REAL_K)
+    info.width, info.height = 320, 240
+    rig.pub_info.publish(info)
+    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
+    rig.wait_status(DiagnosticStatus.WARN, 'CameraInfo is for 320 x 240, the image is 640 x 480')
+    assert rig.got['feature'] and rig.got['normalized'] == []
+
+
+def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
+    logged = []
+
+    class Logger:
+        def warning(self, text):
+            logged.append(text)
+
+    monkeypatch.setattr(rig.node, 'get_logger', Logger)
+    for i in range(4):
+        assert rig.send(image_msg(np.zeros((480, 640), np.uint8), 'mono8', i, 0))
+    bad = image_msg(np.zeros((480, 640), np.uint8), 'mono8', 9, 0)
+    bad.step = 700
+    for _ in range(3):
+        assert rig.send(bad)
+    assert logged[0] == 'feature not found in the image'
+    assert len(logged) == 2 and logged[1].startswith('bad image: data length')

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
 import cv2
 import numpy as np
@@ -84,7 +85,9 @@ class PerceptionNode(Node):
         self.tracker = FeatureTracker(config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.K: np.ndarray | None = None
+        self.info_size: tuple[int, int] = (0, 0)  # (height, width) CameraInfo is for, 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
+        self.warned: dict[str, float] = {}
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -131,17 +134,22 @@ class PerceptionNode(Node):
         self.tracker.reset()
         return SetParametersResult(successful=True)
 
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=self._param('warn_period_s'))
+    def _warn(self, kind: str, text: str) -> None:
+        """Log a warning, at most once per warn_period_s for each kind of problem."""
+        now = time.monotonic()
+        if now - self.warned.get(kind, -math.inf) >= self._param('warn_period_s'):
+            self.warned[kind] = now
+            self.get_logger().warning(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
             self.K = camera_matrix_from_info(msg)
+            self.info_size = (int(msg.height), int(msg.width))
             self.info_problem = ''
         except ValueError as exc:
             self.K = None
             self.info_problem = f'unusable CameraInfo: {exc}'
-            self._warn(self.info_problem)
+            self._warn('camera_info', self.info_problem)
 
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
@@ -160,7 +168,7 @@ class PerceptionNode(Node):
             return
         self.last_blob = blob
         if blob is None:
-            self._warn('feature not found in the image')
+            self._warn('not_found', 'feature not found in the image')
             self._set_status(WARN, 'feature not found')
         else:
             self.detections += 1
@@ -175,9 +183,13 @@ class PerceptionNode(Node):
         out = PointStamped(header=msg.header)
         out.point.x, out.point.y, out.point.z = blob.u, blob.v, blob.area
         self.pub_feature.publish(out)
-        if self.K is None:
-            self._warn(f'{self.info_problem}: publishing pixel coordinates only')
-            self._set_status(WARN, f'{self.info_problem}: pixel coordinates only')
+        problem = self.info_problem
+        if not problem and 0 not in self.info_size and self.info_size != (msg.height, msg.width):
+            h, w = self.info_size
+            problem = f'CameraInfo is for {w} x {h}, the image is {msg.width} x {msg.height}'
+        if self.K is None or problem:
+            self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
+            self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
         x, y = conventions.pixel_to_normalized(blob.u, blob.v, self.K)
         if not (math.isfinite(x) and math.isfinite(y)):
@@ -201,7 +213,7 @@ class PerceptionNode(Node):
 
     def _bad_input(self, reason: str) -> None:
         self.last_blob = None
-        self._warn(reason)
+        self._warn('bad_input', reason)
         self._set_status(ERROR, reason)
 
     def _set_status(self, level: int, message: str) -> None:
