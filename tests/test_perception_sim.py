@@ -1,0 +1,65 @@
+"""perception_node on sim_node's images: the feature matches the simulator's ground truth.
+
+Both nodes in one process; the ground truth (normalised ``(x, y)``) and ``feature/normalized``
+of the same image share its stamp, so they are paired by stamp (SPEC 6 start, noise sigma 5).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PointStamped
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_sim_ros.sim_node import SimNode
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from ibvs_ilqg_ros import conventions
+
+
+def stamp(m: PointStamped) -> tuple[int, int]:
+    return m.header.stamp.sec, m.header.stamp.nanosec
+
+
+def test_feature_from_simulated_images_matches_ground_truth(rclpy_context):
+    overrides = [Parameter('rate', value=20.0), Parameter('noise_sigma', value=5.0)]
+    sim = SimNode(context=rclpy_context, parameter_overrides=overrides)
+    perception = PerceptionNode(context=rclpy_context)
+    peer = rclpy.create_node('perception_sim_peer', context=rclpy_context)
+    truth: dict = {}
+    pixels: dict = {}
+    normalized: dict = {}
+    for topic, store in (
+        (conventions.GROUND_TRUTH, truth),
+        (conventions.FEATURE, pixels),
+        (conventions.FEATURE_NORMALIZED, normalized),
+    ):
+        peer.create_subscription(
+            PointStamped, topic, lambda m, s=store: s.__setitem__(stamp(m), m), 10
+        )
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    for node in (sim, perception, peer):
+        executor.add_node(node)
+    try:
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end and len(set(truth) & set(normalized)) < 15:
+            executor.spin_once(timeout_sec=0.02)
+        common = sorted(set(truth) & set(normalized))
+        assert len(common) >= 15, (len(truth), len(normalized))
+        K = perception.K
+        for key in common:
+            t, n, p = truth[key], normalized[key], pixels[key]
+            assert n.header.frame_id == t.header.frame_id == conventions.CAMERA_FRAME
+            assert p.header.frame_id == conventions.CAMERA_FRAME
+            # the robot has not moved (no cmd_vel): the paper's start (0.5, 0.1)
+            assert np.allclose((t.point.x, t.point.y), (0.5, 0.1), atol=1e-9)
+            err_px = np.hypot((n.point.x - t.point.x) * K[0, 0], (n.point.y - t.point.y) * K[1, 1])
+            assert err_px < 0.5
+            px, py = conventions.normalized_to_pixel(t.point.x, t.point.y, K)
+            assert np.hypot(p.point.x - px, p.point.y - py) < 0.5
+    finally:
+        executor.shutdown()
+        for node in (sim, perception, peer):
+            node.destroy_node()
