@@ -21,6 +21,7 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from ibvs_ilqg_ros.bag_io import Run, load_run  # noqa: E402
+from ibvs_ilqg_ros.conventions import normalized_to_pixel  # noqa: E402
 
 
 def sim_time_of(run: Run, recv_s: np.ndarray) -> tuple[np.ndarray, str]:
@@ -48,6 +49,10 @@ def plot_image_plane(run: Run, path: Path) -> None:
         w, h = run.image_size
         ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, color='0.3', lw=1.5,
                                    label=f'image border {w} x {h}'))
+    if len(run.truth) and run.K is not None:
+        # The true feature through K (eq 1), also where the camera cannot see it.
+        tx, ty = normalized_to_pixel(run.truth[:, 2], run.truth[:, 3], run.K)
+        ax.plot(tx, ty, '--', color='tab:orange', lw=1.0, label='true feature (sim)')
     ax.plot(px, py, '-', color='tab:blue', lw=1.2, label='feature (perception)')
     ax.plot(px[0], py[0], 'o', color='tab:green', ms=8, label='start')
     ax.plot(px[-1], py[-1], 's', color='tab:blue', ms=6, label='end')

@@ -82,11 +82,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--storage', choices=tuple(STORAGES), default='mcap')
     ap.add_argument('--exclude', nargs='+', default=[], metavar='TOPIC',
                     help='topics not to record (default: record every topic)')
+    ap.add_argument('--stall-timeout', type=float, default=15.0,
+                    help='stop when the controller has been silent for this many wall seconds '
+                         '(e.g. the feature left the image; default 15)')
     ap.add_argument('--grace', type=float, default=5.0,
                     help='wall seconds between SIGINT and SIGTERM at shutdown (default 5)')
     ap.add_argument('--no-plots', action='store_true', help='skip the plots')
     args = ap.parse_args(argv)
-    for name in ('duration', 'timeout', 'startup_timeout', 'grace'):
+    for name in ('duration', 'timeout', 'startup_timeout', 'stall_timeout', 'grace'):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} = {v}: must be a finite number > 0')
@@ -266,6 +269,9 @@ def run(args: argparse.Namespace) -> int:
             reason = f'--duration {args.duration} s of simulated time'
         elif time.monotonic() - wall_start > args.timeout:
             reason = f'--timeout {args.timeout} s of wall time'
+        elif monitor.silent_s() > args.stall_timeout:
+            reason = (f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
+                      'see the logs)')
         if time.monotonic() - last_status >= period:
             last_status = time.monotonic()
             console.status(monitor.progress())
@@ -273,9 +279,12 @@ def run(args: argparse.Namespace) -> int:
     console.end_status()
     console.line(f'[run_demo] stopping: {reason}')
 
-    for p in procs.values():
-        p.send_stop()
-    nodes_exit = {name: p.wait_stopped(args.grace) for name, p in procs.items()}
+    # In start order, the simulator first: once the data stops flowing the other nodes are idle
+    # and stop cleanly (a node signalled in the middle of a callback may not).
+    nodes_exit = {}
+    for name, p in procs.items():
+        nodes_exit[name] = p.wait_stopped(args.grace)
+        time.sleep(0.2)
     inproc.join()
     nodes_exit.update(inproc.stop())
     wall = time.monotonic() - wall_start

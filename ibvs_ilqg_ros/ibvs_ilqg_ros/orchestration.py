@@ -278,6 +278,7 @@ class Monitor:
         self.error: tuple[float, ...] | None = None
         self.cmd: tuple[float, float] | None = None
         self.errors = 0
+        self.last_error_wall = math.nan
         node.create_subscription(Float64MultiArray, name(cv.ERROR), self._on_error, 100)
         node.create_subscription(Twist, name(cv.CMD_VEL), self._on_cmd, 100)
         node.create_subscription(Clock, cv.CLOCK, self._on_clock, 100)
@@ -290,6 +291,7 @@ class Monitor:
         with self._lock:
             self.error = tuple(d[: len(cv.ERROR_FIELDS)])
             self.errors += 1
+            self.last_error_wall = time.monotonic()
             self.watch.update(row['stamp_s'], row['ex_px'], row['ey_px'], row['etheta'])
 
     def _on_cmd(self, msg: Twist) -> None:
@@ -308,6 +310,12 @@ class Monitor:
         with self._lock:
             return self.sim_time - self.sim_start if math.isfinite(self.sim_start) else 0.0
 
+    def silent_s(self) -> float:
+        """Wall seconds since the last ``ibvs/error`` (0 before the first one)."""
+        with self._lock:
+            t = self.last_error_wall
+        return time.monotonic() - t if math.isfinite(t) else 0.0
+
     @property
     def held(self) -> bool:
         with self._lock:
@@ -316,7 +324,8 @@ class Monitor:
     def progress(self) -> str:
         """One line: simulated time, error, command, solve time."""
         with self._lock:
-            parts = [f't={self.sim_time:7.2f} s' if math.isfinite(self.sim_time) else 't=   -   ']
+            t = self.sim_time - self.sim_start
+            parts = [f't={t:7.2f} s' if math.isfinite(t) else 't=   -   ']
             if self.error is not None:
                 e = dict(zip(cv.ERROR_FIELDS, self.error, strict=True))
                 parts.append(f'e=({e["ex_px"]:+8.2f}, {e["ey_px"]:+8.2f}) px '
