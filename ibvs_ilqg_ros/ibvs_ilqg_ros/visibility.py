@@ -185,3 +185,66 @@ def barrier_penalty(
     grad = -weight * db @ C
     hess = weight * np.einsum('mi,ij,ik->mjk', ddb, C, C)
     return value, grad, hess
+
+
+# --- the cost term the iLQG adds (cost.SumCost) ---------------------------------------------
+
+
+class VisibilityTerm:
+    """The pixel bounds as a cost term of iLQG (``cost.Cost`` protocol) over errors ``e``.
+
+    ``X = e + X*``; rows 1..N-1 of the stage states and the terminal state are constrained
+    (row 0 is the current state: no input can change it). ``kind`` 'al': the augmented
+    Lagrangian with multipliers ``lam`` (N+1, 5) and penalty ``mu``, updated by the caller
+    between solves (:meth:`update_multipliers`); 'barrier': the relaxed log barrier.
+    """
+
+    def __init__(self, bounds: ImageBounds, target: np.ndarray, N: int, kind: str = 'al',
+                 mu: float = 1.0, weight: float = 1e-3, delta: float = 5.0) -> None:
+        if kind not in ('al', 'barrier'):
+            raise ValueError(f"visibility kind must be 'al' or 'barrier', got {kind!r}")
+        self.bounds, self.kind = bounds, kind
+        self.target = np.asarray(target, dtype=float)
+        self.lam = np.zeros((N + 1, N_CONSTRAINTS))
+        self.mu, self.weight, self.delta = float(mu), float(weight), float(delta)
+        self._mask = np.ones(N)
+        self._mask[0] = 0.0
+
+    def _terms(self, X: np.ndarray, rows: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.kind == 'al':
+            return al_penalty(X, self.lam[rows], self.mu, self.bounds)
+        return barrier_penalty(X, self.weight, self.delta, self.bounds)
+
+    def stage_value(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._terms(e + self.target, slice(0, len(e)))[0] * self._mask[: len(e)]
+
+    def terminal_value(self, e: np.ndarray) -> float:
+        return float(self._terms((e + self.target)[None, :], slice(-1, None))[0][0])
+
+    def stage(self, e: np.ndarray, u: np.ndarray):  # -> cost.StageDerivatives
+        from ibvs_ilqg_ros.cost import StageDerivatives
+
+        n = len(e)
+        val, grad, hess = self._terms(e + self.target, slice(0, n))
+        m = self._mask[:n]
+        return StageDerivatives(val * m, grad * m[:, None], np.zeros((n, 2)),
+                                hess * m[:, None, None], np.zeros((n, 2, 2)), np.zeros((n, 2, 3)))
+
+    def terminal(self, e: np.ndarray):  # -> cost.TerminalDerivatives
+        from ibvs_ilqg_ros.cost import TerminalDerivatives
+
+        val, grad, hess = self._terms((e + self.target)[None, :], slice(-1, None))
+        return TerminalDerivatives(float(val[0]), grad[0], hess[0])
+
+    def update_multipliers(self, states_e: np.ndarray) -> None:
+        """ALTRO's dual ascent on the plan's states ``(N+1, 3)`` (row 0 stays zero)."""
+        self.lam = al_update(states_e + self.target, self.lam, self.mu, self.bounds)
+        self.lam[0] = 0.0
+
+    def shift(self) -> None:
+        """Warm start for the next control step: multipliers shifted by one step."""
+        self.lam = np.vstack((self.lam[1:], self.lam[-1:]))
+
+    def violation(self, states_e: np.ndarray) -> float:
+        """Largest pixel-bound excess (px) of the plan's predicted states 1..N."""
+        return max_violation(states_e[1:] + self.target, self.bounds)

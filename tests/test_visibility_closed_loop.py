@@ -1,0 +1,89 @@
+"""The ROS-free closed loop of issue 4: plant, measurement, feature filter, run bookkeeping."""
+
+import math
+
+import numpy as np
+import pytest
+from ibvs_ilqg_ros.supervisor import GoalTolerance
+from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+
+from ibvs_ilqg_ros import closed_loop as cl
+
+
+def test_prediction_is_the_plant():
+    s = np.array([0.3, 0.12, 0.2])
+    u = np.array([0.7, -0.4])
+    pose = integrate_unicycle(pose_from_paper_state(s, cl.FEATURE, 1.0), 0.7, -0.4, 0.15)
+    assert np.allclose(cl.predict_state(s, u, 0.15, 1.0), paper_state(pose, cl.FEATURE, 1.0))
+
+
+def test_filter_without_noise_tracks_exactly_and_averages_noise():
+    rng = np.random.default_rng(0)
+    filt = cl.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=True)
+    lag = cl.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=False)
+    s = np.array([0.4, 0.1, 0.0])
+    u = np.array([0.5, 0.3])
+    filt.update(s, None)
+    lag.update(s, None)
+    for _ in range(20):
+        s = cl.predict_state(s, u, 0.15, 1.0)
+        est = filt.update(s, u)
+        lagged = lag.update(s, u)
+    assert np.allclose(est, s, atol=1e-12)  # the predictor follows the motion exactly
+    assert np.linalg.norm(lagged - s) > 1e-2  # the plain low-pass lags behind it
+    # at rest, the filtered noise is far smaller than the measurement noise
+    filt.reset()
+    s = np.array([0.0, 0.35, 0.5])
+    errs = [filt.update(s + rng.normal(0.0, 1e-3, 3), np.zeros(2)) - s for _ in range(400)]
+    assert np.std(np.array(errs[100:])[:, 0]) < 0.4e-3
+    with pytest.raises(ValueError, match='gain'):
+        cl.FeatureFilter((0.0, 1.0, 1.0), 0.15, 1.0)
+
+
+def test_proportional_ibvs_reaches_the_pixel_target_but_not_the_heading():
+    ctl = cl.ProportionalIbvs(0.6, 1.0, cl.PAPER_TARGET)
+    res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=30.0))
+    assert res.in_view_all and not res.lost
+    assert res.final_error_px < 1e-3
+    assert res.final_error_deg > 0.3  # two inputs, two features: the heading is not controlled
+    assert not res.success and res.settled_step is None
+    assert np.all(res.max_abs_u <= 1.0 + 1e-12)
+    assert len(res.records) == 200
+
+
+class _Failing:
+    """Solves fail every other step: the loop must apply zero and reset the warm start."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+        self.resets = 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def solve(self, state):
+        self.calls += 1
+        ok = self.calls % 2 == 0
+        return type('R', (), {'u': np.array([0.5, math.nan if not ok else 0.1]), 'success': ok})
+
+
+def test_failed_solves_apply_zero():
+    ctl = _Failing()
+    res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=1.5))
+    assert res.failed_solves == 5 and ctl.resets == 1 + 5
+    assert all(not np.any(r.u) for r in res.records if not r.solved)
+    assert all(r.u[0] == 0.5 for r in res.records if r.solved)
+
+
+def test_goal_hysteresis_holds_still_and_noise_is_seeded():
+    ctl = cl.ProportionalIbvs(0.6, 1.0, cl.PAPER_TARGET)
+    cfg = cl.LoopConfig(  # this law cannot steer the heading: judge the pixels only
+        time_limit_s=30.0, pixel_noise_px=0.5, seed=3, filter_gain=(0.1, 0.1, 1.0),
+        goal=GoalTolerance(deg=180.0, resume_deg=180.0), success_deg=180.0, extra_steps=40,
+    )
+    a = cl.run(ctl, (0.2, 0.3, 0.0), cfg)
+    b = cl.run(ctl, (0.2, 0.3, 0.0), cfg)
+    assert [r.error_px for r in a.records] == [r.error_px for r in b.records]
+    assert a.success and any(r.holding for r in a.records)
+    px_jit, deg_jit = cl.pixel_jitter(a, cfg.bounds, 40)
+    assert px_jit < 1.0 and deg_jit < 0.1
