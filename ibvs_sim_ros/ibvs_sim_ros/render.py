@@ -22,6 +22,8 @@ MIN_DEPTH = 1e-9
 GROUND_SUPERSAMPLE = 4
 # Samples per pixel axis for a disc of fixed pixel radius (anti-aliased edge ramp on each).
 DISC_SUPERSAMPLE = 4
+# A drawn disc's pixel box (first row, last row, first column, last column), inclusive.
+Box = tuple[int, int, int, int]
 
 
 def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -45,7 +47,7 @@ def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     return out
 
 
-def _disc_coverage(cov: np.ndarray, center: np.ndarray, radius: float) -> None:
+def _disc_coverage(cov: np.ndarray, center: np.ndarray, radius: float) -> Box | None:
     """Max-composite the pixel coverage of a disc of ``radius`` px centred at ``center``.
 
     Coverage is the mean over ``DISC_SUPERSAMPLE``^2 sub-pixel samples of an edge ramp
@@ -59,7 +61,7 @@ def _disc_coverage(cov: np.ndarray, center: np.ndarray, radius: float) -> None:
     c0, c1 = max(0, math.floor(u0 - reach)), min(w - 1, math.ceil(u0 + reach))
     r0, r1 = max(0, math.floor(v0 - reach)), min(h - 1, math.ceil(v0 + reach))
     if c0 > c1 or r0 > r1:
-        return
+        return None
     s = DISC_SUPERSAMPLE
     offs = (np.arange(s) + 0.5) / s - 0.5
     us = (np.arange(c0, c1 + 1)[:, None] + offs[None, :]).ravel()[None, :]
@@ -69,11 +71,12 @@ def _disc_coverage(cov: np.ndarray, center: np.ndarray, radius: float) -> None:
     a = a.reshape(r1 - r0 + 1, s, c1 - c0 + 1, s).mean(axis=(1, 3))
     patch = cov[r0 : r1 + 1, c0 : c1 + 1]
     np.maximum(patch, a, out=patch)
+    return r0, r1, c0, c1
 
 
 def _ground_disc_coverage(
     cov: np.ndarray, point: np.ndarray, K: np.ndarray, radius_m: float
-) -> None:
+) -> Box | None:
     """Max-composite the coverage of a horizontal disc of ``radius_m`` around ``point``.
 
     The disc lies in the camera-frame plane ``yc = point.yc`` (the camera is level, y down),
@@ -83,7 +86,7 @@ def _ground_disc_coverage(
     h, w = cov.shape
     xc, yc, zc = (float(c) for c in point)
     if abs(yc) < MIN_DEPTH or zc + radius_m <= MIN_DEPTH:
-        return
+        return None
     # Bounding box from the visible part of the outline.
     a = np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
     ring = np.column_stack(
@@ -97,7 +100,7 @@ def _ground_disc_coverage(
         c0, c1, r0, r1 = 0, w - 1, 0, h - 1
     c0, c1, r0, r1 = max(0, c0), min(w - 1, c1), max(0, r0), min(h - 1, r1)
     if c0 > c1 or r0 > r1:
-        return
+        return None
     s = GROUND_SUPERSAMPLE
     offs = (np.arange(s) + 0.5) / s - 0.5
     us = (np.arange(c0, c1 + 1)[:, None] + offs[None, :]).ravel()
@@ -116,6 +119,7 @@ def _ground_disc_coverage(
     a_pix = inside.reshape(nr, s, nc, s).mean(axis=(1, 3))
     patch = cov[r0 : r1 + 1, c0 : c1 + 1]
     np.maximum(patch, a_pix, out=patch)
+    return r0, r1, c0, c1
 
 
 def render(
@@ -155,19 +159,30 @@ def render(
         raise ValueError(f'noise_sigma must be >= 0, got {noise_sigma}')
     K = np.asarray(K, dtype=np.float64)
     pts = np.atleast_2d(np.asarray(points_cam, dtype=np.float64)).reshape(-1, 3)
-    cov = np.zeros((int(height), int(width)))
-    pix = project(pts, K)
-    for p, uv in zip(pts, pix, strict=True):
+    h, w = int(height), int(width)
+    cov = np.zeros((h, w), dtype=np.float32)
+    boxes = []
+    for p, uv in zip(pts, project(pts, K), strict=True):
+        box = None
         if disc_radius_m is not None:
             if np.all(np.isfinite(p)):
-                _ground_disc_coverage(cov, p, K, float(disc_radius_m))
+                box = _ground_disc_coverage(cov, p, K, float(disc_radius_m))
         elif np.all(np.isfinite(uv)):
-            _disc_coverage(cov, uv, float(radius_px))
-    img = float(background) + (float(foreground) - float(background)) * cov
+            box = _disc_coverage(cov, uv, float(radius_px))
+        if box is not None:
+            boxes.append(box)
+    bg, gain = np.float32(background), np.float32(foreground) - np.float32(background)
     if noise_sigma > 0.0:
         gen = rng if rng is not None else np.random.default_rng()
-        img = img + gen.normal(0.0, noise_sigma, img.shape)
-    out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        noise = gen.standard_normal((h, w), dtype=np.float32) * np.float32(noise_sigma)
+        out = np.clip(np.rint(bg + gain * cov + noise), 0, 255).astype(np.uint8)
+    else:
+        # only the discs' union box differs from the background: convert just that
+        out = np.full((h, w), int(round(float(background))), dtype=np.uint8)
+        if boxes:
+            r0, c0 = min(b[0] for b in boxes), min(b[2] for b in boxes)
+            r1, c1 = max(b[1] for b in boxes) + 1, max(b[3] for b in boxes) + 1
+            out[r0:r1, c0:c1] = np.clip(np.rint(bg + gain * cov[r0:r1, c0:c1]), 0, 255)
     if encoding != 'mono8':
-        out = np.repeat(out[:, :, None], 3, axis=2)
+        out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)  # grey: BGR and RGB are the same bytes
     return out
