@@ -225,6 +225,49 @@ def test_command_timeout_stops_the_robot(rclpy_context):
     assert any('stopped' in s.message and s.level == DiagnosticStatus.WARN for s in drv.diag)
 
 
+def test_command_timeout_realtime_uses_the_node_clock(rclpy_context):
+    """Realtime: commands for 5 images, then silence; the robot stops and stays put."""
+    sim = SimNode(context=rclpy_context, parameter_overrides=params(rate=20.0, cmd_timeout=0.3))
+    drv = Driver(rclpy_context, answer=lambda n: twist(0.5, 0.0) if n < 5 else None)
+
+    def stopped() -> bool:
+        o = drv.got['odom']
+        return (
+            len(o) >= 8
+            and odom_twist(o[-1])[0] == 0.0 == odom_twist(o[-2])[0]
+            and any('stopped' in s.message for s in drv.diag)
+        )
+
+    try:
+        spin_until(rclpy_context, [sim, drv.node], stopped, 10.0)
+    finally:
+        sim.destroy_node()
+        drv.node.destroy_node()
+    v = [odom_twist(m)[0] for m in drv.got['odom']]
+    assert 0.5 in v and v[-1] == 0.0
+    assert drv.got['odom'][-1].pose.pose.position == drv.got['odom'][-2].pose.pose.position
+
+
+def test_bgr8_ground_disc_images(rclpy_context):
+    sim = SimNode(
+        context=rclpy_context,
+        parameter_overrides=params(mode='simtime', encoding='bgr8', disc_radius_m=0.3),
+    )
+    drv = Driver(rclpy_context)
+    try:
+        spin_until(rclpy_context, [sim, drv.node], lambda: len(drv.got['image']) >= 1)
+    finally:
+        sim.destroy_node()
+        drv.node.destroy_node()
+    img = drv.got['image'][0]
+    assert (img.encoding, img.step, len(img.data)) == ('bgr8', 1920, 640 * 480 * 3)
+    a = np.frombuffer(bytes(img.data), np.uint8).reshape(480, 640, 3)
+    assert np.array_equal(a[:, :, 0], a[:, :, 2]) and a.any()
+    # a 0.3 m disc at 10 m depth, foreshortened by h / z: about pi 0.3^2 542.5^2 / 10^3 px
+    area = a[:, :, 0].sum() / 255.0
+    assert area == pytest.approx(np.pi * 0.09 * 542.5**2 / 1000.0, rel=0.1)
+
+
 @pytest.mark.parametrize(
     'name, value',
     [
