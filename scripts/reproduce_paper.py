@@ -41,7 +41,8 @@ class Run:
     states: list[np.ndarray] = field(default_factory=list)
     poses: list[tuple[float, float]] = field(default_factory=list)
     inputs: list[np.ndarray] = field(default_factory=list)
-    solve_s: list[float] = field(default_factory=list)
+    solve_s: list[float] = field(default_factory=list)  # wall clock (MpcResult.solve_time_s)
+    solve_cpu_s: list[float] = field(default_factory=list)  # this thread's CPU time
     iterations: list[int] = field(default_factory=list)
     violations: list[float] = field(default_factory=list)
     failures: int = 0
@@ -71,7 +72,9 @@ def simulate(name: str, config: ControllerConfig, steps: int) -> Run:
     for _ in range(steps):
         run.states.append(state)
         run.poses.append((pose.X, pose.Z))
+        c0 = time.thread_time()
         r = ctl.solve(state)
+        run.solve_cpu_s.append(time.thread_time() - c0)
         run.solve_s.append(r.solve_time_s)
         run.iterations.append(r.iterations)
         run.violations.append(r.max_violation)
@@ -116,6 +119,7 @@ def summarise(run: Run, K: np.ndarray, size: tuple[int, int], settle_px: float,
     dtheta = np.diff(S[:, 2])
     signs = np.sign(dtheta[np.abs(dtheta) > 1e-6])
     solve_ms = np.array(run.solve_s) * 1e3
+    cpu_ms = np.array(run.solve_cpu_s) * 1e3
     err_norm = np.hypot(err_px[:, 0], err_px[:, 1])
     return {
         'name': run.name,
@@ -133,6 +137,11 @@ def summarise(run: Run, K: np.ndarray, size: tuple[int, int], settle_px: float,
             'median': float(np.median(solve_ms)),
             'p95': float(np.percentile(solve_ms, 95)),
             'max': float(np.max(solve_ms)),
+        },
+        'solve_cpu_ms': {
+            'median': float(np.median(cpu_ms)),
+            'p95': float(np.percentile(cpu_ms, 95)),
+            'max': float(np.max(cpu_ms)),
         },
         'total_s': run.total_s,
         'feature_in_view': bool(np.all(inside)),
@@ -154,10 +163,13 @@ def summarise(run: Run, K: np.ndarray, size: tuple[int, int], settle_px: float,
 def print_table(records: list[dict], T: float) -> None:
     """A table like the paper's Table 1, one row per run."""
     head = (f'{"run":<26} {"cons":<4} {"N":>3} {"total s":>8} {"med ms":>7} {"p95 ms":>7} '
+            f'{"cpu med":>7} {"cpu p95":>7} '
             f'{"it":>4} {"ex":>8} {"ey":>8} {"e deg":>7} {"ex px":>7} {"ey px":>7} '
             f'{"settle":>6} {"viol":>6} {"fail":>4} {"in view":>7} {"out":>4}')
     print(f'\nT = {T} s; final errors at the last step; settle = first step after which the '
-          'error stays within the tolerances')
+          'error stays within the tolerances; ms = solve time per control step (wall, CPU); '
+          'it = median iterations; viol = largest bound excess of a plan before clamping; '
+          'fail = failed solves; out = steps with the feature outside the image')
     print(head)
     print('-' * len(head))
     for r in records:
@@ -165,6 +177,7 @@ def print_table(records: list[dict], T: float) -> None:
         settle = '-' if r['settle_step'] is None else str(r['settle_step'])
         print(f'{r["name"]:<26} {r["constraints"]:<4} {r["N"]:>3} {r["total_s"]:>8.3f} '
               f'{r["solve_ms"]["median"]:>7.3f} {r["solve_ms"]["p95"]:>7.3f} '
+              f'{r["solve_cpu_ms"]["median"]:>7.3f} {r["solve_cpu_ms"]["p95"]:>7.3f} '
               f'{r["iterations_median"]:>4.0f} {e[0]:>8.4f} {e[1]:>8.4f} '
               f'{r["final_error_deg"]:>7.2f} {p[0]:>7.1f} {p[1]:>7.1f} {settle:>6} '
               f'{r["max_violation_before_clamp"]:>6.3f} {r["failed_solves"]:>4} '
@@ -241,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--height', type=int, default=480, help='image height (px)')
     p.add_argument('--settle-px', type=float, default=5.0, help='settling tolerance (px)')
     p.add_argument('--settle-deg', type=float, default=1.0, help='settling tolerance (deg)')
-    p.add_argument('--second-order', action='store_true', help='iLQG with f_ee terms')
+    p.add_argument('--first-order', action='store_true',
+                   help='iLQR: drop the second-order dynamics terms (default: iLQG)')
     p.add_argument('--max-iterations', type=int, default=ControllerConfig.max_iterations)
     p.add_argument('--json', type=Path, help='write the results here')
     p.add_argument('--plots', type=Path, help='write Fig. 5 / Fig. 6 like PNGs to this directory')
@@ -250,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error('--steps must be >= 1')
     K = camera_matrix(args.fx, args.fy, args.cx, args.cy)
     size = (args.width, args.height)
-    base = ControllerConfig(T=args.T, second_order=args.second_order,
+    base = ControllerConfig(T=args.T, second_order=not args.first_order,
                             max_iterations=args.max_iterations)
     runs: list[Run] = []
     records: list[dict] = []
@@ -265,13 +279,15 @@ def main(argv: list[str] | None = None) -> int:
         runs.append(run)
         records.append(rec)
     print_table(records, args.T)
+    print()
     for cons in args.constraints:
         rec = next(r for r in records if r['constraints'] == cons and r['N'] == 20
                    and r['cost'] == 'lorentzian' and r['W2'] == 0.01)
-        print(f'\nspeed, {cons}, N = 20, W2 = 0.01: solve per step median '
-              f'{rec["solve_ms"]["median"]:.3f} ms, p95 {rec["solve_ms"]["p95"]:.3f} ms, '
-              f'max {rec["solve_ms"]["max"]:.3f} ms over {rec["steps"]} steps '
-              '(2 shared cores: noisy)')
+        w, c = rec['solve_ms'], rec['solve_cpu_ms']
+        print(f'speed, {cons}, N = 20, W2 = 0.01, {rec["steps"]} steps: solve per step wall '
+              f'median {w["median"]:.3f} ms, p95 {w["p95"]:.3f}, max {w["max"]:.3f}; '
+              f'CPU median {c["median"]:.3f} ms, p95 {c["p95"]:.3f}, max {c["max"]:.3f}')
+    print('(wall clock on 2 shared cores: noisy; CPU = thread time of the solve)')
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({'T': args.T, 'steps': args.steps, 'runs': records},

@@ -12,8 +12,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+from .visibility import ImageBounds
+
 COSTS = ('lorentzian', 'quadratic')
 CONSTRAINTS = ('box', 'dual')
+MODES = ('paper', 'robust')
+# The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
+MODE_PRESETS: dict[str, dict[str, object]] = {
+    'paper': {'mode': 'paper', 'constraints': 'dual'},
+    'robust': {'mode': 'robust', 'constraints': 'box', 'WN': 2000.0, 'max_iterations': 30},
+}
 
 
 @dataclass(frozen=True)
@@ -49,8 +57,23 @@ class ControllerConfig:
     line_search_factor: float = 0.5  # step shrink factor of the backtracking line search
     line_search_steps: int = 10  # number of trial steps (1, f, f^2, ...)
     accept_ratio: float = 0.1  # accept a step when actual / expected reduction exceeds this
-    second_order: bool = False  # True: iLQG with the model's second derivatives (SPEC 4)
+    second_order: bool = True  # iLQG with the model's second derivatives (SPEC 4); False: iLQR
     warm_start: bool = True  # start from the previous solution shifted by one step
+    # Issue 4 (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
+    # state constraints, augmented Lagrangian) and retries from a second initial guess.
+    mode: str = 'paper'  # 'paper' | 'robust'; ControllerConfig.for_mode gives each preset
+    fx: float = -542.5  # camera intrinsics of eq (1) (px); the node takes them from CameraInfo
+    fy: float = -542.5
+    cx: float = 320.0
+    cy: float = 240.0
+    width: float = 640.0  # image size (px)
+    height: float = 480.0
+    margin: float = 10.0  # robust: px kept between the feature and the image border
+    y_min: float = 0.02  # robust: smallest normalised y (depth at most h / y_min)
+    al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
+    al_phi: float = 10.0  # robust: penalty growth per outer iteration
+    al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
+    al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, 10_000)
@@ -95,6 +118,26 @@ class ControllerConfig:
         for name in ('second_order', 'warm_start'):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f'{name} must be a bool, got {getattr(self, name)!r}')
+        _check_robust(self)
+
+    @classmethod
+    def for_mode(cls, mode: str, **changes: object) -> ControllerConfig:
+        """The preset of a mode (issue 4), with ``changes`` on top.
+
+        ``paper``: the paper's cost, weights and dual scheme (SPEC 3-6), no visibility.
+        ``robust``: box inputs, pixel bounds, the terminal weight and horizon measured in
+        docs/robust_mode.md.
+        """
+        if mode not in MODES:
+            raise _value_error('mode', mode, 'one of ' + ', '.join(repr(m) for m in MODES))
+        preset = dict(MODE_PRESETS[mode])
+        preset.update(changes)
+        return cls(**preset)
+
+    def image_bounds(self) -> ImageBounds:
+        """The pixel bounds of the visibility constraints (visibility.py)."""
+        return ImageBounds(self.fx, self.fy, self.cx, self.cy, self.width, self.height,
+                           self.margin, self.y_min)
 
     def replace(self, **changes: object) -> ControllerConfig:
         """A validated copy with some fields changed (unknown names raise ValueError)."""
@@ -163,3 +206,21 @@ def _check_vector(
         if not _in_range(x, low, math.inf, open_low, True):
             raise _value_error(name, v, allowed)
     object.__setattr__(cfg, name, values)
+
+
+def _check_robust(cfg: ControllerConfig) -> None:
+    """The fields of issue 4: mode, camera, visibility and augmented-Lagrangian settings."""
+    _check_choice(cfg, 'mode', MODES)
+    for name in ('fx', 'fy', 'cx', 'cy'):
+        _check_float(cfg, name, -math.inf, math.inf, open_low=True, open_high=True)
+    for name in ('fx', 'fy'):
+        if abs(getattr(cfg, name)) < 1e-9:
+            raise _value_error(name, getattr(cfg, name), 'a non-zero focal length (px)')
+    _check_float(cfg, 'width', 0.0, math.inf, open_low=True)
+    _check_float(cfg, 'height', 0.0, math.inf, open_low=True)
+    _check_float(cfg, 'margin', 0.0, 0.5 * min(cfg.width, cfg.height), open_high=True)
+    _check_float(cfg, 'y_min', 0.0, math.inf, open_low=True)
+    _check_float(cfg, 'al_mu', 0.0, math.inf, open_low=True)
+    _check_float(cfg, 'al_phi', 1.0, math.inf)
+    _check_int(cfg, 'al_iterations', 1, 1000)
+    _check_float(cfg, 'al_tol_px', 0.0, math.inf)
