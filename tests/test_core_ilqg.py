@@ -43,6 +43,9 @@ class LinearModel:
         n = e.shape[0]
         return np.broadcast_to(self.A, (n, 3, 3)).copy(), np.broadcast_to(self.B, (n, 3, 2)).copy()
 
+    def hessians(self, e: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return np.zeros((e.shape[0], 3, 3, 3)), np.zeros((e.shape[0], 3, 2, 3))
+
 
 class QuadraticTest:
     """l = x'Qx + u'Ru + 2u'Sx + q'x + r'u, l_N = x'Px (full matrices, cross term)."""

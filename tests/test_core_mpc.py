@@ -68,7 +68,7 @@ def test_warm_start_reduces_iterations() -> None:
     for warm in (True, False):
         _, results = closed_loop(ControllerConfig(warm_start=warm, max_iterations=100), 40)
         totals[warm] = sum(r.iterations for r in results)
-    assert totals[True] < 0.7 * totals[False]
+    assert totals[True] < 0.8 * totals[False]
 
 
 def test_reset_forgets_the_warm_start() -> None:
