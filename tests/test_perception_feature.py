@@ -229,3 +229,39 @@ def test_bad_settings_are_refused_naming_the_field(field, value):
 def test_config_from_dict_names_missing_fields():
     with pytest.raises(KeyError, match='coarse_factor'):
         DetectorConfig.from_dict({'threshold': 1})
+
+
+def test_random_small_images_never_raise_nor_give_a_centroid_off_the_image():
+    """Narrow and tiny images, random settings and stale priors (a 2-column window once made
+    cv2.moments read the weights as a contour)."""
+    rng = np.random.default_rng(6)
+    found = 0
+    for trial in range(600):
+        h, w = (int(n) for n in rng.integers(1, 50, 2))
+        if trial % 3 == 0:
+            img = rng.integers(0, 256, (h, w)).astype(np.uint8)
+        elif trial % 3 == 1:
+            img = ((rng.random((h, w)) > 0.6) * 255).astype(np.uint8)
+        else:
+            img = np.zeros((h, w), np.uint8)
+            centre = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+            cv2.circle(img, centre, int(rng.integers(1, 15)), 255, -1)
+        config = default_config(
+            threshold_mode=str(rng.choice(['fixed', 'otsu'])),
+            polarity=str(rng.choice(['bright', 'dark'])),
+            coarse_factor=int(rng.integers(1, 17)),
+            roi_half_size=int(rng.integers(0, 50)),
+            min_area=1.0,
+            min_circularity=0.0,
+            min_contrast=float(rng.choice([0.0, 40.0])),
+            reject_border=bool(rng.integers(0, 2)),
+        )
+        size = (0, 0, int(rng.integers(1, 30)), int(rng.integers(1, 30)))
+        u, v = rng.uniform(-100.0, 200.0, 2)
+        previous = None if trial % 4 == 0 else Blob(float(u), float(v), 10.0, 1.0, 100.0, size)
+        blob = detect(img, config, previous)
+        if blob is not None:
+            found += 1
+            assert np.isfinite([blob.u, blob.v, blob.area]).all()
+            assert -0.5 <= blob.u <= w - 0.5 and -0.5 <= blob.v <= h - 0.5, (blob, img.shape)
+    assert found > 100  # the loop did exercise detections

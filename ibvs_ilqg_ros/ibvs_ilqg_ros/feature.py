@@ -225,10 +225,12 @@ def _measure(
     if circularity < config.min_circularity:
         return None
     weight = np.where(grown, np.maximum(sign * (win - background), 0.0), 0.0).astype(np.float32)
-    m = cv2.moments(weight)
-    if not m['m00'] > 0.0:
+    # first moments by hand: cv2.moments reads an (n, 2) array as a contour, not an image
+    m00 = float(weight.sum(dtype=np.float64))
+    if not m00 > 0.0:
         return None
-    u, v = wx0 + m['m10'] / m['m00'], wy0 + m['m01'] / m['m00']
+    u = wx0 + float(weight.sum(axis=0, dtype=np.float64) @ np.arange(weight.shape[1])) / m00
+    v = wy0 + float(weight.sum(axis=1, dtype=np.float64) @ np.arange(weight.shape[0])) / m00
     if not (math.isfinite(u) and math.isfinite(v)):
         return None
     return Blob(float(u), float(v), area, float(min(circularity, 1.0)), contrast, (x0, y0, cw, ch))
