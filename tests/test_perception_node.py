@@ -248,6 +248,7 @@ def test_bad_parameters_are_refused_naming_them(rclpy_context):
         result = node.set_parameters([Parameter('polarity', value='grey')])[0]
         assert not result.successful and 'polarity' in result.reason
         assert node.set_parameters([Parameter('polarity', value='dark')])[0].successful
+        assert not node.set_parameters([Parameter('diagnostic_period_s', value=0.5)])[0].successful
         assert node.tracker.config.polarity == 'dark'
     finally:
         node.destroy_node()

@@ -53,7 +53,9 @@ DETECTOR_PARAMS = [
 NODE_PARAMS = [
     Param('publish_debug_image', 'publish an annotated bgr8 image on feature/debug_image'),
     Param('warn_period_s', 's, throttle of repeated warnings', 0.1, 3600.0),
-    Param('diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0),
+    Param(
+        'diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0, read_only=True
+    ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
 ]
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
@@ -124,8 +126,6 @@ class PerceptionNode(Node):
             for p in params:
                 if p.name in by_name:
                     check(by_name[p.name], p.value)
-                if p.name == 'diagnostic_period_s':
-                    raise ValueError('diagnostic_period_s is read at start-up only')
                 values[p.name] = p.value
             config = DetectorConfig.from_dict(values)
         except (ValueError, KeyError, TypeError) as exc:
