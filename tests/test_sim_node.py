@@ -280,6 +280,7 @@ def test_bgr8_ground_disc_images(rclpy_context):
         ('width', 0),
         ('v_max', -1.0),
         ('initial_pose', [1.0, 2.0]),
+        ('use_sim_time', True),  # with the default mode realtime
     ],
 )
 def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):

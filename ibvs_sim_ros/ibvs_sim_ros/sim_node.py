@@ -188,6 +188,11 @@ class SimNode(Node):
             declare(self, PARAMS, load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME))
             self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
             self.sim = build_simulator(self.cfg)
+            if self.cfg['mode'] == 'realtime' and self.get_parameter('use_sim_time').value:
+                raise ValueError(
+                    "parameter 'use_sim_time' = True: mode 'realtime' steps on the wall clock "
+                    "(use mode 'simtime' or 'lockstep', which publish /clock)"
+                )
         except Exception:
             self.destroy_node()  # a half-made node must not linger in the context
             raise
