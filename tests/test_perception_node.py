@@ -6,6 +6,8 @@ the image), both QoS reliabilities on the image, and that bad input only changes
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -280,3 +282,18 @@ def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
         assert rig.send(bad)
     assert logged[0] == 'feature not found in the image'
     assert len(logged) == 2 and logged[1].startswith('bad image: data length')
+
+
+@pytest.mark.parametrize(
+    ('arg', 'text'),
+    [
+        ('threshold:=300', 'threshold out of range'),
+        ('polarity:=grey', "'polarity'"),
+        ('min_area:=30', "'min_area'"),
+    ],
+)
+def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text):
+    cmd = [sys.executable, '-m', 'ibvs_ilqg_ros.perception_node', '--ros-args', '-p', arg]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
+    assert done.returncode == 2
+    assert text in done.stderr and 'Traceback' not in done.stderr, done.stderr
