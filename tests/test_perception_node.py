@@ -209,10 +209,21 @@ def test_every_malformed_image_gives_an_error_status_and_the_node_carries_on(rig
     rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
 
 
-def test_status_is_repeated_periodically(rig):
-    assert rig.spin_until(lambda: len(rig.statuses()) >= 2, 3.0)
-    assert rig.statuses()[-1].level == DiagnosticStatus.WARN  # no image yet
-    assert 'waiting for images' in rig.statuses()[-1].message
+def test_status_is_repeated_periodically_and_reports_a_silent_camera(rclpy_context):
+    overrides = [
+        Parameter('diagnostic_period_s', value=0.1),
+        Parameter('image_timeout_s', value=0.3),
+    ]
+    r = Rig(rclpy_context, overrides=overrides)
+    try:
+        assert r.spin_until(lambda: len(r.statuses()) >= 3, 2.0)
+        assert r.statuses()[-1].level == DiagnosticStatus.WARN  # no image yet
+        assert 'waiting for images' in r.statuses()[-1].message
+        assert r.send(image_msg(feature_image(320.0, 240.0, REAL_K), 'mono8', 1, 0))
+        r.wait_status(DiagnosticStatus.WARN, 'no CameraInfo')
+        r.wait_status(DiagnosticStatus.WARN, 'no image on camera/image_raw for more than 0.3 s')
+    finally:
+        r.close()
 
 
 def test_debug_image_when_enabled(rclpy_context):
