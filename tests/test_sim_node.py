@@ -308,6 +308,7 @@ def test_runtime_parameter_changes_validated(rclpy_context):
             ('mode', 'simtime'),
             ('fx', 100.0),
             ('background', 300),
+            ('use_sim_time', True),
         ]:
             (res,) = sim.set_parameters([Parameter(name, value=value)])
             assert not res.successful and res.reason, name

@@ -476,8 +476,12 @@ class SimNode(Node):
         """Refuse read-only, out-of-range or invalid runtime changes, with a reason."""
         for prm in params:
             p = BY_NAME.get(prm.name)
+            if prm.name == 'use_sim_time' and prm.value and self.mode == 'realtime':
+                return SetParametersResult(
+                    successful=False, reason="mode 'realtime' steps on the wall clock"
+                )
             if p is None:
-                continue  # e.g. use_sim_time, handled by rclpy
+                continue  # other rclpy parameters
             if p.read_only:
                 return SetParametersResult(
                     successful=False, reason=f'parameter {p.name!r} is read-only at run time'
