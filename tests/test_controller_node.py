@@ -21,6 +21,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.config import ControllerConfig
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -140,19 +141,40 @@ def assert_safe(cmd: Twist) -> None:
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
-    cfg = build_config(defaults, None)
+    core = ControllerConfig.for_mode('paper')
+    for name, value in defaults.items():  # one default per fact: the file equals the core's
+        if hasattr(core, name):
+            value = tuple(value) if isinstance(value, list) else value
+            assert value == getattr(core, name), f'{name}: {value!r} != {getattr(core, name)!r}'
+    cfg = build_config(defaults, defaults)
+    assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
     assert cfg.W1 == (1.0, 3.0, 0.5) and cfg.Rw == (0.05, 0.05)
     assert (cfg.W2, cfg.r, cfg.WN) == (0.01, 0.001, 2.0)
     assert cfg.Qw == (2.0, 2.0, 2.0) and cfg.Pw == (1.0, 1.0, 1.0)
     assert cfg.u_min == (-1.0, -1.0) and cfg.u_max == (1.0, 1.0)
     assert cfg.target == pytest.approx(TARGET)
-    from ibvs_ilqg_ros.config import ControllerConfig
-
-    assert cfg == ControllerConfig(), 'config/controller.yaml disagrees with the core defaults'
     # the pixel target of the config file is the normalised one through the paper's K
-    pixel = build_config({**defaults, 'target_type': 'pixel'}, cv.camera_matrix(*PAPER_K))
+    pixel = build_config({**defaults, 'target_type': 'pixel'}, defaults,
+                         cv.camera_matrix(*PAPER_K))
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
+
+
+def test_mode_presets_and_camera_info_reach_the_core_config():
+    defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
+    K = cv.camera_matrix(600.0, 610.0, 330.0, 250.0)
+    robust = build_config({**defaults, 'mode': 'robust'}, defaults, K, (800, 600))
+    preset = ControllerConfig.for_mode('robust')
+    assert robust.mode == 'robust' and robust.constraints == 'box'
+    assert (robust.WN, robust.max_iterations) == (preset.WN, preset.max_iterations)
+    assert (robust.fx, robust.fy, robust.cx, robust.cy) == (600.0, 610.0, 330.0, 250.0)
+    assert (robust.width, robust.height) == (800.0, 600.0)
+    # a preset field set to another value than its default overrides the preset
+    own = build_config({**defaults, 'mode': 'robust', 'WN': 50.0}, defaults)
+    assert own.WN == 50.0
+    assert build_config({**defaults, 'constraints': 'box'}, defaults).constraints == 'box'
+    with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
+        build_config({**defaults, 'mode': 'robust', 'margin': 300.0}, defaults, K, (400, 300))
 
 
 def test_startup_refuses_bad_parameters(rclpy_context):
@@ -220,10 +242,14 @@ def test_bad_features_give_zero_without_crashing(rig):
     assert rig.cmds[-1].linear.x > 0.0, 'recovers on a good feature'
 
 
+@pytest.mark.parametrize('mode', ['paper', 'robust'])
 @pytest.mark.parametrize('K', [PAPER_K, (542.5, 542.5, 320.0, 240.0)])
-def test_feature_to_the_right_turns_the_robot_right(rclpy_context, K):
-    """Camera x > 0 is to the robot's right; turning right is paper w > 0, angular.z < 0."""
-    rig = Rig(rclpy_context, K=K)
+def test_feature_to_the_right_turns_the_robot_right(rclpy_context, K, mode):
+    """Camera x > 0 is to the robot's right; turning right is paper w > 0, angular.z < 0.
+
+    The heading is not weighted here (W1[2] = 0), so only the feature decides the turn.
+    """
+    rig = Rig(rclpy_context, {'mode': mode, 'W1': [1.0, 3.0, 0.0]}, K=K)
     try:
         rig.camera_info()
         right = rig.step((0.15, TARGET[1], TARGET[2]))
@@ -361,6 +387,13 @@ def test_runtime_parameter_changes(rig):
     assert rig.node.set_parameters([Parameter('N', value=8)])[0].successful
     rig.step(START)
     assert len(rig.paths[-1].poses) == 9
+    # the mode switch: one parameter, the core's preset follows
+    assert rig.node._mpc.config.constraints == 'dual'
+    assert rig.node.set_parameters([Parameter('mode', value='robust')])[0].successful
+    assert_safe(rig.step(START))
+    cfg = rig.node._mpc.config
+    assert (cfg.mode, cfg.constraints, cfg.N) == ('robust', 'box', 8)
+    assert 'robust' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
 
 
 @pytest.mark.parametrize('rig', [{'target_type': 'pixel', 'target_px': 300.0,

@@ -5,6 +5,9 @@
 controller_node:
   ros__parameters:
     # --- the iLQG-NMPC core (SPEC 2-6) ---
+    mode: paper                # paper | robust (issue 4). The values below are the paper
+                               # mode's; a field that a mode presets (ControllerConfig.for_mode)
+                               # follows the preset while it keeps the value written here
     N: 20                      # prediction steps
     T: 0.15                    # sampling period (s), SPEC 6 choice
     h: 1.0                     # camera height above the feature plane (m)
@@ -16,7 +19,7 @@ controller_node:
     WN: 2.0                    # weight of the terminal log term
     Qw: [2.0, 2.0, 2.0]        # quadratic cost, diagonal of Qw
     Pw: [1.0, 1.0, 1.0]        # quadratic cost, diagonal of Pw
-    constraints: box           # box (projected Newton) | dual (the paper's eqs 11-15)
+    constraints: dual          # dual (the paper's eqs 11-15) | box (projected Newton)
     L1: 2                      # dual: iLQG iterations per dual update
     L2: 5                      # dual: dual updates per control step
     dual_rate: 0.1             # 'a' of the dual update (SPEC 5 choice)
@@ -32,8 +35,14 @@ controller_node:
     line_search_factor: 0.5    # shrink factor of the backtracking line search
     line_search_steps: 10      # trial steps of the line search
     accept_ratio: 0.1          # accept a step when actual / expected reduction exceeds this
-    second_order: false        # true: iLQG with the model's second derivatives
+    second_order: true         # iLQG with the model's second derivatives (false: iLQR)
     warm_start: true           # start each solve from the previous plan shifted by one step
+    margin: 10.0               # robust: px kept between the feature and the image border
+    y_min: 0.02                # robust: smallest normalised y of a predicted state
+    al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
+    al_phi: 10.0               # robust: penalty growth per outer iteration
+    al_iterations: 5           # robust: outer (multiplier) iterations per control step
+    al_tol_px: 0.5             # robust: a plan beyond the bounds by more is infeasible (px)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0
@@ -48,7 +57,7 @@ controller_node:
     rate: 10.0                 # solve rate with trigger = timer (Hz)
     feature_timeout: 0.5       # s without a feature: the feature is lost, send zero and hold
     odom_timeout: 0.5          # s without odometry: send zero and hold
-    odom_sync_timeout: 0.05    # s to wait for odometry as new as the feature (0: do not wait)
+    odom_sync_timeout: 0.1     # s to wait for odometry as new as the feature (0: do not wait)
     stop_at_goal: true         # hold still inside the goal tolerance (else keep regulating)
     goal_tolerance_px: 0.5     # goal reached below this pixel error ...
     goal_tolerance_deg: 0.15   # ... and this heading error (deg)

@@ -30,7 +30,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, ControllerConfig
+from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.mpc import MpcController, MpcResult
 from ibvs_ilqg_ros.plan_path import plan_poses
 from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
@@ -47,9 +47,14 @@ from ibvs_ilqg_ros.supervisor import (
 NODE_NAME = 'controller_node'
 BIG = 1e6
 
-# Parameters named like a ControllerConfig field are passed to the core as they are, so a new
-# core field (e.g. issue 4's mode) needs one line here and one in config/controller.yaml.
+# Parameters named like a ControllerConfig field are passed to the core as they are (a new core
+# field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
+# preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
+# the preset, one set to another value overrides it.
 CORE_PARAMS = [
+    Param('mode', 'paper: the paper\'s cost and dual scheme; robust: feature kept in view '
+          '(fields a mode presets follow it unless set to another value than their default)',
+          choices=MODES),
     Param('N', 'prediction steps', 1, 1000),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
@@ -79,6 +84,13 @@ CORE_PARAMS = [
     Param('accept_ratio', 'accept a step above this actual / expected reduction', 0.0, 1.0),
     Param('second_order', 'iLQG with the second derivatives of the model'),
     Param('warm_start', 'start from the previous plan shifted by one step'),
+    Param('margin', 'robust: px kept between the feature and the image border', 0.0, 1e4),
+    Param('y_min', 'robust: smallest normalised y of a predicted state', 1e-9, 100.0),
+    Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration',
+          1e-12, BIG),
+    Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
+    Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
+    Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
 ]
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
@@ -106,23 +118,40 @@ _SPECS = {p.name: p for p in PARAMS}
 _CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
 
 
-def build_config(values: dict[str, Any], K: np.ndarray | None) -> ControllerConfig:
-    """ControllerConfig from parameter values; ValueError names the bad field.
+def _plain(v: Any) -> Any:
+    return tuple(v) if not isinstance(v, (str, bool, int, float)) else v
 
-    A pixel target needs K; before CameraInfo arrives the normalised target stands in (the node
-    does not solve without K anyway).
+
+def build_config(
+    values: dict[str, Any],
+    defaults: dict[str, Any],
+    K: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+) -> ControllerConfig:
+    """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
+
+    The mode's preset applies to its fields still at their config-file ``defaults``. K and the
+    image size (CameraInfo) give the intrinsics; a pixel target needs K, and before CameraInfo
+    arrives the normalised target stands in (the node does not solve without K anyway).
     """
+    mode = values['mode']
+    preset = MODE_PRESETS.get(mode, {})
     changes = {
-        name: tuple(v) if not isinstance(v, (str, bool, int, float)) else v
+        name: _plain(v)
         for name, v in values.items()
-        if name in _CORE_FIELDS
+        if name in _CORE_FIELDS and name != 'mode'
+        and not (name in preset and _plain(v) == _plain(defaults.get(name)))
     }
+    if K is not None:
+        changes.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
+    if size is not None and size[0] > 0 and size[1] > 0:
+        changes.update(width=float(size[0]), height=float(size[1]))
     x, y = values['target_x'], values['target_y']
     if values['target_type'] == 'pixel' and K is not None:
         x, y = cv.pixel_to_normalized(values['target_px'], values['target_py'], K)
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig(**changes)
+        return ControllerConfig.for_mode(mode, **changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
@@ -163,9 +192,10 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        declare(self, PARAMS, load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME))
+        self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
+        declare(self, PARAMS, self._defaults)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
-        config = build_config(self._values, None)
+        config = build_config(self._values, self._defaults)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
         self._hold = HoldLatch()
@@ -174,12 +204,14 @@ class ControllerNode(Node):
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
         self._K: np.ndarray | None = None
+        self._size: tuple[int, int] | None = None  # image (width, height) from CameraInfo
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
         self._want_check = False
         self._stop = False
         self._diag_last = (-math.inf, None)
+        self.odom_sync_misses = 0  # features answered with odometry older than them
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = cv.FEATURE if self._values['input'] == 'pixels' else cv.FEATURE_NORMALIZED
@@ -231,9 +263,10 @@ class ControllerNode(Node):
         if not (np.all(np.isfinite(K)) and K[0, 0] != 0.0 and K[1, 1] != 0.0):
             self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
             return
+        size = (int(msg.width), int(msg.height))
         with self._lock:
-            if self._K is None or not np.array_equal(K, self._K):
-                self._K = K
+            if self._K is None or not np.array_equal(K, self._K) or size != self._size:
+                self._K, self._size = K, size
                 self._config_dirty = True
 
     def _on_tick(self) -> None:
@@ -249,7 +282,7 @@ class ControllerNode(Node):
     def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
         """Validate a change as a whole (ranges, then the core config); reject with the reason."""
         with self._lock:
-            values, K = dict(self._values), self._K
+            values, K, size = dict(self._values), self._K, self._size
         for p in params:
             if p.name not in _SPECS:
                 continue
@@ -259,7 +292,7 @@ class ControllerNode(Node):
                 return SetParametersResult(successful=False, reason=str(exc))
             values[p.name] = p.value
         try:
-            build_config(values, K)
+            build_config(values, self._defaults, K, size)
             goal_tolerance(values)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -286,10 +319,10 @@ class ControllerNode(Node):
 
     def _cycle(self, solve: bool) -> None:
         with self._lock:
-            feature, K, values = self._feature, self._K, self._values
+            feature, K, size, values = self._feature, self._K, self._size, self._values
             dirty, self._config_dirty = self._config_dirty, False
         if dirty:
-            self._apply_config(values, K)
+            self._apply_config(values, K, size)
         odom = self._odom_for(feature) if solve else self._odom
         now = self._now()
         problem = self._config_error or input_problem(
@@ -314,9 +347,11 @@ class ControllerNode(Node):
             self.get_logger().info('input fresh again, controlling')
         self._control(feature, odom, K, values, now)
 
-    def _apply_config(self, values: dict[str, Any], K: np.ndarray | None) -> None:
+    def _apply_config(
+        self, values: dict[str, Any], K: np.ndarray | None, size: tuple[int, int] | None
+    ) -> None:
         try:
-            self._mpc.set_config(build_config(values, K))
+            self._mpc.set_config(build_config(values, self._defaults, K, size))
             self._goal = GoalLatch(goal_tolerance(values))
             self._config_error = None
         except ValueError as exc:  # only a pixel target that K maps above the horizon
@@ -329,7 +364,10 @@ class ControllerNode(Node):
             while feature is not None and not self._stop:
                 odom = self._odom
                 left = deadline - time.monotonic()
-                if (odom is not None and odom.stamp >= feature.stamp) or left <= 0.0:
+                if odom is not None and odom.stamp >= feature.stamp:
+                    break
+                if left <= 0.0:
+                    self.odom_sync_misses += 1
                     break
                 self._lock.wait(left)
             return self._odom
@@ -370,6 +408,7 @@ class ControllerNode(Node):
             'error_px': f'{err_px:.3f}',
             'error_deg': f'{err_deg:.4f}',
             'mode': self._mode(),
+            'odom_sync_misses': str(self.odom_sync_misses),
         }
         at_goal = self._goal.update(err_px, err_deg)
         if at_goal and values['stop_at_goal']:
@@ -419,7 +458,7 @@ class ControllerNode(Node):
     # --- output ---
     def _mode(self) -> str:
         cfg = self._mpc.config
-        return str(getattr(cfg, 'mode', f'{cfg.cost}/{cfg.constraints}'))
+        return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
     def _warn(self, text: str) -> None:
         self.get_logger().warning(text, throttle_duration_sec=2.0)
@@ -465,10 +504,10 @@ class ControllerNode(Node):
         self._error_pub.publish(msg)
 
     def _diagnose(self, level: bytes, message: str, values: dict[str, str]) -> None:
-        """Publish on a change of level or message, else at most every diagnostics_period."""
+        """Publish on a change of level, message or mode, else at most every diagnostics_period."""
         now = time.monotonic()
         last_time, last_key = self._diag_last
-        key = (level, message)
+        key = (level, message, values.get('mode'))
         if key == last_key and now - last_time < self._values['diagnostics_period']:
             return
         self._diag_last = (now, key)

@@ -1,0 +1,144 @@
+"""sim_node + perception_node + controller_node in one executor, simulated time, lock-step.
+
+The loop through rendered images must do what the ROS-free loop (the core's MpcController on the
+exact unicycle, the same world geometry) does: one command per image, every command bounded,
+and the same states within the perception's sub-pixel error. The comparison uses the box
+constraints: the paper's dual scheme (its mode's default) turns a 0.001 px difference in the
+measured feature into 100 px within 25 steps, which would test that sensitivity, not the node.
+Only the first steps are compared: the paper's cost later drives the feature out of the image
+(SPEC 6), where a camera loses it; the controller then holds (tested below).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PointStamped, Twist
+from ibvs_ilqg_ros.controller_node import ControllerNode, build_config
+from ibvs_ilqg_ros.mpc import MpcController
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_ilqg_ros.ros_params import load_defaults
+from ibvs_sim_ros.sim_node import SimNode
+from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from ibvs_ilqg_ros import conventions as cv
+
+START = (0.5, 0.1, 0.0)
+FX = -542.5
+STEPS = 45
+COMPARED = {'constraints': 'box'}  # controller parameters of the comparison run
+
+
+def reference(steps: int, overrides: dict) -> np.ndarray:
+    """States (x, y, theta) of the ROS-free loop: exact feature measurement, exact arcs."""
+    defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
+    K = cv.camera_matrix(FX, FX, 320.0, 240.0)
+    cfg = build_config({**defaults, **overrides}, defaults, K, (640, 480))  # as the node
+    mpc = MpcController(cfg)
+    feature = np.zeros(2)
+    pose = pose_from_paper_state(np.array(START), feature, cfg.h)
+    states = []
+    for _ in range(steps):
+        s = paper_state(pose, feature, cfg.h)
+        states.append(s)
+        u = mpc.solve(s).u
+        pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
+    return np.array(states)
+
+
+class Loop:
+    """The three nodes and a recorder in one SingleThreadedExecutor."""
+
+    def __init__(self, ctx, lockstep_timeout: float, controller: dict | None = None) -> None:
+        sim_time = Parameter('use_sim_time', value=True)
+        self.sim = SimNode(context=ctx, parameter_overrides=[
+            Parameter('mode', value='lockstep'),
+            Parameter('lockstep_timeout', value=lockstep_timeout)])
+        self.perception = PerceptionNode(context=ctx, parameter_overrides=[sim_time])
+        # a generous odometry wait: a loaded machine must not change which odometry is used
+        self.controller = ControllerNode(context=ctx, parameter_overrides=[
+            sim_time, Parameter('odom_sync_timeout', value=1.0),
+            *(Parameter(k, value=v) for k, v in (controller or {}).items())])
+        self.io = rclpy.create_node('closed_loop_io', context=ctx)
+        self.cmds: list[Twist] = []
+        self.truth: list[PointStamped] = []
+        self.features: list[PointStamped] = []
+        self.io.create_subscription(Twist, cv.CMD_VEL, self.cmds.append, 100)
+        self.io.create_subscription(PointStamped, cv.GROUND_TRUTH, self.truth.append, 100)
+        self.io.create_subscription(PointStamped, cv.FEATURE, self.features.append, 100)
+        self.executor = SingleThreadedExecutor(context=ctx)
+        self.nodes = (self.sim, self.perception, self.controller, self.io)
+        for n in self.nodes:
+            self.executor.add_node(n)
+
+    def spin_until(self, done, timeout: float = 60.0) -> bool:
+        end = time.monotonic() + timeout
+        while not done() and time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.01)
+        return done()
+
+    def close(self) -> None:
+        for n in self.nodes:
+            self.executor.remove_node(n)
+            n.destroy_node()
+        self.executor.shutdown()
+
+
+def assert_bounded(cmds: list[Twist]) -> None:
+    for c in cmds:
+        assert math.isfinite(c.linear.x) and math.isfinite(c.angular.z)
+        assert abs(c.linear.x) <= 1.0 and abs(c.angular.z) <= 1.0
+
+
+def test_lockstep_closed_loop_matches_the_core_loop(rclpy_context):
+    loop = Loop(rclpy_context, lockstep_timeout=10.0, controller=COMPARED)
+    try:
+        assert loop.spin_until(lambda: len(loop.cmds) >= STEPS), f'{len(loop.cmds)} commands'
+        counts = dict(loop.sim.counts)
+        misses = loop.controller.odom_sync_misses
+    finally:
+        loop.close()
+    assert counts['lockstep_timeouts'] == 0, 'every image was answered by a command'
+    assert misses == 0, 'each feature was answered with the odometry of its own step'
+    assert_bounded(loop.cmds)
+    # truth k is the state that the k-th command answered (one stamp per step)
+    ros = np.array([[m.point.x, m.point.y, m.point.z] for m in loop.truth[:STEPS]])
+    ref = reference(STEPS, COMPARED)
+    err_px = np.abs(ros[:, :2] - ref[:, :2]) * abs(FX)
+    err_deg = np.degrees(np.abs(ros[:, 2] - ref[:, 2]))
+    assert err_px.max() < 0.5, f'image-plane tracks differ by {err_px.max():.3f} px'
+    assert err_deg.max() < 0.05, f'headings differ by {err_deg.max():.4f} deg'
+    assert ros[-1, 1] > ros[0, 1] + 0.08, 'the robot approached the feature (y grows)'
+
+
+def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):
+    """Perception stops finding the feature: one zero command, then silence, then recovery."""
+    loop = Loop(rclpy_context, lockstep_timeout=0.1)
+    try:
+        assert loop.spin_until(lambda: len(loop.cmds) >= 5)
+        assert loop.cmds[-1].linear.x > 0.0
+        res = loop.perception.set_parameters([Parameter('min_area', value=30000.0)])
+        assert res[0].successful, res[0].reason
+        steps = loop.sim.counts['steps']
+        loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 1)
+        n_features, n_cmds = len(loop.features), len(loop.cmds)
+        # feature_timeout (0.5 s of sim time) is a few steps of 0.15 s; wait well past it
+        assert loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 10, 30.0)
+        assert len(loop.features) == n_features, 'perception found nothing'
+        after = loop.cmds[n_cmds:]
+        assert len(after) == 1, f'{len(after)} commands after the loss, expected one zero'
+        assert (after[0].linear.x, after[0].angular.z) == (0.0, 0.0)
+        assert loop.controller._hold.reason == 'feature stale (lost)'
+        loop.perception.set_parameters([Parameter('min_area', value=20.0)])
+        n_cmds = len(loop.cmds)
+        assert loop.spin_until(lambda: len(loop.cmds) >= n_cmds + 3, 30.0)
+        assert loop.controller._hold.reason is None, 'controlling again'
+        assert any(c.linear.x != 0.0 for c in loop.cmds[n_cmds:])
+        assert_bounded(loop.cmds)
+    finally:
+        loop.close()
