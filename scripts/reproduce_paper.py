@@ -133,6 +133,8 @@ def summarise(run: Run, K: np.ndarray, size: tuple[int, int], settle_px: float,
         'final_error_deg': float(err_deg[-1]),
         'max_abs_u': np.max(np.abs(U), axis=0).tolist(),
         'max_violation_before_clamp': float(max(run.violations)),
+        'max_violation_step': int(np.argmax(run.violations)),
+        'steps_violating': int(np.sum(np.array(run.violations) > 1e-3)),
         'solve_ms': {
             'median': float(np.median(solve_ms)),
             'p95': float(np.percentile(solve_ms, 95)),
