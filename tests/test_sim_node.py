@@ -269,6 +269,34 @@ def test_bgr8_ground_disc_images(rclpy_context):
 
 
 @pytest.mark.parametrize(
+    'overrides, truth_expected, message',
+    [
+        # the feature at the world origin, 0.5 m behind the camera: no ground truth at all
+        ({'initial_state_source': 'pose', 'initial_pose': [0.0, 0.5, 0.0]}, False, 'behind'),
+        # x = 2: px = 320 - 542.5 * 2 < 0, in front but outside the image
+        ({'initial_state': [2.0, 0.1, 0.0]}, True, 'outside'),
+    ],
+)
+def test_feature_behind_or_outside(rclpy_context, overrides, truth_expected, message):
+    sim = SimNode(context=rclpy_context, parameter_overrides=params(mode='simtime', **overrides))
+    drv = Driver(rclpy_context)
+
+    def done() -> bool:
+        return len(drv.got['image']) >= 3 and any(message in s.message for s in drv.diag)
+
+    try:
+        spin_until(rclpy_context, [sim, drv.node], done)
+    finally:
+        sim.destroy_node()
+        drv.node.destroy_node()
+    assert not any(any(m.data) for m in drv.got['image'])  # blank images, no exception
+    assert bool(drv.got['truth']) == truth_expected
+    for m in drv.got['truth']:
+        assert all(math.isfinite(c) for c in (m.point.x, m.point.y, m.point.z))
+    assert any(message in s.message and s.level == DiagnosticStatus.WARN for s in drv.diag)
+
+
+@pytest.mark.parametrize(
     'name, value',
     [
         ('rate', 0.0),
