@@ -25,6 +25,8 @@ from ibvs_ilqg_ros.feature import (
 )
 from ibvs_sim_ros.render import render
 
+from ibvs_ilqg_ros import feature
+
 PAPER_K = camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = camera_matrix(525.0, 520.0, 319.5, 239.5)
 
@@ -265,3 +267,19 @@ def test_random_small_images_never_raise_nor_give_a_centroid_off_the_image():
             assert np.isfinite([blob.u, blob.v, blob.area]).all()
             assert -0.5 <= blob.u <= w - 0.5 and -0.5 <= blob.v <= h - 0.5, (blob, img.shape)
     assert found > 100  # the loop did exercise detections
+
+
+@pytest.mark.parametrize('coarse_factor', [3, 7, 16])
+def test_coarse_search_is_exact_on_image_sizes_that_are_not_whole_cells(coarse_factor):
+    rng = np.random.default_rng(7)
+    plain = default_config(roi_half_size=0, coarse_factor=1, min_area=1.0, min_circularity=0.0)
+    coarse = dataclasses.replace(plain, coarse_factor=coarse_factor)
+    for _ in range(20):
+        img = np.zeros((479, 637), np.uint8)
+        for _ in range(6):  # blobs of every size, single pixels included, the last rows too
+            centre = (int(rng.integers(1, 636)), int(rng.integers(1, 478)))
+            cv2.circle(img, centre, int(rng.integers(0, 6)), 255, -1)
+        want = sorted((b.u, b.v, b.area) for b in feature._search_frame(img, plain))
+        got = sorted((b.u, b.v, b.area) for b in feature._search_frame(img, coarse))
+        assert len(got) == len(want) >= 1
+        np.testing.assert_allclose(got, want, atol=1e-9)

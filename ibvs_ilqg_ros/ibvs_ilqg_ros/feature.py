@@ -286,18 +286,18 @@ def _search_frame(gray: np.ndarray, config: DetectorConfig) -> list[Blob]:
         return _blobs_in(gray, binary, 0, 0, config)[0]
     h, w = gray.shape
     hs, ws = -(-h // f), -(-w // f)
-    sx, sy = w / ws, h / hs
+    if (hs * f, ws * f) != (h, w):  # pad to whole cells: INTER_AREA is then an exact box mean
+        binary = cv2.copyMakeBorder(binary, 0, hs * f - h, 0, ws * f - w, cv2.BORDER_CONSTANT)
+    # max-pooling: a cell holding one foreground pixel averages to >= 255 / 256, rounded to 1
     coarse = cv2.resize(binary, (ws, hs), interpolation=cv2.INTER_AREA)
     n, _, stats, _ = cv2.connectedComponentsWithStats((coarse > 0).astype(np.uint8), connectivity=8)
     found: dict[tuple[int, int, int, int], Blob] = {}
     for k in range(1, n):
         cx, cy, cw, ch, cells = (int(s) for s in stats[k])
-        if cells * sx * sy < config.min_area:  # the cells cover every foreground pixel
+        if cells * f * f < config.min_area:  # the cells cover every foreground pixel
             continue
-        x0 = max(0, math.floor(cx * sx) - 2)
-        y0 = max(0, math.floor(cy * sy) - 2)
-        x1 = min(w, math.ceil((cx + cw) * sx) + 2)
-        y1 = min(h, math.ceil((cy + ch) * sy) + 2)
+        x0, y0 = max(0, cx * f - 2), max(0, cy * f - 2)
+        x1, y1 = min(w, (cx + cw) * f + 2), min(h, (cy + ch) * f + 2)
         for blob in _blobs_in(gray, binary[y0:y1, x0:x1], x0, y0, config)[0]:
             found[blob.bbox] = blob
     return list(found.values())
@@ -316,8 +316,8 @@ def detect(gray: np.ndarray, config: DetectorConfig, previous: Blob | None = Non
     """The feature in a mono8 image, or None when no blob qualifies.
 
     With ``previous`` and ``config.roi_half_size > 0`` the window around it is tried first;
-    its answer is kept only when it equals the whole-frame answer's choice would: the nearest
-    blob lies within half the window and no component crosses the window's edge.
+    its answer is kept only when the whole-frame search must choose the same blob: the nearest
+    one lies within half the window and no component crosses the window's edge.
     """
     if not (isinstance(gray, np.ndarray) and gray.dtype == np.uint8 and gray.ndim == 2):
         raise ImageFormatError(
