@@ -47,6 +47,8 @@ FEATURE = np.array([0.0, 0.0])  # world (X, Z) of the ground feature
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--N', type=int, default=20, help='prediction steps (default 20)')
+    ap.add_argument('--mode', choices=('paper', 'robust'), default=None,
+                    help="controller mode (default: config/controller.yaml's)")
     ap.add_argument('--steps', type=int, default=200, help='closed-loop steps to time')
     ap.add_argument('--warmup', type=int, default=5, help='first steps left out of the figures')
     ap.add_argument('--json', default='out/bench_controller_latency.json', help='JSON output')
@@ -69,9 +71,11 @@ def summary(values_ms: list[float]) -> dict[str, float]:
 class Bench:
     """The controller plus a node that plays camera, perception and robot base."""
 
-    def __init__(self, ctx: Context, N: int) -> None:
+    def __init__(self, ctx: Context, N: int, mode: str | None) -> None:
         overrides = [Parameter('N', value=N), Parameter('stop_at_goal', value=False),
                      Parameter('feature_timeout', value=5.0), Parameter('odom_timeout', value=5.0)]
+        if mode is not None:
+            overrides.append(Parameter('mode', value=mode))
         self.node = ControllerNode(context=ctx, parameter_overrides=overrides)
         self.io = rclpy.create_node('bench_controller_io', context=ctx)
         self.info_pub = self.io.create_publisher(CameraInfo, cv.CAMERA_INFO, 10)
@@ -136,7 +140,7 @@ def run(args: argparse.Namespace) -> dict:
     ctx = Context()
     rclpy.init(context=ctx)
     try:
-        bench = Bench(ctx, args.N)
+        bench = Bench(ctx, args.N, args.mode)
         try:
             return loop(bench, args)
         finally:
@@ -172,6 +176,8 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
     err = np.asarray(final) - np.array([0.0, 0.35, math.pi / 4])
     return {
         'N': args.N,
+        'mode': bench.node._mpc.config.mode,
+        'constraints': bench.node._mpc.config.constraints,
         'T': T,
         'steps': len(latency),
         'executor': 'SingleThreadedExecutor, in-process',
@@ -192,8 +198,9 @@ def report(result: dict) -> None:
             print(f'{name:>9}: median {s["median_ms"]:7.3f} ms   p99 {s["p99_ms"]:7.3f} ms   '
                   f'max {s["max_ms"]:7.3f} ms')
 
-    print(f'controller_node latency, feature in -> cmd_vel out, N = {result["N"]}, '
-          f'{result["steps"]} closed-loop steps ({result["executor"]})')
+    print(f'controller_node latency, feature in -> cmd_vel out, N = {result["N"]}, mode '
+          f'{result["mode"]} ({result["constraints"]}), {result["steps"]} closed-loop steps '
+          f'({result["executor"]})')
     line('latency', result['latency'])
     line('solve', result['solve'])
     line('overhead', result['overhead'])
@@ -217,7 +224,7 @@ def plot(result: dict, path: str) -> None:
         ax.axvline(s[q], color='k', linestyle=style, label=f'{q[:-3]} {s[q]:.2f} ms')
     ax.set_xlabel('feature -> cmd_vel latency (ms)')
     ax.set_ylabel('steps')
-    ax.set_title(f'controller_node, N = {result["N"]}')
+    ax.set_title(f'controller_node, N = {result["N"]}, mode {result["mode"]}')
     ax.legend()
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)

@@ -232,7 +232,8 @@ class ControllerNode(Node):
         self._worker.start()
         self.get_logger().info(
             f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
-            f'N={config.N}, T={config.T}, cost {config.cost}, constraints {config.constraints}'
+            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}, '
+            f'constraints {config.constraints}'
         )
 
     # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
