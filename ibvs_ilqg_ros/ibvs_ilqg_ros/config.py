@@ -224,3 +224,6 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'al_phi', 1.0, math.inf)
     _check_int(cfg, 'al_iterations', 1, 1000)
     _check_float(cfg, 'al_tol_px', 0.0, math.inf)
+    if cfg.mode == 'robust' and cfg.constraints != 'box':
+        raise _value_error('constraints', cfg.constraints,
+                           "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")

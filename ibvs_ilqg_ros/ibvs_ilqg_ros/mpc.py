@@ -21,6 +21,7 @@ from .conventions import wrap_angle
 from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost
 from .ilqg import IlqgResult, IlqgSettings, solve
 from .model import ErrorModel, check_state
+from .visibility import VisibilityTerm, max_violation, solve_visible
 
 
 @dataclass
@@ -39,6 +40,10 @@ class MpcResult:
     success: bool  # False on a failed solve: then u is a safe stop, not the plan
     solve_time_s: float
     message: str
+    # issue 4: the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
+    # and whether it satisfies the bounds within al_tol_px (robust mode; paper: reported only)
+    visibility_violation: float = math.nan
+    feasible: bool = True
 
 
 def make_cost(config: ControllerConfig) -> Cost:
@@ -100,12 +105,17 @@ class MpcController:
         self._eta = np.zeros((N, 2))
         self._mu = self._config.mu_init
         self._delta = 1.0
+        if getattr(self, '_vis', None) is not None:
+            self._vis.reset()
 
     def _build(self) -> None:
         c = self._config
         self._model = ErrorModel(c.T, c.h, c.target)
         self._cost = make_cost(c)
         self._target = np.asarray(c.target, dtype=float)
+        self._bounds = c.image_bounds()
+        self._vis = (VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu)
+                     if c.mode == 'robust' else None)
         self.reset()
 
     def _apply_pending(self) -> None:
@@ -135,18 +145,15 @@ class MpcController:
         c = self._config
         e0 = self.error(state)
         if c.constraints == 'box':
-            res = solve(self._model, self._cost, e0, self._us, make_settings(c),
-                        self._mu, self._delta, c.u_min, c.u_max)
-            iterations = res.iterations
+            res, iterations = self._solve_box(e0)
         else:
             res, iterations = self._solve_dual(e0)
         if not res.success:
             # a cold start from zero inputs is always a valid rollout (e stays put)
             self.reset()
             if c.constraints == 'box':
-                res = solve(self._model, self._cost, e0, self._us, make_settings(c),
-                            self._mu, self._delta, c.u_min, c.u_max)
-                iterations += res.iterations
+                res, more = self._solve_box(e0)
+                iterations += more
             else:
                 res, more = self._solve_dual(e0)
                 iterations += more
@@ -159,10 +166,13 @@ class MpcController:
                 self._lam = np.vstack((self._lam[1:], self._lam[-1:]))
                 self._eta = np.vstack((self._eta[1:], self._eta[-1:]))
             self._mu, self._delta = res.mu, res.delta
+            if self._vis is not None and c.warm_start:
+                self._vis.shift()
         else:
             u = np.zeros(2)
             self.reset()
         states = res.states + self._target
+        vis_excess = max_violation(states[1:], self._bounds) if len(states) > 1 else -math.inf
         return MpcResult(
             u=u,
             u_unclamped=u_plan,
@@ -176,7 +186,20 @@ class MpcController:
             success=bool(res.success and np.all(np.isfinite(u_plan))),
             solve_time_s=time.perf_counter() - t0,
             message=res.message,
+            visibility_violation=vis_excess,
+            feasible=bool(vis_excess <= c.al_tol_px),
         )
+
+    def _solve_box(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
+        """Box-constrained iLQG; in robust mode with the pixel bounds (visibility.py)."""
+        c = self._config
+        if self._vis is not None:
+            return solve_visible(self._model, self._cost, self._vis, e0, self._us,
+                                 make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
+                                 c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+        res = solve(self._model, self._cost, e0, self._us, make_settings(c),
+                    self._mu, self._delta, c.u_min, c.u_max)
+        return res, res.iterations
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
         """The paper's scheme (SPEC 5): L2 dual updates, each after up to L1 iLQG iterations.

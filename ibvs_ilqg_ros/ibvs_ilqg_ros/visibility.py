@@ -236,6 +236,10 @@ class VisibilityTerm:
         val, grad, hess = self._terms((e + self.target)[None, :], slice(-1, None))
         return TerminalDerivatives(float(val[0]), grad[0], hess[0])
 
+    def reset(self) -> None:
+        """Forget the multipliers (with the controller's warm start)."""
+        self.lam[:] = 0.0
+
     def update_multipliers(self, states_e: np.ndarray) -> None:
         """ALTRO's dual ascent on the plan's states ``(N+1, 3)`` (row 0 stays zero)."""
         self.lam = al_update(states_e + self.target, self.lam, self.mu, self.bounds)
@@ -248,3 +252,38 @@ class VisibilityTerm:
     def violation(self, states_e: np.ndarray) -> float:
         """Largest pixel-bound excess (px) of the plan's predicted states 1..N."""
         return max_violation(states_e[1:] + self.target, self.bounds)
+
+
+def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.ndarray,
+                  settings, mu: float, delta: float, u_min, u_max, outer: int, mu0: float,
+                  phi: float, tol_px: float):  # -> tuple[ilqg.IlqgResult, int]
+    """Box-constrained iLQG with the pixel bounds by augmented Lagrangian (ALTRO's outer loop).
+
+    Up to ``outer`` inner solves; after each one whose plan exceeds the bounds by more than
+    ``tol_px`` the multipliers take a dual-ascent step and the penalty grows by ``phi``. The
+    multipliers persist between control steps (the caller shifts them); the penalty restarts
+    at ``mu0``. Returns the last successful inner result, its cost being the base cost, and
+    the number of iLQG iterations.
+    """
+    from ibvs_ilqg_ros.cost import SumCost, trajectory_cost
+    from ibvs_ilqg_ros.ilqg import solve
+
+    cost = SumCost(base_cost, vis)
+    vis.mu = mu0
+    best = None
+    iterations = 0
+    for _ in range(outer):
+        res = solve(model, cost, e0, us, settings, mu, delta, u_min, u_max)
+        iterations += res.iterations
+        if not res.success:
+            break
+        best = res
+        us, mu, delta = res.inputs, res.mu, res.delta
+        if vis.violation(res.states) <= tol_px:
+            break
+        vis.update_multipliers(res.states)
+        vis.mu *= phi
+    if best is None:
+        return res, iterations
+    best.cost = trajectory_cost(base_cost, best.states, best.inputs)
+    return best, iterations

@@ -1,0 +1,92 @@
+"""Robust mode (issue 4): the pixel bounds inside iLQG, the mode switch, infeasibility reports."""
+
+import math
+
+import numpy as np
+import pytest
+from ibvs_ilqg_ros.mpc import MpcController
+
+from ibvs_ilqg_ros import closed_loop as cl
+from ibvs_ilqg_ros import visibility as vis
+from ibvs_ilqg_ros.config import ControllerConfig
+
+
+def test_presets_and_mode_validation():
+    paper = ControllerConfig.for_mode('paper')
+    robust = ControllerConfig.for_mode('robust')
+    assert paper.mode == 'paper' and paper.constraints == 'dual' and paper.WN == 2.0
+    assert robust.mode == 'robust' and robust.constraints == 'box' and robust.WN > 100.0
+    assert ControllerConfig.for_mode('robust', N=30).N == 30
+    with pytest.raises(ValueError, match='mode'):
+        ControllerConfig.for_mode('fast')
+    with pytest.raises(ValueError, match='mode'):
+        ControllerConfig(mode='fast')
+    with pytest.raises(ValueError, match='constraints'):
+        ControllerConfig.for_mode('robust', constraints='dual')
+    with pytest.raises(ValueError, match='margin'):
+        ControllerConfig(margin=-1.0)
+    with pytest.raises(ValueError, match='fx'):
+        ControllerConfig(fx=0.0)
+    with pytest.raises(ValueError, match='al_iterations'):
+        ControllerConfig(al_iterations=0)
+    b = ControllerConfig(fx=500.0, fy=510.0, cx=300.0, cy=200.0, margin=12.0).image_bounds()
+    assert (b.fx, b.fy, b.cx, b.cy, b.margin) == (500.0, 510.0, 300.0, 200.0, 12.0)
+
+
+def test_visibility_term_derivatives_in_error_coordinates():
+    """The cost term over errors e = X - X*: FD gradient, row 0 (current state) is free."""
+    target = np.array(cl.PAPER_TARGET)
+    term = vis.VisibilityTerm(vis.ImageBounds(), target, N=4, mu=0.3)
+    rng = np.random.default_rng(5)
+    e = rng.uniform(-0.8, 0.8, (4, 3))
+    term.lam[:] = rng.uniform(0.0, 1.0, term.lam.shape)
+    d = term.stage(e, np.zeros((4, 2)))
+    assert d.value[0] == 0.0 and not np.any(d.le[0])
+    for k in range(1, 4):
+        for i in range(3):
+            dp, dm = e.copy(), e.copy()
+            dp[k, i] += 1e-6
+            dm[k, i] -= 1e-6
+            num = (term.stage_value(dp, None)[k] - term.stage_value(dm, None)[k]) / 2e-6
+            assert num == pytest.approx(d.le[k, i], rel=1e-5, abs=1e-5)
+    t = term.terminal(e[-1])
+    assert t.value == pytest.approx(term.terminal_value(e[-1]))
+
+
+def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it():
+    """The same cost without the bounds drives the feature out of the image from this start."""
+    robust = ControllerConfig.for_mode('robust')
+    unconstrained = robust.replace(mode='paper')  # identical but for the visibility bounds
+    bounds = robust.image_bounds()
+    start = (0.115, 0.203, 1.041)  # start 8 of evaluate_controller.py's seed 0
+    free = cl.run(MpcController(unconstrained), start, cl.LoopConfig(time_limit_s=20))
+    kept = cl.run(MpcController(robust), start, cl.LoopConfig(time_limit_s=20))
+    assert not free.in_view_all
+    assert max(vis.max_violation(r.state, bounds) for r in free.records) > 20.0  # px beyond
+    assert kept.in_view_all and kept.success
+    assert kept.final_error_px < 1.0 and kept.final_error_deg < 0.3
+    # the plant moves in exact arcs, the plan in Euler steps: a pixel or two into the margin
+    assert max(vis.max_violation(r.state, bounds) for r in kept.records) < 5.0
+
+
+def test_mode_switch_at_run_time():
+    ctl = MpcController(ControllerConfig.for_mode('paper'))
+    state = np.array([-0.45, 0.2, 0.3])  # px = 564: close to the right edge (630 px)
+    r_paper = ctl.solve(state)
+    ctl.set_config(ControllerConfig.for_mode('robust'))
+    assert ctl.config.mode == 'robust'
+    r_robust = ctl.solve(state)
+    assert r_paper.success and r_robust.success
+    assert math.isfinite(r_paper.visibility_violation)  # reported in both modes
+    assert r_robust.feasible and r_robust.visibility_violation <= ctl.config.al_tol_px
+    assert r_robust.inputs.shape == (ctl.config.N, 2)
+
+
+def test_infeasible_bounds_are_reported():
+    """Far outside the image no bounded input brings the feature back in one step."""
+    cfg = ControllerConfig.for_mode('robust')
+    state = np.array([-1.3, 0.2, 0.0])  # px = 1025, the bound is 630
+    res = MpcController(cfg).solve(state)
+    assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= 1.0)
+    assert not res.feasible
+    assert res.visibility_violation > cfg.al_tol_px
