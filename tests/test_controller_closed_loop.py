@@ -17,10 +17,11 @@ import time
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.controller_node import ControllerNode, build_config
+from ibvs_ilqg_ros.controller_node import ControllerNode, build_config, goal_tolerance
 from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.perception_node import PerceptionNode
 from ibvs_ilqg_ros.ros_params import load_defaults
+from ibvs_ilqg_ros.supervisor import GoalLatch
 from ibvs_sim_ros.sim_node import SimNode
 from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
 from rclpy.executors import SingleThreadedExecutor
@@ -29,24 +30,34 @@ from rclpy.parameter import Parameter
 from ibvs_ilqg_ros import conventions as cv
 
 START = (0.5, 0.1, 0.0)
+TARGET = (0.0, 0.35, math.pi / 4)
 FX = -542.5
 STEPS = 45
 COMPARED = {'constraints': 'box'}  # controller parameters of the comparison run
 
 
 def reference(steps: int, overrides: dict) -> np.ndarray:
-    """States (x, y, theta) of the ROS-free loop: exact feature measurement, exact arcs."""
+    """States (x, y, theta) of the ROS-free loop: exact feature measurement, exact arcs.
+
+    The core's MpcController with the node's configuration and its goal test (stop inside the
+    goal tolerance, resume beyond the resume tolerance).
+    """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
+    values = {**defaults, **overrides}
     K = cv.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config({**defaults, **overrides}, defaults, K, (640, 480))  # as the node
+    cfg = build_config(values, defaults, K, (640, 480))  # as the node
     mpc = MpcController(cfg)
+    goal = GoalLatch(goal_tolerance(values))
     feature = np.zeros(2)
     pose = pose_from_paper_state(np.array(START), feature, cfg.h)
     states = []
     for _ in range(steps):
         s = paper_state(pose, feature, cfg.h)
         states.append(s)
-        u = mpc.solve(s).u
+        e = s - np.array(cfg.target)
+        at_goal = goal.update(float(np.hypot(FX * e[0], FX * e[1])),
+                              math.degrees(abs(cv.wrap_angle(e[2]))))
+        u = np.zeros(2) if at_goal else mpc.solve(s).u
         pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
     return np.array(states)
 
@@ -114,6 +125,33 @@ def test_lockstep_closed_loop_matches_the_core_loop(rclpy_context):
     assert err_px.max() < 0.5, f'image-plane tracks differ by {err_px.max():.3f} px'
     assert err_deg.max() < 0.05, f'headings differ by {err_deg.max():.4f} deg'
     assert ros[-1, 1] > ros[0, 1] + 0.08, 'the robot approached the feature (y grows)'
+
+
+def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
+    """Issue 7's closed loop: from the paper's start to its target, the feature always in view."""
+    steps, robust = 120, {'mode': 'robust'}
+    loop = Loop(rclpy_context, lockstep_timeout=10.0, controller=robust)
+    try:
+        assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
+        counts = dict(loop.sim.counts)
+        misses = loop.controller.odom_sync_misses
+        at_goal = loop.controller._goal.at_goal
+    finally:
+        loop.close()
+    assert counts['lockstep_timeouts'] == 0 and misses == 0
+    assert_bounded(loop.cmds)
+    ros = np.array([[m.point.x, m.point.y, m.point.z] for m in loop.truth[:steps]])
+    px = 320.0 + FX * ros[:, 0]
+    py = 240.0 + FX * ros[:, 1]
+    assert np.all((px >= 0) & (px <= 640) & (py >= 0) & (py <= 480)), 'feature left the image'
+    e = ros[-1] - np.array(TARGET)
+    err_px, err_deg = math.hypot(FX * e[0], FX * e[1]), math.degrees(abs(e[2]))
+    assert at_goal and err_px < 1.0 and err_deg < 0.5, (err_px, err_deg)
+    ref = reference(steps, robust)
+    diff = np.abs(ros[:, :2] - ref[:, :2]).max() * abs(FX)
+    e_ref = ref[-1] - np.array(TARGET)
+    assert diff < 2.0, f'the ROS loop and the core loop differ by {diff:.3f} px'
+    assert math.hypot(FX * e_ref[0], FX * e_ref[1]) < 1.0
 
 
 def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):

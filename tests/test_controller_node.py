@@ -360,6 +360,25 @@ def test_non_finite_success_is_treated_as_failure(rig):
     assert 'non-finite' in {kv.key: kv.value for kv in rig.last_status().values}['fallback']
 
 
+def test_infeasible_plan_is_applied_but_reported(rig):
+    rig.camera_info()
+    real_solve = rig.node._mpc.solve
+
+    def infeasible(state):
+        res = real_solve(state)
+        res.feasible, res.visibility_violation = False, 42.0
+        return res
+
+    rig.node._mpc.solve = infeasible
+    cmd = rig.step(START)
+    assert_safe(cmd)
+    assert cmd.linear.x > 0.0, 'the plan is still the best there is: applied'
+    status = rig.last_status()
+    values = {kv.key: kv.value for kv in status.values}
+    assert status.level == DiagnosticStatus.WARN and 'infeasible' in status.message
+    assert values['visibility_violation_px'] == '42.000' and values['infeasible_plans'] == '1'
+
+
 def test_runtime_parameter_changes(rig):
     rig.camera_info()
     rig.step(START)

@@ -212,6 +212,7 @@ class ControllerNode(Node):
         self._stop = False
         self._diag_last = (-math.inf, None)
         self.odom_sync_misses = 0  # features answered with odometry older than them
+        self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = cv.FEATURE if self._values['input'] == 'pixels' else cv.FEATURE_NORMALIZED
@@ -451,7 +452,17 @@ class ControllerNode(Node):
             converged=str(result.converged),
             u=f'({u[0]:.4f}, {u[1]:.4f})',
         )
-        if at_goal:
+        # issue 4: a plan that leaves the image is applied (it is the best there is) but never
+        # silently: WARN with its excess, and a count for the run's statistics
+        violation = result.visibility_violation
+        if math.isfinite(violation):
+            info['visibility_violation_px'] = f'{violation:.3f}'
+        if not result.feasible:
+            self.infeasible_plans += 1
+            info['infeasible_plans'] = str(self.infeasible_plans)
+            self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
+        elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
