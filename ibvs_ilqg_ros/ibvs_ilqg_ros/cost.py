@@ -9,6 +9,7 @@ without touching the solver. Weights are diagonal (SPEC 6). No rclpy import.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -137,7 +138,7 @@ class LorentzianCost:
 
     def terminal_value(self, e: np.ndarray) -> float:
         q = float(e * e @ self.W1)
-        return q + self.WN * float(np.log(q + self.r))
+        return q + self.WN * math.log(q + self.r) if math.isfinite(q) else math.inf
 
     def stage(self, e: np.ndarray, u: np.ndarray) -> StageDerivatives:
         val, le, lee = self._rho(e, self.W2)
@@ -145,8 +146,22 @@ class LorentzianCost:
         return StageDerivatives(val + lu_val, le, lu, lee, luu, np.zeros((e.shape[0], 2, 3)))
 
     def terminal(self, e: np.ndarray) -> TerminalDerivatives:
-        val, le, lee = self._rho(e[None, :], self.WN)
-        return TerminalDerivatives(float(val[0]), le[0], lee[0])
+        # one state: plain floats beat the vectorised _rho by about 3x
+        w0, w1, w2 = (float(w) for w in self.W1)
+        e0, e1, e2 = (float(x) for x in e)
+        g0, g1, g2 = 2.0 * w0 * e0, 2.0 * w1 * e1, 2.0 * w2 * e2
+        q = w0 * e0 * e0 + w1 * e1 * e1 + w2 * e2 * e2
+        qr = q + self.r
+        a = 1.0 + self.WN / qr
+        b = -self.WN / (qr * qr)
+        hess = np.array([
+            [2.0 * a * w0 + b * g0 * g0, b * g0 * g1, b * g0 * g2],
+            [b * g1 * g0, 2.0 * a * w1 + b * g1 * g1, b * g1 * g2],
+            [b * g2 * g0, b * g2 * g1, 2.0 * a * w2 + b * g2 * g2],
+        ])
+        return TerminalDerivatives(
+            q + self.WN * math.log(qr), np.array([a * g0, a * g1, a * g2]), hess
+        )
 
 
 class InputDualTerm:

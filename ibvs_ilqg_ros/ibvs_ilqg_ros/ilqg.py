@@ -71,7 +71,7 @@ class IlqgResult:
     states: np.ndarray  # (N+1, 3) errors e
     inputs: np.ndarray  # (N, 2)
     cost: float
-    iterations: int  # backward passes run
+    iterations: int  # iterations run (a pass redone after a non-PD Q_uu is not counted)
     accepted: int  # accepted iterations
     mu: float  # regularisation at exit (warm start for the next solve)
     delta: float  # regularisation step at exit
@@ -375,7 +375,7 @@ def solve(
     """Minimise ``J = sum l_k + l_N`` (SPEC 3) over inputs from the initial guess ``us`` (N, 2).
 
     With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
-    Stops after ``settings.max_iterations`` backward passes or earlier on convergence: relative
+    Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative
     cost reduction below ``tol_cost``, step below ``tol_grad`` or no expected reduction left.
     An accepted iteration never increases the cost.
     """
