@@ -186,32 +186,32 @@ def random_states(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
-def trajectory_states(n: int, time_limit_s: float) -> np.ndarray:
-    """The first ``n`` states of the paper's closed loop (Lorentzian, box, N = 20, exact plant)."""
-    if n <= 1:
-        return np.array([cl.PAPER_START], dtype=float)[:n]
-    res = cl.run(MpcController(ControllerConfig()), cl.PAPER_START,
-                 cl.LoopConfig(time_limit_s=time_limit_s))
-    states = res.states()
-    if len(states) > n:  # spread the samples over the whole run, keep them in order
-        states = states[np.linspace(0, len(states) - 1, n).round().astype(int)]
-    return states
+def trajectory_states(time_limit_s: float, config: ControllerConfig) -> np.ndarray:
+    """Every state of the closed loop from the paper's start (exact plant) of ``config``'s
+    controller, until it settles or ``time_limit_s``: the states that problem meets in use."""
+    res = cl.run(MpcController(config), cl.PAPER_START, cl.LoopConfig(time_limit_s=time_limit_s))
+    return res.states()
 
 
 # --- solver benchmark ----------------------------------------------------------------------
 
 
-def bench_problem(prob: dict, N: int, traj: np.ndarray, rand: np.ndarray, n_random: int,
-                  seed: int) -> dict:
-    """All solvers of one problem at horizon N on the same states; per-state records."""
+def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.ndarray,
+                  n_random: int, seed: int) -> dict:
+    """All solvers of one problem at horizon N on the same states; per-state records.
+
+    Every solver solves every trajectory state in sequence (so each warm start is one control
+    step old, as in use) and is timed there; the costlier optimality checks (IPOPT polish and
+    several starts) run at ``n_eval`` of them, evenly spread, and at every random state.
+    """
     cfg = prob['config'].replace(N=N)
     ref = IpoptReference(cfg, prob['bounds'])
     ctls = {name: MpcController(cfg.replace(**chg)) for name, chg in prob['solvers'].items()}
-    rec: dict[str, dict[str, list]] = {
-        name: {k: [] for k in ('solve_ms', 'cost', 'gap_local', 'gap_best', 'violation',
-                               'pixel_violation', 'iterations', 'success', 'kind')}
-        for name in [prob['ipopt'], *ctls]
-    }
+    keys = ('solve_ms', 'cost', 'gap_local', 'gap_best', 'violation', 'pixel_violation',
+            'iterations', 'success', 'kind', 'evaluated')
+    rec: dict[str, dict[str, list]] = {name: {k: [] for k in keys}
+                                       for name in [prob['ipopt'], *ctls]}
+    chosen = set(np.linspace(0, len(traj) - 1, min(n_eval, len(traj))).round().astype(int))
     seqs = [('trajectory', traj, True), ('random', rand, False)]
     for kind, states, warm in seqs:
         ref.reset()
@@ -222,24 +222,26 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, rand: np.ndarray, n_rand
                 ref.reset()
                 for c in ctls.values():
                     c.reset()
+            evaluate = not warm or i in chosen
             own = ref.solve_warm(s)
             ours = {}
             for name, c in ctls.items():
                 r = c.solve(s)
                 u = np.clip(r.inputs, cfg.u_min, cfg.u_max)
-                ours[name] = (r, u, plan_cost(cfg, s, u), ref.polish(s, u))
-            cands = [own] + [p for (_, _, _, p) in ours.values()]
-            cands = [c for c in cands if c.success and ref.feasible(s, c.inputs)]
-            more = ref.best_of_starts(s, None, n_random=n_random, seed=seed + 7919 * i)
-            if more.success and ref.feasible(s, more.inputs):
-                cands.append(more)
-            j_best = min((c.cost for c in cands), default=math.nan)
-            _append(rec[prob['ipopt']], kind, 1e3 * own.solve_time_s, own.cost,
+                ours[name] = (r, plan_cost(cfg, s, u), ref.polish(s, u) if evaluate else None)
+            j_best = math.nan
+            if evaluate:
+                cands = [own] + [p for (_, _, p) in ours.values()]
+                cands.append(ref.best_of_starts(s, None, n_random=n_random, seed=seed + 7919 * i))
+                feasible = [c.cost for c in cands if c.success and ref.feasible(s, c.inputs)]
+                j_best = min(feasible, default=math.nan)
+            _append(rec[prob['ipopt']], kind, evaluate, 1e3 * own.solve_time_s, own.cost,
                     0.0, relative_gap(own.cost, j_best), own.max_violation,
                     _pix(ref, cfg, s, own.errors), own.iterations, own.success)
-            for name, (r, _, j, pol) in ours.items():
-                gap_local = relative_gap(j, pol.cost) if pol.success else math.nan
-                _append(rec[name], kind, 1e3 * r.solve_time_s, j, gap_local,
+            for name, (r, j, pol) in ours.items():
+                gap_local = relative_gap(j, pol.cost) if pol is not None and pol.success else (
+                    math.nan)
+                _append(rec[name], kind, evaluate, 1e3 * r.solve_time_s, j, gap_local,
                         relative_gap(j, j_best), r.max_violation,
                         _pix(ref, cfg, s, r.states - np.asarray(cfg.target)), r.iterations,
                         r.success)
@@ -253,28 +255,36 @@ def _pix(ref: IpoptReference, cfg: ControllerConfig, s: np.ndarray, errors: np.n
     return pixel_violation(np.asarray(errors)[1:] + np.asarray(cfg.target), ref.image_bounds)
 
 
-def _append(r: dict, kind: str, ms: float, cost: float, gl: float, gb: float, viol: float,
-            pix: float, it: int, ok: bool) -> None:
-    for key, val in (('kind', kind), ('solve_ms', ms), ('cost', cost), ('gap_local', gl),
+def _append(r: dict, kind: str, evaluated: bool, ms: float, cost: float, gl: float, gb: float,
+            viol: float, pix: float, it: int, ok: bool) -> None:
+    for key, val in (('kind', kind), ('evaluated', evaluated), ('solve_ms', ms), ('cost', cost),
+                     ('gap_local', gl),
                      ('gap_best', gb), ('violation', viol), ('pixel_violation', pix),
                      ('iterations', it), ('success', bool(ok))):
         r[key].append(val)
 
 
+def _ok_rate(gaps: np.ndarray) -> float:
+    """Fraction below the threshold; a failed polish (nan) counts as not ok."""
+    return float(np.mean(np.nan_to_num(gaps, nan=1.0) < LOCAL_GAP_TOL)) if gaps.size else math.nan
+
+
 def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
+    ev = np.asarray(r['evaluated'], dtype=bool)
+    kinds = np.asarray(r['kind'])
     gl = np.asarray(r['gap_local'], dtype=float)
     gb = np.asarray(r['gap_best'], dtype=float)
     ms = np.asarray(r['solve_ms'], dtype=float)
     out = {
         'n_states': len(ms),
+        'n_evaluated': int(ev.sum()),
         'solve_ms': stats(ms),
         'ratio_to_ipopt': float(np.median(ms) / ipopt_median_ms),
         'cost': stats(r['cost']) | {'mean': float(np.mean(r['cost']))},
-        'gap_local': None if is_ipopt else stats(gl),
-        'local_gap_ok_rate': 1.0 if is_ipopt else float(np.mean(np.nan_to_num(gl, nan=1.0)
-                                                               < LOCAL_GAP_TOL)),
-        'gap_best': stats(gb),
-        'best_gap_ok_rate': float(np.mean(np.nan_to_num(gb, nan=1.0) < LOCAL_GAP_TOL)),
+        'gap_local': None if is_ipopt else stats(gl[ev]),
+        'local_gap_ok_rate': 1.0 if is_ipopt else _ok_rate(gl[ev]),
+        'gap_best': stats(gb[ev]),
+        'best_gap_ok_rate': _ok_rate(gb[ev]),
         'max_violation_before_clamp': float(np.max(r['violation'])),
         'max_pixel_violation_px': (None if np.all(np.isnan(r['pixel_violation']))
                                    else float(np.nanmax(r['pixel_violation']))),
@@ -283,12 +293,11 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
         'success_rate': float(np.mean(r['success'])),
     }
     for kind in ('trajectory', 'random'):
-        idx = [i for i, k in enumerate(r['kind']) if k == kind]
-        if idx:
+        idx = kinds == kind
+        if idx.any():
             out[f'{kind}_solve_ms'] = stats(ms[idx])
             if not is_ipopt:
-                out[f'{kind}_local_gap_ok_rate'] = float(
-                    np.mean(np.nan_to_num(gl[idx], nan=1.0) < LOCAL_GAP_TOL))
+                out[f'{kind}_local_gap_ok_rate'] = _ok_rate(gl[idx & ev])
     return out
 
 
@@ -298,17 +307,22 @@ def run_solver_bench(args: argparse.Namespace) -> dict:
     include_robust = robust_available() and not args.no_robust
     if not include_robust:
         log('[bench] robust mode not available in the core (or --no-robust): skipped')
-    log(f'[bench] paper trajectory: {args.traj_states} states')
-    traj = trajectory_states(args.traj_states, args.traj_time)
     rand = random_states(args.random_states, args.seed, bounds)
     out: dict = {'machine': machine, 'horizons': list(args.horizons),
-                 'states': {'trajectory': len(traj), 'random': len(rand), 'seed': args.seed},
+                 'states': {'trajectory': args.traj_states, 'random': len(rand), 'seed': args.seed},
+                 'traj_time_s': args.traj_time,
                  'ipopt_options': {'tol': 1e-10, 'warm_start': 'previous solution shifted',
                                    'random_starts': args.ipopt_starts},
                  'local_gap_tol': LOCAL_GAP_TOL, 'solvers': {}, 'problems': {}}
     t0 = time.perf_counter()
     for prob in problems(include_robust):
+        if args.traj_states <= 1:  # smoke mode: the paper's start only, no loop to run
+            traj = np.array([cl.PAPER_START], dtype=float)[: args.traj_states]
+        else:
+            traj = trajectory_states(args.traj_time, prob['config'])
+        log(f'[bench] {prob["name"]}: closed-loop trajectory of {len(traj)} states')
         out['problems'][prob['name']] = {
+            'trajectory_states': len(traj),
             'ipopt': prob['ipopt'], 'solvers': list(prob['solvers']),
             'config': {k: getattr(prob['config'], k) for k in ('cost', 'T', 'W2', 'WN', 'r')},
             'pixel_bounds': prob['bounds'] is not None,
@@ -316,7 +330,8 @@ def run_solver_bench(args: argparse.Namespace) -> dict:
         for N in args.horizons:
             log(f'[bench] {prob["name"]}: N = {N} ({len(traj) + len(rand)} states, '
                 f'{time.perf_counter() - t0:.0f} s so far)')
-            rec = bench_problem(prob, N, traj, rand, args.ipopt_starts, args.seed)
+            rec = bench_problem(prob, N, traj, args.traj_states, rand, args.ipopt_starts,
+                                args.seed)
             ip_med = float(np.median(rec[prob['ipopt']]['solve_ms']))
             for name, r in rec.items():
                 s = summarise_solver(r, ip_med, name == prob['ipopt'])
@@ -337,8 +352,11 @@ def solver_markdown(res: dict, command: str) -> str:
         '',
         f'Machine: {machine_line(m)}. Run time {res["elapsed_s"]:.0f} s.',
         '',
-        f'States: {res["states"]["trajectory"]} of the paper\'s closed-loop trajectory (solved in '
-        'sequence, each solver warm-started from its own previous solution) + '
+        'States: every state of the closed loop from the paper\'s start of the problem\'s own '
+        'controller (`paper`: box iLQG, Lorentzian, N = 20; `robust`: the robust mode; until it '
+        f'settles or {res["traj_time_s"]:g} s), solved in sequence, each solver warm-started from '
+        'its own previous solution and timed at every state, the gaps evaluated at '
+        f'{res["states"]["trajectory"]} of them evenly spread; + '
         f'{res["states"]["random"]} seeded random valid states (seed {res["states"]["seed"]}, '
         'each solver cold). Cost = OUR cost of the (clamped) plan, eq (9) rolled out from e0. '
         'Gaps are relative, (J - J_ref) / max(|J_ref|, 1): *local* = to IPOPT polished from our '
@@ -352,7 +370,8 @@ def solver_markdown(res: dict, command: str) -> str:
     for pname, p in res['problems'].items():
         lines += [f'### Problem `{pname}` (cost {p["config"]["cost"]}, T = {p["config"]["T"]}, '
                   f'W2 = {p["config"]["W2"]}, WN = {p["config"]["WN"]}'
-                  f'{", pixel bounds" if p["pixel_bounds"] else ""})', '',
+                  f'{", pixel bounds" if p["pixel_bounds"] else ""}; '
+                  f'{p["trajectory_states"]} trajectory states)', '',
                   '| N | solver | median ms (traj / random) | p95 ms | max ms | ratio to IPOPT '
                   '| local gap ok (traj / random) | local gap median / max '
                   '| best gap median / max | violation | iterations median / max | median cost |',
@@ -563,8 +582,9 @@ def main(argv: list[str] | None = None) -> int:
                     help='smoke mode: 2 states, N = 20; closed loop: 2 starts, 15 s')
     ap.add_argument('--horizons', type=lambda s: tuple(int(x) for x in s.split(',')),
                     default=HORIZONS, help='comma list of N (default 5,10,20,30,50)')
-    ap.add_argument('--traj-states', type=int, default=60,
-                    help='states sampled from the paper\'s closed-loop trajectory')
+    ap.add_argument('--traj-states', type=int, default=40,
+                    help='trajectory states where the optimality gaps are evaluated (all are '
+                         'solved and timed)')
     ap.add_argument('--traj-time', type=float, default=45.0, help='length of that run (s)')
     ap.add_argument('--random-states', type=int, default=40, help='seeded random states')
     ap.add_argument('--ipopt-starts', type=int, default=2,
