@@ -1,0 +1,66 @@
+"""Building the Simulator from sim_node's parameters, and the checks ranges cannot express.
+
+ROS-free (a plain dict of parameter values), so start-up validation is testable without a node;
+every error names the parameter, as a start-up refusal must (issue 5).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ibvs_ilqg_ros import conventions as cv
+from ibvs_sim_ros.robot import Limits
+from ibvs_sim_ros.simulator import Camera, Simulator
+from ibvs_sim_ros.world import Pose, pose_from_paper_state
+
+
+def validate(cfg: dict[str, Any]) -> None:
+    """Checks beyond ranges, raising ValueError that names the parameter."""
+    for name in ('fx', 'fy'):
+        if cfg[name] == 0.0:
+            raise ValueError(f'parameter {name!r} = 0.0: must be non-zero')
+    for name in ('initial_state', 'initial_pose'):
+        if len(cfg[name]) != 3:
+            raise ValueError(f'parameter {name!r} = {cfg[name]!r}: needs 3 values')
+    f = cfg['features']
+    if len(f) < 2 or len(f) % 2:
+        raise ValueError(f'parameter features = {f!r}: needs X, Z pairs (an even count >= 2)')
+    if cfg['initial_state_source'] == 'paper' and not cfg['initial_state'][1] > 0.0:
+        raise ValueError(
+            f'parameter initial_state = {cfg["initial_state"]!r}: y must be > 0 '
+            '(the feature below the horizon, SPEC 1)'
+        )
+
+
+def build_simulator(cfg: dict[str, Any]) -> Simulator:
+    """The Simulator a validated parameter set describes."""
+    validate(cfg)
+    features = [cfg['features'][i : i + 2] for i in range(0, len(cfg['features']), 2)]
+    h = cfg['camera_height']
+    if cfg['initial_state_source'] == 'paper':
+        pose = pose_from_paper_state(cfg['initial_state'], features[0], h)
+    else:
+        pose = Pose(*(float(v) for v in cfg['initial_pose']))
+    camera = Camera(
+        K=cv.camera_matrix(cfg['fx'], cfg['fy'], cfg['cx'], cfg['cy']),
+        width=cfg['width'],
+        height=cfg['height'],
+        encoding=cfg['encoding'],
+    )
+    sim = Simulator(pose, features, h, camera, limits_from(cfg), seed=cfg['seed'])
+    apply_camera_settings(sim.camera, cfg)
+    return sim
+
+
+def limits_from(cfg: dict[str, Any]) -> Limits:
+    """Hardware limits from the parameters."""
+    return Limits(cfg['v_max'], cfg['w_max'], cfg['a_max'], cfg['alpha_max'])
+
+
+def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
+    """The camera settings that may change at run time."""
+    camera.radius_px = float(cfg['disc_radius_px'])
+    camera.disc_radius_m = float(cfg['disc_radius_m'])
+    camera.background = int(cfg['background'])
+    camera.foreground = int(cfg['foreground'])
+    camera.noise_sigma = float(cfg['noise_sigma'])
