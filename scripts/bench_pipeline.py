@@ -255,8 +255,9 @@ def stream_run(out: Path, in_process: bool, rate: float, frames: int, console: C
             t_start = max(pr.frames)  # the window opens after this frame
         cpu0, w0 = system.cpu(), time.monotonic()
         n_end = n0 + frames
+        deadline = w0 + 3.0 * frames / rate + 60.0  # the frames stop if the robot loses them
         last = 0.0
-        while pr.n_frames() < n_end:
+        while pr.n_frames() < n_end and time.monotonic() < deadline:
             if system.crashed():
                 raise RuntimeError(f'crashed: {system.crashed()}')
             if time.monotonic() - last > 5.0:

@@ -589,7 +589,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--random-states', type=int, default=40, help='seeded random states')
     ap.add_argument('--ipopt-starts', type=int, default=2,
                     help='random IPOPT starts for the best-of-starts reference')
-    ap.add_argument('--starts', type=int, default=30, help='closed loop: seeded random starts')
+    ap.add_argument('--starts', type=int, default=50, help='closed loop: seeded random starts')
     ap.add_argument('--time-limit', type=float, default=60.0, help='closed loop: seconds per run')
     ap.add_argument('--success-px', type=float, default=1.0)
     ap.add_argument('--success-deg', type=float, default=1.0)

@@ -47,3 +47,27 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
     assert res['solvers']['ilqg_box']['N']['20']['max_violation_before_clamp'] <= 1e-9
     text = md.read_text()
     assert '<!-- solver:begin -->' in text and '| 20 | ilqg_box |' in text
+
+
+def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> None:
+    """IPOPT's objective is OUR cost of its plan; with pixel bounds its plan stays in view."""
+    sys.path.insert(0, str(ROOT / 'scripts'))
+    try:
+        from ipopt_reference import IpoptReference, plan_cost
+    finally:
+        sys.path.pop(0)
+    import numpy as np
+    from ibvs_ilqg_ros.config import ControllerConfig
+    from ibvs_ilqg_ros.visibility import ImageBounds, max_violation
+
+    cfg = ControllerConfig(N=10)
+    start = np.array([0.5, 0.1, 0.0])
+    sol = IpoptReference(cfg).solve(start)
+    assert sol.success, sol.status
+    assert sol.cost == pytest.approx(plan_cost(cfg, start, sol.inputs), abs=1e-12)
+    assert sol.objective == pytest.approx(sol.cost, rel=1e-7, abs=1e-7)
+    bounds = ImageBounds()
+    vis = IpoptReference(cfg, bounds).solve(start)
+    assert vis.success, vis.status
+    assert max_violation(vis.errors[1:] + np.asarray(cfg.target), bounds) <= 1e-6
+    assert np.all(np.abs(vis.inputs) <= 1.0) and vis.max_violation <= 1e-6
