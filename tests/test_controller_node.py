@@ -460,3 +460,53 @@ def test_timer_trigger(rig):
     moving = [c for c in rig.cmds if c.linear.x > 0.0]
     assert 4 <= len(moving) <= 10, f'{len(moving)} commands in 0.4 s at 20 Hz'
     assert all(math.isfinite(c.linear.x) and abs(c.linear.x) <= 1.0 for c in rig.cmds)
+
+
+def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
+    """Features at 100 Hz, a 0.2 s solve: callbacks keep running and the next solve answers the
+    newest feature, not the backlog."""
+    rig.camera_info()
+    rig.step(START)
+    real_solve = rig.node._mpc.solve
+
+    def slow(state):
+        time.sleep(0.2)
+        return real_solve(state)
+
+    rig.node._mpc.solve = slow
+    n_cmds, n_errors = len(rig.cmds), len(rig.errors)
+    stamps = []
+    for _ in range(50):  # 0.5 s of features, each with its odometry
+        stamp = rig.stamp()
+        stamps.append(stamp.sec + stamp.nanosec * 1e-9)
+        rig.odom(cv.yaw_from_theta(START[2]), stamp)
+        rig.feature(*START[:2], stamp)
+        rig.spin_for(0.01)
+    last_feature = rig.node._feature.stamp.nanoseconds * 1e-9
+    assert last_feature == pytest.approx(stamps[-1], abs=1e-6), 'callbacks ran during solves'
+    rig.node._mpc.solve = real_solve
+    rig.spin_for(0.5)
+    answered = len(rig.cmds) - n_cmds
+    assert 1 <= answered <= 5, f'{answered} commands for 50 features: it queued'
+    assert rig.errors[-1].data[0] == pytest.approx(stamps[-1], abs=1e-6), 'the newest answered'
+    assert len(rig.errors) - n_errors == answered
+
+
+def test_works_on_a_multithreaded_executor(rclpy_context):
+    from rclpy.executors import MultiThreadedExecutor
+
+    rig = Rig(rclpy_context)
+    try:
+        rig.executor.remove_node(rig.node)
+        rig.executor.remove_node(rig.io)
+        rig.executor.shutdown()
+        rig.executor = MultiThreadedExecutor(num_threads=2, context=rclpy_context)
+        rig.executor.add_node(rig.node)
+        rig.executor.add_node(rig.io)
+        rig.camera_info()
+        for _ in range(3):
+            cmd = rig.step(START)
+            assert_safe(cmd)
+        assert cmd.linear.x > 0.0
+    finally:
+        rig.close()
