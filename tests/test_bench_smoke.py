@@ -11,7 +11,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+from ibvs_ilqg_ros.visibility import ImageBounds, max_violation
+
+from ibvs_ilqg_ros.config import ControllerConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -56,10 +60,6 @@ def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> 
         from ipopt_reference import IpoptReference, plan_cost
     finally:
         sys.path.pop(0)
-    import numpy as np
-    from ibvs_ilqg_ros.config import ControllerConfig
-    from ibvs_ilqg_ros.visibility import ImageBounds, max_violation
-
     cfg = ControllerConfig(N=10)
     start = np.array([0.5, 0.1, 0.0])
     sol = IpoptReference(cfg).solve(start)
