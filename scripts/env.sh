@@ -43,8 +43,13 @@ pkg_hash=$(cd "$root" && find ibvs_ilqg_ros ibvs_sim_ros \( -name build -o -name
 if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
   echo "[env] installing ibvs_ilqg_ros and ibvs_sim_ros" >&2
   rm -rf "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info  # no stale modules from an earlier build
-  pipi -c "$root/constraints.txt" --no-deps --no-build-isolation --force-reinstall \
-    "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros"
+  # build the wheels first, then swap them in: the window in which a running process could
+  # miss a module is the few hundred milliseconds of installing two small wheels
+  wheels=$(mktemp -d)
+  "${pip[@]}" wheel --no-deps --no-build-isolation -w "$wheels" \
+    "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros" 2>&1 | { grep -v "^WARNING: Location" || true; }
+  pipi --no-deps --force-reinstall "$wheels"/*.whl
+  rm -rf "$wheels"
   echo "$pkg_hash" > "$pkg_stamp"
 fi
 flock -u 9

@@ -132,4 +132,4 @@ def test_colcon_build_install_tree(tmp_path):
         prefix = tmp_path / 'install' / pkg
         check_install_tree(prefix, pkg)
         for exe in executables(pkg):
-            assert f'{pkg}' in (prefix / 'lib' / pkg / exe).read_text()
+            assert exe in (prefix / 'lib' / pkg / exe).read_text()
