@@ -27,10 +27,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
-from ibvs_ilqg_ros.feature import DetectorConfig, FeatureTracker, detect, find_feature
-from ibvs_sim_ros.render import render
 
 from ibvs_ilqg_ros import conventions
+from ibvs_ilqg_ros.feature import DetectorConfig, FeatureTracker, detect, find_feature
+from ibvs_sim_ros.render import render
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -116,11 +116,12 @@ def bench_core(n: int) -> tuple[dict, float]:
 def bench_node(n: int) -> dict:
     import rclpy
     from geometry_msgs.msg import PointStamped
-    from ibvs_ilqg_ros.perception_node import PerceptionNode
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
+
+    from ibvs_ilqg_ros.perception_node import PerceptionNode
 
     images, _ = frames(min(n, 400))
     ctx = Context()

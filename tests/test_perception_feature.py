@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import yaml
 from conftest import REPO
+
+from ibvs_ilqg_ros import feature
 from ibvs_ilqg_ros.conventions import camera_matrix, pixel_to_normalized
 from ibvs_ilqg_ros.feature import (
     Blob,
@@ -23,9 +25,7 @@ from ibvs_ilqg_ros.feature import (
     find_feature,
     to_gray,
 )
-from ibvs_sim_ros.render import render
-
-from ibvs_ilqg_ros import feature
+from ibvs_sim_ros.render import project, render
 
 PAPER_K = camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = camera_matrix(525.0, 520.0, 319.5, 239.5)
@@ -122,9 +122,33 @@ def test_not_found_on_empty_and_noise_only_images(mode, polarity):
             np.zeros((0, 3)), PAPER_K, background=128, noise_sigma=5.0, rng=rng
         ),
         'uniform_noise': rng.integers(0, 256, (480, 640)).astype(np.uint8),
+        'salt_and_pepper': ((rng.random((480, 640)) > 0.5) * 255).astype(np.uint8),
     }
     for name, img in images.items():
         assert detect(img, config) is None, name
+
+
+def test_the_signal_to_noise_bound_rejects_noise_clusters_that_pass_the_shape_bounds():
+    rng = np.random.default_rng(8)
+    noise = [rng.integers(0, 256, (480, 640)).astype(np.uint8) for _ in range(6)]
+    noise += [((rng.random((480, 640)) > 0.5) * 255).astype(np.uint8) for _ in range(6)]
+    without = default_config(min_snr=0.0)
+    assert sum(detect(img, without) is not None for img in noise) >= 3
+    assert all(detect(img, default_config()) is None for img in noise)
+    # a real disc in strong noise (sigma 20) keeps a high ratio
+    assert errors(PAPER_K, 20.0, default_config(), rng).max() < 1.0
+
+
+def test_a_ground_disc_seen_obliquely_near_the_target_is_found():
+    """The simulator's ground disc (disc_radius_m) 2.9 m ahead is an ellipse of circularity
+    about 0.55; its image centroid is not the centre's projection (perspective), by 0.24 px
+    for a 0.1 m disc."""
+    for point in ([0.0, 1.0, 2.857], [1.0, 1.0, 3.0]):
+        centre = project(np.array([point]), PAPER_K)[0]
+        img = render(np.array([point]), PAPER_K, disc_radius_m=0.1)
+        blob = detect(img, default_config())
+        assert blob is not None and 0.4 < blob.circularity < 0.7
+        assert np.hypot(blob.u - centre[0], blob.v - centre[1]) < 0.5
 
 
 def two_blob_image(a: tuple[float, float], b: tuple[float, float], rb: float) -> np.ndarray:
@@ -256,6 +280,7 @@ def test_random_small_images_never_raise_nor_give_a_centroid_off_the_image():
             min_area=1.0,
             min_circularity=0.0,
             min_contrast=float(rng.choice([0.0, 40.0])),
+            min_snr=float(rng.choice([0.0, 3.0])),
             reject_border=bool(rng.integers(0, 2)),
         )
         size = (0, 0, int(rng.integers(1, 30)), int(rng.integers(1, 30)))
@@ -266,7 +291,7 @@ def test_random_small_images_never_raise_nor_give_a_centroid_off_the_image():
             found += 1
             assert np.isfinite([blob.u, blob.v, blob.area]).all()
             assert -0.5 <= blob.u <= w - 0.5 and -0.5 <= blob.v <= h - 0.5, (blob, img.shape)
-    assert found > 100  # the loop did exercise detections
+    assert found > 60  # the loop did exercise detections
 
 
 @pytest.mark.parametrize('coarse_factor', [3, 7, 16])

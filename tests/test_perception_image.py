@@ -9,6 +9,7 @@ import array
 
 import numpy as np
 import pytest
+
 from ibvs_ilqg_ros.feature import ImageFormatError, image_from_fields, to_gray
 
 

@@ -15,14 +15,14 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_sim_ros.render import render
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros import conventions
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_sim_ros.render import render
 
 PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = conventions.camera_matrix(525.0, 520.0, 319.5, 239.5)

@@ -11,12 +11,12 @@ import time
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_sim_ros.sim_node import SimNode
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
 from ibvs_ilqg_ros import conventions
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_sim_ros.sim_node import SimNode
 
 
 def stamp(m: PointStamped) -> tuple[int, int]:

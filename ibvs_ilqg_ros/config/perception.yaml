@@ -8,8 +8,9 @@ perception_node:
     polarity: bright           # bright | dark blob on its background
     min_area: 20.0             # px, smallest accepted blob (thresholded pixels)
     max_area: 40000.0          # px, largest accepted blob
-    min_circularity: 0.6       # 4 pi A / P^2 of the blob's outline (1 = disc)
+    min_circularity: 0.3       # 4 pi A / P^2 of the outline: disc 0.9, ground disc seen at 3 m 0.5
     min_contrast: 40.0         # grey levels between a blob's mean and its surroundings
+    min_snr: 3.0               # that contrast over the surroundings' standard deviation
     roi_half_size: 40          # px, window searched around the last detection; 0 = whole frame
     coarse_factor: 4           # max-pooling factor of the whole-frame search; 1 = none
     reject_border: true        # a blob cut by the image edge is not a detection (biased centroid)

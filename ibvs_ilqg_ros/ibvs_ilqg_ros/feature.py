@@ -4,8 +4,8 @@ The controller needs the feature's pixel coordinates ``(px, py)`` of eq (1) (SPE
 module finds them in an 8-bit image: threshold (fixed or Otsu, bright or dark blobs), connected
 components, then grey-level image moments around each component, which is what makes the
 centroid sub-pixel accurate (an anti-aliased edge pixel carries its coverage as intensity).
-Area, circularity and contrast bounds reject noise; when several blobs qualify the one nearest
-the previous detection wins, else the largest.
+Area, circularity, contrast and signal-to-noise bounds reject noise; when several blobs
+qualify the one nearest the previous detection wins, else the largest.
 
 Speed (the node must keep up with the camera): with a previous detection only a window around
 it is searched; otherwise the thresholded frame is max-pooled by ``coarse_factor`` before the
@@ -99,7 +99,9 @@ class DetectorConfig:
 
     ``threshold``: grey level, a bright blob is ``> threshold`` (dark: ``<= threshold``);
     ignored by ``otsu``, which picks it per searched region. ``min_contrast``: grey levels
-    between a blob's mean and its surroundings' median. ``roi_half_size``: half side (px) of
+    between a blob's mean and its surroundings' median. ``min_snr``: that contrast over the
+    standard deviation of the surroundings, which rejects clusters of pixel noise that pass
+    the shape bounds. ``roi_half_size``: half side (px) of
     the window searched around the previous detection, 0 = always search the whole frame.
     ``coarse_factor``: max-pooling factor of the whole-frame search, 1 = none.
     """
@@ -111,6 +113,7 @@ class DetectorConfig:
     max_area: float
     min_circularity: float
     min_contrast: float
+    min_snr: float
     roi_half_size: int
     coarse_factor: int
     reject_border: bool
@@ -133,6 +136,8 @@ class DetectorConfig:
             bad('min_circularity', 'must be in [0, 1]')
         if not 0.0 <= self.min_contrast <= 255.0:
             bad('min_contrast', 'must be in [0, 255]')
+        if not (math.isfinite(self.min_snr) and self.min_snr >= 0.0):
+            bad('min_snr', 'must be finite and >= 0')
         if self.roi_half_size < 0:
             bad('roi_half_size', 'must be >= 0')
         if not 1 <= self.coarse_factor <= 16:
@@ -217,6 +222,9 @@ def _measure(
     sign = 1.0 if config.polarity == 'bright' else -1.0
     contrast = sign * (float(inside.mean()) - background)
     if contrast < config.min_contrast:
+        return None
+    # the ring's standard deviation (not its MAD, which is 0 for salt-and-pepper noise)
+    if contrast < config.min_snr * float(ring.std()):
         return None
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     outline = max(contours, key=cv2.contourArea)

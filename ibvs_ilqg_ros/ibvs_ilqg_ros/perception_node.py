@@ -47,6 +47,7 @@ DETECTOR_PARAMS = [
     Param('max_area', 'largest accepted blob, thresholded pixels (>= min_area)', 1.0, 1e7),
     Param('min_circularity', '4 pi A / P^2 of the blob outline, 1 = disc', 0.0, 1.0),
     Param('min_contrast', "grey levels between a blob's mean and its surroundings", 0.0, 255.0),
+    Param('min_snr', "blob contrast over its surroundings' standard deviation", 0.0, 1e6),
     Param('roi_half_size', 'px, window around the last detection, 0 = whole frame', 0, 4096),
     Param('coarse_factor', 'max-pooling factor of the whole-frame search, 1 = none', 1, 16),
     Param('reject_border', 'a blob cut by the image edge is not a detection'),
