@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
-
-from ibvs_ilqg_ros.config import ControllerConfig
 
 START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground
@@ -62,11 +62,11 @@ def scenarios() -> list[tuple[str, dict]]:
     return runs
 
 
-def simulate(name: str, config: ControllerConfig, steps: int) -> Run:
-    """Closed loop from START; the plant integrates each applied input exactly over T."""
+def simulate(name: str, config: ControllerConfig, steps: int, start_dx: float = 0.0) -> Run:
+    """Closed loop from START (x shifted by start_dx); the plant moves in exact arcs over T."""
     run = Run(name, config)
     ctl = MpcController(config)
-    state = np.array(START, dtype=float)
+    state = np.array(START, dtype=float) + np.array([start_dx, 0.0, 0.0])
     pose = pose_from_paper_state(state, FEATURE, config.h)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -259,6 +259,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--first-order', action='store_true',
                    help='iLQR: drop the second-order dynamics terms (default: iLQG)')
     p.add_argument('--max-iterations', type=int, default=ControllerConfig.max_iterations)
+    p.add_argument('--start-dx', type=float, default=0.0,
+                   help='shift the start x by this (e.g. 1e-9: how sensitive the loop is)')
     p.add_argument('--json', type=Path, help='write the results here')
     p.add_argument('--plots', type=Path, help='write Fig. 5 / Fig. 6 like PNGs to this directory')
     args = p.parse_args(argv)
@@ -274,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     for i, (name, kw, cons) in enumerate(todo, 1):
         cfg = base.replace(constraints=cons, **kw)
         print(f'[{i}/{len(todo)}] {name}, {cons} ...', end=' ', file=sys.stderr, flush=True)
-        run = simulate(name, cfg, args.steps)
+        run = simulate(name, cfg, args.steps, args.start_dx)
         rec = summarise(run, K, size, args.settle_px, args.settle_deg)
         print(f'{rec["total_s"]:.2f} s, final {rec["final_error_deg"]:.2f} deg, '
               f'{np.hypot(*rec["final_error_px"]):.1f} px', file=sys.stderr, flush=True)
@@ -292,8 +294,9 @@ def main(argv: list[str] | None = None) -> int:
     print('(wall clock on 2 shared cores: noisy; CPU = thread time of the solve)')
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({'T': args.T, 'steps': args.steps, 'runs': records},
-                                        indent=1))
+        args.json.write_text(json.dumps(
+            {'T': args.T, 'steps': args.steps, 'start_dx': args.start_dx, 'runs': records},
+            indent=1))
         print(f'wrote {args.json}')
     if args.plots:
         for path in plot(runs, K, size, args.plots):

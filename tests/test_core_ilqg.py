@@ -4,6 +4,8 @@ import math
 
 import numpy as np
 import pytest
+
+from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.cost import LorentzianCost, StageDerivatives, TerminalDerivatives
 from ibvs_ilqg_ros.ilqg import (
     BackwardResult,
@@ -16,8 +18,6 @@ from ibvs_ilqg_ros.ilqg import (
 )
 from ibvs_ilqg_ros.model import ErrorModel
 from ibvs_ilqg_ros.mpc import make_cost, make_settings
-
-from ibvs_ilqg_ros.config import ControllerConfig
 
 CFG = ControllerConfig()
 

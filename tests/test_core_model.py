@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from ibvs_ilqg_ros.model import ErrorModel, check_state, continuous, interaction
 from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
 
