@@ -10,7 +10,8 @@ search without the coarse pass for comparison. Node: a publisher node, perceptio
 subscriber in one process on one executor, one image in flight at a time (publish, spin until
 its feature arrives), so frames/s = 1 / round trip including DDS transport and (de)serialising.
 Prints a table and saves the figures as JSON (default docs/perception_benchmark.json). The
-machine is shared: figures are noisy, compare them with the load average saved beside them.
+machine is shared: figures are noisy, compare them with the load average saved beside them;
+the rate at the median latency is less affected by preemption than the mean rate.
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ def time_core(images, step, repeats: int = 3) -> dict:
     total, lat = best
     return {
         'frames_per_s': len(images) / total,
+        'frames_per_s_at_median': float(1.0 / np.median(lat)),  # less hit by preemption
         'median_ms': float(np.median(lat) * 1e3),
         'p99_ms': float(np.percentile(lat, 99) * 1e3),
         'max_ms': float(lat.max() * 1e3),
@@ -208,7 +210,7 @@ def main() -> int:
     for name, r in core.items():
         print(
             f'  {name:34s} {r["frames_per_s"]:8.0f} frames/s   median {r["median_ms"]:.3f} ms'
-            f'   p99 {r["p99_ms"]:.3f} ms'
+            f' ({r["frames_per_s_at_median"]:.0f}/s)   p99 {r["p99_ms"]:.3f} ms'
         )
     result = {
         'image': '640x480 mono8 (bgr8 where said), disc radius 6 px, noise sigma 5',
