@@ -128,8 +128,9 @@ def bench_node(n: int) -> dict:
     images, _ = frames(min(n, 400))
     ctx = Context()
     rclpy.init(context=ctx)
-    node = PerceptionNode(context=ctx)
-    peer = rclpy.create_node('perception_bench_peer', context=ctx)
+    ns = f'/perception_bench_{os.getpid()}'  # no crosstalk with other runs on the domain
+    node = PerceptionNode(context=ctx, namespace=ns)
+    peer = rclpy.create_node('perception_bench_peer', context=ctx, namespace=ns)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     ex.add_node(peer)

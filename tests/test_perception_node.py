@@ -6,6 +6,7 @@ the image), both QoS reliabilities on the image, and that bad input only changes
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -27,6 +28,8 @@ from ibvs_sim_ros.render import render
 PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = conventions.camera_matrix(525.0, 520.0, 319.5, 239.5)
 FRAME = 'test_camera_frame'
+# A namespace of this process's own: a concurrent test run on the same ROS domain cannot cross.
+NS = f'/perception_test_{os.getpid()}'
 
 
 def image_msg(img: np.ndarray, encoding: str, sec: int, nanosec: int) -> Image:
@@ -54,8 +57,10 @@ class Rig:
     """The node under test, a publisher node and everything received, on one executor."""
 
     def __init__(self, context, image_qos=qos_profile_sensor_data, overrides=()):
-        self.node = PerceptionNode(context=context, parameter_overrides=list(overrides))
-        self.peer = rclpy.create_node('perception_test_peer', context=context)
+        self.node = PerceptionNode(
+            context=context, namespace=NS, parameter_overrides=list(overrides)
+        )
+        self.peer = rclpy.create_node('perception_test_peer', context=context, namespace=NS)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self.executor.add_node(self.peer)
@@ -90,8 +95,9 @@ class Rig:
         return self.spin_until(lambda: self.node.frames > before, 0.5)
 
     def statuses(self) -> list[DiagnosticStatus]:
-        mine = f'{self.node.get_name()}: feature'
-        return [s for a in self.got['diag'] for s in a.status if s.name == mine]
+        name, node = f'{self.node.get_name()}: feature', self.node.get_fully_qualified_name()
+        statuses = (s for a in self.got['diag'] for s in a.status)
+        return [s for s in statuses if s.name == name and s.hardware_id == node]
 
     def wait_status(self, level: int, text: str, timeout: float = 3.0) -> DiagnosticStatus:
         def found():

@@ -6,6 +6,7 @@ of the same image share its stamp, so they are paired by stamp (SPEC 6 start, no
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -25,9 +26,10 @@ def stamp(m: PointStamped) -> tuple[int, int]:
 
 def test_feature_from_simulated_images_matches_ground_truth(rclpy_context):
     overrides = [Parameter('rate', value=20.0), Parameter('noise_sigma', value=5.0)]
-    sim = SimNode(context=rclpy_context, parameter_overrides=overrides)
-    perception = PerceptionNode(context=rclpy_context)
-    peer = rclpy.create_node('perception_sim_peer', context=rclpy_context)
+    ns = f'/perception_sim_test_{os.getpid()}'  # no crosstalk with a concurrent run
+    sim = SimNode(context=rclpy_context, namespace=ns, parameter_overrides=overrides)
+    perception = PerceptionNode(context=rclpy_context, namespace=ns)
+    peer = rclpy.create_node('perception_sim_peer', context=rclpy_context, namespace=ns)
     truth: dict = {}
     pixels: dict = {}
     normalized: dict = {}
