@@ -403,7 +403,7 @@ def _solve(
     es = rollout(model, e0, us)
     if not model.valid(es):
         return IlqgResult(es, us, INF, 0, 0, mu, delta, False, False,
-                          'initial rollout is not finite or leaves y > 0')
+                          'initial rollout is not finite or reaches y <= 0')
     J = trajectory_cost(cost, es, us)
     if not math.isfinite(J):
         return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')

@@ -226,8 +226,12 @@ class MpcController:
             accepted += res.accepted
             converged = res.converged
             us, mu, delta = res.inputs, res.mu, res.delta
-            np.maximum(0.0, term.lam + c.dual_rate * (lo - us), out=term.lam)
-            np.maximum(0.0, term.eta + c.dual_rate * (us - hi), out=term.eta)
+            lam = np.maximum(0.0, term.lam + c.dual_rate * (lo - us))
+            eta = np.maximum(0.0, term.eta + c.dual_rate * (us - hi))
+            settled = converged and np.array_equal(lam, term.lam) and np.array_equal(eta, term.eta)
+            term.lam[:], term.eta[:] = lam, eta
+            if settled:
+                break  # converged and the duals did not move: further updates change nothing
         assert res is not None
         if math.isfinite(res.cost):
             res.success = bool(accepted > 0 or converged)
