@@ -125,3 +125,13 @@ def test_dual_scheme_reports_its_bound_violation_and_clamps() -> None:
     assert worst.max_violation > 0.0  # the paper's scheme lets the plan exceed the bounds
     excess = np.max(np.abs(worst.u_unclamped)) - 1.0
     assert excess <= worst.max_violation + 1e-12
+
+
+@pytest.mark.parametrize('constraints', ['box', 'dual'])
+def test_solver_stops_early_at_the_target(constraints: str) -> None:
+    """max_iterations and L1 * L2 are upper bounds: at the optimum one pass detects it."""
+    c = ControllerConfig(constraints=constraints)
+    r = MpcController(c).solve(c.target)
+    assert r.success and r.converged
+    assert r.iterations <= 2
+    np.testing.assert_allclose(r.u, 0.0, atol=1e-9)
