@@ -20,6 +20,7 @@ import matplotlib
 matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
 from ibvs_ilqg_ros.bag_io import Run, load_run  # noqa: E402
 from ibvs_ilqg_ros.conventions import normalized_to_pixel  # noqa: E402
 

@@ -17,9 +17,10 @@ import sys
 import time
 
 import rclpy
-from ibvs_ilqg_ros.bag_recorder import BAG_VERSIONS, STORAGES, BagRecorder
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+
+from ibvs_ilqg_ros.bag_recorder import BAG_VERSIONS, STORAGES, BagRecorder
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -29,10 +29,18 @@ from pathlib import Path
 from types import TracebackType
 
 import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
 from ibvs_ilqg_ros.bag_io import load_run
 from ibvs_ilqg_ros.bag_recorder import STORAGES
 from ibvs_ilqg_ros.orchestration import (
     DEMO_NODES,
+    SOURCE,
+    START_ORDER,
+    STOP_ORDER,
     Console,
     Monitor,
     NodeProcess,
@@ -44,15 +52,18 @@ from ibvs_ilqg_ros.orchestration import (
     write_params,
 )
 from ibvs_ilqg_ros.run_summary import Goal, summarize
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set): lock-step
-# simulated time, so the run is reproducible and independent of the machine's speed.
-RUN_DEFAULTS = {'sim_node': {'mode': 'lockstep'}}
+# simulated time, so the run is reproducible and independent of the machine's speed; and the
+# controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's step,
+# since on a loaded machine a miss means a step solved with the previous heading (a different
+# run). Waiting costs nothing in lock-step.
+RUN_DEFAULTS = {
+    'sim_node': {'mode': 'lockstep'},
+    'controller_node': {'sync_timeout': 1.0},
+}
+SETTLE_S = 0.5  # wall s for DDS matching to settle on both sides
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -233,10 +244,22 @@ def run(args: argparse.Namespace) -> int:
             return f'signal {signal.Signals(stop["signal"]).name}'
         return ''
 
-    # One node at a time, each up and its topics recorded before the next: the controller,
-    # last, starts the lock-step loop, and the bag has the run from its first step.
+    # One node at a time, each up and its topics matched by the recorder before the next. A
+    # lock-step simulator starts as soon as it sees an image subscriber (the recorder is one)
+    # and a cmd_vel publisher (the controller), while DDS matching between other processes may
+    # still be under way: first messages would be lost, to the bag or to a node (seen: up to
+    # a second of them on a loaded machine). So the simulator is frozen (SIGSTOP) while the
+    # last node starts and is matched by everyone, then let go. In one process there is no
+    # such race.
     reason = ''
-    for s in specs:
+    held = None
+    order = sorted(specs, key=lambda s: START_ORDER.index(s.name))
+    for s in order:
+        if s is order[-1] and SOURCE in procs:
+            time.sleep(SETTLE_S)  # the other side of each match of the running nodes
+            held = procs[SOURCE]
+            held.pause()
+            console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {s.name} starts')
         if args.in_process:
             inproc.add(s, node_args[s.name], context)
             where = 'in this process'
@@ -255,6 +278,9 @@ def run(args: argparse.Namespace) -> int:
         if reason:
             break
     if not reason:
+        if held is not None:
+            time.sleep(SETTLE_S)
+            held.resume()
         console.line('[run_demo] all nodes up: ' + ', '.join(s.name for s in specs))
 
     last_status = 0.0
@@ -278,13 +304,15 @@ def run(args: argparse.Namespace) -> int:
     console.status(monitor.progress())
     console.end_status()
     console.line(f'[run_demo] stopping: {reason}')
+    dead = crashed()  # before the stop: a node that exits when asked has not crashed
 
-    # In start order, the simulator first: once the data stops flowing the other nodes are idle
-    # and stop cleanly (a node signalled in the middle of a callback may not).
+    # The simulator first: once the data stops flowing the other nodes are idle and stop
+    # cleanly (a node signalled in the middle of a callback may not).
     nodes_exit = {}
-    for name, p in procs.items():
-        nodes_exit[name] = p.wait_stopped(args.grace)
+    for name in sorted(procs, key=STOP_ORDER.index):
+        nodes_exit[name] = procs[name].wait_stopped(args.grace)
         time.sleep(0.2)
+    nodes_exit = {s.name: nodes_exit[s.name] for s in specs if s.name in nodes_exit}
     inproc.join()
     nodes_exit.update(inproc.stop())
     wall = time.monotonic() - wall_start
@@ -293,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     monitor_node.destroy_node()
     rclpy.try_shutdown(context=context)
 
-    dead = crashed()
+    dead = sorted(set(dead) | set(inproc.crashed()))
     for name in dead:
         console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
     run_data = load_run(out / 'bag', args.namespace)

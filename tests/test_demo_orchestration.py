@@ -6,6 +6,7 @@ import math
 
 import pytest
 import yaml
+
 from ibvs_ilqg_ros.orchestration import DEMO_NODES, node_params, parse_sets, ros_args
 from ibvs_ilqg_ros.run_summary import Goal, GoalWatch
 

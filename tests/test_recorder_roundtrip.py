@@ -11,7 +11,6 @@ import time
 import pytest
 import yaml
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.bag_recorder import BagRecorder
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -19,6 +18,8 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
+
+from ibvs_ilqg_ros.bag_recorder import BagRecorder
 
 N = 12
 

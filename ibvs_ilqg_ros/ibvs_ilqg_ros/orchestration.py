@@ -51,17 +51,30 @@ class NodeSpec:
         return f'{self.package}.{self.name}'
 
 
-# In start order: the controller last, since its cmd_vel publisher starts a lock-step simulator.
 DEMO_NODES = (
     NodeSpec('sim_node', 'ibvs_sim_ros', 'sim.yaml'),
     NodeSpec('perception_node', 'ibvs_ilqg_ros', 'perception.yaml'),
     NodeSpec('controller_node', 'ibvs_ilqg_ros', 'controller.yaml'),
 )
-# The controller's outputs, subscribed before it starts so that its first messages are recorded.
-CONTROLLER_OUTPUTS = {
+# The data source first (held until the others are up, see run_demo), stopped first, so that
+# the other nodes stop when idle.
+START_ORDER = ('sim_node', 'perception_node', 'controller_node')
+SOURCE = 'sim_node'
+STOP_ORDER = ('sim_node', 'perception_node', 'controller_node')
+# The closed loop's topics (msg_conventions.md), subscribed by the recorder before any node
+# starts, so that a node's first messages are not lost to topic discovery.
+LOOP_TOPICS = {
+    cv.IMAGE: 'sensor_msgs/msg/Image',
+    cv.CAMERA_INFO: 'sensor_msgs/msg/CameraInfo',
+    cv.ODOM: 'nav_msgs/msg/Odometry',
+    cv.GROUND_TRUTH: 'geometry_msgs/msg/PointStamped',
+    cv.CLOCK: 'rosgraph_msgs/msg/Clock',
+    cv.FEATURE: 'geometry_msgs/msg/PointStamped',
+    cv.FEATURE_NORMALIZED: 'geometry_msgs/msg/PointStamped',
     cv.CMD_VEL: 'geometry_msgs/msg/Twist',
     cv.ERROR: 'std_msgs/msg/Float64MultiArray',
     cv.PREDICTED_PATH: 'nav_msgs/msg/Path',
+    cv.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
 }
 
 
@@ -219,8 +232,18 @@ class NodeProcess:
         """Exited although nobody asked it to."""
         return not self.stopping and self.proc.poll() is not None
 
+    def pause(self) -> None:
+        """Freeze the process (SIGSTOP): it neither publishes nor takes part in discovery."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGSTOP)
+
+    def resume(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+
     def send_stop(self) -> None:
         self.stopping = True
+        self.resume()  # a frozen process would not see the SIGINT
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
 
@@ -270,7 +293,7 @@ class Monitor:
 
         self.recorder = BagRecorder(
             node, bag, storage=storage, exclude=[name(t) for t in exclude],
-            expected={name(t): m for t, m in CONTROLLER_OUTPUTS.items()}, discovery_period_s=0.1)
+            expected={name(t): m for t, m in LOOP_TOPICS.items()}, discovery_period_s=0.1)
         self.watch = GoalWatch(goal)
         self._lock = threading.Lock()
         self.sim_time = math.nan

@@ -1,0 +1,119 @@
+"""scripts/run_demo.py end to end, shortly: a crashed node is named, and both modes agree.
+
+Each run is a subprocess (``sys.executable``, this test's environment from env.sh) with a few
+simulated seconds in lock-step, so the closed loop is deterministic and the runs comparable.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+from conftest import REPO
+from rosbags.rosbag2 import Reader
+
+from ibvs_ilqg_ros.bag_io import load_run
+
+SCRIPT = REPO / 'scripts' / 'run_demo.py'
+LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', '/cmd_vel',
+               '/ibvs/error', '/ibvs/predicted_path', '/sim/ground_truth', '/clock'}
+
+
+def _start(out, *extra):
+    proc = subprocess.Popen(
+        [sys.executable, str(SCRIPT), '--out', str(out), '--no-plots', *extra],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+    )
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    return proc, lines
+
+
+def _wait_line(proc, lines, pattern, timeout=60.0) -> tuple[re.Match, list[str]]:
+    seen = []
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            line = lines.get(timeout=0.1)
+        except queue.Empty:
+            assert proc.poll() is None or not lines.empty(), ''.join(seen)
+            continue
+        seen.append(line)
+        if m := re.search(pattern, line):
+            return m, seen
+    raise AssertionError(f'no line matching {pattern!r}:\n' + ''.join(seen))
+
+
+def _finish(proc, lines, timeout=60.0) -> str:
+    proc.wait(timeout=timeout)
+    time.sleep(0.1)
+    out = []
+    while not lines.empty():
+        out.append(lines.get())
+    return ''.join(out)
+
+
+def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
+    out = tmp_path / 'run'
+    proc, lines = _start(out, '--duration', '60', '--timeout', '120')
+    try:
+        m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
+        pid = int(m.group(1))
+        _wait_line(proc, lines, r'steps [1-9]')  # the loop runs
+        os.kill(pid, signal.SIGKILL)
+        text = ''.join(seen) + _finish(proc, lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, text
+    assert 'controller_node crashed (exit code -9)' in text
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['crashed'] == ['controller_node']
+    assert summary['nodes_exit']['controller_node'] == -9
+    assert summary['nodes_exit']['sim_node'] == 0
+    assert summary['converged'] is False
+    with Reader(out / 'bag') as reader:  # closed properly: index and metadata readable
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts['/cmd_vel'] >= 1 and counts['/camera/image_raw'] >= counts['/cmd_vel']
+    assert summary['message_counts']['/cmd_vel'] == counts['/cmd_vel']
+
+
+def test_in_process_and_processes_give_the_same_run(tmp_path):
+    runs = {}
+    for mode, extra in (('processes', ()), ('in-process', ('--in-process',))):
+        proc, lines = _start(tmp_path / mode, '--duration', '1.5', '--timeout', '120', *extra)
+        try:
+            text = _finish(proc, lines, timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, text
+        summary = json.loads((tmp_path / mode / 'summary.json').read_text())
+        assert summary['mode'] == mode
+        assert set(summary['nodes_exit'].values()) == {0}, summary['nodes_exit']
+        runs[mode] = (summary, load_run(tmp_path / mode / 'bag'))
+
+    (s_p, r_p), (s_i, r_i) = runs['processes'], runs['in-process']
+    for s in (s_p, s_i):
+        assert s['steps'] >= 10  # 1.5 s at T = 0.15 s
+        assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
+        assert s['latency_ms']['samples'] >= 10 and s['latency_ms']['median'] > 0
+        assert max(s['max_abs_cmd']) <= 1.0
+    # Lock-step: the same error at every step, to the last bit. Only the start may differ:
+    # between processes a node can miss the very first image (DDS matching still under way
+    # when the simulator starts); that step goes unanswered, the robot stays still, and the
+    # run is the same one step later. So the runs are aligned on the first recorded error.
+    e_p, e_i = r_p.error[:, 2:7], r_i.error[:, 2:7]
+    k = next(k for k in range(3) if np.array_equal(e_i[k], e_p[0]))
+    n = min(len(e_p), len(e_i) - k)
+    assert n >= 8
+    assert np.array_equal(e_p[:n], e_i[k:k + n])
+    assert r_i.error[0, 1] == r_i.clock[0, 1]  # in one process the first step is answered
