@@ -17,6 +17,10 @@ import time
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped, Twist
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+
+from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.controller_node import ControllerNode, build_config, goal_tolerance
 from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.perception_node import PerceptionNode
@@ -24,10 +28,6 @@ from ibvs_ilqg_ros.ros_params import load_defaults
 from ibvs_ilqg_ros.supervisor import GoalLatch
 from ibvs_sim_ros.sim_node import SimNode
 from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.parameter import Parameter
-
-from ibvs_ilqg_ros import conventions as cv
 
 START = (0.5, 0.1, 0.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -73,7 +73,7 @@ class Loop:
         self.perception = PerceptionNode(context=ctx, parameter_overrides=[sim_time])
         # a generous odometry wait: a loaded machine must not change which odometry is used
         self.controller = ControllerNode(context=ctx, parameter_overrides=[
-            sim_time, Parameter('odom_sync_timeout', value=1.0),
+            sim_time, Parameter('sync_timeout', value=1.0),
             *(Parameter(k, value=v) for k, v in (controller or {}).items())])
         self.io = rclpy.create_node('closed_loop_io', context=ctx)
         self.cmds: list[Twist] = []
@@ -111,7 +111,7 @@ def test_lockstep_closed_loop_matches_the_core_loop(rclpy_context):
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= STEPS), f'{len(loop.cmds)} commands'
         counts = dict(loop.sim.counts)
-        misses = loop.controller.odom_sync_misses
+        misses = loop.controller.sync_misses
     finally:
         loop.close()
     assert counts['lockstep_timeouts'] == 0, 'every image was answered by a command'
@@ -134,7 +134,7 @@ def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
         counts = dict(loop.sim.counts)
-        misses = loop.controller.odom_sync_misses
+        misses = loop.controller.sync_misses
         at_goal = loop.controller._goal.at_goal
     finally:
         loop.close()

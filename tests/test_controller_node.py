@@ -10,9 +10,6 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.controller_node import PARAMS, ControllerNode, build_config
-from ibvs_ilqg_ros.mpc import MpcResult
-from ibvs_ilqg_ros.ros_params import load_defaults
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
 from rclpy.executors import SingleThreadedExecutor
@@ -22,6 +19,9 @@ from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.config import ControllerConfig
+from ibvs_ilqg_ros.controller_node import PARAMS, ControllerNode, build_config
+from ibvs_ilqg_ros.mpc import MpcResult
+from ibvs_ilqg_ros.ros_params import load_defaults
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -286,7 +286,7 @@ def test_zero_without_camera_info_or_odometry(rig):
     assert rig.step(START).linear.x > 0.0
 
 
-@pytest.mark.parametrize('rig', [{'odom_timeout': 0.2, 'odom_sync_timeout': 0.0}], indirect=True)
+@pytest.mark.parametrize('rig', [{'odom_timeout': 0.2, 'sync_timeout': 0.0}], indirect=True)
 def test_stale_odometry_gives_zero_and_recovers(rig):
     rig.camera_info()
     assert rig.step(START).linear.x > 0.0

@@ -57,7 +57,8 @@ controller_node:
     rate: 10.0                 # solve rate with trigger = timer (Hz)
     feature_timeout: 0.5       # s without a feature: the feature is lost, send zero and hold
     odom_timeout: 0.5          # s without odometry: send zero and hold
-    odom_sync_timeout: 0.1     # s to wait for odometry as new as the feature (0: do not wait)
+    sync_timeout: 0.1          # s to wait for the odometry (stamp >= the feature's) and the
+                               # first camera_info of a feature (0: do not wait)
     stop_at_goal: true         # hold still inside the goal tolerance (else keep regulating)
     goal_tolerance_px: 0.5     # goal reached below this pixel error ...
     goal_tolerance_deg: 0.15   # ... and this heading error (deg)

@@ -105,7 +105,7 @@ NODE_PARAMS = [
     Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
     Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
     Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
-    Param('odom_sync_timeout', 'wait for odometry as new as the feature (s)', 0.0, 1.0),
+    Param('sync_timeout', 'wait for the odometry and camera_info of a feature (s)', 0.0, 1.0),
     Param('stop_at_goal', 'hold still inside the goal tolerance'),
     Param('goal_tolerance_px', 'goal pixel error (px)', 0.0, 1e4),
     Param('goal_tolerance_deg', 'goal heading error (deg)', 0.0, 180.0),
@@ -211,7 +211,7 @@ class ControllerNode(Node):
         self._want_check = False
         self._stop = False
         self._diag_last = (-math.inf, None)
-        self.odom_sync_misses = 0  # features answered with odometry older than them
+        self.sync_misses = 0  # features answered without the odometry of their step
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -270,6 +270,7 @@ class ControllerNode(Node):
             if self._K is None or not np.array_equal(K, self._K) or size != self._size:
                 self._K, self._size = K, size
                 self._config_dirty = True
+            self._lock.notify_all()
 
     def _on_tick(self) -> None:
         with self._lock:
@@ -320,17 +321,20 @@ class ControllerNode(Node):
                 self._diagnose(DiagnosticStatus.ERROR, f'internal error, sent zero: {exc}', {})
 
     def _cycle(self, solve: bool) -> None:
+        if solve:
+            self._await_step_inputs()
         with self._lock:
-            feature, K, size, values = self._feature, self._K, self._size, self._values
+            feature, odom, K, size = self._feature, self._odom, self._K, self._size
+            values = self._values
             dirty, self._config_dirty = self._config_dirty, False
         if dirty:
             self._apply_config(values, K, size)
-        odom = self._odom_for(feature) if solve else self._odom
         now = self._now()
+        # an arrival at time 0 came before the first /clock (use_sim_time): it is fresh now
         problem = self._config_error or input_problem(
             now,
-            None if feature is None else feature.arrival,
-            None if odom is None else odom.arrival,
+            None if feature is None else feature.arrival or now,
+            None if odom is None else odom.arrival or now,
             K is not None,
             values['feature_timeout'],
             values['odom_timeout'],
@@ -359,20 +363,24 @@ class ControllerNode(Node):
         except ValueError as exc:  # only a pixel target that K maps above the horizon
             self._config_error = f'invalid configuration: {exc}'
 
-    def _odom_for(self, feature: _Feature | None) -> _Odom | None:
-        """The odometry as new as the feature, waiting briefly for it (lock-step determinism)."""
-        deadline = time.monotonic() + self._values['odom_sync_timeout']
+    def _await_step_inputs(self) -> None:
+        """Wait briefly for the camera_info and odometry of the feature's step.
+
+        The executor may run their callbacks after the feature's, and the worker must not solve
+        with the previous step's heading (lock-step runs are then reproducible).
+        """
+        deadline = time.monotonic() + self._values['sync_timeout']
         with self._lock:
+            feature = self._feature
             while feature is not None and not self._stop:
                 odom = self._odom
+                if self._K is not None and odom is not None and odom.stamp >= feature.stamp:
+                    return
                 left = deadline - time.monotonic()
-                if odom is not None and odom.stamp >= feature.stamp:
-                    break
                 if left <= 0.0:
-                    self.odom_sync_misses += 1
-                    break
+                    self.sync_misses += 1
+                    return
                 self._lock.wait(left)
-            return self._odom
 
     def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
         """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
@@ -410,7 +418,7 @@ class ControllerNode(Node):
             'error_px': f'{err_px:.3f}',
             'error_deg': f'{err_deg:.4f}',
             'mode': self._mode(),
-            'odom_sync_misses': str(self.odom_sync_misses),
+            'sync_misses': str(self.sync_misses),
         }
         at_goal = self._goal.update(err_px, err_deg)
         if at_goal and values['stop_at_goal']:
