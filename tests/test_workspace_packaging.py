@@ -65,10 +65,16 @@ def test_package_xml_is_format_3_ament_python_with_its_real_dependencies(pkg):
                 imported.add(node.module.split('.')[0])
             elif isinstance(node, ast.Import):
                 imported.update(a.name.split('.')[0] for a in node.names)
-    ros = {m for m in imported if re.fullmatch(r'\w+_msgs|\w+_interfaces|rclpy|ament_index_python', m)}
+    ros = {
+        m for m in imported if re.fullmatch(r'\w+_msgs|\w+_interfaces|rclpy|ament_index_python', m)
+    }
     ros |= {m for m in PACKAGES if m in imported and m != pkg}
     assert ros <= declared, f'{pkg} imports {sorted(ros - declared)} without declaring them'
-    for module, key in (('numpy', 'python3-numpy'), ('cv2', 'python3-opencv'), ('yaml', 'python3-yaml')):
+    for module, key in (
+        ('numpy', 'python3-numpy'),
+        ('cv2', 'python3-opencv'),
+        ('yaml', 'python3-yaml'),
+    ):
         if module in imported:
             assert key in declared, f'{pkg} imports {module} without <exec_depend>{key}'
 
@@ -109,9 +115,23 @@ def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
     prefix = tmp_path / 'prefix'
     build = tmp_path / 'src'
     for pkg in PACKAGES:  # build from a copy: setup.py writes its launchers under build/
-        shutil.copytree(REPO / pkg, build / pkg, ignore=shutil.ignore_patterns('build', '*.egg-info'))
-    cmd = [sys.executable, '-m', 'pip', 'install', '-q', '--no-deps', '--no-build-isolation',
-           '--disable-pip-version-check', '--prefix', str(prefix)] + [str(build / p) for p in PACKAGES]
+        shutil.copytree(
+            REPO / pkg, build / pkg, ignore=shutil.ignore_patterns('build', '*.egg-info')
+        )
+    # --ignore-installed: without it pip uninstalls the venv's own copy before installing to --prefix
+    cmd = [
+        sys.executable,
+        '-m',
+        'pip',
+        'install',
+        '-q',
+        '--no-deps',
+        '--no-build-isolation',
+        '--ignore-installed',
+        '--disable-pip-version-check',
+        '--prefix',
+        str(prefix),
+    ] + [str(build / p) for p in PACKAGES]
     subprocess.run(cmd, check=True, capture_output=True, timeout=300)
     for pkg in PACKAGES:
         check_install_tree(prefix, pkg)
@@ -123,9 +143,16 @@ def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
 def test_colcon_build_install_tree(tmp_path):
     """``colcon build`` (colcon-core, colcon-ros from PyPI) builds both packages for ros2 run."""
     for pkg in PACKAGES:
-        shutil.copytree(REPO / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns('build', '*.egg-info'))
-    proc = subprocess.run(['colcon', 'build', '--base-paths', '.'], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=600)
+        shutil.copytree(
+            REPO / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns('build', '*.egg-info')
+        )
+    proc = subprocess.run(
+        ['colcon', 'build', '--base-paths', '.'],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     for pkg in PACKAGES:
         assert f'Finished <<< {pkg}' in proc.stdout
