@@ -19,7 +19,6 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO
 
 PACKAGES = ('ibvs_ilqg_ros', 'ibvs_sim_ros')
