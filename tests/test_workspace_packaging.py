@@ -117,7 +117,7 @@ def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
         shutil.copytree(
             REPO / pkg, build / pkg, ignore=shutil.ignore_patterns('build', '*.egg-info')
         )
-    # --ignore-installed: without it pip uninstalls the venv's own copy before installing to --prefix
+    # --ignore-installed: else pip uninstalls the venv's own copy before installing to --prefix
     cmd = [
         sys.executable,
         '-m',
