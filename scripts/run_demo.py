@@ -28,6 +28,7 @@ import traceback
 from pathlib import Path
 from types import TracebackType
 
+import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -54,14 +55,17 @@ from ibvs_ilqg_ros.orchestration import (
 from ibvs_ilqg_ros.run_summary import Goal, summarize
 
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
-# What the demo changes from the packages' defaults (before --params and --set): lock-step
-# simulated time, so the run is reproducible and independent of the machine's speed; and the
-# controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's step,
-# since on a loaded machine a miss means a step solved with the previous heading (a different
-# run). Waiting costs nothing in lock-step.
+# What the demo changes from the packages' defaults (before --params and --set):
+# - lock-step simulated time, so the run is reproducible and independent of the machine's speed;
+# - the controller's robust mode (issue 4: the feature kept inside the image). The paper's
+#   controller reaches the target only by letting the feature leave the 640 x 480 image
+#   (SPEC 6), where a camera loses it: `--set controller_node.mode=paper` shows that run;
+# - the controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's
+#   step: on a loaded machine a miss means a step solved with the previous heading, i.e. a
+#   different run. Waiting costs nothing in lock-step.
 RUN_DEFAULTS = {
     'sim_node': {'mode': 'lockstep'},
-    'controller_node': {'sync_timeout': 1.0},
+    'controller_node': {'mode': 'robust', 'sync_timeout': 1.0},
 }
 SETTLE_S = 0.5  # wall s for DDS matching to settle on both sides
 
@@ -327,8 +331,19 @@ def run(args: argparse.Namespace) -> int:
     run_data = load_run(out / 'bag', args.namespace)
     summary = summarize(run_data, goal, wall_time_s=wall, nodes_exit=nodes_exit, bag='bag',
                         namespace=args.namespace)
-    summary.update({'mode': 'in-process' if args.in_process else 'processes',
-                    'stop_reason': reason, 'crashed': dead})
+    ctl = params['controller_node']
+    lo, hi = np.asarray(ctl['u_min'], dtype=float), np.asarray(ctl['u_max'], dtype=float)
+    cmd = run_data.cmd[:, 1:]
+    summary.update({
+        'mode': 'in-process' if args.in_process else 'processes',
+        'stop_reason': reason,
+        'crashed': dead,
+        'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
+        'u_bounds': [lo.tolist(), hi.tolist()],
+        'overrides': {s.name: {**RUN_DEFAULTS.get(s.name, {}), **sets.get(s.name, {})}
+                      for s in specs},
+        'params_files': list(args.params),
+    })
     (out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
     if not args.no_plots:
         try:

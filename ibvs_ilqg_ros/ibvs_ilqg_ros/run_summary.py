@@ -82,10 +82,10 @@ def summarize(run: Run, goal: Goal, *, wall_time_s: float, nodes_exit: dict[str,
     max_cmd = np.abs(run.cmd[:, 1:]).max(axis=0).tolist() if len(run.cmd) else [0.0, 0.0]
     lat = latencies_ms(run)
     return {
-        'converged': goal_held(run, goal),
+        'converged': bool(goal_held(run, goal)),
         'sim_time_s': sim_time,
         'wall_time_s': float(wall_time_s),
-        'steps': len(run.error),
+        'steps': int(len(run.error)),
         'final_error': final,
         'final_error_px': final_px,
         'final_error_deg': abs(math.degrees(final[2])),
