@@ -93,6 +93,11 @@ class Loop:
             self.executor.spin_once(timeout_sec=0.01)
         return done()
 
+    def spin_for(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.005)
+
     def close(self) -> None:
         for n in self.nodes:
             self.executor.remove_node(n)
@@ -156,17 +161,20 @@ def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
 
 def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):
     """Perception stops finding the feature: one zero command, then silence, then recovery."""
-    loop = Loop(rclpy_context, lockstep_timeout=0.1)
+    loop = Loop(rclpy_context, lockstep_timeout=0.1, controller={'feature_timeout': 1.0})
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= 5)
         assert loop.cmds[-1].linear.x > 0.0
         res = loop.perception.set_parameters([Parameter('min_area', value=30000.0)])
         assert res[0].successful, res[0].reason
         steps = loop.sim.counts['steps']
-        loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 1)
+        # a feature and its command may be in flight: two steps later the second came from
+        # the lock-step timeout, with no feature (0.3 s of sim time: not yet lost)
+        loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 2)
+        loop.spin_for(0.05)
         n_features, n_cmds = len(loop.features), len(loop.cmds)
-        # feature_timeout (0.5 s of sim time) is a few steps of 0.15 s; wait well past it
-        assert loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 10, 30.0)
+        # feature_timeout (1 s of sim time) is 6.7 steps of 0.15 s; wait well past it
+        assert loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 14, 30.0)
         assert len(loop.features) == n_features, 'perception found nothing'
         after = loop.cmds[n_cmds:]
         assert len(after) == 1, f'{len(after)} commands after the loss, expected one zero'

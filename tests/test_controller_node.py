@@ -462,6 +462,7 @@ def test_timer_trigger(rig):
     assert all(math.isfinite(c.linear.x) and abs(c.linear.x) <= 1.0 for c in rig.cmds)
 
 
+@pytest.mark.parametrize('rig', [{'feature_timeout': 5.0}], indirect=True)
 def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
     """Features at 100 Hz, a 0.2 s solve: callbacks keep running and the next solve answers the
     newest feature, not the backlog."""
