@@ -100,6 +100,8 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
         assert summary['mode'] == mode
         assert set(summary['nodes_exit'].values()) == {0}, summary['nodes_exit']
         runs[mode] = (summary, load_run(tmp_path / mode / 'bag'))
+        decoded = _decode_with_mcap(tmp_path / mode / 'bag')
+        assert decoded == {t: n for t, n in summary['message_counts'].items() if n}
 
     (s_p, r_p), (s_i, r_i) = runs['processes'], runs['in-process']
     for s in (s_p, s_i):
@@ -117,3 +119,18 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
     assert n >= 8
     assert np.array_equal(e_p[:n], e_i[k:k + n])
     assert r_i.error[0, 1] == r_i.clock[0, 1]  # in one process the first step is answered
+
+
+def _decode_with_mcap(bag) -> dict[str, int]:
+    """Every message of the bag decoded by the mcap package from the file's own schemas."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    counts: dict[str, int] = {}
+    (path,) = bag.glob('*.mcap')
+    with path.open('rb') as f:
+        for _, channel, _, msg in make_reader(
+                f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            assert msg is not None
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
