@@ -46,8 +46,9 @@ def random_starts(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
 def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]:
     """Controller, LoopConfig changes and input bounds of one mode."""
     if name == 'ibvs':
-        ctl = cl.ProportionalIbvs(0.6, 1.0, cl.PAPER_TARGET)
-        return ctl, {}, ((-1.0, -1.0), (1.0, 1.0))
+        from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs  # the ViSP law, gain 0.6
+
+        return ClassicIbvs(), {}, ((-1.0, -1.0), (1.0, 1.0))
     from ibvs_ilqg_ros.mpc import MpcController
 
     from ibvs_ilqg_ros.config import ControllerConfig

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs
 from ibvs_ilqg_ros.supervisor import GoalTolerance
 from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
 
@@ -41,7 +42,7 @@ def test_filter_without_noise_tracks_exactly_and_averages_noise():
 
 
 def test_proportional_ibvs_reaches_the_pixel_target_but_not_the_heading():
-    ctl = cl.ProportionalIbvs(0.6, 1.0, cl.PAPER_TARGET)
+    ctl = ClassicIbvs()
     res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=30.0))
     assert res.in_view_all and not res.lost
     assert res.final_error_px < 1e-3
@@ -76,7 +77,7 @@ def test_failed_solves_apply_zero():
 
 
 def test_goal_hysteresis_holds_still_and_noise_is_seeded():
-    ctl = cl.ProportionalIbvs(0.6, 1.0, cl.PAPER_TARGET)
+    ctl = ClassicIbvs()
     cfg = cl.LoopConfig(  # this law cannot steer the heading: judge the pixels only
         time_limit_s=30.0, pixel_noise_px=0.5, seed=3, filter_gain=(0.1, 0.1, 1.0),
         goal=GoalTolerance(deg=180.0, resume_deg=180.0), success_deg=180.0, extra_steps=40,
