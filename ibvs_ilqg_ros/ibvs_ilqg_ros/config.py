@@ -20,7 +20,8 @@ MODES = ('paper', 'robust')
 # The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
 MODE_PRESETS: dict[str, dict[str, object]] = {
     'paper': {'mode': 'paper', 'constraints': 'dual'},
-    'robust': {'mode': 'robust', 'constraints': 'box', 'WN': 2000.0, 'max_iterations': 30},
+    'robust': {'mode': 'robust', 'constraints': 'box', 'WN': 2000.0, 'max_iterations': 30,
+               'second_guess': True},
 }
 
 
@@ -74,6 +75,8 @@ class ControllerConfig:
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
     al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
     al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
+    second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
+    stall_px: float = 20.0  # robust: a plan ending this far from the target (px) has stalled
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, 10_000)
@@ -224,6 +227,9 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'al_phi', 1.0, math.inf)
     _check_int(cfg, 'al_iterations', 1, 1000)
     _check_float(cfg, 'al_tol_px', 0.0, math.inf)
+    if not isinstance(cfg.second_guess, bool):
+        raise _value_error('second_guess', cfg.second_guess, 'a bool')
+    _check_float(cfg, 'stall_px', 0.0, math.inf)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error('constraints', cfg.constraints,
                            "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")

@@ -16,12 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from .config import ControllerConfig
 from .conventions import wrap_angle
 from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost
 from .ilqg import IlqgResult, IlqgSettings, solve
 from .model import ErrorModel, check_state
-from .visibility import VisibilityTerm, max_violation, solve_visible
+from .visibility import VisibilityTerm, max_violation, pixel_distance, solve_visible
 
 
 @dataclass
@@ -194,12 +195,46 @@ class MpcController:
         """Box-constrained iLQG; in robust mode with the pixel bounds (visibility.py)."""
         c = self._config
         if self._vis is not None:
-            return solve_visible(self._model, self._cost, self._vis, e0, self._us,
-                                 make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
-                                 c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+            res, it = solve_visible(self._model, self._cost, self._vis, e0, self._us,
+                                    make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
+                                    c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+            if c.second_guess and res.success:
+                res, it = self._second_guess(e0, res, it)
+            return res, it
         res = solve(self._model, self._cost, e0, self._us, make_settings(c),
                     self._mu, self._delta, c.u_min, c.u_max)
         return res, res.iterations
+
+    def _second_guess(self, e0: np.ndarray, res: IlqgResult, it: int) -> tuple[IlqgResult, int]:
+        """Robust mode: when the warm-started plan ends ``stall_px`` or more from the target,
+        solve again from the classic IBVS law rolled out on the model and keep the plan of
+        lower base cost that satisfies the pixel bounds (docs/robust_mode.md: this is what
+        turns the stalls of a single local solve into successes).
+        """
+        c = self._config
+        end = res.states[-1] + self._target
+        if pixel_distance(end, self._target, self._bounds) < c.stall_px:
+            return res, it
+        law = ClassicIbvs(ClassicIbvsConfig(h=c.h, target=c.target, u_min=c.u_min,
+                                            u_max=c.u_max, interaction='current'))
+        e = e0.copy()
+        guess = np.zeros((c.N, 2))
+        for k in range(c.N):
+            if not e[1] + self._target[1] > 0.0:
+                break
+            guess[k] = law.solve(e + self._target).u
+            e = self._model.step(e, guess[k])
+        lam = self._vis.lam.copy()
+        self._vis.reset()
+        alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess,
+                                  make_settings(c), c.mu_init, 1.0, c.u_min, c.u_max,
+                                  c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+        it += more
+        if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
+                and alt.cost < res.cost):
+            return alt, it
+        self._vis.lam = lam
+        return res, it
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
         """The paper's scheme (SPEC 5): L2 dual updates, each after up to L1 iLQG iterations.

@@ -85,6 +85,11 @@ def pixels(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
     return np.stack((px, py), axis=-1)
 
 
+def pixel_distance(state: np.ndarray, target: np.ndarray, bounds: ImageBounds) -> float:
+    """Distance (px) between the feature's pixel in ``state`` and in ``target`` (eq 1)."""
+    return float(np.linalg.norm(pixels(state, bounds) - pixels(target, bounds)))
+
+
 def constraints(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
     """``c(X)`` in px, shape ``(M, 5)`` (one state: ``(5,)``); feasible where all entries <= 0."""
     s = np.asarray(states, dtype=float)
