@@ -90,3 +90,13 @@ def test_infeasible_bounds_are_reported():
     assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= 1.0)
     assert not res.feasible
     assert res.visibility_violation > cfg.al_tol_px
+
+
+def test_second_guess_beats_a_stalled_local_solve():
+    """A start whose plan from rest stalls 300 px from the target: the IBVS rollout guess wins."""
+    start = np.array([-0.2, 0.215, -0.988])  # start 6 of evaluate_controller.py's seed 0
+    single = MpcController(ControllerConfig.for_mode('robust', second_guess=False)).solve(start)
+    double = MpcController(ControllerConfig.for_mode('robust')).solve(start)
+    assert single.success and double.success and single.feasible and double.feasible
+    assert double.cost < 0.8 * single.cost
+    assert np.all(np.abs(double.inputs) <= 1.0 + 1e-12)
