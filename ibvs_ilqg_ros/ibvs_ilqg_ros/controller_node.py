@@ -185,6 +185,7 @@ class _Odom:
     x: float
     y: float
     yaw: float
+    frame: str  # the odometry's frame, odom by convention: the predicted path is drawn in it
 
 
 class ControllerNode(Node):
@@ -252,7 +253,8 @@ class ControllerNode(Node):
     def _on_odom(self, msg: Odometry) -> None:
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         yaw = cv.yaw_from_quaternion(q.x, q.y, q.z, q.w)
-        o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw)
+        frame = msg.header.frame_id or cv.ODOM_FRAME
+        o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw, frame)
         if not all(math.isfinite(v) for v in (o.x, o.y, o.yaw)):
             self._warn(f'ignoring odometry with non-finite pose ({o.x}, {o.y}, yaw {o.yaw})')
             return
@@ -498,11 +500,11 @@ class ControllerNode(Node):
             return
         msg = Path()
         msg.header.stamp = stamp.to_msg()
-        msg.header.frame_id = cv.ODOM_FRAME
+        msg.header.frame_id = odom.frame
         for k, (x, y, yaw) in enumerate(poses):
             p = PoseStamped()
             p.header.stamp = Time(nanoseconds=stamp.nanoseconds + round(k * T * 1e9)).to_msg()
-            p.header.frame_id = cv.ODOM_FRAME
+            p.header.frame_id = odom.frame
             p.pose.position.x, p.pose.position.y = float(x), float(y)
             qx, qy, qz, qw = cv.quaternion_from_yaw(float(yaw))
             o = p.pose.orientation
