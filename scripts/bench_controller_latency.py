@@ -186,6 +186,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         'latency': summary(latency),
         'solve': summary(solve) if solve else None,
         'overhead': summary(overhead) if overhead else None,
+        'sync_misses': bench.node.sync_misses,
         'final_error_px': float(np.hypot(542.5 * err[0], 542.5 * err[1])),
         'final_error_deg': float(math.degrees(abs(cv.wrap_angle(err[2])))),
         'latency_ms_all': latency,

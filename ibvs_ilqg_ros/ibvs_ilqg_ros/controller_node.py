@@ -217,9 +217,11 @@ class ControllerNode(Node):
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = cv.FEATURE if self._values['input'] == 'pixels' else cv.FEATURE_NORMALIZED
-        self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self.create_subscription(CameraInfo, cv.CAMERA_INFO, self._on_camera_info, latest)
+        # odometry and camera_info first: an executor serves ready subscriptions in creation
+        # order, so a step's odometry is usually in before its feature wakes the worker
         self.create_subscription(Odometry, cv.ODOM, self._on_odom, latest)
+        self.create_subscription(CameraInfo, cv.CAMERA_INFO, self._on_camera_info, latest)
+        self.create_subscription(PointStamped, topic, self._on_feature, latest)
         self._cmd_pub = self.create_publisher(Twist, cv.CMD_VEL, 10)
         self._path_pub = self.create_publisher(Path, cv.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, cv.ERROR, 10)
