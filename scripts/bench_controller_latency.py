@@ -28,8 +28,6 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.controller_node import ControllerNode
-from ibvs_sim_ros.world import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -38,6 +36,8 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.controller_node import ControllerNode
+from ibvs_sim_ros.world import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
 
 PAPER_K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 START = (0.5, 0.1, 0.0)
