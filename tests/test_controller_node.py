@@ -460,6 +460,12 @@ def test_timer_trigger(rig):
     moving = [c for c in rig.cmds if c.linear.x > 0.0]
     assert 4 <= len(moving) <= 10, f'{len(moving)} commands in 0.4 s at 20 Hz'
     assert all(math.isfinite(c.linear.x) and abs(c.linear.x) <= 1.0 for c in rig.cmds)
+    rig.spin_for(0.3)  # past the feature timeout: one zero, then the ticks stay silent
+    n = len(rig.cmds)
+    assert (rig.cmds[-1].linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
+    rig.spin_for(0.3)
+    assert len(rig.cmds) == n, 'a hold sends one zero, not one per tick'
+    assert 'feature stale' in rig.last_status().message
 
 
 @pytest.mark.parametrize('rig', [{'feature_timeout': 5.0}], indirect=True)
