@@ -29,7 +29,7 @@ LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', 
 
 def _start(out, *extra):
     proc = subprocess.Popen(
-        [sys.executable, str(SCRIPT), '--out', str(out), '--no-plots', *extra],
+        [sys.executable, str(SCRIPT), '--out', str(out), *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
     )
     lines: queue.Queue[str] = queue.Queue()
@@ -63,7 +63,8 @@ def _finish(proc, lines, timeout=60.0) -> str:
 
 def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
     out = tmp_path / 'run'
-    proc, lines = _start(out, '--duration', '60', '--timeout', '120')
+    proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-plots',
+                         '--no-stop-at-goal')
     try:
         m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
         pid = int(m.group(1))
@@ -89,7 +90,8 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
 def test_in_process_and_processes_give_the_same_run(tmp_path):
     runs = {}
     for mode, extra in (('processes', ()), ('in-process', ('--in-process',))):
-        proc, lines = _start(tmp_path / mode, '--duration', '1.5', '--timeout', '120', *extra)
+        proc, lines = _start(tmp_path / mode, '--duration', '1.5', '--timeout', '120',
+                             '--no-plots', *extra)
         try:
             text = _finish(proc, lines, timeout=120)
         finally:
@@ -134,3 +136,28 @@ def _decode_with_mcap(bag) -> dict[str, int]:
             assert msg is not None
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     return counts
+
+
+def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
+    out = tmp_path / 'run'
+    proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-stop-at-goal')
+    try:
+        _, seen = _wait_line(proc, lines, r'steps [1-9]')
+        proc.send_signal(signal.SIGINT)
+        text = ''.join(seen) + _finish(proc, lines)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, text
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['stop_reason'] == 'signal SIGINT'
+    assert summary['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}
+    assert summary['steps'] >= 1 and summary['cmd_within_bounds'] is True
+    pngs = sorted(p.name for p in (out / 'plots').glob('*.png'))
+    assert pngs == ['error.png', 'image_plane.png', 'inputs.png', 'world_path.png']
+    assert all((out / 'plots' / p).stat().st_size > 10_000 for p in pngs)
+    # scripts/plot_bag.py makes the same figures from the bag alone.
+    again = tmp_path / 'again'
+    subprocess.run([sys.executable, str(REPO / 'scripts' / 'plot_bag.py'), str(out / 'bag'),
+                    '--out', str(again)], check=True, capture_output=True, timeout=60)
+    assert sorted(p.name for p in again.glob('*.png')) == pngs
