@@ -1,0 +1,96 @@
+"""Shutting a node process down: SIGINT, then SIGTERM, then SIGKILL; and in-process crashes.
+
+The "nodes" here are small Python programs standing in for a node that ignores a signal, so
+the escalation is tested without waiting on a real node's timing.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import pytest
+from conftest import REPO
+
+from ibvs_ilqg_ros import orchestration
+from ibvs_ilqg_ros.orchestration import Console, NodeProcess, NodeSpec
+
+SPEC = NodeSpec('fake_node', 'ibvs_ilqg_ros', 'none.yaml')
+
+
+def _program(ignore: str) -> list[str]:
+    code = (
+        'import signal, sys, time\n'
+        f'for s in {ignore!r}.split():\n'
+        '    signal.signal(getattr(signal, s), signal.SIG_IGN)\n'
+        'print("ready", flush=True)\n'
+        'time.sleep(60)\n'
+    )
+    return [sys.executable, '-c', code]
+
+
+@pytest.mark.parametrize(('ignore', 'rc'), [('', -2), ('SIGINT', -15), ('SIGINT SIGTERM', -9)])
+def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
+    monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(ignore))
+    p = NodeProcess(SPEC, [], tmp_path, Console())
+    end = time.monotonic() + 10
+    while '\nready\n' not in p.log_path.read_text() and time.monotonic() < end:
+        time.sleep(0.02)
+    assert not p.crashed()
+    t0 = time.monotonic()
+    assert p.wait_stopped(grace_s=0.3, term_s=0.3) == rc
+    assert time.monotonic() - t0 < 5
+    assert not p.crashed()  # asked to stop: not a crash
+
+
+def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
+    monkeypatch.setattr(orchestration, 'node_command',
+                        lambda spec: [sys.executable, '-c', 'print("bye"); raise SystemExit(3)'])
+    p = NodeProcess(SPEC, [], tmp_path, Console())
+    p.proc.wait(timeout=10)
+    assert p.crashed() and p.poll() == 3
+    assert p.wait_stopped() == 3
+    assert 'bye' in p.log_path.read_text()
+
+
+def test_paused_process_still_stops(monkeypatch, tmp_path):
+    monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(''))
+    p = NodeProcess(SPEC, [], tmp_path, Console())
+    time.sleep(0.3)
+    p.pause()
+    assert p.wait_stopped(grace_s=2.0, term_s=1.0) == -2  # SIGCONT before the SIGINT
+
+
+def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    sys.path.insert(0, str(REPO / 'scripts'))
+    try:
+        from run_demo import InProcess
+    finally:
+        sys.path.remove(str(REPO / 'scripts'))
+
+    class Faulty(Node):
+        def __init__(self, **kwargs):
+            super().__init__('faulty_node', **kwargs)
+            self.create_timer(0.01, self.tick)
+
+        def tick(self):
+            raise RuntimeError('boom')
+
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    inproc = InProcess(executor, Console())
+    monkeypatch.setattr('run_demo.create_in_process',
+                        lambda spec, args, context: Faulty(context=context))
+    try:
+        inproc.add(SPEC, [], rclpy_context)
+        inproc.start()
+        end = time.monotonic() + 10
+        while not inproc.crashed() and time.monotonic() < end:
+            time.sleep(0.02)
+        inproc.join()
+        assert inproc.crashed() == ['fake_node']
+        assert inproc.stop() == {'fake_node': 1}
+    finally:
+        executor.shutdown()
