@@ -39,14 +39,6 @@ import numpy as np
 import rclpy
 from bench_solver import DOC, finite_or_null, machine_info, machine_line, write_section
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.orchestration import (
-    DEMO_NODES,
-    Console,
-    NodeProcess,
-    node_params,
-    ros_args,
-    write_params,
-)
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -56,6 +48,14 @@ from run_demo import InProcess
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.orchestration import (
+    DEMO_NODES,
+    Console,
+    NodeProcess,
+    node_params,
+    ros_args,
+    write_params,
+)
 
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 WARMUP_FRAMES = 30  # frames after the first answer left out (start-up transients)

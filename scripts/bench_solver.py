@@ -39,14 +39,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
-from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.visibility import ImageBounds, in_view
-from ibvs_ilqg_ros.visibility import max_violation as pixel_violation
 from ipopt_reference import IpoptReference, plan_cost, relative_gap
 
 from ibvs_ilqg_ros import closed_loop as cl
+from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.config import ControllerConfig
+from ibvs_ilqg_ros.mpc import MpcController
+from ibvs_ilqg_ros.visibility import ImageBounds, in_view
+from ibvs_ilqg_ros.visibility import max_violation as pixel_violation
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
@@ -207,8 +207,8 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.nd
     cfg = prob['config'].replace(N=N)
     ref = IpoptReference(cfg, prob['bounds'])
     ctls = {name: MpcController(cfg.replace(**chg)) for name, chg in prob['solvers'].items()}
-    keys = ('solve_ms', 'cost', 'gap_local', 'gap_best', 'violation', 'pixel_violation',
-            'iterations', 'success', 'kind', 'evaluated')
+    keys = ('solve_ms', 'internal_ms', 'cost', 'gap_local', 'gap_best', 'violation',
+            'pixel_violation', 'iterations', 'success', 'kind', 'evaluated')
     rec: dict[str, dict[str, list]] = {name: {k: [] for k in keys}
                                        for name in [prob['ipopt'], *ctls]}
     chosen = set(np.linspace(0, len(traj) - 1, min(n_eval, len(traj))).round().astype(int))
@@ -237,7 +237,8 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.nd
                 j_best = min(feasible, default=math.nan)
             _append(rec[prob['ipopt']], kind, evaluate, 1e3 * own.solve_time_s, own.cost,
                     0.0, relative_gap(own.cost, j_best), own.max_violation,
-                    _pix(ref, cfg, s, own.errors), own.iterations, own.success)
+                    _pix(ref, cfg, s, own.errors), own.iterations, own.success,
+                    1e3 * own.internal_time_s)
             for name, (r, j, pol) in ours.items():
                 gap_local = relative_gap(j, pol.cost) if pol is not None and pol.success else (
                     math.nan)
@@ -256,8 +257,9 @@ def _pix(ref: IpoptReference, cfg: ControllerConfig, s: np.ndarray, errors: np.n
 
 
 def _append(r: dict, kind: str, evaluated: bool, ms: float, cost: float, gl: float, gb: float,
-            viol: float, pix: float, it: int, ok: bool) -> None:
-    for key, val in (('kind', kind), ('evaluated', evaluated), ('solve_ms', ms), ('cost', cost),
+            viol: float, pix: float, it: int, ok: bool, internal_ms: float = math.nan) -> None:
+    for key, val in (('kind', kind), ('evaluated', evaluated), ('solve_ms', ms),
+                     ('internal_ms', internal_ms), ('cost', cost),
                      ('gap_local', gl),
                      ('gap_best', gb), ('violation', viol), ('pixel_violation', pix),
                      ('iterations', it), ('success', bool(ok))):
@@ -280,6 +282,8 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
         'n_evaluated': int(ev.sum()),
         'solve_ms': stats(ms),
         'ratio_to_ipopt': float(np.median(ms) / ipopt_median_ms),
+        # IPOPT only: its own time without the CasADi call overhead (for a kinder ratio)
+        'internal_solve_ms': stats(r['internal_ms']) if is_ipopt else None,
         'cost': stats(r['cost']) | {'mean': float(np.mean(r['cost']))},
         'gap_local': None if is_ipopt else stats(gl[ev]),
         'local_gap_ok_rate': 1.0 if is_ipopt else _ok_rate(gl[ev]),

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+
+from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.conventions import wrap_angle
 from ibvs_ilqg_ros.cost import trajectory_cost
 from ibvs_ilqg_ros.model import ErrorModel, check_state
 from ibvs_ilqg_ros.mpc import make_cost, violation
 from ibvs_ilqg_ros.visibility import ImageBounds
-
-from ibvs_ilqg_ros.config import ControllerConfig
 
 # Receding-horizon warm start: primal and dual values of the previous solution shifted by one
 # step, with IPOPT told to start near them (small barrier parameter and bound push).
@@ -99,6 +99,7 @@ class IpoptSolution:
     max_violation: float  # largest input-bound excess of IPOPT's raw plan, before clipping
     start: str = ''  # which initial guess produced it
     primal_dual: tuple = ()  # IPOPT's (x, lam_x, lam_g), for the next warm start
+    internal_time_s: float = math.nan  # IPOPT's own wall time (CasADi's t_wall_total), no call
 
 
 class IpoptReference:
@@ -214,6 +215,7 @@ class IpoptReference:
             inputs, errors, cost, float(out['f']), elapsed, int(stats.get('iter_count', -1)),
             ok, str(stats.get('return_status', '')), violation(raw, cfg.u_min, cfg.u_max), start,
         )
+        sol.internal_time_s = float(stats.get('t_wall_total', math.nan))
         sol.primal_dual = (w, np.asarray(out['lam_x']).reshape(-1),
                            np.asarray(out['lam_g']).reshape(-1))
         return sol

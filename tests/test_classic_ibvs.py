@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from ibvs_ilqg_ros.classic_ibvs import (
     ClassicIbvs,
     ClassicIbvsConfig,
