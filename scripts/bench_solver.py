@@ -420,18 +420,25 @@ def must_show(res: dict) -> list[str]:
     if '20' not in {str(n) for n in res['horizons']}:
         return []
     out = ['### The issue\'s targets at N = 20 (from the table above)', '']
+    ipopt_of = {p['ipopt']: p for p in res['problems'].values()}
+    ref_of = {name: p['ipopt'] for p in res['problems'].values() for name in p['solvers']}
     for name, solver in res['solvers'].items():
         s = solver['N'].get('20')
-        if s is None or s['gap_local'] is None:
+        if s is None or name in ipopt_of:
             continue
+        ref = res['solvers'][ref_of[name]]['N']['20']
+        internal = (ref.get('internal_solve_ms') or {}).get('median')
+        kind = (f'; against IPOPT\'s own time without the CasADi call ({internal:.2f} ms) '
+                f'{s["solve_ms"]["median"] / internal:.2f}') if internal else ''
         ok_local = s['local_gap_ok_rate'] >= 0.95
         ok_speed = s['ratio_to_ipopt'] <= 1.0 / 3.0
         out.append(
             f'- `{name}`: IPOPT polishing improves the cost by less than {LOCAL_GAP_TOL:g} '
             f'(relative) at {100 * s["local_gap_ok_rate"]:.0f} % of the states (target >= 95 %: '
             f'{"met" if ok_local else "NOT met"}); median solve time '
-            f'{s["ratio_to_ipopt"]:.2f} x IPOPT\'s (target <= 0.33: '
-            f'{"met" if ok_speed else "NOT met"}).')
+            f'{s["solve_ms"]["median"]:.2f} ms = {s["ratio_to_ipopt"]:.2f} x IPOPT\'s '
+            f'{ref["solve_ms"]["median"]:.2f} ms (target <= 0.33: '
+            f'{"met" if ok_speed else "NOT met"}{kind}).')
     return out + ['']
 
 

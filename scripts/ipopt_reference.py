@@ -45,6 +45,7 @@ IPOPT_OPTIONS = {
     'ipopt.print_level': 0,
     'ipopt.sb': 'yes',
     'print_time': False,
+    'record_time': True,  # t_wall_total: IPOPT's own time, without the CasADi call
 }
 
 
