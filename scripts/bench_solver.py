@@ -45,7 +45,7 @@ from ibvs_ilqg_ros import closed_loop as cl
 from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.visibility import ImageBounds, in_view
+from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
 from ibvs_ilqg_ros.visibility import max_violation as pixel_violation
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -493,6 +493,10 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
                 'solve_ms': stats(r.solve_ms),
                 'steps': len(r.records),
             })
+            if i == 0:  # the paper's start: keep the track for the figure
+                st = r.states()
+                runs[-1]['track_px'] = pixels(st, bounds).tolist()
+                runs[-1]['theta'] = st[:, 2].tolist()
             log(f'[closed-loop] {name} start {i + 1}/{len(starts)}: '
                 f'{"ok" if runs[-1]["success"] else "--"} {r.final_error_px:.3g} px '
                 f'{r.final_error_deg:.3g} deg ({time.perf_counter() - t0:.0f} s)')
@@ -559,6 +563,77 @@ def closed_loop_markdown(res: dict, command: str) -> str:
 # --- entry point ---------------------------------------------------------------------------
 
 
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_solver(res: dict, folder: Path) -> Path:
+    """Solve time (median, p95) and local-optimality rate against N, one curve per solver."""
+    plt = _pyplot()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    for j, (name, solver) in enumerate(res['solvers'].items()):
+        Ns = sorted(int(n) for n in solver['N'])
+        med = [solver['N'][str(n)]['solve_ms']['median'] for n in Ns]
+        p95 = [solver['N'][str(n)]['solve_ms']['p95'] for n in Ns]
+        ax1.plot(Ns, med, 'o-', color=f'C{j}', label=name)
+        ax1.plot(Ns, p95, ':', color=f'C{j}')
+        if solver['N'][str(Ns[0])]['gap_local'] is not None:
+            ok = [100 * solver['N'][str(n)]['local_gap_ok_rate'] for n in Ns]
+            ax2.plot(Ns, ok, 'o-', color=f'C{j}', label=name)
+    ax1.set_yscale('log')
+    ax1.set_xlabel('N (prediction steps)')
+    ax1.set_ylabel('solve time per control step (ms): median, p95 dotted')
+    ax1.legend(fontsize=7)
+    ax2.axhline(95, color='k', lw=0.6, ls='--')
+    ax2.set_xlabel('N (prediction steps)')
+    ax2.set_ylabel(f'% of states IPOPT improves by < {LOCAL_GAP_TOL:g}')
+    ax2.set_ylim(0, 105)
+    fig.suptitle(f'our iLQG vs IPOPT, same OCP ({res["machine"]["date_utc"]})', fontsize=9)
+    fig.tight_layout()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / 'bench_solver.png'
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_closed_loop(res: dict, folder: Path) -> Path:
+    """From the paper's start: image-plane track and heading error of every controller."""
+    plt = _pyplot()
+    b = ImageBounds()
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    ax1.add_patch(plt.Rectangle((0, 0), b.width, b.height, fill=False, color='k', lw=0.8))
+    tgt = pixels(np.asarray(cl.PAPER_TARGET), b)
+    for j, (name, c) in enumerate(res['controllers'].items()):
+        p = np.asarray(c['paper_start']['track_px'])
+        ax1.plot(p[:, 0], p[:, 1], color=f'C{j}', lw=1.0, label=name)
+        th = np.degrees(np.asarray(c['paper_start']['theta']) - cl.PAPER_TARGET[2])
+        ax2.plot(0.15 * np.arange(len(th)), th, color=f'C{j}', lw=1.0, label=name)
+    ax1.plot(*tgt, 'k+', ms=10)
+    ax1.invert_yaxis()
+    ax1.set_aspect('equal')
+    ax1.set_xlabel('px')
+    ax1.set_ylabel('py')
+    ax1.legend(fontsize=7)
+    ax1.set_title('feature in the image (box: 640 x 480)', fontsize=8)
+    ax2.axhline(0, color='k', lw=0.6)
+    ax2.set_xlabel('t (s)')
+    ax2.set_ylabel('theta - theta* (deg)')
+    ax2.set_title('heading error', fontsize=8)
+    fig.suptitle('closed loop from the paper\'s start, exact unicycle', fontsize=9)
+    fig.tight_layout()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / 'bench_closed_loop.png'
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def print_solver_table(res: dict) -> None:
     print(f'{"N":>3} {"solver":<17} {"med ms":>7} {"p95 ms":>7} {"max ms":>7} {"ratio":>6} '
           f'{"loc ok":>6} {"loc gap med":>11} {"best gap med":>12} {"viol":>7} {"cost med":>9}')
@@ -608,6 +683,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--no-robust', action='store_true', help='leave the robust mode out')
     ap.add_argument('--per-state', action='store_true', help='add per-state records to the JSON')
     ap.add_argument('--json', type=Path, default=None, help='write the figures here')
+    ap.add_argument('--plots', type=Path, default=None,
+                    help='write a PNG figure into this folder (needs matplotlib)')
     ap.add_argument('--markdown', type=Path, default=DOC,
                     help='markdown file whose section is regenerated (default docs/benchmarks.md;'
                          ' "-" for none)')
@@ -622,10 +699,14 @@ def main(argv: list[str] | None = None) -> int:
         res = run_closed_loop(args)
         print_closed_loop_table(res)
         md, section = closed_loop_markdown(res, command.strip()), 'closed_loop'
+        plot = plot_closed_loop if args.plots is not None else None
     else:
         res = run_solver_bench(args)
         print_solver_table(res)
         md, section = solver_markdown(res, command.strip()), 'solver'
+        plot = plot_solver if args.plots is not None else None
+    if plot is not None:
+        log(f'[bench] wrote {plot(res, args.plots)}')
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(finite_or_null(res), indent=1, allow_nan=False))
