@@ -147,16 +147,23 @@ def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
     executor.add_node(rec_node)
     try:
         rec = BagRecorder(rec_node, tmp_path / 'bag', exclude=['/disc/b'], discovery_period_s=0.05,
-                          expected={'/disc/early': 'geometry_msgs/msg/Twist'})
+                          expected={'/disc/early': 'geometry_msgs/msg/Twist',
+                                    '/disc/lossy': 'geometry_msgs/msg/Twist'})
         assert '/disc/early' in rec.topics()  # subscribed before any publisher exists
         pub_node.create_publisher(Twist, '/disc/a', 10)  # appears after the recorder started
         pub_node.create_publisher(Twist, '/disc/b', 10)
         early = pub_node.create_publisher(Twist, '/disc/early', 10)
+        # Expected, but its publisher is best-effort: the reliable subscription is replaced.
+        lossy = pub_node.create_publisher(
+            Twist, '/disc/lossy', QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert _spin_until(executor, lambda: lossy.get_subscription_count() == 1)
         assert _spin_until(executor, lambda: '/disc/a' in rec.topics() and rec.caught_up())
         _spin_until(executor, lambda: False, timeout=0.3)
         assert '/disc/b' not in rec.topics()
         early.publish(Twist())
+        lossy.publish(Twist())
         assert _spin_until(executor, lambda: rec.counts['/disc/early'] == 1)
+        assert _spin_until(executor, lambda: rec.counts['/disc/lossy'] == 1)
         rec.close()
     finally:
         executor.shutdown()

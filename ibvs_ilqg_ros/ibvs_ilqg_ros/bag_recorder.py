@@ -176,6 +176,8 @@ class BagRecorder:
         if self._closed:
             return
         for topic, types in self.node.get_topic_names_and_types():
+            if topic in self._subs and topic not in self._connections:
+                self._adapt_expected(topic)
             if topic in self._subs or topic in self._skipped or topic in self._exclude:
                 continue
             if self._wanted is not None and topic not in self._wanted:
@@ -187,6 +189,21 @@ class BagRecorder:
             if not infos:
                 continue  # only subscribers so far: nothing to record yet
             self._subscribe(topic, types[0], [i.qos_profile for i in infos])
+
+    def _adapt_expected(self, topic: str) -> None:
+        """An expected topic whose publishers do not match the reliable subscription (they are
+        best-effort): subscribe again with a QoS they match."""
+        sub = self._subs[topic]
+        infos = self.node.get_publishers_info_by_topic(topic)
+        if not infos or sub.get_publisher_count() or all(
+                i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos):
+            return
+        self.node.destroy_subscription(sub)
+        self._subs[topic] = self.node.create_subscription(
+            message_class(self.types[topic]), topic,
+            lambda data, t=topic: self._on_message(t, data),
+            subscription_qos([i.qos_profile for i in infos]), raw=True,
+        )
 
     def _skip(self, topic: str, why: str) -> None:
         self._skipped.add(topic)
