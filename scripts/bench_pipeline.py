@@ -109,7 +109,11 @@ class Probe:
             return
         row = dict(zip(cv.ERROR_FIELDS, d, strict=False))
         with self.lock:
-            cmd = self._cmd_wall if self._cmd_wall is not None else t
+            cmd = self._cmd_wall
+            # a cmd_vel older than this frame answered an earlier one (this answer's cmd_vel is
+            # still on its way): the answer's own arrival stands in for it
+            if cmd is None or cmd < row['stamp_s'] * 1e9:
+                cmd = t
             self._cmd_wall = None
             self.answers.append((float(row['stamp_s']), cmd, float(row['solve_ms'])))
 
