@@ -22,10 +22,11 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from ibvs_ilqg_ros.supervisor import GoalTolerance
-from ibvs_ilqg_ros.visibility import ImageBounds, pixels
+import yaml
 
 from ibvs_ilqg_ros import closed_loop as cl
+from ibvs_ilqg_ros.supervisor import GoalTolerance
+from ibvs_ilqg_ros.visibility import ImageBounds, pixels
 
 JITTER_STEPS = 100  # steps run after settling (noise runs) over which the jitter is measured
 
@@ -49,18 +50,14 @@ def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]
         from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs  # the ViSP law, gain 0.6
 
         return ClassicIbvs(), {}, ((-1.0, -1.0), (1.0, 1.0))
+    from ibvs_ilqg_ros.config import ControllerConfig
     from ibvs_ilqg_ros.mpc import MpcController
 
-    from ibvs_ilqg_ros.config import ControllerConfig
-
-    cfg = ControllerConfig.for_mode(name)
     changes = {}
-    for field in ('N', 'WN'):
-        value = getattr(args, field)
-        if value is not None:
-            changes[field] = value
-    if changes:
-        cfg = cfg.replace(**changes)
+    for item in args.set:
+        key, _, value = item.partition('=')
+        changes[key.strip()] = yaml.safe_load(value)
+    cfg = ControllerConfig.for_mode(name, **changes)
     loop: dict = {}
     if name == 'robust':
         loop['filter_gain'] = (args.filter_gain, args.filter_gain, args.filter_gain)
@@ -179,8 +176,9 @@ def main(argv: list[str] | None = None) -> int:
                     help='robust: feature filter gain (default 1 without noise, 0.1 with)')
     ap.add_argument('--no-hold', dest='hold', action='store_false',
                     help='robust: no stop / resume hysteresis at the goal')
-    ap.add_argument('--N', type=int, default=None, help='override the horizon of the MPC modes')
-    ap.add_argument('--WN', type=float, default=None, help='override the terminal weight')
+    ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
+                    help='change a ControllerConfig field of the MPC modes (repeatable), '
+                    'e.g. --set N=40 --set WN=200.0')
     ap.add_argument('--json', type=Path, default=None, help='write the figures here')
     ap.add_argument('--plots', type=Path, default=None, help='write tracks.png here')
     args = ap.parse_args(argv)
@@ -197,8 +195,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     modes = [m.strip() for m in args.modes.split(',') if m.strip()]
     runs: dict[str, list[cl.RunResult]] = {}
-    report: dict = {'modes': {}, 'seed': args.seed, 'pixel_noise_px': args.pixel_noise,
-                    'theta_noise_deg': args.theta_noise, 'time_limit_s': args.time_limit,
+    report: dict = {'modes': {}, 'seed': args.seed, 'set': args.set,
+                    'pixel_noise_px': args.pixel_noise, 'theta_noise_deg': args.theta_noise,
+                    'time_limit_s': args.time_limit,
                     'starts': starts.tolist()}
     for name in modes:
         ctl, loop, u_bounds = make_mode(name, args)
