@@ -108,6 +108,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
             ap.error(f'--{name.replace("_", "-")} = {v}: must be a finite number > 0')
+    try:
+        Goal(args.goal_px, args.goal_deg, args.hold)
+    except ValueError as e:
+        ap.error(str(e))
     return args
 
 
@@ -256,55 +260,62 @@ def run(args: argparse.Namespace) -> int:
     # last node starts and is matched by everyone, then let go. In one process there is no
     # such race.
     reason = ''
-    held = None
-    order = sorted(specs, key=lambda s: START_ORDER.index(s.name))
-    for s in order:
-        if s is order[-1] and SOURCE in procs:
-            time.sleep(SETTLE_S)  # the other side of each match of the running nodes
-            held = procs[SOURCE]
-            held.pause()
-            console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {s.name} starts')
-        if args.in_process:
-            inproc.add(s, node_args[s.name], context)
-            where = 'in this process'
-        else:
-            procs[s.name] = NodeProcess(s, node_args[s.name], out / 'logs', console)
-            where = f'pid {procs[s.name].pid}'
-        console.line(f'[run_demo] started {s.name} ({where})')
-        deadline = time.monotonic() + args.startup_timeout
-        while not (reason := interrupted()):
-            if not monitor.nodes_up([s.name], args.namespace) and monitor.recorder.caught_up():
+    run_failed = False
+    try:
+        held = None
+        order = sorted(specs, key=lambda s: START_ORDER.index(s.name))
+        for s in order:
+            if s is order[-1] and SOURCE in procs:
+                time.sleep(SETTLE_S)  # the other side of each match of the running nodes
+                held = procs[SOURCE]
+                held.pause()
+                console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {s.name} starts')
+            if args.in_process:
+                inproc.add(s, node_args[s.name], context)
+                where = 'in this process'
+            else:
+                procs[s.name] = NodeProcess(s, node_args[s.name], out / 'logs', console)
+                where = f'pid {procs[s.name].pid}'
+            console.line(f'[run_demo] started {s.name} ({where})')
+            deadline = time.monotonic() + args.startup_timeout
+            while not (reason := interrupted()):
+                if not monitor.nodes_up([s.name], args.namespace) and monitor.recorder.caught_up():
+                    break
+                if time.monotonic() > deadline:
+                    reason = f'start-up timeout: {s.name} not up after {args.startup_timeout} s'
+                    run_failed = True
+                    break
+                time.sleep(0.02)
+            if reason:
                 break
-            if time.monotonic() > deadline:
-                reason = f'start-up timeout: {s.name} not up after {args.startup_timeout} s'
-                break
-            time.sleep(0.02)
-        if reason:
-            break
-    if not reason:
-        if held is not None:
-            time.sleep(SETTLE_S)
-            held.resume()
-        console.line('[run_demo] all nodes up: ' + ', '.join(s.name for s in specs))
+        if not reason:
+            if held is not None:
+                time.sleep(SETTLE_S)
+                held.resume()
+            console.line('[run_demo] all nodes up: ' + ', '.join(s.name for s in specs))
 
-    last_status = 0.0
-    period = 0.25 if console.tty else 2.0
-    while not reason:
-        time.sleep(0.02)
-        if (reason := interrupted()):
-            break
-        if monitor.held and not args.no_stop_at_goal:
-            reason = 'goal reached and held'
-        elif monitor.sim_elapsed >= args.duration:
-            reason = f'--duration {args.duration} s of simulated time'
-        elif time.monotonic() - wall_start > args.timeout:
-            reason = f'--timeout {args.timeout} s of wall time'
-        elif monitor.silent_s() > args.stall_timeout:
-            reason = (f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
-                      'see the logs)')
-        if time.monotonic() - last_status >= period:
-            last_status = time.monotonic()
-            console.status(monitor.progress())
+        last_status = 0.0
+        period = 0.25 if console.tty else 2.0
+        while not reason:
+            time.sleep(0.02)
+            if (reason := interrupted()):
+                break
+            if monitor.held and not args.no_stop_at_goal:
+                reason = 'goal reached and held'
+            elif monitor.sim_elapsed >= args.duration:
+                reason = f'--duration {args.duration} s of simulated time'
+            elif time.monotonic() - wall_start > args.timeout:
+                reason = f'--timeout {args.timeout} s of wall time'
+            elif monitor.silent_s() > args.stall_timeout:
+                reason = (f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
+                          'see the logs)')
+            if time.monotonic() - last_status >= period:
+                last_status = time.monotonic()
+                console.status(monitor.progress())
+    except Exception:  # a bug here must not leave the nodes running or the bag open
+        console.line(traceback.format_exc())
+        reason = 'run_demo error (traceback above)'
+        run_failed = True
     console.status(monitor.progress())
     console.end_status()
     console.line(f'[run_demo] stopping: {reason}')
@@ -360,6 +371,9 @@ def run(args: argparse.Namespace) -> int:
         f'-> {out / "summary.json"}')
     if dead:
         console.line(f'[run_demo] FAILED: crashed node(s): {", ".join(dead)}')
+        return 1
+    if run_failed:
+        console.line(f'[run_demo] FAILED: {reason}')
         return 1
     return 0
 
