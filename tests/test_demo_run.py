@@ -80,7 +80,7 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
     assert summary['crashed'] == ['controller_node']
     assert summary['nodes_exit']['controller_node'] == -9
     assert summary['nodes_exit']['sim_node'] == 0
-    assert summary['converged'] is False
+    assert summary['stop_reason'] == 'crash'
     with Reader(out / 'bag') as reader:  # closed properly: index and metadata readable
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts['/cmd_vel'] >= 1 and counts['/camera/image_raw'] >= counts['/cmd_vel']
