@@ -65,11 +65,13 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
 class Loop:
     """The three nodes and a recorder in one SingleThreadedExecutor."""
 
-    def __init__(self, ctx, lockstep_timeout: float, controller: dict | None = None) -> None:
+    def __init__(self, ctx, lockstep_timeout: float, controller: dict | None = None,
+                 sim: dict | None = None) -> None:
         sim_time = Parameter('use_sim_time', value=True)
         self.sim = SimNode(context=ctx, parameter_overrides=[
             Parameter('mode', value='lockstep'),
-            Parameter('lockstep_timeout', value=lockstep_timeout)])
+            Parameter('lockstep_timeout', value=lockstep_timeout),
+            *(Parameter(k, value=v) for k, v in (sim or {}).items())])
         self.perception = PerceptionNode(context=ctx, parameter_overrides=[sim_time])
         # a generous odometry wait: a loaded machine must not change which odometry is used
         self.controller = ControllerNode(context=ctx, parameter_overrides=[
@@ -157,6 +159,24 @@ def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
     e_ref = ref[-1] - np.array(TARGET)
     assert diff < 2.0, f'the ROS loop and the core loop differ by {diff:.3f} px'
     assert math.hypot(FX * e_ref[0], FX * e_ref[1]) < 1.0
+
+
+def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
+    """Pixel noise on the images: the goal hysteresis stops the robot instead of jittering."""
+    steps = 200
+    loop = Loop(rclpy_context, lockstep_timeout=10.0, controller={'mode': 'robust'},
+                sim={'noise_sigma': 10.0, 'seed': 3})
+    try:
+        assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
+        at_goal = loop.controller._goal.at_goal
+    finally:
+        loop.close()
+    assert_bounded(loop.cmds)
+    assert at_goal
+    assert all(c.linear.x == 0.0 and c.angular.z == 0.0 for c in loop.cmds[-50:]), 'holds still'
+    e = np.array([[m.point.x, m.point.y, m.point.z] for m in loop.truth[-50:]]) - TARGET
+    assert np.max(np.hypot(FX * e[:, 0], FX * e[:, 1])) < 1.0
+    assert np.max(np.degrees(np.abs(e[:, 2]))) < 0.5
 
 
 def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):
