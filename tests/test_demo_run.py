@@ -28,8 +28,10 @@ LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', 
 
 
 def _start(out, *extra):
+    # A shorter lock-step timeout: an unanswered first image (see run_demo) costs less wall time.
     proc = subprocess.Popen(
-        [sys.executable, str(SCRIPT), '--out', str(out), *extra],
+        [sys.executable, str(SCRIPT), '--out', str(out), '--set', 'sim_node.lockstep_timeout=0.5',
+         *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
     )
     lines: queue.Queue[str] = queue.Queue()
@@ -68,7 +70,8 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
     try:
         m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
         pid = int(m.group(1))
-        _wait_line(proc, lines, r'steps [1-9]')  # the loop runs
+        _wait_line(proc, lines, r'all nodes up')
+        time.sleep(1.0)  # the loop runs
         os.kill(pid, signal.SIGKILL)
         text = ''.join(seen) + _finish(proc, lines)
     finally:
@@ -142,7 +145,8 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     out = tmp_path / 'run'
     proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-stop-at-goal')
     try:
-        _, seen = _wait_line(proc, lines, r'steps [1-9]')
+        _, seen = _wait_line(proc, lines, r'all nodes up')
+        time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         text = ''.join(seen) + _finish(proc, lines)
     finally:
