@@ -165,3 +165,20 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     subprocess.run([sys.executable, str(REPO / 'scripts' / 'plot_bag.py'), str(out / 'bag'),
                     '--out', str(again)], check=True, capture_output=True, timeout=60)
     assert sorted(p.name for p in again.glob('*.png')) == pngs
+
+
+def test_default_run_converges_as_the_issue_requires(tmp_path):
+    """The README's first command (only --out differs): the paper's scenario to the goal."""
+    out = tmp_path / 'demo'
+    proc = subprocess.run([sys.executable, str(SCRIPT), '--out', str(out), '--no-plots'],
+                          capture_output=True, text=True, cwd=REPO, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['converged'] is True and s['stop_reason'] == 'goal reached and held'
+    assert s['final_error_deg'] < 0.5
+    assert float(np.hypot(*s['final_error_px'])) < 1.0
+    assert s['cmd_within_bounds'] is True and max(s['max_abs_cmd']) <= 1.0
+    assert s['storage'] == 'mcap' and s['bag'] == 'bag'
+    assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
+    assert s['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}
+    assert _decode_with_mcap(out / 'bag') == {t: n for t, n in s['message_counts'].items() if n}
