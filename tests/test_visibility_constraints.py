@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from ibvs_ilqg_ros.conventions import normalized_to_pixel
 
 from ibvs_ilqg_ros import visibility as vis
+from ibvs_ilqg_ros.conventions import normalized_to_pixel
 
 PAPER = vis.ImageBounds()  # fx = fy = -542.5, 640 x 480, margin 10
 OPENCV = vis.ImageBounds(fx=525.0, fy=520.0, cx=319.5, cy=239.5, margin=15.0, y_min=0.05)
@@ -78,6 +78,7 @@ def test_augmented_lagrangian_derivatives(bounds):
     mu = 0.7
     value, grad, hess = vis.al_penalty(s, lam, mu, bounds)
     assert value.shape == (30,) and grad.shape == (30, 3) and hess.shape == (30, 3, 3)
+    assert np.allclose(vis.al_value(s, lam, mu, bounds), value)
     for m in range(30):
         c = vis.constraints(s[m], bounds)
         if np.any(np.abs(c) < 1e-3):

@@ -4,11 +4,11 @@ import math
 
 import numpy as np
 import pytest
-from ibvs_ilqg_ros.mpc import MpcController
 
 from ibvs_ilqg_ros import closed_loop as cl
 from ibvs_ilqg_ros import visibility as vis
 from ibvs_ilqg_ros.config import ControllerConfig
+from ibvs_ilqg_ros.mpc import MpcController
 
 
 def test_presets_and_mode_validation():

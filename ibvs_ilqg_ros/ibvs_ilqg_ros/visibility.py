@@ -151,6 +151,15 @@ def al_penalty(
     return value, grad, hess
 
 
+def al_value(
+    states: np.ndarray, lam: np.ndarray, mu: float | np.ndarray, bounds: ImageBounds
+) -> np.ndarray:
+    """The value of :func:`al_penalty` alone ``(M,)``: what a line-search trial needs."""
+    c = constraints(np.atleast_2d(states), bounds)
+    active = (c > 0.0) | (lam > 0.0)
+    return np.sum(lam * c + np.where(active, 0.5 * mu * c * c, 0.0), axis=1)
+
+
 def al_update(
     states: np.ndarray, lam: np.ndarray, mu: float | np.ndarray, bounds: ImageBounds
 ) -> np.ndarray:
@@ -220,11 +229,16 @@ class VisibilityTerm:
             return al_penalty(X, self.lam[rows], self.mu, self.bounds)
         return barrier_penalty(X, self.weight, self.delta, self.bounds)
 
+    def _values(self, X: np.ndarray, rows: slice) -> np.ndarray:
+        if self.kind == 'al':
+            return al_value(X, self.lam[rows], self.mu, self.bounds)
+        return barrier_penalty(X, self.weight, self.delta, self.bounds)[0]
+
     def stage_value(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self._terms(e + self.target, slice(0, len(e)))[0] * self._mask[: len(e)]
+        return self._values(e + self.target, slice(0, len(e))) * self._mask[: len(e)]
 
     def terminal_value(self, e: np.ndarray) -> float:
-        return float(self._terms((e + self.target)[None, :], slice(-1, None))[0][0])
+        return float(self._values((e + self.target)[None, :], slice(-1, None))[0])
 
     def stage(self, e: np.ndarray, u: np.ndarray):  # -> cost.StageDerivatives
         from ibvs_ilqg_ros.cost import StageDerivatives
