@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from ibvs_ilqg_ros import closed_loop as cl
+from ibvs_ilqg_ros import visibility as vis
 from ibvs_ilqg_ros.supervisor import GoalTolerance
 from ibvs_ilqg_ros.visibility import ImageBounds, pixels
 
@@ -91,6 +92,12 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
             'p95': float(np.percentile(solve, 95)) if solve.size else 0.0,
         },
         'failed_solves': int(sum(r.failed_solves for r in results)),
+        # plans beyond the pixel bounds by more than 0.5 px (al_tol_px), and the worst excess
+        'infeasible_plans': int(sum(x.max_violation > 0.5 for r in results for x in r.records)),
+        'worst_plan_excess_px': float(np.nanmax([x.max_violation for r in results
+                                                 for x in r.records] + [-np.inf])),
+        'worst_true_excess_px': float(max(vis.max_violation(r.states(), bounds)
+                                          for r in results)),
     }
     if noisy:
         jit = np.array([cl.pixel_jitter(r, bounds, JITTER_STEPS) for r in results if r.success])
@@ -118,6 +125,9 @@ def print_report(name: str, s: dict) -> None:
     print(f'   max |u|         v {s["max_abs_u"][0]:.3f}  w {s["max_abs_u"][1]:.3f}')
     print(f'   solve ms        median {s["solve_ms"]["median"]:.2f}  '
           f'p95 {s["solve_ms"]["p95"]:.2f}   failed solves {s["failed_solves"]}')
+    print(f'   pixel bounds    plans beyond them {s["infeasible_plans"]} steps (worst '
+          f'{s["worst_plan_excess_px"]:.1f} px); true feature beyond the margin by up to '
+          f'{s["worst_true_excess_px"]:.1f} px')
     if 'jitter_px' in s:
         print(f'   jitter (p-p, last {JITTER_STEPS} steps of successful runs) '
               f'px median {s["jitter_px"]["median"]}  max {s["jitter_px"]["max"]}; '
