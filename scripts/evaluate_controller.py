@@ -57,7 +57,13 @@ def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]
     changes = {}
     for item in args.set:
         key, _, value = item.partition('=')
-        changes[key.strip()] = yaml.safe_load(value)
+        parsed = yaml.safe_load(value)
+        if isinstance(parsed, str):  # YAML 1.1 reads '1e-5' as a string
+            try:
+                parsed = float(parsed)
+            except ValueError:
+                pass
+        changes[key.strip()] = parsed
     cfg = ControllerConfig.for_mode(name, **changes)
     loop: dict = {}
     if name == 'robust':
