@@ -68,6 +68,7 @@ RUN_DEFAULTS = {
     'controller_node': {'mode': 'robust', 'sync_timeout': 1.0},
 }
 SETTLE_S = 0.5  # wall s for DDS matching to settle on both sides
+DRAIN_S = 0.5  # wall s for the messages in flight to reach the recorder at the end
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -261,6 +262,7 @@ def run(args: argparse.Namespace) -> int:
     # such race.
     reason = ''
     run_failed = False
+    loop_start = math.nan
     try:
         held = None
         order = sorted(specs, key=lambda s: START_ORDER.index(s.name))
@@ -293,6 +295,7 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(SETTLE_S)
                 held.resume()
             console.line('[run_demo] all nodes up: ' + ', '.join(s.name for s in specs))
+            loop_start = time.monotonic()
 
         last_status = 0.0
         period = 0.25 if console.tty else 2.0
@@ -320,11 +323,22 @@ def run(args: argparse.Namespace) -> int:
     console.end_status()
     console.line(f'[run_demo] stopping: {reason}')
     dead = crashed()  # before the stop: a node that exits when asked has not crashed
+    loop_wall = time.monotonic() - loop_start  # all nodes up to the end of the run
 
-    # The simulator first: once the data stops flowing the other nodes are idle and stop
-    # cleanly (a node signalled in the middle of a callback may not).
+    # Stop the loop before the nodes: the last node started (the controller) is frozen, so a
+    # lock-step simulator waits for its answer and what is in flight reaches the recorder while
+    # its publishers still live (a message not yet delivered when its publisher exits is lost:
+    # seen for the last /clock messages). Then the simulator first: once the data stops flowing
+    # the other nodes are idle and stop cleanly (a node signalled in a callback may not).
     nodes_exit = {}
+    answering = procs.get(START_ORDER[-1])
+    if answering is not None and answering.poll() is None:
+        answering.pause()
+        time.sleep(DRAIN_S)
     for name in sorted(procs, key=STOP_ORDER.index):
+        if procs[name] is answering:
+            answering.resume()
+            time.sleep(0.3)  # its backlog, with nobody to answer
         nodes_exit[name] = procs[name].wait_stopped(args.grace)
         time.sleep(0.2)
     nodes_exit = {s.name: nodes_exit[s.name] for s in specs if s.name in nodes_exit}
@@ -349,6 +363,7 @@ def run(args: argparse.Namespace) -> int:
         'mode': 'in-process' if args.in_process else 'processes',
         'stop_reason': reason,
         'crashed': dead,
+        'loop_wall_time_s': loop_wall,
         'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
         'u_bounds': [lo.tolist(), hi.tolist()],
         'overrides': {s.name: {**RUN_DEFAULTS.get(s.name, {}), **sets.get(s.name, {})}
