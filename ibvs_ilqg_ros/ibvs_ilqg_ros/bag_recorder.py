@@ -159,6 +159,8 @@ class BagRecorder:
 
     def caught_up(self) -> bool:
         """Every wanted topic with a publisher in the graph is subscribed and matched."""
+        with self._lock:
+            subs = dict(self._subs)
         for topic, _ in self.node.get_topic_names_and_types():
             if topic in self._skipped or topic in self._exclude:
                 continue
@@ -166,7 +168,7 @@ class BagRecorder:
                 continue
             if not self.node.count_publishers(topic):
                 continue
-            sub = self._subs.get(topic)
+            sub = subs.get(topic)
             if sub is None or not sub.get_publisher_count():
                 return False
         return True
@@ -199,11 +201,13 @@ class BagRecorder:
                 i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos):
             return
         self.node.destroy_subscription(sub)
-        self._subs[topic] = self.node.create_subscription(
+        sub = self.node.create_subscription(
             message_class(self.types[topic]), topic,
             lambda data, t=topic: self._on_message(t, data),
             subscription_qos([i.qos_profile for i in infos]), raw=True,
         )
+        with self._lock:
+            self._subs[topic] = sub
 
     def _skip(self, topic: str, why: str) -> None:
         self._skipped.add(topic)
@@ -226,9 +230,11 @@ class BagRecorder:
                 self._add_connection(topic, offered)
         qos = subscription_qos(offered) if offered is not None else QoSProfile(
             depth=SUBSCRIPTION_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        self._subs[topic] = self.node.create_subscription(
+        sub = self.node.create_subscription(
             cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True,
         )
+        with self._lock:  # topics() and caught_up() read it from other threads
+            self._subs[topic] = sub
 
     def _add_connection(self, topic: str, offered: list[QoSProfile]) -> None:
         type_name = self.types[topic]
