@@ -430,6 +430,11 @@ def must_show(res: dict) -> list[str]:
         internal = (ref.get('internal_solve_ms') or {}).get('median')
         kind = (f'; against IPOPT\'s own time without the CasADi call ({internal:.2f} ms) '
                 f'{s["solve_ms"]["median"] / internal:.2f}') if internal else ''
+        for k in ('trajectory', 'random'):
+            a, b = s.get(f'{k}_solve_ms'), ref.get(f'{k}_solve_ms')
+            if a and b and b['median'] > 0:
+                kind += f'; {k} states only {a["median"]:.2f} / {b["median"]:.2f} ms = ' \
+                        f'{a["median"] / b["median"]:.2f}'
         ok_local = s['local_gap_ok_rate'] >= 0.95
         ok_speed = s['ratio_to_ipopt'] <= 1.0 / 3.0
         out.append(
