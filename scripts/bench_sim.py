@@ -26,7 +26,7 @@ import rclpy
 from geometry_msgs.msg import Twist
 from ibvs_sim_ros.render import render
 from ibvs_sim_ros.simulator import Camera, Simulator
-from ibvs_sim_ros.world import pose_from_paper_state
+from ibvs_ilqg_ros.geometry import pose_from_paper_state
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node

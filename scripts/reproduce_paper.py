@@ -2,7 +2,7 @@
 """Reproduce the paper's simulation (section 4: Table 1, Fig. 5, Fig. 6) with the ROS-free core.
 
 Closed loop: ``MpcController`` plans with the Euler model of eq (9); the plant is the exact
-unicycle in the world (``ibvs_sim_ros.world``), observed through the camera, feature at the
+unicycle in the world (``ibvs_ilqg_ros.geometry``), observed through the camera, feature at the
 world origin, camera height h. Runs the paper's cost comparison at N = 20 and the horizon
 comparison N = 1, 10, 20, 30, each with the box-constrained iLQG and the paper's dual scheme.
 Prints a table like Table 1 (with per-step solve time statistics, the speed benchmark),
@@ -26,7 +26,7 @@ import numpy as np
 from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground

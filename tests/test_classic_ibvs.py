@@ -12,7 +12,7 @@ from ibvs_ilqg_ros.classic_ibvs import (
     saturate,
 )
 from ibvs_ilqg_ros.model import continuous
-from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 FEATURE = np.zeros(2)
 H = 1.0

@@ -27,7 +27,7 @@ from ibvs_ilqg_ros.perception_node import PerceptionNode
 from ibvs_ilqg_ros.ros_params import load_defaults
 from ibvs_ilqg_ros.supervisor import GoalLatch
 from ibvs_sim_ros.sim_node import SimNode
-from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 START = (0.5, 0.1, 0.0)
 TARGET = (0.0, 0.35, math.pi / 4)

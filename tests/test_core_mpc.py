@@ -7,7 +7,7 @@ import pytest
 
 from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 START = np.array([0.5, 0.1, 0.0])
 FEATURE = np.zeros(2)

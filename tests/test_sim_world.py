@@ -7,7 +7,7 @@ import pytest
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 from ibvs_sim_ros.robot import Limits
 from ibvs_sim_ros.simulator import Camera, Simulator
-from ibvs_sim_ros.world import (
+from ibvs_ilqg_ros.geometry import (
     Pose,
     camera_point,
     integrate_unicycle,

@@ -1,7 +1,7 @@
 """A closed-loop run without ROS: the exact unicycle observed through the camera, a controller.
 
 Shared by ``scripts/evaluate_controller.py`` (issue 4) and ``scripts/reproduce_paper.py``
-(issue 3). The plant is the world of ``ibvs_sim_ros.world`` (exact arcs, not the Euler model
+(issue 3). The plant is the world of ``ibvs_ilqg_ros.geometry`` (exact arcs, not the Euler model
 eq 9 the controller predicts with); the measurement is the feature's pixel (eq 1) with optional
 Gaussian noise and the heading with optional noise; a feature filter (:class:`FeatureFilter`)
 and the goal hysteresis of the controller node (``supervisor.GoalLatch``) sit between them,
@@ -21,7 +21,7 @@ import numpy as np
 from ibvs_ilqg_ros.conventions import pixel_to_normalized, wrap_angle
 from ibvs_ilqg_ros.supervisor import GoalLatch, GoalTolerance
 from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
-from ibvs_sim_ros.world import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
 PAPER_START = (0.5, 0.1, 0.0)

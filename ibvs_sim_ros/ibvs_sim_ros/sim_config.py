@@ -11,7 +11,7 @@ from typing import Any
 from ibvs_ilqg_ros import conventions as cv
 from ibvs_sim_ros.robot import Limits
 from ibvs_sim_ros.simulator import Camera, Simulator
-from ibvs_sim_ros.world import Pose, pose_from_paper_state
+from ibvs_ilqg_ros.geometry import Pose, pose_from_paper_state
 
 
 def validate(cfg: dict[str, Any]) -> None:

@@ -16,7 +16,7 @@ from ibvs_ilqg_ros.conventions import normalized_to_pixel, wrap_angle
 
 from ibvs_sim_ros.render import ENCODINGS, render
 from ibvs_sim_ros.robot import Limits, rate_limit
-from ibvs_sim_ros.world import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
+from ibvs_ilqg_ros.geometry import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
 
 
 @dataclass

@@ -1,4 +1,7 @@
-"""The simulated world: a unicycle on the ground plane and a forward camera above it.
+"""The geometry of the scenario: a unicycle on the ground plane and a forward camera above it.
+
+The controller's closed-loop tools (exact-arc prediction, evaluation) and the simulator both
+build on it, so it lives in the controller package, which the simulator depends on.
 
 World frame (SPEC 6): ground-plane coordinates ``(X, Z)``, X to the right and Z forward of the
 paper's ``theta = 0`` heading; the camera's y axis points down, so a ground point lies ``h``
