@@ -21,6 +21,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- bag_recorder.py and the scripts also need the rosbags library, which has no rosdep key:
+       pip install rosbags (constraints.txt pins the tested version) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -49,7 +49,7 @@ if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
   "${pip[@]}" wheel --no-deps --no-build-isolation -w "$wheels" \
     "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros" 2>&1 | { grep -v "^WARNING: Location" || true; }
   pipi --no-deps --force-reinstall "$wheels"/*.whl
-  rm -rf "$wheels"
+  rm -rf "$wheels" "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info
   echo "$pkg_hash" > "$pkg_stamp"
 fi
 flock -u 9
