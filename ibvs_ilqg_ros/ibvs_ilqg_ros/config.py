@@ -77,6 +77,7 @@ class ControllerConfig:
     al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
     stall_px: float = 20.0  # robust: a plan ending this far from the target (px) has stalled
+    guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, 10_000)
@@ -230,6 +231,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     if not isinstance(cfg.second_guess, bool):
         raise _value_error('second_guess', cfg.second_guess, 'a bool')
     _check_float(cfg, 'stall_px', 0.0, math.inf)
+    _check_int(cfg, 'guess_iterations', 1, 100_000)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error('constraints', cfg.constraints,
                            "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")

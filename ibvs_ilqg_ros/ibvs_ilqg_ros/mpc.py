@@ -227,8 +227,9 @@ class MpcController:
         lam = self._vis.lam.copy()
         self._vis.reset()
         alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess,
-                                  make_settings(c), c.mu_init, 1.0, c.u_min, c.u_max,
-                                  c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+                                  make_settings(c, c.guess_iterations), c.mu_init, 1.0,
+                                  c.u_min, c.u_max, c.al_iterations, c.al_mu, c.al_phi,
+                                  c.al_tol_px)
         it += more
         if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
                 and alt.cost < res.cost):
