@@ -17,6 +17,7 @@ def test_presets_and_mode_validation():
     assert paper.mode == 'paper' and paper.constraints == 'dual' and paper.WN == 2.0
     assert robust.mode == 'robust' and robust.constraints == 'box' and robust.WN > 100.0
     assert ControllerConfig.for_mode('robust', N=30).N == 30
+    assert ControllerConfig.for_mode('robust', mode='paper').mode == 'paper'  # bounds off
     with pytest.raises(ValueError, match='mode'):
         ControllerConfig.for_mode('fast')
     with pytest.raises(ValueError, match='mode'):

@@ -75,6 +75,7 @@ class ControllerConfig:
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
     al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
     al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
+    al_inner_iterations: int = 30  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
     stall_px: float = 20.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
@@ -125,11 +126,11 @@ class ControllerConfig:
         _check_robust(self)
 
     @classmethod
-    def for_mode(cls, mode: str, **changes: object) -> ControllerConfig:
+    def for_mode(cls, mode: str, /, **changes: object) -> ControllerConfig:
         """The preset of a mode (issue 4), with ``changes`` on top.
 
         ``paper``: the paper's cost, weights and dual scheme (SPEC 3-6), no visibility.
-        ``robust``: box inputs, pixel bounds, the terminal weight and horizon measured in
+        ``robust``: box inputs, pixel bounds, terminal weight and second guess as measured in
         docs/robust_mode.md.
         """
         if mode not in MODES:
@@ -232,6 +233,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
         raise _value_error('second_guess', cfg.second_guess, 'a bool')
     _check_float(cfg, 'stall_px', 0.0, math.inf)
     _check_int(cfg, 'guess_iterations', 1, 100_000)
+    _check_int(cfg, 'al_inner_iterations', 1, 100_000)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error('constraints', cfg.constraints,
                            "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")

@@ -197,7 +197,8 @@ class MpcController:
         if self._vis is not None:
             res, it = solve_visible(self._model, self._cost, self._vis, e0, self._us,
                                     make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
-                                    c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px)
+                                    c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px,
+                                    make_settings(c, c.al_inner_iterations))
             if c.second_guess and res.success:
                 res, it = self._second_guess(e0, res, it)
             return res, it
@@ -229,7 +230,7 @@ class MpcController:
         alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess,
                                   make_settings(c, c.guess_iterations), c.mu_init, 1.0,
                                   c.u_min, c.u_max, c.al_iterations, c.al_mu, c.al_phi,
-                                  c.al_tol_px)
+                                  c.al_tol_px, make_settings(c, c.guess_iterations))
         it += more
         if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
                 and alt.cost < res.cost):

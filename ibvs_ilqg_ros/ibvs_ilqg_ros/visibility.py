@@ -275,14 +275,15 @@ class VisibilityTerm:
 
 def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.ndarray,
                   settings, mu: float, delta: float, u_min, u_max, outer: int, mu0: float,
-                  phi: float, tol_px: float):  # -> tuple[ilqg.IlqgResult, int]
+                  phi: float, tol_px: float, later_settings=None):  # -> (IlqgResult, int)
     """Box-constrained iLQG with the pixel bounds by augmented Lagrangian (ALTRO's outer loop).
 
     Up to ``outer`` inner solves; after each one whose plan exceeds the bounds by more than
     ``tol_px`` the multipliers take a dual-ascent step and the penalty grows by ``phi``. The
     multipliers persist between control steps (the caller shifts them); the penalty restarts
-    at ``mu0``. Returns the last successful inner result, its cost being the base cost, and
-    the number of iLQG iterations.
+    at ``mu0``. ``later_settings`` (default ``settings``) apply to the inner solves after the
+    first, which start from a converged plan. Returns the last successful inner result, its
+    cost being the base cost, and the number of iLQG iterations.
     """
     from ibvs_ilqg_ros.cost import SumCost, trajectory_cost
     from ibvs_ilqg_ros.ilqg import solve
@@ -291,8 +292,9 @@ def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.
     vis.mu = mu0
     best = None
     iterations = 0
-    for _ in range(outer):
-        res = solve(model, cost, e0, us, settings, mu, delta, u_min, u_max)
+    for j in range(outer):
+        s = settings if j == 0 or later_settings is None else later_settings
+        res = solve(model, cost, e0, us, s, mu, delta, u_min, u_max)
         iterations += res.iterations
         if not res.success:
             break
