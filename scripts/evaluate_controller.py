@@ -79,6 +79,7 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
     fdeg = np.array([r.final_error_deg for r in results])
     solve = np.concatenate([r.solve_ms for r in results] + [np.zeros(0)])
     settle = [r.settled_step for r in results if r.settled_step is not None]
+    iters = np.array([x.iterations for r in results for x in r.records if x.solve_ms > 0.0])
     out = {
         'success_rate': float(np.mean([r.success for r in results])),
         'n': n,
@@ -98,6 +99,10 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
             'p95': float(np.percentile(solve, 95)) if solve.size else 0.0,
         },
         'failed_solves': int(sum(r.failed_solves for r in results)),
+        'iterations': {  # iLQG backward passes per solved step: load-independent effort
+            'median': float(np.median(iters)) if iters.size else 0.0,
+            'p95': float(np.percentile(iters, 95)) if iters.size else 0.0,
+        },
         # plans beyond the pixel bounds by more than 0.5 px (al_tol_px), and the worst excess
         'infeasible_plans': int(sum(x.max_violation > 0.5 for r in results for x in r.records)),
         'worst_plan_excess_px': float(np.nanmax([x.max_violation for r in results
@@ -130,7 +135,8 @@ def print_report(name: str, s: dict) -> None:
     print(f'   settle steps    median {st["median"]}  max {st["max"]}')
     print(f'   max |u|         v {s["max_abs_u"][0]:.3f}  w {s["max_abs_u"][1]:.3f}')
     print(f'   solve ms        median {s["solve_ms"]["median"]:.2f}  '
-          f'p95 {s["solve_ms"]["p95"]:.2f}   failed solves {s["failed_solves"]}')
+          f'p95 {s["solve_ms"]["p95"]:.2f}   failed solves {s["failed_solves"]}   '
+          f'iterations median {s["iterations"]["median"]:.0f} p95 {s["iterations"]["p95"]:.0f}')
     print(f'   pixel bounds    plans beyond them {s["infeasible_plans"]} steps (worst '
           f'{s["worst_plan_excess_px"]:.1f} px); true feature beyond the margin by up to '
           f'{s["worst_true_excess_px"]:.1f} px')
