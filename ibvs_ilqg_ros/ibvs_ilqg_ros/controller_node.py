@@ -22,7 +22,6 @@ from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -32,6 +31,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.node_main import run
 from ibvs_ilqg_ros.plan_path import plan_poses
 from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 from ibvs_ilqg_ros.supervisor import (
@@ -210,7 +210,9 @@ class ControllerNode(Node):
         self._config_error: str | None = None
         self._want_solve = False
         self._want_check = False
-        self._stop = False
+        # set by destroy_node under _pub_lock: the worker ends and nothing is published after
+        self._stopped = threading.Event()
+        self._pub_lock = threading.Lock()
         self._diag_last = (-math.inf, None)
         self.sync_misses = 0  # features answered without the odometry of their step
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
@@ -312,9 +314,9 @@ class ControllerNode(Node):
     def _run(self) -> None:
         while True:
             with self._lock:
-                while not (self._want_solve or self._want_check or self._stop):
+                while not (self._want_solve or self._want_check or self._stopped.is_set()):
                     self._lock.wait()
-                if self._stop:
+                if self._stopped.is_set():
                     return
                 solve, self._want_solve, self._want_check = self._want_solve, False, False
             try:
@@ -376,7 +378,7 @@ class ControllerNode(Node):
         deadline = time.monotonic() + self._values['sync_timeout']
         with self._lock:
             feature = self._feature
-            while feature is not None and not self._stop:
+            while feature is not None and not self._stopped.is_set():
                 odom = self._odom
                 if self._K is not None and odom is not None and odom.stamp >= feature.stamp:
                     return
@@ -494,7 +496,7 @@ class ControllerNode(Node):
             u = np.zeros(2)
         msg = Twist()
         msg.linear.x, msg.angular.z = cv.twist_from_u(u[0], u[1])
-        self._cmd_pub.publish(msg)
+        self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:
         poses = plan_poses(odom.x, odom.y, odom.yaw, inputs, T)
@@ -512,7 +514,7 @@ class ControllerNode(Node):
             o = p.pose.orientation
             o.x, o.y, o.z, o.w = qx, qy, qz, qw
             msg.poses.append(p)
-        self._path_pub.publish(msg)
+        self._send(self._path_pub, msg)
 
     def _publish_error(
         self, stamp: Time, e: np.ndarray, e_px: np.ndarray, solve_ms: float, cost: float,
@@ -525,7 +527,7 @@ class ControllerNode(Node):
         n = len(cv.ERROR_FIELDS)
         msg.layout.dim = [MultiArrayDimension(label=','.join(cv.ERROR_FIELDS), size=n, stride=n)]
         msg.data = [float(v) for v in data]
-        self._error_pub.publish(msg)
+        self._send(self._error_pub, msg)
 
     def _diagnose(self, level: bytes, message: str, values: dict[str, str]) -> None:
         """Publish on a change of level, message or mode, else at most every diagnostics_period."""
@@ -542,34 +544,43 @@ class ControllerNode(Node):
         msg = DiagnosticArray()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.status = [status]
-        self._diag_pub.publish(msg)
+        self._send(self._diag_pub, msg)
+
+    def _send(self, publisher: Any, msg: Any) -> None:
+        """Publish unless the node is stopping (the worker may still be finishing a solve)."""
+        with self._pub_lock:
+            if self._stopped.is_set() or not self.context.ok():
+                return
+            try:
+                publisher.publish(msg)
+            except Exception:
+                if self.context.ok():  # else the context was shut down under us: drop it
+                    raise
 
     def destroy_node(self) -> None:
-        """Stop the worker before the publishers go away."""
+        """Stop the worker (event, then join) before the publishers go away.
+
+        Once the event is set under the publish lock, no message leaves the node, even when the
+        join times out in a long solve: the worker drops its outputs and ends.
+        """
+        with self._pub_lock:
+            self._stopped.set()
         with self._lock:
-            self._stop = True
             self._lock.notify_all()
         if self._worker.is_alive() and self._worker is not threading.current_thread():
             self._worker.join(timeout=5.0)
+            if self._worker.is_alive():
+                self.get_logger().warning('solver still busy at shutdown: it publishes nothing')
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
     """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
-    rclpy.init(args=args)
-    node = None
     try:
-        node = ControllerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        run(ControllerNode, args)
     except (ValueError, KeyError, ParameterException) as exc:
         print(f'{NODE_NAME}: {exc}', flush=True)
         raise SystemExit(2) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
 
 
 if __name__ == '__main__':

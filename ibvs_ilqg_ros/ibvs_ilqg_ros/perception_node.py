@@ -15,12 +15,10 @@ import time
 
 import cv2
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
@@ -36,6 +34,7 @@ from ibvs_ilqg_ros.feature import (
     image_from_fields,
     to_gray,
 )
+from ibvs_ilqg_ros.node_main import run
 from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 
 NODE_NAME = 'perception_node'
@@ -255,23 +254,13 @@ class PerceptionNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
+    """Run perception_node until SIGINT or SIGTERM (exit 0); 2 on a bad parameter, named."""
     try:
-        node = PerceptionNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        run(PerceptionNode, args)
     except (ValueError, KeyError, ParameterException) as exc:  # bad parameters: say which, stop
         print(f'{NODE_NAME}: {exc}', file=sys.stderr)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return code
+        return 2
+    return 0
 
 
 if __name__ == '__main__':

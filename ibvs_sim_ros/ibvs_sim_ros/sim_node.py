@@ -20,12 +20,10 @@ import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -33,6 +31,8 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.node_main import run
+from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 from ibvs_sim_ros.robot import CommandFilter, Verdict
 from ibvs_sim_ros.sim_config import apply_camera_settings, build_simulator, limits_from
 
@@ -455,24 +455,12 @@ class SimNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    """Run sim_node until SIGINT/SIGTERM; exit 1 on an invalid parameter at start-up."""
-    rclpy.init(args=args)
-    node = None
-    rc = 0
+    """Run sim_node until SIGINT/SIGTERM (exit 0); exit 1 on an invalid parameter at start-up."""
     try:
-        node = SimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        run(SimNode, args)
     except (ValueError, ParameterException) as e:
         rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid parameter: {e}')
-        rc = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if rc:
-        sys.exit(rc)
+        sys.exit(1)
 
 
 if __name__ == '__main__':

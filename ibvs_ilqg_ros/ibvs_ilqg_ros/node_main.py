@@ -1,0 +1,85 @@
+"""How a node executable runs and stops: SIGINT / SIGTERM end the spin, then an orderly stop.
+
+rclpy's own signal handlers shut the context down from inside the signal, while the executor or
+a node's worker thread is still using it: a take, a wait set or a publish then fails (RCLError,
+RuntimeError) and the process exits with a traceback, or with -2 when the KeyboardInterrupt
+lands in the clean-up. Here a signal only sets a flag; the spin loop sees it within ``POLL_S``,
+the node is destroyed (its own threads stopped first) and only then is the context shut down.
+The project's scripts (run_demo, record) stop the same way.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+from types import FrameType, TracebackType
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+POLL_S = 0.1  # s, longest wait for a signal to be seen while no callback runs
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class StopSignals:
+    """While active, SIGINT and SIGTERM record ``received`` instead of raising or terminating.
+
+    Only the main thread can install signal handlers; elsewhere this does nothing.
+    The previous handlers are restored on exit.
+    """
+
+    def __init__(self) -> None:
+        self.received: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        if self.received is None:
+            self.received = signum
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for s in STOP_SIGNALS:
+                self._previous[s] = signal.signal(s, self._on_signal)
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous.clear()
+
+
+def spin_until_stopped(node: Node, stop: StopSignals, poll_s: float = POLL_S) -> None:
+    """Spin ``node`` on an executor of its context until a stop signal or a context shutdown."""
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while stop.received is None and node.context.ok():
+            executor.spin_once(timeout_sec=poll_s)
+    except ExternalShutdownException:
+        pass
+    finally:
+        executor.remove_node(node)
+        executor.shutdown()
+
+
+def run(make_node: Callable[[], Node], args: list[str] | None = None) -> None:
+    """rclpy.init without rclpy's signal handlers, make the node, spin it until SIGINT/SIGTERM,
+    destroy it, shut the context down. An exception (a bad parameter) propagates after that."""
+    with StopSignals() as stop:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        node = None
+        try:
+            node = make_node()
+            spin_until_stopped(node, stop)
+        finally:
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
