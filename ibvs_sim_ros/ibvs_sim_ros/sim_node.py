@@ -7,6 +7,9 @@ simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``r
 as fast as possible); ``lockstep`` steps once per answered image (or after
 ``lockstep_timeout`` wall seconds with the last command), after the image publisher and the
 ``cmd_vel`` subscription have both found a peer. Every message of one step has the same stamp.
+Lock-step start gate: until the first command arrives, step 0 is published again every
+``lockstep_timeout`` instead of stepping, so a pipeline whose links are still being matched
+(separate processes) misses no simulated time and the run is the same as in one process.
 """
 
 from __future__ import annotations
@@ -149,7 +152,9 @@ class SimNode(Node):
         self.t_ns = SIM_START_NS
         self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
         self.started = False
-        self.counts = {'steps': 0, 'rejected': 0, 'clamped': 0, 'lockstep_timeouts': 0}
+        self.counts = {
+            'steps': 0, 'rejected': 0, 'clamped': 0, 'lockstep_timeouts': 0, 'start_repeats': 0
+        }
         self.events: dict[str, tuple[int, str]] = {}
         self.last_diag = -math.inf
         self.last_diag_key: tuple = ()
@@ -238,7 +243,21 @@ class SimNode(Node):
             self.timeout_timer.reset()
 
     def on_lockstep_timeout(self) -> None:
-        """No answer within lockstep_timeout: advance with the last command."""
+        """No answer within lockstep_timeout: advance with the last command.
+
+        Before the first command (the start gate) nothing was ever answered: the pipeline is
+        not connected end to end yet, so step 0 is published again, simulated time unchanged.
+        """
+        if self.counts['steps'] == 0:
+            self.counts['start_repeats'] += 1
+            self.get_logger().info(
+                f'lockstep: step 0 unanswered for {self.cfg["lockstep_timeout"]} s, publishing '
+                'it again (simulated time waits for the first cmd_vel)',
+                throttle_duration_sec=WARN_PERIOD_S,
+            )
+            self.publish_step()
+            self.timeout_timer.reset()
+            return
         self.counts['lockstep_timeouts'] += 1
         self.get_logger().warning(
             f'lockstep: no cmd_vel within {self.cfg["lockstep_timeout"]} s, stepping with the '
