@@ -59,6 +59,7 @@ from ibvs_ilqg_ros.orchestration import (
 
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 WARMUP_FRAMES = 30  # frames after the first answer left out (start-up transients)
+APPROACH_S = 30.0  # the first seconds of the window, reported apart (the robot still moving)
 
 
 def stamp_ns(msg_stamp) -> int:
@@ -300,6 +301,23 @@ def stream_run(out: Path, in_process: bool, rate: float, frames: int, console: C
         'frame_to_probe_ms': _lat_stats(probe_delay),
         'solve_ms': _lat_stats(solve),
         'cpu_ms_per_step': cpu,
+        'approach': _approach(window, answers, APPROACH_S),
+    }
+
+
+def _approach(window: list[int], answers: dict, seconds: float) -> dict:
+    """The same figures over the window's first ``seconds``: the robot still moving to the
+    target, where solves are longest (the rest of a long run regulates at the goal)."""
+    if not window:
+        return {'seconds': seconds, 'frames': 0}
+    part = [s for s in window if s < window[0] + int(seconds * 1e9)]
+    ans = [s for s in part if s in answers]
+    return {
+        'seconds': seconds,
+        'frames': len(part),
+        'lost_total': len(part) - len(ans),
+        'latency_ms': _lat_stats([(answers[s][0] - s) * 1e-6 for s in ans]),
+        'solve_ms': _lat_stats([answers[s][1] for s in ans]),
     }
 
 
@@ -374,6 +392,20 @@ def markdown(res: dict, command: str) -> str:
             f'| {lat["max"]:.2f} | {r["frames"]} | {r["lost_at_perception"]} '
             f'| {r["lost_total"]} ({100 * r["lost_rate"]:.2f} %) '
             f'| {r["solve_ms"]["median"]:.2f} | {cpu} |')
+    lines += ['', f'The same over the first {APPROACH_S:g} s of the stream window (the robot still '
+              'approaching the target, where solves are longest; a long run spends the rest '
+              'regulating at the goal):', '',
+              '| run | frames | latency median ms | latency p99 ms | latency max ms | lost '
+              '| solve median ms | solve p99 ms |', '|---|---|---|---|---|---|---|---|']
+    for r in res['stream']:
+        a = r['approach']
+        if not a.get('frames'):
+            continue
+        lines.append(
+            f'| {r["mode"]}, {r["rate_hz"]:g} Hz | {a["frames"]} | {a["latency_ms"]["median"]:.2f} '
+            f'| {a["latency_ms"]["p99"]:.2f} | {a["latency_ms"]["max"]:.2f} '
+            f'| {a["lost_total"]} ({100 * a["lost_total"] / a["frames"]:.1f} %) '
+            f'| {a["solve_ms"]["median"]:.2f} | {a["solve_ms"]["p99"]:.2f} |')
     lines += ['', '| lock-step run | real-time factor | wall ms per step | steps '
               '| CPU ms per step |', '|---|---|---|---|---|']
     for r in res['lockstep']:
