@@ -77,7 +77,7 @@ class ControllerConfig:
     al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
     al_inner_iterations: int = 10  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
-    stall_px: float = 20.0  # robust: a plan ending this far from the target (px) has stalled
+    stall_px: float = 5.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
 
     def __post_init__(self) -> None:
