@@ -101,3 +101,13 @@ def test_second_guess_beats_a_stalled_local_solve():
     assert single.success and double.success and single.feasible and double.feasible
     assert double.cost < 0.8 * single.cost
     assert np.all(np.abs(double.inputs) <= 1.0 + 1e-12)
+
+
+def test_step_iteration_cap():
+    start = np.array([-0.2, 0.215, -0.988])
+    free = MpcController(ControllerConfig.for_mode('robust')).solve(start)
+    capped = MpcController(ControllerConfig.for_mode('robust', step_iterations=8)).solve(start)
+    assert free.iterations > 8
+    assert capped.success and 1 <= capped.iterations <= 8
+    with pytest.raises(ValueError, match='step_iterations'):
+        ControllerConfig(step_iterations=-1)

@@ -79,6 +79,7 @@ class ControllerConfig:
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
     stall_px: float = 5.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
+    step_iterations: int = 0  # robust: cap on all iLQG iterations of one control step (0: none)
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, 10_000)
@@ -234,6 +235,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'stall_px', 0.0, math.inf)
     _check_int(cfg, 'guess_iterations', 1, 100_000)
     _check_int(cfg, 'al_inner_iterations', 1, 100_000)
+    _check_int(cfg, 'step_iterations', 0, 100_000)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error('constraints', cfg.constraints,
                            "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")

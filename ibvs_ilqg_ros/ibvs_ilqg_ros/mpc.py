@@ -195,18 +195,21 @@ class MpcController:
         """Box-constrained iLQG; in robust mode with the pixel bounds (visibility.py)."""
         c = self._config
         if self._vis is not None:
+            budget = c.step_iterations or None
             res, it = solve_visible(self._model, self._cost, self._vis, e0, self._us,
                                     make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
                                     c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px,
-                                    make_settings(c, c.al_inner_iterations))
-            if c.second_guess and res.success:
-                res, it = self._second_guess(e0, res, it)
+                                    make_settings(c, c.al_inner_iterations), budget)
+            left = None if budget is None else budget - it
+            if c.second_guess and res.success and (left is None or left >= 1):
+                res, it = self._second_guess(e0, res, it, left)
             return res, it
         res = solve(self._model, self._cost, e0, self._us, make_settings(c),
                     self._mu, self._delta, c.u_min, c.u_max)
         return res, res.iterations
 
-    def _second_guess(self, e0: np.ndarray, res: IlqgResult, it: int) -> tuple[IlqgResult, int]:
+    def _second_guess(self, e0: np.ndarray, res: IlqgResult, it: int,
+                      budget: int | None = None) -> tuple[IlqgResult, int]:
         """Robust mode: when the warm-started plan ends ``stall_px`` or more from the target,
         solve again from the classic IBVS law rolled out on the model and keep the plan of
         lower base cost that satisfies the pixel bounds (docs/robust_mode.md: this is what
@@ -230,7 +233,7 @@ class MpcController:
         alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess,
                                   make_settings(c, c.guess_iterations), c.mu_init, 1.0,
                                   c.u_min, c.u_max, c.al_iterations, c.al_mu, c.al_phi,
-                                  c.al_tol_px, make_settings(c, c.guess_iterations))
+                                  c.al_tol_px, make_settings(c, c.guess_iterations), budget)
         it += more
         if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
                 and alt.cost < res.cost):

@@ -275,16 +275,20 @@ class VisibilityTerm:
 
 def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.ndarray,
                   settings, mu: float, delta: float, u_min, u_max, outer: int, mu0: float,
-                  phi: float, tol_px: float, later_settings=None):  # -> (IlqgResult, int)
+                  phi: float, tol_px: float, later_settings=None,
+                  budget: int | None = None):  # -> (IlqgResult, int)
     """Box-constrained iLQG with the pixel bounds by augmented Lagrangian (ALTRO's outer loop).
 
     Up to ``outer`` inner solves; after each one whose plan exceeds the bounds by more than
     ``tol_px`` the multipliers take a dual-ascent step and the penalty grows by ``phi``. The
     multipliers persist between control steps (the caller shifts them); the penalty restarts
     at ``mu0``. ``later_settings`` (default ``settings``) apply to the inner solves after the
-    first, which start from a converged plan. Returns the last successful inner result, its
-    cost being the base cost, and the number of iLQG iterations.
+    first, which start from a converged plan; ``budget`` caps the iLQG iterations of all
+    inner solves together (a real-time bound on the step). Returns the last successful inner
+    result, its cost being the base cost, and the number of iLQG iterations.
     """
+    from dataclasses import replace
+
     from ibvs_ilqg_ros.cost import SumCost, trajectory_cost
     from ibvs_ilqg_ros.ilqg import solve
 
@@ -294,6 +298,10 @@ def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.
     iterations = 0
     for j in range(outer):
         s = settings if j == 0 or later_settings is None else later_settings
+        if budget is not None:
+            if budget - iterations < 1:
+                break
+            s = replace(s, max_iterations=min(s.max_iterations, budget - iterations))
         res = solve(model, cost, e0, us, s, mu, delta, u_min, u_max)
         iterations += res.iterations
         if not res.success:
