@@ -19,9 +19,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from ibvs_ilqg_ros.conventions import pixel_to_normalized, wrap_angle
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.supervisor import GoalLatch, GoalTolerance
 from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
 PAPER_START = (0.5, 0.1, 0.0)
