@@ -215,6 +215,8 @@ class ControllerNode(Node):
         self._pub_lock = threading.Lock()
         self._diag_last = (-math.inf, None)
         self.sync_misses = 0  # features answered without the odometry of their step
+        # features replaced by a newer one before their solve began: one answer for both
+        self.superseded_features = 0
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
@@ -248,11 +250,22 @@ class ControllerNode(Node):
 
     def _on_feature(self, msg: PointStamped) -> None:
         f = _Feature(Time.from_msg(msg.header.stamp), self._now(), msg.point.x, msg.point.y)
+        superseded = False
         with self._lock:
             self._feature = f
             if self._values['trigger'] == 'on_feature':
+                # a pending feature is answered by this newer one's solve (never a queue of
+                # solves): in lock-step two features in flight only follow a timeout whose
+                # late answer the simulator already took for the newer image
+                superseded = self._want_solve
+                self.superseded_features += superseded
                 self._want_solve = True
             self._lock.notify_all()
+        if superseded:
+            self._warn(
+                f'feature replaced by a newer one before its solve ({self.superseded_features} '
+                'so far): one cmd_vel answers both'
+            )
 
     def _on_odom(self, msg: Odometry) -> None:
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
@@ -425,6 +438,7 @@ class ControllerNode(Node):
             'error_deg': f'{err_deg:.4f}',
             'mode': self._mode(),
             'sync_misses': str(self.sync_misses),
+            'superseded_features': str(self.superseded_features),
         }
         at_goal = self._goal.update(err_px, err_deg)
         if at_goal and values['stop_at_goal']:

@@ -1,0 +1,108 @@
+"""In lock-step the controller answers every feature, also at the goal while it keeps regulating
+(``stop_at_goal: false``): the simulator never waits out ``lockstep_timeout``.
+
+The three nodes in one process, on simulated time as in the demo, the robot started at the
+goal with seeded image noise so that every step solves a (small) problem.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+from geometry_msgs.msg import PointStamped, Twist
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from test_controller_node import START, Rig
+
+from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.controller_node import ControllerNode
+from ibvs_ilqg_ros.perception_node import PerceptionNode
+from ibvs_sim_ros.sim_node import SimNode
+
+TARGET = (0.0, 0.35, math.pi / 4)  # the controller's default target (config/controller.yaml)
+STEPS = 40
+
+
+def test_every_feature_is_answered_at_the_goal_while_regulating(rclpy_context):
+    sim_time = Parameter('use_sim_time', value=True)
+    sim = SimNode(context=rclpy_context, parameter_overrides=[
+        sim_time,
+        Parameter('mode', value='lockstep'),
+        Parameter('lockstep_timeout', value=1.0),
+        Parameter('initial_state', value=list(TARGET)),
+        Parameter('noise_sigma', value=4.0),
+        Parameter('seed', value=3),
+    ])
+    perception = PerceptionNode(context=rclpy_context, parameter_overrides=[sim_time])
+    controller = ControllerNode(context=rclpy_context, parameter_overrides=[
+        sim_time,
+        Parameter('stop_at_goal', value=False),
+        Parameter('sync_timeout', value=1.0),
+    ])
+    io = Node('answers_probe', context=rclpy_context)
+    features: list[int] = []
+    cmds: list[Twist] = []
+    io.create_subscription(
+        PointStamped, cv.FEATURE,
+        lambda m: features.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), 100,
+    )
+    io.create_subscription(Twist, cv.CMD_VEL, cmds.append, 100)
+    nodes = [sim, perception, controller, io]
+    ex = SingleThreadedExecutor(context=rclpy_context)
+    for n in nodes:
+        ex.add_node(n)
+    end = time.monotonic() + 30.0
+    try:
+        while sim.counts['steps'] < STEPS and time.monotonic() < end:
+            ex.spin_once(timeout_sec=0.01)
+        counts = dict(sim.counts)
+        status = controller._diag_last[1]
+    finally:
+        ex.shutdown()
+        for n in nodes:
+            n.destroy_node()
+    assert counts['steps'] >= STEPS, f'only {counts["steps"]} steps in 30 s'
+    assert counts['lockstep_timeouts'] == 0, 'a feature went unanswered'
+    # one feature per step, each answered, and it regulated rather than held
+    assert len(set(features)) == len(features) >= STEPS
+    assert len(cmds) >= len(features) - 1  # the last answer may still be in flight
+    assert status is not None and status[1] == 'goal reached, regulating', status
+    assert any(c.linear.x != 0.0 or c.angular.z != 0.0 for c in cmds), 'it solved at the goal'
+
+
+def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy_context):
+    """Solves never queue: of two features that wait for one busy solve, the newer is answered,
+    and the replaced one is counted (``superseded_features``) and warned about, never silent."""
+    rig = Rig(rclpy_context, {'feature_timeout': 5.0, 'diagnostics_period': 0.01})
+    try:
+        rig.camera_info()
+        rig.step(START)
+        real_solve = rig.node._mpc.solve
+        release = threading.Event()
+
+        def held(state):
+            release.wait(5.0)
+            return real_solve(state)
+
+        rig.node._mpc.solve = held
+        n = len(rig.cmds)
+        for _ in range(3):  # the first is being solved, the third replaces the second
+            stamp = rig.stamp()
+            rig.odom(cv.yaw_from_theta(START[2]), stamp)
+            rig.feature(*START[:2], stamp)
+            rig.spin_for(0.1)
+        rig.node._mpc.solve = real_solve
+        release.set()
+        assert rig.spin_until(lambda: len(rig.cmds) >= n + 2)
+        rig.spin_for(0.3)
+        assert len(rig.cmds) == n + 2
+        assert rig.node.superseded_features == 1
+        rig.spin_for(0.05)  # past diagnostics_period: the next answer's status is published
+        rig.step(START)
+        values = {kv.key: kv.value for kv in rig.last_status().values}
+        assert values['superseded_features'] == '1'
+    finally:
+        rig.close()
