@@ -24,9 +24,6 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from geometry_msgs.msg import Twist
-from ibvs_sim_ros.render import render
-from ibvs_sim_ros.simulator import Camera, Simulator
-from ibvs_ilqg_ros.geometry import pose_from_paper_state
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -34,6 +31,9 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.geometry import pose_from_paper_state
+from ibvs_sim_ros.render import render
+from ibvs_sim_ros.simulator import Camera, Simulator
 
 REPO = Path(__file__).resolve().parents[1]
 K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # SPEC 1

@@ -25,8 +25,8 @@ import numpy as np
 
 from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
-from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.mpc import MpcController
 
 START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground

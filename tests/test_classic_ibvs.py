@@ -11,8 +11,8 @@ from ibvs_ilqg_ros.classic_ibvs import (
     interaction_matrix,
     saturate,
 )
-from ibvs_ilqg_ros.model import continuous
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.model import continuous
 
 FEATURE = np.zeros(2)
 H = 1.0

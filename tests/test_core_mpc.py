@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.mpc import MpcController
 
 START = np.array([0.5, 0.1, 0.0])
 FEATURE = np.zeros(2)

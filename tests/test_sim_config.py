@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import yaml
 from conftest import REPO
+
 from ibvs_sim_ros.sim_config import build_simulator
 
 

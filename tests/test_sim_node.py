@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
-from ibvs_sim_ros.sim_node import SIM_START_NS, SimNode
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -19,6 +18,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros import conventions as cv
+from ibvs_sim_ros.sim_node import SIM_START_NS, SimNode
 
 
 def params(**kw) -> list[Parameter]:

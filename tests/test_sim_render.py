@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 from ibvs_sim_ros.render import project, render
 

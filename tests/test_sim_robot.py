@@ -3,6 +3,7 @@
 import math
 
 import pytest
+
 from ibvs_sim_ros.robot import CommandFilter, Limits, Verdict, clamp_to_limits, rate_limit
 
 

@@ -4,9 +4,8 @@ import math
 
 import numpy as np
 import pytest
+
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
-from ibvs_sim_ros.robot import Limits
-from ibvs_sim_ros.simulator import Camera, Simulator
 from ibvs_ilqg_ros.geometry import (
     Pose,
     camera_point,
@@ -15,6 +14,8 @@ from ibvs_ilqg_ros.geometry import (
     paper_state,
     pose_from_paper_state,
 )
+from ibvs_sim_ros.robot import Limits
+from ibvs_sim_ros.simulator import Camera, Simulator
 
 FEATURE = np.array([0.0, 0.0])
 H = 1.0
