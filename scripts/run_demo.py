@@ -57,15 +57,15 @@ from ibvs_ilqg_ros.run_summary import Goal, summarize
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set):
 # - lock-step simulated time, so the run is reproducible and independent of the machine's speed;
-# - the controller's robust mode (issue 4: the feature kept inside the image). The paper's
-#   controller reaches the target only by letting the feature leave the 640 x 480 image
-#   (SPEC 6), where a camera loses it: `--set controller_node.mode=paper` shows that run;
+# - (the controller's robust mode, issue 4, is its package default: the paper's controller
+#   reaches the target only by letting the feature leave the 640 x 480 image (SPEC 6), where a
+#   camera loses it: `--set controller_node.mode=paper` shows that run);
 # - the controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's
 #   step: on a loaded machine a miss means a step solved with the previous heading, i.e. a
 #   different run. Waiting costs nothing in lock-step.
 RUN_DEFAULTS = {
     'sim_node': {'mode': 'lockstep'},
-    'controller_node': {'mode': 'robust', 'sync_timeout': 1.0},
+    'controller_node': {'sync_timeout': 1.0},
 }
 SETTLE_S = 0.5  # wall s for DDS matching to settle on both sides
 DRAIN_S = 0.5  # wall s for the messages in flight to reach the recorder at the end

@@ -2,9 +2,10 @@
 
 The loop through rendered images must do what the ROS-free loop (the core's MpcController on the
 exact unicycle, the same world geometry) does: one command per image, every command bounded,
-and the same states within the perception's sub-pixel error. The comparison uses the box
-constraints: the paper's dual scheme (its mode's default) turns a 0.001 px difference in the
-measured feature into 100 px within 25 steps, which would test that sensitivity, not the node.
+and the same states within the perception's sub-pixel error. The comparison uses paper mode
+(the paper's cost) with box constraints: the paper's dual scheme (its mode's default) turns a
+0.001 px difference in the measured feature into 100 px within 25 steps, which would test that
+sensitivity, not the node.
 Only the first steps are compared: the paper's cost later drives the feature out of the image
 (SPEC 6), where a camera loses it; the controller then holds (tested below).
 """
@@ -22,18 +23,18 @@ from rclpy.parameter import Parameter
 
 from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.controller_node import ControllerNode, build_config, goal_tolerance
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.perception_node import PerceptionNode
 from ibvs_ilqg_ros.ros_params import load_defaults
 from ibvs_ilqg_ros.supervisor import GoalLatch
 from ibvs_sim_ros.sim_node import SimNode
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 START = (0.5, 0.1, 0.0)
 TARGET = (0.0, 0.35, math.pi / 4)
 FX = -542.5
 STEPS = 45
-COMPARED = {'constraints': 'box'}  # controller parameters of the comparison run
+COMPARED = {'mode': 'paper', 'constraints': 'box'}  # the paper's cost, box inputs
 
 
 def reference(steps: int, overrides: dict) -> np.ndarray:

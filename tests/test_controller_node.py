@@ -141,13 +141,22 @@ def assert_safe(cmd: Twist) -> None:
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
+    assert defaults['mode'] == 'robust', 'issues 4 and 7: robust is the node default'
     core = ControllerConfig.for_mode('paper')
     for name, value in defaults.items():  # one default per fact: the file equals the core's
-        if hasattr(core, name):
+        if hasattr(core, name) and name != 'mode':  # the paper's values, written once
             value = tuple(value) if isinstance(value, list) else value
             assert value == getattr(core, name), f'{name}: {value!r} != {getattr(core, name)!r}'
-    cfg = build_config(defaults, defaults)
+    # the default mode runs the robust preset over those values
+    robust = build_config(defaults, defaults)
+    assert (robust.mode, robust.constraints, robust.WN, robust.max_iterations) == (
+        'robust', 'box', 2000.0, 30)
+    assert robust.second_guess is True
+    assert (robust.N, robust.T, robust.W1, robust.Rw) == (20, 0.15, (1.0, 3.0, 0.5), (0.05, 0.05))
+    # paper mode, one parameter away, is exactly the paper's
+    cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
+    assert cfg.max_iterations == 10 and cfg.second_guess is False
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
     assert cfg.W1 == (1.0, 3.0, 0.5) and cfg.Rw == (0.05, 0.05)
     assert (cfg.W2, cfg.r, cfg.WN) == (0.01, 0.001, 2.0)
@@ -172,7 +181,8 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
     # a preset field set to another value than its default overrides the preset
     own = build_config({**defaults, 'mode': 'robust', 'WN': 50.0}, defaults)
     assert own.WN == 50.0
-    assert build_config({**defaults, 'constraints': 'box'}, defaults).constraints == 'box'
+    paper_box = build_config({**defaults, 'mode': 'paper', 'constraints': 'box'}, defaults)
+    assert (paper_box.mode, paper_box.constraints, paper_box.WN) == ('paper', 'box', 2.0)
     with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
         build_config({**defaults, 'mode': 'robust', 'margin': 300.0}, defaults, K, (400, 300))
 
@@ -406,12 +416,17 @@ def test_runtime_parameter_changes(rig):
     assert rig.node.set_parameters([Parameter('N', value=8)])[0].successful
     rig.step(START)
     assert len(rig.paths[-1].poses) == 9
-    # the mode switch: one parameter, the core's preset follows
-    assert rig.node._mpc.config.constraints == 'dual'
+    # the mode switch: one parameter, the core's preset follows (robust by default)
+    assert (rig.node._mpc.config.mode, rig.node._mpc.config.constraints) == ('robust', 'box')
+    assert rig.node.set_parameters([Parameter('mode', value='paper')])[0].successful
+    assert_safe(rig.step(START))
+    cfg = rig.node._mpc.config
+    assert (cfg.mode, cfg.constraints, cfg.WN, cfg.N) == ('paper', 'dual', 2.0, 8)
+    assert 'paper' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
     assert rig.node.set_parameters([Parameter('mode', value='robust')])[0].successful
     assert_safe(rig.step(START))
     cfg = rig.node._mpc.config
-    assert (cfg.mode, cfg.constraints, cfg.N) == ('robust', 'box', 8)
+    assert (cfg.mode, cfg.constraints, cfg.WN, cfg.N) == ('robust', 'box', 2000.0, 8)
     assert 'robust' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
 
 

@@ -5,9 +5,14 @@
 controller_node:
   ros__parameters:
     # --- the iLQG-NMPC core (SPEC 2-6) ---
-    mode: paper                # paper | robust (issue 4). The values below are the paper
-                               # mode's; a field that a mode presets (ControllerConfig.for_mode)
-                               # follows the preset while it keeps the value written here
+    mode: robust               # robust (the default: feature kept in view, issue 4) | paper.
+                               # The values below are the paper's (SPEC 6). A field that the
+                               # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
+                               # follows the preset while it keeps the value written here, so
+                               # robust actually runs with constraints: box, WN: 2000,
+                               # max_iterations: 30, second_guess: true; paper with
+                               # constraints: dual and the values written here. Another value
+                               # written here overrides the preset in either mode.
     N: 20                      # prediction steps
     T: 0.15                    # sampling period (s), SPEC 6 choice
     h: 1.0                     # camera height above the feature plane (m)
@@ -16,16 +21,18 @@ controller_node:
     Rw: [0.05, 0.05]           # diagonal of Rw
     W2: 0.01                   # weight of the stage log term
     r: 0.001                   # offset inside the log
-    WN: 2.0                    # weight of the terminal log term
+    WN: 2.0                    # weight of the terminal log term (robust: 2000)
     Qw: [2.0, 2.0, 2.0]        # quadratic cost, diagonal of Qw
     Pw: [1.0, 1.0, 1.0]        # quadratic cost, diagonal of Pw
-    constraints: dual          # dual (the paper's eqs 11-15) | box (projected Newton)
+    constraints: dual          # dual (the paper's eqs 11-15) | box (projected Newton;
+                               # robust: box, the only method it allows)
     L1: 2                      # dual: iLQG iterations per dual update
     L2: 5                      # dual: dual updates per control step
     dual_rate: 0.1             # 'a' of the dual update (SPEC 5 choice)
     u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
     u_max: [1.0, 1.0]          # upper bounds of (v, w)
-    max_iterations: 10         # iLQG iterations per control step (= L1 * L2)
+    max_iterations: 10         # iLQG iterations per control step (= L1 * L2; robust:
+                               # 30 in its first inner solve)
     tol_cost: 1.0e-9           # stop on a relative cost reduction below this
     tol_grad: 1.0e-6           # stop on a feedforward step below this
     mu_init: 0.0               # Levenberg-Marquardt regularisation at a cold start
