@@ -146,9 +146,11 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-stop-at-goal')
     try:
         _, seen = _wait_line(proc, lines, r'all nodes up')
-        time.sleep(1.0)
+        # interrupt once the loop runs (a fixed delay may still be before the first step
+        # on a loaded machine)
+        _, running = _wait_line(proc, lines, r'steps [1-9]')
         proc.send_signal(signal.SIGINT)
-        text = ''.join(seen) + _finish(proc, lines)
+        text = ''.join(seen + running) + _finish(proc, lines)
     finally:
         if proc.poll() is None:
             proc.kill()
