@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ibvs_ilqg_ros import closed_loop as cl
+from ibvs_ilqg_ros import feature_filter as ff
 from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.supervisor import GoalTolerance
@@ -14,20 +15,24 @@ from ibvs_ilqg_ros.supervisor import GoalTolerance
 def test_prediction_is_the_plant():
     s = np.array([0.3, 0.12, 0.2])
     u = np.array([0.7, -0.4])
-    pose = integrate_unicycle(pose_from_paper_state(s, cl.FEATURE, 1.0), 0.7, -0.4, 0.15)
-    assert np.allclose(cl.predict_state(s, u, 0.15, 1.0), paper_state(pose, cl.FEATURE, 1.0))
+    pose = integrate_unicycle(pose_from_paper_state(s, ff.FEATURE, 1.0), 0.7, -0.4, 0.15)
+    assert np.allclose(ff.predict_state(s, u, 0.15, 1.0), paper_state(pose, ff.FEATURE, 1.0))
+    # the filter predicts over the time given (a node's stamp difference), else over T
+    filt = ff.FeatureFilter((1e-9, 1e-9, 1e-9), 0.15, 1.0)
+    filt.update(s, None)
+    assert np.allclose(filt.update(s, u, dt=0.3), ff.predict_state(s, u, 0.3, 1.0), atol=1e-8)
 
 
 def test_filter_without_noise_tracks_exactly_and_averages_noise():
     rng = np.random.default_rng(0)
-    filt = cl.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=True)
-    lag = cl.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=False)
+    filt = ff.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=True)
+    lag = ff.FeatureFilter((0.1, 0.1, 0.1), 0.15, 1.0, predict=False)
     s = np.array([0.4, 0.1, 0.0])
     u = np.array([0.5, 0.3])
     filt.update(s, None)
     lag.update(s, None)
     for _ in range(20):
-        s = cl.predict_state(s, u, 0.15, 1.0)
+        s = ff.predict_state(s, u, 0.15, 1.0)
         est = filt.update(s, u)
         lagged = lag.update(s, u)
     assert np.allclose(est, s, atol=1e-12)  # the predictor follows the motion exactly
@@ -38,7 +43,7 @@ def test_filter_without_noise_tracks_exactly_and_averages_noise():
     errs = [filt.update(s + rng.normal(0.0, 1e-3, 3), np.zeros(2)) - s for _ in range(400)]
     assert np.std(np.array(errs[100:])[:, 0]) < 0.4e-3
     with pytest.raises(ValueError, match='gain'):
-        cl.FeatureFilter((0.0, 1.0, 1.0), 0.15, 1.0)
+        ff.FeatureFilter((0.0, 1.0, 1.0), 0.15, 1.0)
 
 
 def test_proportional_ibvs_reaches_the_pixel_target_but_not_the_heading():

@@ -3,9 +3,9 @@
 Shared by ``scripts/evaluate_controller.py`` (issue 4) and ``scripts/reproduce_paper.py``
 (issue 3). The plant is the world of ``ibvs_ilqg_ros.geometry`` (exact arcs, not the Euler model
 eq 9 the controller predicts with); the measurement is the feature's pixel (eq 1) with optional
-Gaussian noise and the heading with optional noise; a feature filter (:class:`FeatureFilter`)
-and the goal hysteresis of the controller node (``supervisor.GoalLatch``) sit between them,
-as in the node. Every step is recorded (:class:`StepRecord`). No rclpy import.
+Gaussian noise and the heading with optional noise; the controller node's feature filter
+(``feature_filter.FeatureFilter``) and goal hysteresis (``supervisor.GoalLatch``) sit between
+them, as in the node. Every step is recorded (:class:`StepRecord`). No rclpy import.
 """
 
 from __future__ import annotations
@@ -19,11 +19,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from ibvs_ilqg_ros.conventions import pixel_to_normalized, wrap_angle
+from ibvs_ilqg_ros.feature_filter import FEATURE, FeatureFilter
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.supervisor import GoalLatch, GoalTolerance
 from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
 
-FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
 PAPER_START = (0.5, 0.1, 0.0)
 PAPER_TARGET = (0.0, 0.35, math.pi / 4)
 
@@ -45,47 +45,6 @@ def pixel_error(state: np.ndarray, target: np.ndarray, bounds: ImageBounds) -> f
 def heading_error_deg(state: np.ndarray, target: np.ndarray) -> float:
     """|theta - theta*| in degrees, wrapped."""
     return abs(math.degrees(wrap_angle(float(state[2]) - float(target[2]))))
-
-
-def predict_state(state: np.ndarray, u: np.ndarray, T: float, h: float) -> np.ndarray | None:
-    """Paper state after ``u`` for ``T`` along an exact arc; None when the feature is lost."""
-    pose = pose_from_paper_state(state, FEATURE, h)
-    return paper_state(integrate_unicycle(pose, float(u[0]), float(u[1]), T), FEATURE, h)
-
-
-class FeatureFilter:
-    """First-order filter of the measured state, with the applied input as predictor.
-
-    ``s <- s_pred + gain (z - s_pred)``: ``gain = 1`` passes the measurement through. With
-    ``predict`` the prior ``s_pred`` is the previous estimate moved along the exact arc of the
-    applied input, so the filter lags no motion and only averages the noise (an alpha filter,
-    a fixed-gain Kalman filter); without it ``s_pred`` is the previous estimate (the plain
-    low-pass of the issue's reference runs). ``gain`` per component ``(x, y, theta)``.
-    """
-
-    def __init__(self, gain: tuple[float, float, float], T: float, h: float, predict: bool = True):
-        g = np.asarray(gain, dtype=float)
-        if g.shape != (3,) or not np.all((g > 0.0) & (g <= 1.0)):
-            raise ValueError(f'filter gain must be 3 numbers in (0, 1], got {gain!r}')
-        self.gain, self.T, self.h, self.predict = g, float(T), float(h), bool(predict)
-        self.estimate: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self.estimate = None
-
-    def update(self, z: np.ndarray, u_applied: np.ndarray | None) -> np.ndarray:
-        """Fuse a measurement ``z`` (x, y, theta) taken after ``u_applied`` ran for ``T``."""
-        z = np.asarray(z, dtype=float)
-        prior = self.estimate
-        if prior is not None and self.predict and u_applied is not None:
-            prior = predict_state(prior, u_applied, self.T, self.h) if prior[1] > 0 else None
-        if prior is None or not np.all(np.isfinite(prior)) or prior[1] <= 0.0:
-            self.estimate = z.copy()
-        else:
-            innovation = z - prior
-            innovation[2] = wrap_angle(innovation[2])
-            self.estimate = prior + self.gain * innovation
-        return self.estimate.copy()
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,75 @@
+"""The feature filter of robust mode (issue 4): measured state averaged, motion predicted.
+
+With 0.5 px pixel noise the robust mode's stiff terminal cost (WN = 2000) turns the noise into
+20 px of jitter; this filter (gain 0.1) plus the goal hysteresis makes the loop settle and stand
+still (docs/robust_mode.md). Used by the controller node and the ROS-free closed loop
+(``closed_loop.py``), so both filter alike. No rclpy import.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ibvs_ilqg_ros.conventions import wrap_angle
+from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+
+FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
+
+
+def predict_state(state: np.ndarray, u: np.ndarray, T: float, h: float) -> np.ndarray | None:
+    """Paper state after ``u`` for ``T`` along an exact arc; None when the feature is lost.
+
+    The paper state is relative to the feature, so placing it at the origin loses nothing.
+    """
+    pose = pose_from_paper_state(state, FEATURE, h)
+    return paper_state(integrate_unicycle(pose, float(u[0]), float(u[1]), T), FEATURE, h)
+
+
+class FeatureFilter:
+    """First-order filter of the measured state, with the applied input as predictor.
+
+    ``s <- s_pred + gain (z - s_pred)``: ``gain = 1`` passes the measurement through. With
+    ``predict`` the prior ``s_pred`` is the previous estimate moved along the exact arc of the
+    applied input, so the filter lags no motion and only averages the noise (an alpha filter,
+    a fixed-gain Kalman filter); without it ``s_pred`` is the previous estimate (the plain
+    low-pass of the issue's reference runs). ``gain`` per component ``(x, y, theta)``.
+    """
+
+    def __init__(self, gain: tuple[float, float, float], T: float, h: float, predict: bool = True):
+        g = np.asarray(gain, dtype=float)
+        if g.shape != (3,) or not np.all((g > 0.0) & (g <= 1.0)):
+            raise ValueError(f'filter gain must be 3 numbers in (0, 1], got {gain!r}')
+        if not (T > 0.0 and h > 0.0):
+            raise ValueError(f'filter needs T > 0 and h > 0, got T = {T}, h = {h}')
+        self.gain, self.T, self.h, self.predict = g, float(T), float(h), bool(predict)
+        self.estimate: np.ndarray | None = None
+
+    @property
+    def passthrough(self) -> bool:
+        """Gain 1 everywhere: the estimate is the measurement."""
+        return bool(np.all(self.gain == 1.0))
+
+    def reset(self) -> None:
+        """Forget the estimate: the next measurement starts it afresh (feature lost, stale)."""
+        self.estimate = None
+
+    def update(
+        self, z: np.ndarray, u_applied: np.ndarray | None, dt: float | None = None
+    ) -> np.ndarray:
+        """Fuse a measurement ``z`` (x, y, theta) taken after ``u_applied`` ran for ``dt``.
+
+        ``dt`` defaults to ``T`` (one control step); a node passes the time between the two
+        measurements' stamps.
+        """
+        z = np.asarray(z, dtype=float)
+        prior = self.estimate
+        step = self.T if dt is None else float(dt)
+        if prior is not None and self.predict and u_applied is not None:
+            prior = predict_state(prior, u_applied, step, self.h) if prior[1] > 0 else None
+        if prior is None or not np.all(np.isfinite(prior)) or prior[1] <= 0.0:
+            self.estimate = z.copy()
+        else:
+            innovation = z - prior
+            innovation[2] = wrap_angle(innovation[2])
+            self.estimate = prior + self.gain * innovation
+        return self.estimate.copy()
