@@ -20,9 +20,15 @@ import rclpy
 from geometry_msgs.msg import PointStamped, Twist
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.controller_node import ControllerNode, build_config, goal_tolerance
+from ibvs_ilqg_ros.controller_node import (
+    ControllerNode,
+    build_config,
+    feature_filter,
+    goal_tolerance,
+)
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.mpc import MpcController
 from ibvs_ilqg_ros.perception_node import PerceptionNode
@@ -40,8 +46,8 @@ COMPARED = {'mode': 'paper', 'constraints': 'box'}  # the paper's cost, box inpu
 def reference(steps: int, overrides: dict) -> np.ndarray:
     """States (x, y, theta) of the ROS-free loop: exact feature measurement, exact arcs.
 
-    The core's MpcController with the node's configuration and its goal test (stop inside the
-    goal tolerance, resume beyond the resume tolerance).
+    The core's MpcController with the node's configuration, feature filter and goal test (stop
+    inside the goal tolerance, resume beyond the resume tolerance).
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
@@ -49,12 +55,15 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     cfg = build_config(values, defaults, K, (640, 480))  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
+    filt = feature_filter(values, cfg)
+    u = None
     feature = np.zeros(2)
     pose = pose_from_paper_state(np.array(START), feature, cfg.h)
     states = []
     for _ in range(steps):
         s = paper_state(pose, feature, cfg.h)
         states.append(s)
+        s = filt.update(s, u)
         e = s - np.array(cfg.target)
         at_goal = goal.update(float(np.hypot(FX * e[0], FX * e[1])),
                               math.degrees(abs(cv.wrap_angle(e[2]))))
@@ -82,6 +91,8 @@ class Loop:
         self.cmds: list[Twist] = []
         self.truth: list[PointStamped] = []
         self.features: list[PointStamped] = []
+        self.errors: list[Float64MultiArray] = []
+        self.io.create_subscription(Float64MultiArray, cv.ERROR, self.errors.append, 100)
         self.io.create_subscription(Twist, cv.CMD_VEL, self.cmds.append, 100)
         self.io.create_subscription(PointStamped, cv.GROUND_TRUTH, self.truth.append, 100)
         self.io.create_subscription(PointStamped, cv.FEATURE, self.features.append, 100)
@@ -163,7 +174,9 @@ def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
 
 
 def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
-    """Pixel noise on the images: the goal hysteresis stops the robot instead of jittering."""
+    """Pixel noise on the images: the feature filter (default gain 0.1) and the goal hysteresis
+    stop the robot instead of jittering; the filtered error the node uses varies less than the
+    measured feature."""
     steps = 200
     loop = Loop(rclpy_context, lockstep_timeout=10.0, controller={'mode': 'robust'},
                 sim={'noise_sigma': 10.0, 'seed': 3})
@@ -178,6 +191,13 @@ def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
     e = np.array([[m.point.x, m.point.y, m.point.z] for m in loop.truth[-50:]]) - TARGET
     assert np.max(np.hypot(FX * e[:, 0], FX * e[:, 1])) < 1.0
     assert np.max(np.degrees(np.abs(e[:, 2]))) < 0.5
+    # standing still: the measured feature varies by the perception's noise, the filtered
+    # error (ibvs/error px columns) by a fraction of it
+    measured = np.array([[m.point.x, m.point.y] for m in loop.features[-50:]])
+    used = np.array([m.data[4:6] for m in loop.errors[-50:]])
+    assert np.all(np.std(measured, axis=0) > 0.0), 'the noise reaches the measured feature'
+    ratio = np.std(used, axis=0) / np.std(measured, axis=0)
+    assert np.all(ratio < 0.6), ratio
 
 
 def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):

@@ -32,7 +32,10 @@ class Rig:
     """The node under test plus a test node that plays camera, perception and robot base."""
 
     def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
-        params = [Parameter(k, value=v) for k, v in (overrides or {}).items()]
+        # the test publisher sets states at will, which no cmd_vel moved the robot to: the
+        # feature filter (tested on its own below) is off unless a test turns it on
+        overrides = {'filter_gain': [1.0, 1.0, 1.0], **(overrides or {})}
+        params = [Parameter(k, value=v) for k, v in overrides.items()]
         self.node = ControllerNode(context=ctx, parameter_overrides=params)
         self.io = rclpy.create_node('controller_test_io', context=ctx)
         self.K = cv.camera_matrix(*K)
@@ -157,6 +160,8 @@ def test_defaults_are_the_papers():
     cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert cfg.max_iterations == 10 and cfg.second_guess is False
+    # issue 4's feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
+    assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
     assert cfg.W1 == (1.0, 3.0, 0.5) and cfg.Rw == (0.05, 0.05)
     assert (cfg.W2, cfg.r, cfg.WN) == (0.01, 0.001, 2.0)
@@ -532,3 +537,47 @@ def test_works_on_a_multithreaded_executor(rclpy_context):
         assert cmd.linear.x > 0.0
     finally:
         rig.close()
+
+
+@pytest.mark.parametrize('gain', [0.1, 1.0])
+def test_feature_filter_averages_noisy_features(rclpy_context, gain):
+    """Noisy features of a robot standing at the target: the state the node uses (ibvs/error)
+    varies far less than the measurement with the default gain 0.1, and is it with gain 1."""
+    wide = {'goal_tolerance_px': 20.0, 'goal_tolerance_deg': 5.0,  # always at the goal: u = 0
+            'resume_tolerance_px': 50.0, 'resume_tolerance_deg': 10.0}
+    rig = Rig(rclpy_context, {**wide, 'filter_gain': [gain] * 3})
+    try:
+        assert rig.node.get_parameter('filter_predict').value is True  # the default
+        rig.camera_info()
+        rng = np.random.default_rng(4)
+        raw, used = [], []
+        for _ in range(80):
+            state = np.array(TARGET) + rng.normal(0.0, [2.0 / 542.5, 2.0 / 542.5, 0.01])
+            cmd = rig.step(state)
+            assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
+            raw.append(state - TARGET)
+            used.append(rig.errors[-1].data[1:4])
+        raw, used = np.array(raw)[20:], np.array(used)[20:]
+        if gain == 1.0:
+            np.testing.assert_allclose(used, raw, atol=1e-9)
+        else:  # a first-order filter of gain g keeps g / (2 - g) of the variance: ~0.05
+            ratio = np.var(used, axis=0) / np.var(raw, axis=0)
+            assert np.all(ratio < 0.2), ratio
+        # a feature loss resets it: the first state after the loss is the raw one
+        rig.spin_for(0.6)  # past feature_timeout
+        state = np.array(TARGET) + np.array([3.0 / 542.5, 0.0, 0.0])
+        rig.step(state)
+        np.testing.assert_allclose(rig.errors[-1].data[1:4], state - TARGET, atol=1e-9)
+    finally:
+        rig.close()
+
+
+def test_feature_filter_parameters_are_validated(rig):
+    for value in ([0.0, 0.1, 0.1], [0.1, 0.1], [0.1, 0.1, 1.5]):
+        res = rig.node.set_parameters([Parameter('filter_gain', value=value)])
+        assert not res[0].successful and 'filter_gain' in res[0].reason, (value, res[0].reason)
+    assert rig.node.set_parameters([Parameter('filter_gain', value=[0.2, 0.3, 1.0])])[0].successful
+    assert rig.node.set_parameters([Parameter('filter_predict', value=False)])[0].successful
+    rig.camera_info()
+    rig.step(START)
+    assert tuple(rig.node._filter.gain) == (0.2, 0.3, 1.0) and not rig.node._filter.predict

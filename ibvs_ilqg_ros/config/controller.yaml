@@ -72,3 +72,8 @@ controller_node:
     resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
     resume_tolerance_deg: 1.0  # ... or this heading error (deg)
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
+    # --- the feature filter (feature_filter.py, issue 4; docs/robust_mode.md) ---
+    filter_gain: [0.1, 0.1, 0.1]   # (x, y, theta) gains in (0, 1]: 0.1 averages 0.5 px noise
+                                   # that WN = 2000 would turn into ~20 px of jitter; [1, 1, 1]
+                                   # feeds the raw measurement (the paper's controller)
+    filter_predict: true       # predict with the last cmd_vel along the exact arc (no lag)

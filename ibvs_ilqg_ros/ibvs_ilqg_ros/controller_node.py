@@ -1,9 +1,10 @@
 """controller_node: the iLQG-NMPC (issues 3 and 4) as a ROS 2 node (issue 7).
 
-Feature (pixels or normalised) + odometry heading -> paper state (SPEC 7) -> ``MpcController.solve``
--> clamped ``cmd_vel``. The solve runs on a worker thread that always takes the latest input, so
-a slow solve never backs up the subscriptions, with any executor (a SingleThreadedExecutor
-in-process included). What to do on stale input, at the goal or on a failed solve is decided
+Feature (pixels or normalised) + odometry heading -> paper state (SPEC 7) -> feature filter
+(``feature_filter.FeatureFilter``, issue 4) -> ``MpcController.solve`` -> clamped ``cmd_vel``.
+The solve runs on a worker thread that always takes the latest input, so a slow solve never
+backs up the subscriptions, with any executor (a SingleThreadedExecutor in-process included).
+What to do on stale input, at the goal or on a failed solve is decided
 by :mod:`ibvs_ilqg_ros.supervisor`; the node only moves data between ROS and the core.
 """
 
@@ -30,6 +31,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.mpc import MpcController, MpcResult
 from ibvs_ilqg_ros.node_main import run
 from ibvs_ilqg_ros.plan_path import plan_poses
@@ -112,6 +114,9 @@ NODE_PARAMS = [
     Param('resume_tolerance_px', 'pixel error that ends a goal hold (px)', 0.0, 1e4),
     Param('resume_tolerance_deg', 'heading error that ends a goal hold (deg)', 0.0, 180.0),
     Param('diagnostics_period', 'seconds between unchanged /diagnostics', 0.01, 60.0),
+    Param('filter_gain', 'feature filter gain per (x, y, theta), 3 values in (0, 1]; '
+          '1 = raw measurement', 1e-6, 1.0),
+    Param('filter_predict', 'feature filter predicts with the last cmd_vel along the exact arc'),
 ]
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
@@ -160,6 +165,14 @@ def build_config(
         raise
 
 
+def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureFilter:
+    """The node's feature filter from parameter values; ValueError on a bad gain."""
+    gain = tuple(float(g) for g in values['filter_gain'])
+    if len(gain) != 3:
+        raise ValueError(f'filter_gain = {list(gain)}: must be 3 numbers in (0, 1]')
+    return FeatureFilter(gain, config.T, config.h, bool(values['filter_predict']))
+
+
 def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
     """The goal test's tolerances from parameter values; ValueError on an inconsistent set."""
     return GoalTolerance(
@@ -199,6 +212,9 @@ class ControllerNode(Node):
         config = build_config(self._values, self._defaults)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
+        self._filter = feature_filter(self._values, config)
+        self._u_applied = np.zeros(2)  # the last cmd_vel: the filter's predictor
+        self._filtered_stamp: Time | None = None  # stamp of the last filtered feature
         self._hold = HoldLatch()
         self._fallback = PlanFallback()
         self._lock = threading.Condition()
@@ -314,7 +330,7 @@ class ControllerNode(Node):
                 return SetParametersResult(successful=False, reason=str(exc))
             values[p.name] = p.value
         try:
-            build_config(values, self._defaults, K, size)
+            feature_filter(values, build_config(values, self._defaults, K, size))
             goal_tolerance(values)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -369,6 +385,7 @@ class ControllerNode(Node):
         if self._hold.release():  # fresh input after a hold: the old plan is for another state
             self._mpc.reset()
             self._fallback.clear()
+            self._reset_filter()
             self.get_logger().info('input fresh again, controlling')
         self._control(feature, odom, K, values, now)
 
@@ -376,7 +393,10 @@ class ControllerNode(Node):
         self, values: dict[str, Any], K: np.ndarray | None, size: tuple[int, int] | None
     ) -> None:
         try:
-            self._mpc.set_config(build_config(values, self._defaults, K, size))
+            config = build_config(values, self._defaults, K, size)
+            self._mpc.set_config(config)
+            self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
+            self._filtered_stamp = None
             self._goal = GoalLatch(goal_tolerance(values))
             self._config_error = None
         except ValueError as exc:  # only a pixel target that K maps above the horizon
@@ -404,6 +424,7 @@ class ControllerNode(Node):
     def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
         """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
         first = self._hold.enter(reason)
+        self._reset_filter()  # stale or lost input: the estimate no longer describes the robot
         if first or (answer and values['trigger'] == 'on_feature'):
             self._publish_cmd(np.zeros(2))
         if first:
@@ -426,9 +447,11 @@ class ControllerNode(Node):
         if not (np.all(np.isfinite(state)) and y > 0.0):
             reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
             self._warn(reason + ', sent zero')
+            self._reset_filter()
             self._publish_cmd(np.zeros(2))
             self._diagnose(DiagnosticStatus.WARN, reason, {'mode': self._mode()})
             return
+        state = self._filtered(state, f.stamp)
         e = state - target
         e_px = np.array([K[0, 0] * e[0], K[1, 1] * e[1]])  # eq (1) is affine: dpx = fx dx
         err_px, err_deg = float(np.hypot(*e_px)), math.degrees(abs(e[2]))
@@ -495,6 +518,31 @@ class ControllerNode(Node):
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
 
+    def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
+        """The feature filter's estimate (issue 4: noise x WN = 2000 would be jitter).
+
+        Each feature is fused once, predicted with the last cmd_vel over the time between the
+        stamps; a feature solved again (timer trigger) reuses its estimate.
+        """
+        last = self._filtered_stamp
+        if last is not None and stamp == last and self._filter.estimate is not None:
+            return self._filter.estimate.copy()
+        dt = None if last is None else (stamp.nanoseconds - last.nanoseconds) * 1e-9
+        if dt is not None and not 0.0 < dt <= self._values['feature_timeout']:
+            self._filter.reset()  # out of order or a gap: the prediction would be a guess
+            dt = None
+        self._filtered_stamp = stamp
+        est = self._filter.update(state, self._u_applied, dt)
+        if not (np.all(np.isfinite(est)) and est[1] > 0.0):  # never hand the solver less
+            self._filter.reset()
+            est = self._filter.update(state, None)
+        est[2] = state[2] + cv.wrap_angle(est[2] - state[2])  # stay within pi of theta*
+        return est
+
+    def _reset_filter(self) -> None:
+        self._filter.reset()
+        self._filtered_stamp = None
+
     # --- output ---
     def _mode(self) -> str:
         cfg = self._mpc.config
@@ -508,6 +556,7 @@ class ControllerNode(Node):
         u = safe_command(u, np.array(cfg.u_min), np.array(cfg.u_max))
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
+        self._u_applied = u
         msg = Twist()
         msg.linear.x, msg.angular.z = cv.twist_from_u(u[0], u[1])
         self._send(self._cmd_pub, msg)
