@@ -141,15 +141,22 @@ def assert_safe(cmd: Twist) -> None:
     assert cmd.linear.y == cmd.linear.z == cmd.angular.x == cmd.angular.y == 0.0
 
 
+# ControllerConfig fields that only robust mode's solve reads (mpc._solve_box, _second_guess)
+ROBUST_ONLY = {'al_mu', 'al_phi', 'al_iterations', 'al_inner_iterations', 'second_guess',
+               'stall_px', 'guess_iterations', 'step_iterations'}
+
+
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
     assert defaults['mode'] == 'robust', 'issues 4 and 7: robust is the node default'
     core = ControllerConfig.for_mode('paper')
+    robust_core = ControllerConfig.for_mode('robust')
     for name, value in defaults.items():  # one default per fact: the file equals the core's
-        if hasattr(core, name) and name != 'mode':  # the paper's values, written once
+        if hasattr(core, name) and name != 'mode':  # the paper's values, written once ...
+            ref = robust_core if name in ROBUST_ONLY else core  # ... robust's where only it reads
             value = tuple(value) if isinstance(value, list) else value
-            assert value == getattr(core, name), f'{name}: {value!r} != {getattr(core, name)!r}'
+            assert value == getattr(ref, name), f'{name}: {value!r} != {getattr(ref, name)!r}'
     # the default mode runs the robust preset over those values
     robust = build_config(defaults, defaults)
     assert (robust.mode, robust.constraints, robust.WN, robust.max_iterations) == (
@@ -159,7 +166,8 @@ def test_defaults_are_the_papers():
     # paper mode, one parameter away, is exactly the paper's
     cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
-    assert cfg.max_iterations == 10 and cfg.second_guess is False
+    assert cfg.max_iterations == 10
+    assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
     # issue 4's feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
@@ -188,6 +196,12 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
     assert own.WN == 50.0
     paper_box = build_config({**defaults, 'mode': 'paper', 'constraints': 'box'}, defaults)
     assert (paper_box.mode, paper_box.constraints, paper_box.WN) == ('paper', 'box', 2.0)
+    # the robust knobs reach the core, both ways (second_guess is robust's own value in the file)
+    knobs = {'second_guess': False, 'stall_px': 12.0, 'guess_iterations': 7,
+             'al_inner_iterations': 4, 'step_iterations': 60}
+    tuned = build_config({**defaults, **knobs}, defaults)
+    assert {k: getattr(tuned, k) for k in knobs} == knobs and tuned.mode == 'robust'
+    assert build_config(defaults, defaults).second_guess is True
     with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
         build_config({**defaults, 'mode': 'robust', 'margin': 300.0}, defaults, K, (400, 300))
 
@@ -564,7 +578,9 @@ def test_feature_filter_averages_noisy_features(rclpy_context, gain):
             ratio = np.var(used, axis=0) / np.var(raw, axis=0)
             assert np.all(ratio < 0.2), ratio
         # a feature loss resets it: the first state after the loss is the raw one
-        rig.spin_for(0.6)  # past feature_timeout
+        n = len(rig.cmds)  # past feature_timeout: the hold's one zero, then the next feature
+        assert rig.spin_until(lambda: len(rig.cmds) > n, 3.0)
+        assert rig.spin_until(lambda: 'feature stale' in rig.last_status().message)
         state = np.array(TARGET) + np.array([3.0 / 542.5, 0.0, 0.0])
         rig.step(state)
         np.testing.assert_allclose(rig.errors[-1].data[1:4], state - TARGET, atol=1e-9)

@@ -10,9 +10,9 @@ controller_node:
                                # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
                                # follows the preset while it keeps the value written here, so
                                # robust actually runs with constraints: box, WN: 2000,
-                               # max_iterations: 30, second_guess: true; paper with
-                               # constraints: dual and the values written here. Another value
-                               # written here overrides the preset in either mode.
+                               # max_iterations: 30 (and second_guess: true, as written
+                               # below); paper with constraints: dual and the values written
+                               # here. Another value overrides the preset in either mode.
     N: 20                      # prediction steps
     T: 0.15                    # sampling period (s), SPEC 6 choice
     h: 1.0                     # camera height above the feature plane (m)
@@ -50,6 +50,13 @@ controller_node:
     al_phi: 10.0               # robust: penalty growth per outer iteration
     al_iterations: 5           # robust: outer (multiplier) iterations per control step
     al_tol_px: 0.5             # robust: a plan beyond the bounds by more is infeasible (px)
+    # robust only (paper mode never reads them), so written with the values robust uses:
+    al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
+    second_guess: true         # robust: on a stall also solve from the classic IBVS rollout
+    stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
+    guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
+    step_iterations: 0         # robust: cap on a control step's iLQG iterations (0: none;
+                               # a cap costs visibility, docs/robust_mode.md)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0

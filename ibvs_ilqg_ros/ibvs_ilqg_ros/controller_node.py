@@ -93,6 +93,15 @@ CORE_PARAMS = [
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
     Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
     Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
+    Param('al_inner_iterations', 'robust: iLQG iterations of each outer iteration after the '
+          'first', 1, 100_000),
+    Param('second_guess', 'robust: on a stall also solve from the classic IBVS rollout'),
+    Param('stall_px', 'robust: a plan ending this far from the target (px) has stalled',
+          0.0, BIG),
+    Param('guess_iterations', 'robust: iLQG iterations per inner solve of the second guess',
+          1, 100_000),
+    Param('step_iterations', 'robust: cap on all iLQG iterations of a control step (0: none)',
+          0, 100_000),
 ]
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
