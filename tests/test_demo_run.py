@@ -71,7 +71,7 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
         m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
         pid = int(m.group(1))
         _wait_line(proc, lines, r'all nodes up')
-        time.sleep(1.0)  # the loop runs
+        _wait_line(proc, lines, r'steps [1-9]')  # the loop runs (a fixed wait flaked under load)
         os.kill(pid, signal.SIGKILL)
         text = ''.join(seen) + _finish(proc, lines)
     finally:
