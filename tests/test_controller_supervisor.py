@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ibvs_ilqg_ros import supervisor as sv
-from ibvs_ilqg_ros.plan_path import arc, plan_poses
 from ibvs_ilqg_ros.geometry import Pose, integrate_unicycle, odom_pose
+from ibvs_ilqg_ros.plan_path import arc, plan_poses
 
 U_MIN, U_MAX = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 
