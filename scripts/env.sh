@@ -18,25 +18,26 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python" -m venv "$venv"
 fi
 pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
-# pip install, without the noise of this machine's local mirror warnings.
-pipi() { "${pip[@]}" install "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; return "${PIPESTATUS[0]}"; }
+# pip, without the noise of this machine's local mirror warnings; keeps pip's exit status.
+pipq() { "${pip[@]}" "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; return "${PIPESTATUS[0]}"; }
+
+# A lock keeps concurrent invocations from installing at once.
+exec 9>"$venv/.install-lock"
+flock 9
 
 # Dependencies: reinstall when constraints.txt or requirements change.
 deps_stamp="$venv/.deps-stamp"
 deps_hash=$(cat "$root/constraints.txt" "$root/requirements.txt" | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$deps_stamp" 2>/dev/null)" != "$deps_hash" ]; then
   echo "[env] installing dependencies (constraints.txt)" >&2
-  pipi -c "$root/constraints.txt" setuptools
-  pipi -c "$root/constraints.txt" -r "$root/requirements.txt"
+  pipq install -c "$root/constraints.txt" -r "$root/requirements.txt"
   echo "$deps_hash" > "$deps_stamp"
 fi
 
 # Our packages, installed as a user's pip install would (data files and executables in
 # share/<pkg> and lib/<pkg>, which an editable install does not provide); reinstalled only when
-# a file of theirs changed. A lock keeps concurrent invocations from installing at once.
+# a file of theirs changed.
 pkg_stamp="$venv/.pkg-stamp"
-exec 9>"$venv/.install-lock"
-flock 9
 pkg_hash=$(cd "$root" && find ibvs_ilqg_ros ibvs_sim_ros \( -name build -o -name '*.egg-info' \
   -o -name __pycache__ \) -prune -o -type f -print | sort | while read -r f; do echo "$f"; cat "$f"; done \
   | sha256sum | cut -d' ' -f1)
@@ -46,13 +47,13 @@ if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
   # build the wheels first, then swap them in: the window in which a running process could
   # miss a module is the few hundred milliseconds of installing two small wheels
   wheels=$(mktemp -d)
-  "${pip[@]}" wheel --no-deps --no-build-isolation -w "$wheels" \
-    "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros" 2>&1 | { grep -v "^WARNING: Location" || true; }
-  pipi --no-deps --force-reinstall "$wheels"/*.whl
+  pipq wheel --no-deps --no-build-isolation -w "$wheels" "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros"
+  pipq install --no-deps --force-reinstall "$wheels"/*.whl
   rm -rf "$wheels" "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info
   echo "$pkg_hash" > "$pkg_stamp"
 fi
 flock -u 9
+exec 9>&-  # the command run below does not inherit the lock
 
 export VIRTUAL_ENV="$venv"
 export PATH="$venv/bin:$PATH"
