@@ -22,7 +22,7 @@ from ibvs_ilqg_ros.conventions import pixel_to_normalized, wrap_angle
 from ibvs_ilqg_ros.feature_filter import FEATURE, FeatureFilter
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.supervisor import GoalLatch, GoalTolerance
-from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
+from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixel_distance, pixels
 
 PAPER_START = (0.5, 0.1, 0.0)
 PAPER_TARGET = (0.0, 0.35, math.pi / 4)
@@ -35,11 +35,6 @@ class Controller(Protocol):
         ...
 
     def reset(self) -> None: ...
-
-
-def pixel_error(state: np.ndarray, target: np.ndarray, bounds: ImageBounds) -> float:
-    """Euclidean distance (px) between the feature's pixel and the target's pixel (eq 1)."""
-    return float(np.linalg.norm(pixels(state, bounds) - pixels(target, bounds)))
 
 
 def heading_error_deg(state: np.ndarray, target: np.ndarray) -> float:
@@ -169,11 +164,11 @@ def run(
     for k in range(n_steps):
         z = measure(state, cfg, rng)
         est = filt.update(z, u_prev)
-        epx, edeg = pixel_error(state, target, cfg.bounds), heading_error_deg(state, target)
+        epx, edeg = pixel_distance(state, target, cfg.bounds), heading_error_deg(state, target)
         holding = False
         if latch is not None:
             holding = latch.update(
-                pixel_error(est, target, cfg.bounds), heading_error_deg(est, target)
+                pixel_distance(est, target, cfg.bounds), heading_error_deg(est, target)
             )
         solve_ms, solved, iters, cost, viol = 0.0, False, 0, math.nan, math.nan
         u = np.zeros(2)
@@ -217,7 +212,7 @@ def run(
         state = np.asarray(nxt, dtype=float)
     views = [r.in_view for r in records]
     in_view_all = all(views) and not lost
-    final_px = pixel_error(state, target, cfg.bounds)
+    final_px = pixel_distance(state, target, cfg.bounds)
     final_deg = heading_error_deg(state, target)
     return RunResult(
         records=records,
