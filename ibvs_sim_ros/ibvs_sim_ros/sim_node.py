@@ -239,8 +239,7 @@ class SimNode(Node):
             self.destroy_timer(self.connect_timer)
             self.connect_timer = None
             self.started = True
-            self.publish_step()
-            self.timeout_timer.reset()
+            self.lockstep_step(advance=False)
 
     def on_lockstep_timeout(self) -> None:
         """No answer within lockstep_timeout: advance with the last command.
@@ -255,8 +254,7 @@ class SimNode(Node):
                 'it again (simulated time waits for the first cmd_vel)',
                 throttle_duration_sec=WARN_PERIOD_S,
             )
-            self.publish_step()
-            self.timeout_timer.reset()
+            self.lockstep_step(advance=False)
             return
         self.counts['lockstep_timeouts'] += 1
         self.get_logger().warning(
@@ -266,9 +264,10 @@ class SimNode(Node):
         )
         self.lockstep_step()
 
-    def lockstep_step(self) -> None:
-        """Advance, publish, and restart the answer timeout."""
-        self.advance()
+    def lockstep_step(self, advance: bool = True) -> None:
+        """Advance (unless told not to), publish, and restart the answer timeout."""
+        if advance:
+            self.advance()
         self.publish_step()
         self.timeout_timer.reset()
 
