@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from .classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from .config import ControllerConfig
 from .conventions import wrap_angle
-from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost
+from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost, trajectory_cost
 from .ilqg import IlqgResult, IlqgSettings, solve
 from .model import ErrorModel, check_state
 from .visibility import VisibilityTerm, max_violation, pixel_distance, solve_visible
@@ -280,8 +280,7 @@ class MpcController:
                 res.message = 'no accepted step in any inner solve'
         if res.success:
             # report the base cost of the plan, without the dual term
-            res.cost = float(np.sum(self._cost.stage_value(res.states[:-1], res.inputs))
-                             + self._cost.terminal_value(res.states[-1]))
+            res.cost = trajectory_cost(self._cost, res.states, res.inputs)
             if not math.isfinite(res.cost):
                 res.success = False
         return res, iterations
