@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-from bench_solver import DOC, finite_or_null, machine_info, machine_line, write_section
+from bench_solver import DOC, finite_or_null, machine_info, section_head, write_section
 from geometry_msgs.msg import PointStamped, Twist
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -362,13 +362,8 @@ def lockstep_run(out: Path, in_process: bool, sim_seconds: float, console: Conso
 
 
 def markdown(res: dict, command: str) -> str:
-    lines = [
-        '## Pipeline: latency, real-time factor, losses, CPU',
-        '',
-        f'`{command}`',
-        '',
-        f'Machine: {machine_line(res["machine"])}. Run time {res["elapsed_s"]:.0f} s.',
-        '',
+    lines = section_head('Pipeline: latency, real-time factor, losses, CPU', command, res)
+    lines += [
         f'Stream run: the simulator on the wall clock at {res["rate_hz"]:g} Hz, '
         f'{res["frames_requested"]} frames after {WARMUP_FRAMES} warm-up frames; latency = '
         'arrival of the answering `cmd_vel` minus the frame\'s stamp (taken when the simulator '

@@ -87,11 +87,15 @@ def machine_info() -> dict:
     }
 
 
-def machine_line(m: dict) -> str:
-    return (f'{m["date_utc"]}, {m["nproc"]} CPUs ({m["cpu"]}), load average '
-            f'{" / ".join(str(x) for x in m["load_avg"])} at the start, Python {m["python"]}, '
-            f'numpy {m["numpy"]}, CasADi {m["casadi"]} (IPOPT via CasADi), commit '
-            f'{m["git_commit"]}')
+def section_head(title: str, command: str, res: dict) -> list[str]:
+    """A section's first lines: title, command, machine (``machine_info``), run time."""
+    m = res['machine']
+    machine = (f'{m["date_utc"]}, {m["nproc"]} CPUs ({m["cpu"]}), load average '
+               f'{" / ".join(str(x) for x in m["load_avg"])} at the start, Python {m["python"]}, '
+               f'numpy {m["numpy"]}, CasADi {m["casadi"]} (IPOPT via CasADi), commit '
+               f'{m["git_commit"]}')
+    return [f'## {title}', '', f'`{command}`', '',
+            f'Machine: {machine}. Run time {res["elapsed_s"]:.0f} s.', '']
 
 
 HEADER = """# Benchmarks
@@ -348,14 +352,8 @@ def run_solver_bench(args: argparse.Namespace) -> dict:
 
 
 def solver_markdown(res: dict, command: str) -> str:
-    m = res['machine']
-    lines = [
-        '## Solver: our iLQG against CasADi + IPOPT on the same OCP',
-        '',
-        f'`{command}`',
-        '',
-        f'Machine: {machine_line(m)}. Run time {res["elapsed_s"]:.0f} s.',
-        '',
+    lines = section_head('Solver: our iLQG against CasADi + IPOPT on the same OCP', command, res)
+    lines += [
         'States: every state of the closed loop from the paper\'s start of the problem\'s own '
         'controller (`paper`: box iLQG, Lorentzian, N = 20; `robust`: the robust mode; until it '
         f'settles or {res["traj_time_s"]:g} s), solved in sequence, each solver warm-started from '
@@ -530,13 +528,8 @@ def summarise_runs(runs: list[dict]) -> dict:
 
 def closed_loop_markdown(res: dict, command: str) -> str:
     s0 = res['success']
-    lines = [
-        '## Closed loop: classic IBVS against the NMPC',
-        '',
-        f'`{command}`',
-        '',
-        f'Machine: {machine_line(res["machine"])}. Run time {res["elapsed_s"]:.0f} s.',
-        '',
+    lines = section_head('Closed loop: classic IBVS against the NMPC', command, res)
+    lines += [
         f'Plant: the exact unicycle observed through the paper\'s camera (`closed_loop.run`), '
         f'T = 0.15 s, time limit {res["time_limit_s"]:g} s; starts: the paper\'s '
         f'(0.5, 0.1, 0) + {len(res["starts"]) - 1} seeded random starts (seed {res["seed"]}, '
