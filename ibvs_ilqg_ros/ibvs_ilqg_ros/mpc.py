@@ -145,19 +145,13 @@ class MpcController:
         self._apply_pending()
         c = self._config
         e0 = self.error(state)
-        if c.constraints == 'box':
-            res, iterations = self._solve_box(e0)
-        else:
-            res, iterations = self._solve_dual(e0)
+        solve_step = self._solve_box if c.constraints == 'box' else self._solve_dual
+        res, iterations = solve_step(e0)
         if not res.success:
             # a cold start from zero inputs is always a valid rollout (e stays put)
             self.reset()
-            if c.constraints == 'box':
-                res, more = self._solve_box(e0)
-                iterations += more
-            else:
-                res, more = self._solve_dual(e0)
-                iterations += more
+            res, more = solve_step(e0)
+            iterations += more
         u_plan = res.inputs[0].copy() if res.inputs.shape[0] else np.zeros(2)
         if res.success and np.all(np.isfinite(u_plan)):
             u = np.clip(u_plan, c.u_min, c.u_max)
