@@ -15,6 +15,8 @@ import math
 import cv2
 import numpy as np
 
+from ibvs_ilqg_ros.conventions import pixel_to_normalized
+
 ENCODINGS = ('mono8', 'bgr8', 'rgb8')
 # Points closer than this in front of the camera (m) are treated as behind it.
 MIN_DEPTH = 1e-9
@@ -105,8 +107,7 @@ def _ground_disc_coverage(
     offs = (np.arange(s) + 0.5) / s - 0.5
     us = (np.arange(c0, c1 + 1)[:, None] + offs[None, :]).ravel()
     vs = (np.arange(r0, r1 + 1)[:, None] + offs[None, :]).ravel()
-    xn = (us - K[0, 2]) / K[0, 0]
-    yn = (vs - K[1, 2]) / K[1, 1]
+    xn, yn = pixel_to_normalized(us, vs, K)
     # Ray (xn, yn, 1) t meets the plane yc at t = yc / yn (in front when t > 0).
     with np.errstate(divide='ignore', invalid='ignore'):
         t = yc / yn
