@@ -305,8 +305,9 @@ class ControllerNode(Node):
             self._lock.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        K = np.array(msg.k, dtype=float).reshape(3, 3)
-        if not (np.all(np.isfinite(K)) and K[0, 0] != 0.0 and K[1, 1] != 0.0):
+        try:
+            K = cv.camera_matrix_from_k(msg.k)
+        except ValueError:
             self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
             return
         size = (int(msg.width), int(msg.height))

@@ -62,17 +62,6 @@ NODE_PARAMS = [
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
-def camera_matrix_from_info(msg: CameraInfo) -> np.ndarray:
-    """K of a CameraInfo, or ValueError saying why it is unusable (eq (1) needs fx, fy != 0)."""
-    k = np.asarray(msg.k, dtype=np.float64)
-    if k.size != 9 or not np.all(np.isfinite(k)):
-        raise ValueError(f'CameraInfo.k must hold 9 finite numbers, got {list(k)}')
-    K = k.reshape(3, 3)
-    if K[0, 0] == 0.0 or K[1, 1] == 0.0:
-        raise ValueError(f'CameraInfo.k has a zero focal length (fx {K[0, 0]}, fy {K[1, 1]})')
-    return K
-
-
 class PerceptionNode(Node):
     """Subscribes camera/image_raw and camera/camera_info; publishes feature, feature/normalized."""
 
@@ -144,7 +133,7 @@ class PerceptionNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            self.K = camera_matrix_from_info(msg)
+            self.K = conventions.camera_matrix_from_k(msg.k)
             self.info_size = (int(msg.height), int(msg.width))
             self.info_problem = ''
         except ValueError as exc:
