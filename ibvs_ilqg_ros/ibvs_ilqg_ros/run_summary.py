@@ -57,9 +57,9 @@ class GoalWatch:
 def goal_held(run: Run, goal: Goal) -> bool:
     """Whether the recorded error ends inside the goal, held for ``goal.hold_s``."""
     watch = GoalWatch(goal)
-    for row in run.error:
-        watch.update(*(row[1 + cv.ERROR_FIELDS.index(f)]
-                       for f in ('stamp_s', 'ex_px', 'ey_px', 'etheta')))
+    fields = ('stamp_s', 'ex_px', 'ey_px', 'etheta')
+    for sample in zip(*(run.column(f) for f in fields), strict=True):
+        watch.update(*sample)
     return watch.held
 
 
@@ -73,9 +73,8 @@ def summarize(run: Run, goal: Goal, *, wall_time_s: float, nodes_exit: dict[str,
     else:
         sim_time = 0.0
     if len(run.error):
-        last = run.error[-1]
-        final = [float(last[1 + cv.ERROR_FIELDS.index(f)]) for f in ('ex', 'ey', 'etheta')]
-        final_px = [float(last[1 + cv.ERROR_FIELDS.index(f)]) for f in ('ex_px', 'ey_px')]
+        final = [float(run.column(f)[-1]) for f in ('ex', 'ey', 'etheta')]
+        final_px = [float(run.column(f)[-1]) for f in ('ex_px', 'ey_px')]
         solve = run.column('solve_ms')
     else:
         final, final_px, solve = [math.nan] * 3, [math.nan] * 2, np.zeros(0)
