@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.mpc import MpcController
+from ibvs_ilqg_ros.visibility import ImageBounds, pixels
 
 START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground
@@ -93,23 +93,18 @@ def simulate(name: str, config: ControllerConfig, steps: int, start_dx: float = 
     return run
 
 
-def pixels(states: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Eq (1) for each state row: (px, py)."""
-    return np.array([normalized_to_pixel(s[0], s[1], K) for s in states])
-
-
-def summarise(run: Run, K: np.ndarray, size: tuple[int, int], settle_px: float,
-              settle_deg: float) -> dict:
+def summarise(run: Run, bounds: ImageBounds, settle_px: float, settle_deg: float) -> dict:
     """The JSON record of one run (issue 3 schema plus extra fields)."""
     c = run.config
     S = np.array(run.states)
     target = np.array(c.target)
     err = S - target
-    px = pixels(S, K)
-    px_t = np.array(normalized_to_pixel(target[0], target[1], K))
+    px = pixels(S, bounds)
+    px_t = pixels(target, bounds)
     err_px = px - px_t
     err_deg = np.degrees(err[:, 2])
-    inside = (px[:, 0] >= 0) & (px[:, 0] < size[0]) & (px[:, 1] >= 0) & (px[:, 1] < size[1])
+    inside = ((px[:, 0] >= 0) & (px[:, 0] < bounds.width)
+              & (px[:, 1] >= 0) & (px[:, 1] < bounds.height))
     ok = (np.max(np.abs(err_px), axis=1) <= settle_px) & (np.abs(err_deg) <= settle_deg)
     settle = None
     if ok[-1]:
@@ -186,7 +181,7 @@ def print_table(records: list[dict], T: float) -> None:
               f'{str(r["feature_in_view"]):>7} {r["steps_out_of_view"]:>4}')
 
 
-def plot(runs: list[Run], K: np.ndarray, size: tuple[int, int], out: Path) -> list[Path]:
+def plot(runs: list[Run], bounds: ImageBounds, out: Path) -> list[Path]:
     """Fig. 5 (one curve per cost, N = 20) and Fig. 6 (one curve per N), per constraint mode."""
     import matplotlib
 
@@ -206,16 +201,17 @@ def plot(runs: list[Run], K: np.ndarray, size: tuple[int, int], out: Path) -> li
             fig, ax = plt.subplots(1, 3, figsize=(16, 5))
             for r in group:
                 S = np.array(r.states)
-                px = pixels(S, K)
+                px = pixels(S, bounds)
                 label = r.name
                 ax[0].plot(px[:, 0], px[:, 1], label=label)
                 P = np.array(r.poses)
                 ax[1].plot(P[:, 0], P[:, 1], label=label)
                 ax[2].plot(np.degrees(S[:, 2]), label=label)
             c = runs[0].config
-            tp = normalized_to_pixel(c.target[0], c.target[1], K)
-            sp = normalized_to_pixel(START[0], START[1], K)
-            ax[0].add_patch(plt.Rectangle((0, 0), size[0], size[1], fill=False, color='k', lw=1.5))
+            tp = pixels(np.array(c.target), bounds)
+            sp = pixels(np.array(START), bounds)
+            ax[0].add_patch(plt.Rectangle((0, 0), bounds.width, bounds.height, fill=False,
+                                          color='k', lw=1.5))
             ax[0].plot(*tp, 'k*', ms=12, label='target')
             ax[0].plot(*sp, 'ko', label='start')
             ax[0].invert_yaxis()
@@ -266,8 +262,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.steps < 1:
         p.error('--steps must be >= 1')
-    K = camera_matrix(args.fx, args.fy, args.cx, args.cy)
-    size = (args.width, args.height)
+    bounds = ImageBounds(fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, width=args.width,
+                         height=args.height, margin=0.0)  # the whole image, as before
     base = ControllerConfig(T=args.T, second_order=not args.first_order,
                             max_iterations=args.max_iterations)
     runs: list[Run] = []
@@ -277,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = base.replace(constraints=cons, **kw)
         print(f'[{i}/{len(todo)}] {name}, {cons} ...', end=' ', file=sys.stderr, flush=True)
         run = simulate(name, cfg, args.steps, args.start_dx)
-        rec = summarise(run, K, size, args.settle_px, args.settle_deg)
+        rec = summarise(run, bounds, args.settle_px, args.settle_deg)
         print(f'{rec["total_s"]:.2f} s, final {rec["final_error_deg"]:.2f} deg, '
               f'{np.hypot(*rec["final_error_px"]):.1f} px', file=sys.stderr, flush=True)
         runs.append(run)
@@ -299,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
             indent=1))
         print(f'wrote {args.json}')
     if args.plots:
-        for path in plot(runs, K, size, args.plots):
+        for path in plot(runs, bounds, args.plots):
             print(f'wrote {path}')
     return 0
 
