@@ -44,11 +44,6 @@ class FeatureFilter:
         self.gain, self.T, self.h, self.predict = g, float(T), float(h), bool(predict)
         self.estimate: np.ndarray | None = None
 
-    @property
-    def passthrough(self) -> bool:
-        """Gain 1 everywhere: the estimate is the measurement."""
-        return bool(np.all(self.gain == 1.0))
-
     def reset(self) -> None:
         """Forget the estimate: the next measurement starts it afresh (feature lost, stale)."""
         self.estimate = None
