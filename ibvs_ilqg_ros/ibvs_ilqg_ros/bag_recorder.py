@@ -162,11 +162,7 @@ class BagRecorder:
         with self._lock:
             subs = dict(self._subs)
         for topic, _ in self.node.get_topic_names_and_types():
-            if topic in self._skipped or topic in self._exclude:
-                continue
-            if self._wanted is not None and topic not in self._wanted:
-                continue
-            if not self.node.count_publishers(topic):
+            if not self._wants(topic) or not self.node.count_publishers(topic):
                 continue
             sub = subs.get(topic)
             if sub is None or not sub.get_publisher_count():
@@ -180,9 +176,7 @@ class BagRecorder:
         for topic, types in self.node.get_topic_names_and_types():
             if topic in self._subs and topic not in self._connections:
                 self._adapt_expected(topic)
-            if topic in self._subs or topic in self._skipped or topic in self._exclude:
-                continue
-            if self._wanted is not None and topic not in self._wanted:
+            if topic in self._subs or not self._wants(topic):
                 continue
             if len(types) != 1:
                 self._skip(topic, f'has {len(types)} types {types}')
@@ -208,6 +202,11 @@ class BagRecorder:
         )
         with self._lock:
             self._subs[topic] = sub
+
+    def _wants(self, topic: str) -> bool:
+        """Neither skipped nor excluded, and wanted (every topic when none were named)."""
+        return (topic not in self._skipped and topic not in self._exclude
+                and (self._wanted is None or topic in self._wanted))
 
     def _skip(self, topic: str, why: str) -> None:
         self._skipped.add(topic)
