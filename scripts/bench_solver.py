@@ -134,31 +134,6 @@ def log(msg: str) -> None:
 # --- modes ---------------------------------------------------------------------------------
 
 
-def robust_available() -> bool:
-    """True once the core has the visibility-constrained mode of issue 4."""
-    try:
-        ControllerConfig.for_mode('robust')  # type: ignore[attr-defined]
-    except (AttributeError, ValueError, TypeError):
-        return False
-    return True
-
-
-def image_bounds_of(cfg: ControllerConfig) -> ImageBounds:
-    """The pixel bounds a config's visibility constraint uses (the paper's camera by default)."""
-    fields = {'fx': 'fx', 'fy': 'fy', 'cx': 'cx', 'cy': 'cy', 'width': 'image_width',
-              'height': 'image_height', 'margin': 'margin', 'y_min': 'y_min'}
-    if hasattr(cfg, 'image_bounds'):
-        b = cfg.image_bounds
-        return b() if callable(b) else b
-    kwargs = {}
-    for key, name in fields.items():
-        for candidate in (name, f'visibility_{key}', f'camera_{key}', key):
-            if hasattr(cfg, candidate):
-                kwargs[key] = float(getattr(cfg, candidate))
-                break
-    return ImageBounds(**kwargs)
-
-
 def problems(include_robust: bool) -> list[dict]:
     """The OCPs benchmarked: the paper's (dual and box iLQG) and, when it exists, robust."""
     base = ControllerConfig()
@@ -169,8 +144,8 @@ def problems(include_robust: bool) -> list[dict]:
                         'ilqg_box_converged': {'constraints': 'box',
                                                'max_iterations': CONVERGED_ITERATIONS}}}]
     if include_robust:
-        rob = ControllerConfig.for_mode('robust')  # type: ignore[attr-defined]
-        out.append({'name': 'robust', 'config': rob, 'bounds': image_bounds_of(rob),
+        rob = ControllerConfig.for_mode('robust')
+        out.append({'name': 'robust', 'config': rob, 'bounds': rob.image_bounds(),
                     'ipopt': 'ipopt_visibility', 'solvers': {'ilqg_robust': {}}})
     return out
 
@@ -312,7 +287,7 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
 def run_solver_bench(args: argparse.Namespace) -> dict:
     machine = machine_info()
     bounds = ImageBounds()
-    include_robust = robust_available() and not args.no_robust
+    include_robust = not args.no_robust
     if not include_robust:
         log('[bench] robust mode not available in the core (or --no-robust): skipped')
     rand = random_states(args.random_states, args.seed, bounds)
@@ -459,14 +434,14 @@ def closed_loop_controllers(include_robust: bool) -> dict[str, Callable[[], obje
     }
     if include_robust:
         out['nmpc_robust'] = lambda: MpcController(
-            ControllerConfig.for_mode('robust'))  # type: ignore[attr-defined]
+            ControllerConfig.for_mode('robust'))
     return out
 
 
 def run_closed_loop(args: argparse.Namespace) -> dict:
     machine = machine_info()
     bounds = ImageBounds()
-    include_robust = robust_available() and not args.no_robust
+    include_robust = not args.no_robust
     starts = np.vstack((np.array([cl.PAPER_START]), random_states(args.starts, args.seed, bounds)))
     loop = cl.LoopConfig(time_limit_s=args.time_limit, success_px=args.success_px,
                          success_deg=args.success_deg)
