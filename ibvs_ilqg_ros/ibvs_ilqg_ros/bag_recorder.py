@@ -195,11 +195,8 @@ class BagRecorder:
                 i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos):
             return
         self.node.destroy_subscription(sub)
-        sub = self.node.create_subscription(
-            message_class(self.types[topic]), topic,
-            lambda data, t=topic: self._on_message(t, data),
-            subscription_qos([i.qos_profile for i in infos]), raw=True,
-        )
+        qos = subscription_qos([i.qos_profile for i in infos])
+        sub = self._raw_subscription(topic, message_class(self.types[topic]), qos)
         with self._lock:
             self._subs[topic] = sub
 
@@ -207,6 +204,12 @@ class BagRecorder:
         """Neither skipped nor excluded, and wanted (every topic when none were named)."""
         return (topic not in self._skipped and topic not in self._exclude
                 and (self._wanted is None or topic in self._wanted))
+
+    def _raw_subscription(self, topic: str, cls: type, qos: QoSProfile) -> object:
+        """A raw subscription whose messages go to the bag."""
+        return self.node.create_subscription(
+            cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True
+        )
 
     def _skip(self, topic: str, why: str) -> None:
         self._skipped.add(topic)
@@ -229,9 +232,7 @@ class BagRecorder:
                 self._add_connection(topic, offered)
         qos = subscription_qos(offered) if offered is not None else QoSProfile(
             depth=SUBSCRIPTION_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
-        sub = self.node.create_subscription(
-            cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True,
-        )
+        sub = self._raw_subscription(topic, cls, qos)
         with self._lock:  # topics() and caught_up() read it from other threads
             self._subs[topic] = sub
 
