@@ -63,14 +63,15 @@ class ControllerConfig:
     # Issue 4 (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
     # state constraints, augmented Lagrangian) and retries from a second initial guess.
     mode: str = 'paper'  # 'paper' | 'robust'; ControllerConfig.for_mode gives each preset
-    fx: float = -542.5  # camera intrinsics of eq (1) (px); the node takes them from CameraInfo
-    fy: float = -542.5
-    cx: float = 320.0
-    cy: float = 240.0
-    width: float = 640.0  # image size (px)
-    height: float = 480.0
-    margin: float = 10.0  # robust: px kept between the feature and the image border
-    y_min: float = 0.02  # robust: smallest normalised y (depth at most h / y_min)
+    # The camera and pixel bounds; defaults: the paper's camera, one source (ImageBounds).
+    fx: float = ImageBounds.fx  # intrinsics of eq (1) (px); the node takes them from CameraInfo
+    fy: float = ImageBounds.fy
+    cx: float = ImageBounds.cx
+    cy: float = ImageBounds.cy
+    width: float = ImageBounds.width  # image size (px)
+    height: float = ImageBounds.height
+    margin: float = ImageBounds.margin  # robust: px kept between the feature and the border
+    y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
     al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
