@@ -39,13 +39,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
+from evaluate_controller import random_starts
 from ipopt_reference import IpoptReference, plan_cost, relative_gap
 
 from ibvs_ilqg_ros import closed_loop as cl
 from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.config import ControllerConfig
 from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixels
+from ibvs_ilqg_ros.visibility import ImageBounds, pixels
 from ibvs_ilqg_ros.visibility import max_violation as pixel_violation
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -154,15 +155,8 @@ def problems(include_robust: bool) -> list[dict]:
 
 
 def random_states(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """Issue 4's distribution: x in [-0.5, 0.5], y in [0.08, 0.4], |theta| <= pi/3, in view."""
-    rng = np.random.default_rng(seed)
-    out: list[np.ndarray] = []
-    while len(out) < n:
-        s = np.array([rng.uniform(-0.5, 0.5), rng.uniform(0.08, 0.4),
-                      rng.uniform(-math.pi / 3, math.pi / 3)])
-        if in_view(s, bounds, bounds.margin):
-            out.append(s)
-    return np.array(out).reshape(-1, 3)
+    """Issue 4's starts (``evaluate_controller.random_starts``) as an ``(n, 3)`` array."""
+    return random_starts(n, seed, bounds).reshape(-1, 3)
 
 
 def trajectory_states(time_limit_s: float, config: ControllerConfig) -> np.ndarray:
