@@ -40,8 +40,9 @@ def header_stamp(raw: bytes | memoryview) -> float:
     return sec + 1e-9 * nsec
 
 
-def _stamp(h) -> float:
-    return h.stamp.sec + 1e-9 * h.stamp.nanosec
+def seconds(t) -> float:
+    """Seconds of a builtin_interfaces/Time (a header stamp, a /clock message's clock)."""
+    return t.sec + 1e-9 * t.nanosec
 
 
 @dataclass
@@ -105,7 +106,7 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
                 continue
             m = ts.deserialize_cdr(raw, conn.msgtype)
             if k == 'feature':
-                rows[k].append((t, _stamp(m.header), m.point.x, m.point.y))
+                rows[k].append((t, seconds(m.header.stamp), m.point.x, m.point.y))
             elif k == 'error':
                 d = list(m.data)[: len(cv.ERROR_FIELDS)]
                 d += [math.nan] * (len(cv.ERROR_FIELDS) - len(d))
@@ -114,12 +115,12 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
                 rows[k].append((t, *cv.u_from_twist(m.linear.x, m.angular.z)))
             elif k == 'odom':
                 q = m.pose.pose.orientation
-                rows[k].append((t, _stamp(m.header), m.pose.pose.position.x,
+                rows[k].append((t, seconds(m.header.stamp), m.pose.pose.position.x,
                                 m.pose.pose.position.y, cv.yaw_from_quaternion(q.x, q.y, q.z, q.w)))
             elif k == 'truth':
-                rows[k].append((t, _stamp(m.header), m.point.x, m.point.y, m.point.z))
+                rows[k].append((t, seconds(m.header.stamp), m.point.x, m.point.y, m.point.z))
             elif k == 'clock':
-                rows[k].append((t, m.clock.sec + 1e-9 * m.clock.nanosec))
+                rows[k].append((t, seconds(m.clock)))
             elif k == 'info' and K is None:
                 K = np.asarray(m.k, dtype=float).reshape(3, 3)
                 size = (int(m.width), int(m.height))

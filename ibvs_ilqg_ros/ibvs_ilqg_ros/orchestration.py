@@ -32,7 +32,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.bag_io import absolute
+from ibvs_ilqg_ros.bag_io import absolute, seconds
 from ibvs_ilqg_ros.bag_recorder import BagRecorder
 from ibvs_ilqg_ros.ros_params import config_path
 from ibvs_ilqg_ros.run_summary import Goal, GoalWatch
@@ -323,7 +323,7 @@ class Monitor:
 
     def _on_clock(self, msg: Clock) -> None:
         with self._lock:
-            self.sim_time = msg.clock.sec + 1e-9 * msg.clock.nanosec
+            self.sim_time = seconds(msg.clock)
             if not math.isfinite(self.sim_start):
                 self.sim_start = self.sim_time
 
