@@ -106,7 +106,7 @@ class MpcController:
         self._eta = np.zeros((N, 2))
         self._mu = self._config.mu_init
         self._delta = 1.0
-        if getattr(self, '_vis', None) is not None:
+        if self._vis is not None:
             self._vis.reset()
 
     def _build(self) -> None:
