@@ -34,7 +34,6 @@ import numpy as np
 from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
 
 N_CONSTRAINTS = 5
-CONSTRAINT_NAMES = ('px_min', 'px_max', 'py_min', 'py_max', 'y_min')
 
 
 @dataclass(frozen=True)
