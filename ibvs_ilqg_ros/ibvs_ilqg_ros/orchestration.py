@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -364,12 +364,3 @@ class Monitor:
         ns = '/' + namespace.strip('/')
         present = {(n, s) for n, s in self.node.get_node_names_and_namespaces()}
         return [n for n in names if (n, ns) not in present]
-
-
-def wait_for(cond: Callable[[], bool], timeout_s: float, period_s: float = 0.05) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(period_s)
-    return cond()
