@@ -224,10 +224,10 @@ class MpcController:
             e = self._model.step(e, guess[k])
         lam = self._vis.lam.copy()
         self._vis.reset()
-        alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess,
-                                  make_settings(c, c.guess_iterations), c.mu_init, 1.0,
-                                  c.u_min, c.u_max, c.al_iterations, c.al_mu, c.al_phi,
-                                  c.al_tol_px, make_settings(c, c.guess_iterations), budget)
+        settings = make_settings(c, c.guess_iterations)  # first and later inner solves alike
+        alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess, settings,
+                                  c.mu_init, 1.0, c.u_min, c.u_max, c.al_iterations, c.al_mu,
+                                  c.al_phi, c.al_tol_px, settings, budget)
         it += more
         if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
                 and alt.cost < res.cost):
