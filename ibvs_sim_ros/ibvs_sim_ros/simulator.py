@@ -67,7 +67,6 @@ class Simulator:
         self.origin = self.pose
         self.v = 0.0
         self.w = 0.0
-        self.steps = 0
         self.rng = np.random.default_rng(self.seed if self.seed >= 0 else None)
 
     def step(self, v_cmd: float, w_cmd: float, dt: float) -> tuple[float, float]:
@@ -75,7 +74,6 @@ class Simulator:
         v, w = rate_limit(v_cmd, w_cmd, self.v, self.w, self.limits, dt)
         self.pose = integrate_unicycle(self.pose, v, w, dt)
         self.v, self.w = v, w
-        self.steps += 1
         return v, w
 
     def camera_points(self) -> np.ndarray:
