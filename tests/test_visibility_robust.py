@@ -111,3 +111,12 @@ def test_step_iteration_cap():
     assert capped.success and 1 <= capped.iterations <= 8
     with pytest.raises(ValueError, match='step_iterations'):
         ControllerConfig(step_iterations=-1)
+
+
+def test_bounds_without_zero_solve_in_robust_mode():
+    """A forward-only robot (u_min v > 0) in robust mode: the second guess (the classic IBVS
+    law, which needs 0 within the bounds) is skipped instead of raising."""
+    cfg = ControllerConfig.for_mode('robust', u_min=(0.05, -1.0), stall_px=0.0)
+    res = MpcController(cfg).solve(np.array(cl.PAPER_START))
+    assert np.all(np.isfinite(res.u))
+    assert 0.05 <= res.u[0] <= 1.0 and -1.0 <= res.u[1] <= 1.0

@@ -210,6 +210,8 @@ class MpcController:
         turns the stalls of a single local solve into successes).
         """
         c = self._config
+        if not all(lo <= 0.0 <= hi for lo, hi in zip(c.u_min, c.u_max, strict=True)):
+            return res, it  # the IBVS law saturates towards zero: it needs 0 within the bounds
         end = res.states[-1] + self._target
         if pixel_distance(end, self._target, self._bounds) < c.stall_px:
             return res, it
