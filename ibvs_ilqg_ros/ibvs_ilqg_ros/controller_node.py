@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
@@ -33,7 +33,7 @@ from ibvs_ilqg_ros import conventions as cv
 from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.mpc import MpcController, MpcResult
-from ibvs_ilqg_ros.node_main import run
+from ibvs_ilqg_ros.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.plan_path import plan_poses
 from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 from ibvs_ilqg_ros.supervisor import (
@@ -610,14 +610,7 @@ class ControllerNode(Node):
         if key == last_key and now - last_time < self._values['diagnostics_period']:
             return
         self._diag_last = (now, key)
-        status = DiagnosticStatus(
-            level=level, name=f'{self.get_name()}: control', message=message, hardware_id=''
-        )
-        status.values = [KeyValue(key=k, value=v) for k, v in values.items()]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [status]
-        self._send(self._diag_pub, msg)
+        self._send(self._diag_pub, diagnostic_array(self, level, 'control', message, values))
 
     def _send(self, publisher: Any, msg: Any) -> None:
         """Publish unless the node is stopping (the worker may still be finishing a solve)."""

@@ -5,7 +5,8 @@ a node's worker thread is still using it: a take, a wait set or a publish then f
 RuntimeError) and the process exits with a traceback, or with -2 when the KeyboardInterrupt
 lands in the clean-up. Here a signal only sets a flag; the spin loop sees it within ``POLL_S``,
 the node is destroyed (its own threads stopped first) and only then is the context shut down.
-The project's scripts (run_demo, record) stop the same way.
+The project's scripts (run_demo, record) stop the same way. Also here: the one-status
+``/diagnostics`` message both nodes publish (:func:`diagnostic_array`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Callable
 from types import FrameType, TracebackType
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
@@ -68,6 +70,27 @@ def spin_until_stopped(node: Node, stop: StopSignals, poll_s: float = POLL_S) ->
     finally:
         executor.remove_node(node)
         executor.shutdown()
+
+
+def diagnostic_array(
+    node: Node,
+    level: bytes,
+    concern: str,
+    message: str,
+    values: dict[str, str],
+    hardware_id: str = '',
+) -> DiagnosticArray:
+    """One status named ``<node name>: <concern>``, stamped with the node's clock now."""
+    status = DiagnosticStatus(
+        level=level,
+        name=f'{node.get_name()}: {concern}',
+        message=message,
+        hardware_id=hardware_id,
+        values=[KeyValue(key=k, value=v) for k, v in values.items()],
+    )
+    array = DiagnosticArray(status=[status])
+    array.header.stamp = node.get_clock().now().to_msg()
+    return array
 
 
 def run(make_node: Callable[[], Node], args: list[str] | None = None) -> None:

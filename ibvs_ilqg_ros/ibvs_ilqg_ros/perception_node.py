@@ -15,7 +15,7 @@ import time
 
 import cv2
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
@@ -34,7 +34,7 @@ from ibvs_ilqg_ros.feature import (
     image_from_fields,
     to_gray,
 )
-from ibvs_ilqg_ros.node_main import run
+from ibvs_ilqg_ros.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
 
 NODE_NAME = 'perception_node'
@@ -230,16 +230,11 @@ class PerceptionNode(Node):
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',
         }
-        status = DiagnosticStatus(
-            level=level,
-            name=f'{self.get_name()}: feature',
-            message=message,
-            hardware_id=self.get_fully_qualified_name(),
-            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        self.pub_diag.publish(
+            diagnostic_array(
+                self, level, 'feature', message, values, self.get_fully_qualified_name()
+            )
         )
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diag.publish(array)
 
 
 def main(args: list[str] | None = None) -> int:
