@@ -35,7 +35,7 @@ from ibvs_ilqg_ros.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.mpc import MpcController, MpcResult
 from ibvs_ilqg_ros.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.plan_path import plan_poses
-from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
+from ibvs_ilqg_ros.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.supervisor import (
     STALE_FEATURE,
     GoalLatch,
@@ -331,15 +331,8 @@ class ControllerNode(Node):
         """Validate a change as a whole (ranges, then the core config); reject with the reason."""
         with self._lock:
             values, K, size = dict(self._values), self._K, self._size
-        for p in params:
-            if p.name not in _SPECS:
-                continue
-            try:
-                check(_SPECS[p.name], p.value)
-            except ValueError as exc:
-                return SetParametersResult(successful=False, reason=str(exc))
-            values[p.name] = p.value
         try:
+            values.update(checked_changes(_SPECS, params))
             feature_filter(values, build_config(values, self._defaults, K, size))
             goal_tolerance(values)
         except ValueError as exc:

@@ -35,7 +35,7 @@ from ibvs_ilqg_ros.feature import (
     to_gray,
 )
 from ibvs_ilqg_ros.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
+from ibvs_ilqg_ros.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'perception_node'
 DETECTOR_PARAMS = [
@@ -59,6 +59,7 @@ NODE_PARAMS = [
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
 ]
+_SPECS = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
@@ -110,13 +111,9 @@ class PerceptionNode(Node):
 
     def _on_set_parameters(self, params) -> SetParametersResult:
         """Runtime changes: each value checked, then the detector settings as a whole."""
-        by_name = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
         values = self._values(DETECTOR_PARAMS)
         try:
-            for p in params:
-                if p.name in by_name:
-                    check(by_name[p.name], p.value)
-                values[p.name] = p.value
+            values.update(checked_changes(_SPECS, params))
             config = DetectorConfig.from_dict(values)
         except (ValueError, KeyError, TypeError) as exc:
             return SetParametersResult(successful=False, reason=str(exc))

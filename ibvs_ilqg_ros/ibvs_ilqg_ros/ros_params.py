@@ -86,3 +86,14 @@ def check(p: Param, value: Any) -> None:
                 raise ValueError(f'parameter {p.name!r} = {value!r}: must be >= {p.min}')
             if p.max is not None and v > p.max:
                 raise ValueError(f'parameter {p.name!r} = {value!r}: must be <= {p.max}')
+
+
+def checked_changes(specs: dict[str, Param], params: list[Any]) -> dict[str, Any]:
+    """Name -> value of the changed parameters found in ``specs``, each passed through
+    :func:`check` (the first bad one raises ValueError naming it); others are left out."""
+    changes = {}
+    for p in params:
+        if p.name in specs:
+            check(specs[p.name], p.value)
+            changes[p.name] = p.value
+    return changes
