@@ -40,6 +40,15 @@ class ImageFormatError(ValueError):
     """An image message whose fields disagree or whose encoding is not supported."""
 
 
+def _channels(encoding: str) -> int:
+    """Channel count of a supported encoding; ImageFormatError for any other."""
+    if encoding not in ENCODINGS:
+        raise ImageFormatError(
+            f'unsupported encoding {encoding!r}: expected one of {", ".join(ENCODINGS)}'
+        )
+    return ENCODINGS[encoding]
+
+
 def image_from_fields(encoding: str, height: int, width: int, step: int, data: Any) -> np.ndarray:
     """A uint8 view (h, w) for mono8 or (h, w, 3) of an Image message's fields, without a copy.
 
@@ -47,11 +56,7 @@ def image_from_fields(encoding: str, height: int, width: int, step: int, data: A
     Raises ImageFormatError for an unsupported encoding, an empty image, a ``step`` shorter than
     a row, or a data length other than ``step * height`` (sensor_msgs/Image's definition).
     """
-    if encoding not in ENCODINGS:
-        raise ImageFormatError(
-            f'unsupported encoding {encoding!r}: expected one of {", ".join(ENCODINGS)}'
-        )
-    channels = ENCODINGS[encoding]
+    channels = _channels(encoding)
     height, width, step = int(height), int(width), int(step)
     if height <= 0 or width <= 0:
         raise ImageFormatError(f'empty image: height {height} x width {width}')
@@ -74,11 +79,7 @@ def image_from_fields(encoding: str, height: int, width: int, step: int, data: A
 
 def to_gray(image: np.ndarray, encoding: str) -> np.ndarray:
     """The mono8 image the detector works on (a view for mono8, a conversion for colour)."""
-    if encoding not in ENCODINGS:
-        raise ImageFormatError(
-            f'unsupported encoding {encoding!r}: expected one of {", ".join(ENCODINGS)}'
-        )
-    channels = ENCODINGS[encoding]
+    channels = _channels(encoding)
     expect = 2 if channels == 1 else 3
     if image.dtype != np.uint8 or image.ndim != expect or (expect == 3 and image.shape[2] != 3):
         raise ImageFormatError(
