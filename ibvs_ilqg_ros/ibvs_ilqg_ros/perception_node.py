@@ -146,7 +146,8 @@ class PerceptionNode(Node):
             if self.size != (msg.height, msg.width):
                 self.size = (msg.height, msg.width)
                 self.tracker.reset()
-            blob = self.tracker.update(image, msg.encoding)
+            gray = to_gray(image, msg.encoding)  # once: the tracker and the debug image use it
+            blob = self.tracker.update(gray)
         except ImageFormatError as exc:
             self._bad_input(f'bad image: {exc}')
             return
@@ -161,7 +162,7 @@ class PerceptionNode(Node):
             self.detections += 1
             self._publish_feature(msg, blob)
         if self._param('publish_debug_image'):
-            self._publish_debug(msg, image, blob)
+            self._publish_debug(msg, gray, blob)
 
     def _publish_feature(self, msg: Image, blob: Blob) -> None:
         if not all(math.isfinite(c) for c in (blob.u, blob.v, blob.area)):
@@ -187,9 +188,9 @@ class PerceptionNode(Node):
         self.pub_normalized.publish(norm)
         self._set_status(OK, 'feature tracked')
 
-    def _publish_debug(self, msg: Image, image: np.ndarray, blob: Blob | None) -> None:
-        """The image in bgr8 with the detection's cross and bounding box."""
-        shown = cv2.cvtColor(to_gray(image, msg.encoding), cv2.COLOR_GRAY2BGR)
+    def _publish_debug(self, msg: Image, gray: np.ndarray, blob: Blob | None) -> None:
+        """The grey image the detector saw, in bgr8, with the detection's cross and box."""
+        shown = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         if blob is not None:
             x, y, w, h = blob.bbox
             cv2.rectangle(shown, (x - 2, y - 2), (x + w + 1, y + h + 1), (0, 255, 0), 1)
