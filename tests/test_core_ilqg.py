@@ -294,3 +294,66 @@ def test_invalid_initial_rollout_is_reported_not_integrated() -> None:
     us = np.tile([0.0, 1.0], (20, 1))  # Euler step y (1 - T x w) < 0: beyond the horizon
     res = solve(model, cost, e0, us, make_settings(CFG))
     assert not res.success and not math.isfinite(res.cost)
+
+
+def test_indefinite_q_uu_along_an_input_held_at_its_bound_needs_no_regularisation() -> None:
+    """Tassa 2014: positive definiteness is needed on the free inputs only. An input on its
+    bound whose gradient pushes outwards stays there (k = 0, no feedback), whatever the
+    curvature along it; unbounded, or with the gradient pointing inwards, the pass is refused."""
+    n = 5
+    fe = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    fu = np.zeros((n, 3, 2))
+    fu[:, 0, 0] = fu[:, 1, 1] = 0.1
+    luu = np.broadcast_to(np.diag([-2.0, 1.0]), (n, 2, 2)).copy()  # concave along v
+    lu = np.tile([-3.0, 0.5], (n, 1))  # the gradient wants v larger than its bound
+
+    def stage(lu):
+        return StageDerivatives(np.zeros(n), np.zeros((n, 3)), lu, np.zeros((n, 3, 3)), luu,
+                                np.zeros((n, 2, 3)))
+
+    terminal = TerminalDerivatives(0.0, np.zeros(3), np.eye(3))
+    us = np.tile([1.0, 0.0], (n, 1))  # v on its upper bound
+    lo, hi = (-1.0, -1.0), (1.0, 1.0)
+    assert isinstance(backward_pass(fe, fu, stage(lu), terminal, 0.0), NotPositiveDefinite)
+    bp = backward_pass(fe, fu, stage(lu), terminal, 0.0, us, lo, hi)
+    assert isinstance(bp, BackwardResult)
+    k, K = bp.gains()
+    assert np.all(k[:, 0] == 0.0) and np.all(K[:, 0, :] == 0.0)
+    assert k[-1, 1] == pytest.approx(-0.5 / (1.0 + 0.01))  # free w: its Newton step
+    assert bp.n_clamped == n
+    inwards = lu * np.array([-1.0, 1.0])  # the gradient pushes v back into the box
+    assert isinstance(backward_pass(fe, fu, stage(inwards), terminal, 0.0, us, lo, hi),
+                      NotPositiveDefinite)
+
+
+def _projected_gradient(model, cost, e0, us, lo, hi, eps=1e-6) -> np.ndarray:
+    """Central-difference gradient of J over the inputs, zero where an input sits on a bound
+    and the gradient pushes it outwards (the KKT residual of the box-constrained problem)."""
+    def J(u):
+        es = rollout(model, e0, u)
+        return float(np.sum(cost.stage_value(es[:-1], u)) + cost.terminal_value(es[-1]))
+
+    g = np.zeros_like(us)
+    for idx in np.ndindex(us.shape):
+        up, dn = us.copy(), us.copy()
+        up[idx] += eps
+        dn[idx] -= eps
+        g[idx] = (J(up) - J(dn)) / (2 * eps)
+    lo_b = np.broadcast_to(lo, us.shape)
+    hi_b = np.broadcast_to(hi, us.shape)
+    held = ((us <= lo_b + 1e-12) & (g > 0)) | ((us >= hi_b - 1e-12) & (g < 0))
+    return np.where(held, 0.0, g)
+
+
+def test_box_ilqg_converges_to_a_kkt_point_from_cold_starts() -> None:
+    """From zero inputs at seeded random states the box iLQG reaches a stationary point of
+    the box-constrained problem within 60 iterations (held inputs need no regularisation, so
+    mu is not inflated by the curvature along them)."""
+    model, cost = paper_problem()
+    settings = make_settings(CFG.replace(max_iterations=60))
+    for e0 in random_states(21, 16):
+        res = solve(model, cost, e0, np.zeros((20, 2)), settings, 0.0, 1.0,
+                    CFG.u_min, CFG.u_max)
+        assert res.success and res.converged, res.message
+        pg = _projected_gradient(model, cost, e0, res.inputs, CFG.u_min, CFG.u_max)
+        assert np.max(np.abs(pg)) < 1e-3 * max(1.0, abs(res.cost)), (e0, res.message)

@@ -153,7 +153,9 @@ def backward_pass(
     """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
 
     With bounds (``us`` and ``u_min``/``u_max`` given), the step ``k`` solves the box QP on the
-    regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014). The value
+    regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014); there
+    ``Q_uu + mu I`` need only be positive definite on the free inputs, so an input held on its
+    bound (gradient pushing outwards) does not inflate ``mu`` through its curvature. The value
     update uses the form valid for any gains,
     ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
     ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
@@ -245,22 +247,41 @@ def backward_pass(
             s10 += v0 * G[3] + v1 * G[9] + v2 * G[15]
             s11 += v0 * G[4] + v1 * G[10] + v2 * G[16]
             s12 += v0 * G[5] + v1 * G[11] + v2 * G[17]
-        # regularised Q_uu must be positive definite
+        # regularised Q_uu must be positive definite, on the free inputs when bounded
         h00 = u00 + mu
         h11 = u11 + mu
         det = h00 * h11 - u01 * u01
-        if not (h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)):
-            half = 0.5 * (u00 + u11)
-            return NotPositiveDefinite(j, half - math.hypot(0.5 * (u00 - u11), u01))
-        k0 = (u01 * qu1 - h11 * qu0) / det
-        k1 = (u01 * qu0 - h00 * qu1) / det
-        free0 = free1 = True
         uj0, uj1 = u_l[j]
-        if boxed:
-            if not (umin0 <= uj0 + k0 <= umax0 and umin1 <= uj1 + k1 <= umax1):
+        pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
+        if pd:
+            k0 = (u01 * qu1 - h11 * qu0) / det
+            k1 = (u01 * qu0 - h00 * qu1) / det
+            free0 = free1 = True
+        if boxed and not (pd and umin0 <= uj0 + k0 <= umax0 and umin1 <= uj1 + k1 <= umax1):
+            if pd:
                 k0, k1, free0, free1 = _box_qp(
                     h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
                 )
+            else:
+                # Tassa 2014: Q_uu must be positive definite on the free inputs only; an input
+                # on its bound with the gradient pushing outwards stays there
+                hold0 = (uj0 <= umin0 and qu0 > 0.0) or (uj0 >= umax0 and qu0 < 0.0)
+                hold1 = (uj1 <= umin1 and qu1 > 0.0) or (uj1 >= umax1 and qu1 < 0.0)
+                if hold0 and hold1:
+                    k0 = k1 = 0.0
+                    free0 = free1 = False
+                    pd = True
+                elif hold0 and h11 > 0.0:
+                    k0, k1 = 0.0, min(max(-qu1 / h11, umin1 - uj1), umax1 - uj1)
+                    free0, free1 = False, umin1 - uj1 < k1 < umax1 - uj1
+                    pd = True
+                elif hold1 and h00 > 0.0:
+                    k0, k1 = min(max(-qu0 / h00, umin0 - uj0), umax0 - uj0), 0.0
+                    free0, free1 = umin0 - uj0 < k0 < umax0 - uj0, False
+                    pd = True
+        if not pd:
+            half = 0.5 * (u00 + u11)
+            return NotPositiveDefinite(j, half - math.hypot(0.5 * (u00 - u11), u01))
         g = max(abs(k0) / (1.0 + abs(uj0)), abs(k1) / (1.0 + abs(uj1)))
         if g > gmax:
             gmax = g
@@ -436,7 +457,10 @@ def _solve(
             message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
             break
         dV1, dV2 = bp.dV
-        if bp.step_norm < s.tol_grad or -dV1 < s.tol_cost * max(abs(J), 1e-12):
+        # expected reduction of the full step: the larger of the linear term and the whole
+        # model (a step along negative curvature of a clamped input can have dV1 >= 0)
+        reduction = max(-dV1, -(dV1 + dV2))
+        if bp.step_norm < s.tol_grad or reduction < s.tol_cost * max(abs(J), 1e-12):
             converged = True
             message = 'converged (step below tol_grad or no expected reduction)'
             break
