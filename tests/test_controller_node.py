@@ -166,7 +166,7 @@ def test_defaults_are_the_papers():
     # paper mode, one parameter away, is exactly the paper's
     cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
-    assert cfg.max_iterations == 10
+    assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
     assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
     # issue 4's feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
@@ -536,7 +536,9 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
 def test_works_on_a_multithreaded_executor(rclpy_context):
     from rclpy.executors import MultiThreadedExecutor
 
-    rig = Rig(rclpy_context)
+    # Under this executor an answer here once took > 0.5 s on a loaded 2-core machine (about
+    # 1 run in 12), so the watchdog held with an extra zero: the timeouts are not under test
+    rig = Rig(rclpy_context, {'feature_timeout': 5.0, 'odom_timeout': 5.0})
     try:
         rig.executor.remove_node(rig.node)
         rig.executor.remove_node(rig.io)
