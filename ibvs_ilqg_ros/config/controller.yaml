@@ -31,8 +31,9 @@ controller_node:
     dual_rate: 0.1             # 'a' of the dual update (SPEC 5 choice)
     u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
     u_max: [1.0, 1.0]          # upper bounds of (v, w)
-    max_iterations: 10         # iLQG iterations per control step (= L1 * L2; robust:
-                               # 30 in its first inner solve)
+    max_iterations: 100        # box: most iLQG iterations per control step; it stops at
+                               # convergence first (warm: 1-2, cold: ~16; robust: 30 in its
+                               # first inner solve). Dual: L1 * L2 instead
     tol_cost: 1.0e-9           # stop on a relative cost reduction below this
     tol_grad: 1.0e-6           # stop on a feedforward step below this
     mu_init: 0.0               # Levenberg-Marquardt regularisation at a cold start

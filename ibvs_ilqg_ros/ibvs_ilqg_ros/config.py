@@ -48,7 +48,8 @@ class ControllerConfig:
     u_max: tuple[float, float] = (1.0, 1.0)  # (v, w) upper bounds
     target: tuple[float, float, float] = (0.0, 0.35, math.pi / 4)  # (x*, y*, theta*)
     # Solver settings (SPEC 4: what the paper leaves out).
-    max_iterations: int = 10  # box: iLQG iterations per control step (upper bound, = L1 * L2)
+    max_iterations: int = 100  # box: iLQG iterations per control step (upper bound: converged
+    # warm steps stop after 1-2; a cold start needs ~16, docs/controller.md)
     tol_cost: float = 1e-9  # stop when the relative cost reduction falls below this
     tol_grad: float = 1e-6  # stop when max |k| / (1 + max |u|) falls below this
     mu_init: float = 0.0  # Levenberg-Marquardt regularisation of Q_uu at a cold start
