@@ -53,7 +53,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
 LOCAL_GAP_TOL = 1e-4  # the issue's threshold on the relative improvement IPOPT finds
 HORIZONS = (5, 10, 20, 30, 50)
-CONVERGED_ITERATIONS = 200
+PAPER_ITERATIONS = 10  # the paper's iLQG iterations per control step, L1 L2
 
 
 # --- machine and document ------------------------------------------------------------------
@@ -140,10 +140,10 @@ def problems(include_robust: bool) -> list[dict]:
     base = ControllerConfig()
     out = [{'name': 'paper', 'config': base, 'bounds': None, 'ipopt': 'ipopt',
             'solvers': {'ilqg_dual': {'constraints': 'dual'}, 'ilqg_box': {'constraints': 'box'},
-                        # the same solver allowed to converge: separates the iteration cap
-                        # (max_iterations = L1 L2 = 10) from the quality of the local solution
-                        'ilqg_box_converged': {'constraints': 'box',
-                                               'max_iterations': CONVERGED_ITERATIONS}}}]
+                        # the same solver capped at the paper's iterations per control step
+                        # (L1 L2 = 10): what the cap costs at cold states
+                        'ilqg_box_10': {'constraints': 'box',
+                                        'max_iterations': PAPER_ITERATIONS}}}]
     if include_robust:
         rob = ControllerConfig.for_mode('robust')
         out.append({'name': 'robust', 'config': rob, 'bounds': rob.image_bounds(),
@@ -180,7 +180,8 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.nd
     cfg = prob['config'].replace(N=N)
     ref = IpoptReference(cfg, prob['bounds'])
     ctls = {name: MpcController(cfg.replace(**chg)) for name, chg in prob['solvers'].items()}
-    keys = ('solve_ms', 'internal_ms', 'cost', 'gap_local', 'gap_best', 'violation',
+    keys = ('solve_ms', 'internal_ms', 'cost', 'gap_local', 'gap_default_polish', 'gap_best',
+            'violation',
             'pixel_violation', 'iterations', 'success', 'kind', 'evaluated')
     rec: dict[str, dict[str, list]] = {name: {k: [] for k in keys}
                                        for name in [prob['ipopt'], *ctls]}
@@ -201,22 +202,24 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.nd
             for name, c in ctls.items():
                 r = c.solve(s)
                 u = np.clip(r.inputs, cfg.u_min, cfg.u_max)
-                ours[name] = (r, plan_cost(cfg, s, u), ref.polish(s, u) if evaluate else None)
+                pols = (ref.polish(s, u), ref.polish(s, u, local=False)) if evaluate else None
+                ours[name] = (r, plan_cost(cfg, s, u), pols)
             j_best = math.nan
             if evaluate:
-                cands = [own] + [p for (_, _, p) in ours.values()]
+                cands = [own] + [p for (_, _, pp) in ours.values() for p in pp]
                 cands.append(ref.best_of_starts(s, None, n_random=n_random, seed=seed + 7919 * i))
                 feasible = [c.cost for c in cands if c.success and ref.feasible(s, c.inputs)]
                 j_best = min(feasible, default=math.nan)
             _append(rec[prob['ipopt']], kind, evaluate, 1e3 * own.solve_time_s, own.cost,
-                    0.0, relative_gap(own.cost, j_best), own.max_violation,
+                    0.0, 0.0, relative_gap(own.cost, j_best), own.max_violation,
                     _pix(ref, cfg, s, own.errors), own.iterations, own.success,
                     1e3 * own.internal_time_s)
-            for name, (r, j, pol) in ours.items():
-                gap_local = relative_gap(j, pol.cost) if pol is not None and pol.success else (
-                    math.nan)
+            for name, (r, j, pols) in ours.items():
+                gap_local, gap_default = (
+                    relative_gap(j, p.cost) if pols is not None and p.success else math.nan
+                    for p in (pols or (None, None)))
                 _append(rec[name], kind, evaluate, 1e3 * r.solve_time_s, j, gap_local,
-                        relative_gap(j, j_best), r.max_violation,
+                        gap_default, relative_gap(j, j_best), r.max_violation,
                         _pix(ref, cfg, s, r.states - np.asarray(cfg.target)), r.iterations,
                         r.success)
     return rec
@@ -229,11 +232,12 @@ def _pix(ref: IpoptReference, cfg: ControllerConfig, s: np.ndarray, errors: np.n
     return pixel_violation(np.asarray(errors)[1:] + np.asarray(cfg.target), ref.image_bounds)
 
 
-def _append(r: dict, kind: str, evaluated: bool, ms: float, cost: float, gl: float, gb: float,
-            viol: float, pix: float, it: int, ok: bool, internal_ms: float = math.nan) -> None:
+def _append(r: dict, kind: str, evaluated: bool, ms: float, cost: float, gl: float, gd: float,
+            gb: float, viol: float, pix: float, it: int, ok: bool,
+            internal_ms: float = math.nan) -> None:
     for key, val in (('kind', kind), ('evaluated', evaluated), ('solve_ms', ms),
                      ('internal_ms', internal_ms), ('cost', cost),
-                     ('gap_local', gl),
+                     ('gap_local', gl), ('gap_default_polish', gd),
                      ('gap_best', gb), ('violation', viol), ('pixel_violation', pix),
                      ('iterations', it), ('success', bool(ok))):
         r[key].append(val)
@@ -248,6 +252,7 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
     ev = np.asarray(r['evaluated'], dtype=bool)
     kinds = np.asarray(r['kind'])
     gl = np.asarray(r['gap_local'], dtype=float)
+    gd = np.asarray(r['gap_default_polish'], dtype=float)
     gb = np.asarray(r['gap_best'], dtype=float)
     ms = np.asarray(r['solve_ms'], dtype=float)
     out = {
@@ -260,6 +265,9 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
         'cost': stats(r['cost']) | {'mean': float(np.mean(r['cost']))},
         'gap_local': None if is_ipopt else stats(gl[ev]),
         'local_gap_ok_rate': 1.0 if is_ipopt else _ok_rate(gl[ev]),
+        # the same with IPOPT's default start options (inputs pushed off their bounds first)
+        'gap_default_polish': None if is_ipopt else stats(gd[ev]),
+        'default_polish_gap_ok_rate': None if is_ipopt else _ok_rate(gd[ev]),
         'gap_best': stats(gb[ev]),
         'best_gap_ok_rate': _ok_rate(gb[ev]),
         'max_violation_before_clamp': float(np.max(r['violation'])),
@@ -275,6 +283,7 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
             out[f'{kind}_solve_ms'] = stats(ms[idx])
             if not is_ipopt:
                 out[f'{kind}_local_gap_ok_rate'] = _ok_rate(gl[idx & ev])
+                out[f'{kind}_default_polish_gap_ok_rate'] = _ok_rate(gd[idx & ev])
     return out
 
 
@@ -331,8 +340,12 @@ def solver_markdown(res: dict, command: str) -> str:
         f'{res["states"]["random"]} seeded random valid states (seed {res["states"]["seed"]}, '
         'each solver cold). Cost = OUR cost of the (clamped) plan, eq (9) rolled out from e0. '
         'Gaps are relative, (J - J_ref) / max(|J_ref|, 1): *local* = to IPOPT polished from our '
-        f'plan ("ok" = below {LOCAL_GAP_TOL:g}), *best* = to the best of IPOPT from its warm '
-        f'start, zero, {res["ipopt_options"]["random_starts"]} random starts and every polish. '
+        f'plan, started at the plan itself ("ok" = below {LOCAL_GAP_TOL:g}; IPOPT options '
+        '`mu_init` 1e-6, `bound_push` = `bound_frac` = 1e-9); *default-start polish ok* = the '
+        'same with IPOPT\'s default start (inputs on a bound pushed 1e-2 inside the box, barrier '
+        '0.1 first: it can move to another local minimum); *best* = to the best of IPOPT from '
+        f'its warm start, zero, {res["ipopt_options"]["random_starts"]} random starts and '
+        'every polish. '
         'Ratio = our median solve time / IPOPT\'s median on the same states in the same run '
         '(IPOPT: wall time of the CasADi call, tol 1e-10). Violation = largest input-bound '
         'excess of the plan before clamping.',
@@ -345,8 +358,9 @@ def solver_markdown(res: dict, command: str) -> str:
                   f'{p["trajectory_states"]} trajectory states)', '',
                   '| N | solver | median ms (traj / random) | p95 ms | max ms | ratio to IPOPT '
                   '| local gap ok (traj / random) | local gap median / max '
-                  '| best gap median / max | violation | iterations median / max | median cost |',
-                  '|---|---|---|---|---|---|---|---|---|---|---|---|']
+                  '| default-start polish ok | best gap median / max | violation '
+                  '| iterations median / max | median cost |',
+                  '|---|---|---|---|---|---|---|---|---|---|---|---|---|']
         for N in res['horizons']:
             for name in [*p['solvers'], p['ipopt']]:
                 s = res['solvers'][name]['N'][str(N)]
@@ -364,8 +378,11 @@ def _md_row(N: int, name: str, s: dict) -> str:
     gl = s['gap_local']
     gl_txt = '-' if gl is None else f'{_fmt(gl["median"], ".1e")} / {_fmt(gl["max"], ".1e")}'
     if gl is None:
-        ok = '-'
+        ok = dok = '-'
     else:
+        dok = (f'{100 * s["default_polish_gap_ok_rate"]:.0f} % ('
+               f'{100 * s.get("trajectory_default_polish_gap_ok_rate", math.nan):.0f} / '
+               f'{100 * s.get("random_default_polish_gap_ok_rate", math.nan):.0f})')
         ok = (f'{100 * s["local_gap_ok_rate"]:.0f} % ('
               f'{100 * s.get("trajectory_local_gap_ok_rate", math.nan):.0f} / '
               f'{100 * s.get("random_local_gap_ok_rate", math.nan):.0f})')
@@ -376,7 +393,7 @@ def _md_row(N: int, name: str, s: dict) -> str:
     tr, ra = s.get('trajectory_solve_ms', {}), s.get('random_solve_ms', {})
     return (f'| {N} | {name} | {ms["median"]:.2f} ({_fmt(tr.get("median"), ".2f")} / '
             f'{_fmt(ra.get("median"), ".2f")}) | {ms["p95"]:.2f} | {ms["max"]:.2f} '
-            f'| {s["ratio_to_ipopt"]:.2f} | {ok} | {gl_txt} '
+            f'| {s["ratio_to_ipopt"]:.2f} | {ok} | {gl_txt} | {dok} '
             f'| {_fmt(s["gap_best"]["median"], ".1e")} / {_fmt(s["gap_best"]["max"], ".1e")} '
             f'| {viol} | {s["iterations"]["median"]:.0f} / {s["iterations"]["max"]} '
             f'| {s["cost"]["median"]:.4g} |')
@@ -403,11 +420,14 @@ def must_show(res: dict) -> list[str]:
                 kind += f'; {k} states only {a["median"]:.2f} / {b["median"]:.2f} ms = ' \
                         f'{a["median"] / b["median"]:.2f}'
         ok_local = s['local_gap_ok_rate'] >= 0.95
+        dflt = s.get('default_polish_gap_ok_rate')
+        dflt_txt = '' if dflt is None else (
+            f'; with IPOPT\'s default start options {100 * dflt:.0f} %')
         ok_speed = s['ratio_to_ipopt'] <= 1.0 / 3.0
         out.append(
             f'- `{name}`: IPOPT polishing improves the cost by less than {LOCAL_GAP_TOL:g} '
             f'(relative) at {100 * s["local_gap_ok_rate"]:.0f} % of the states (target >= 95 %: '
-            f'{"met" if ok_local else "NOT met"}); median solve time '
+            f'{"met" if ok_local else "NOT met"}{dflt_txt}); median solve time '
             f'{s["solve_ms"]["median"]:.2f} ms = {s["ratio_to_ipopt"]:.2f} x IPOPT\'s '
             f'{ref["solve_ms"]["median"]:.2f} ms (target <= 0.33: '
             f'{"met" if ok_speed else "NOT met"}{kind}).')

@@ -38,6 +38,14 @@ WARM_OPTIONS = {
     'ipopt.warm_start_mult_bound_push': 1e-9,
     'ipopt.mu_init': 1e-4,
 }
+# A polish must start where our plan is: IPOPT's default start moves every input at a bound
+# 1e-2 inside the box (bound_push, bound_frac) and solves a barrier problem with mu = 0.1
+# first, which can carry it to another local minimum. These keep the start at the plan.
+POLISH_OPTIONS = {
+    'ipopt.mu_init': 1e-6,
+    'ipopt.bound_push': 1e-9,
+    'ipopt.bound_frac': 1e-9,
+}
 IPOPT_OPTIONS = {
     'ipopt.tol': 1e-10,
     'ipopt.acceptable_iter': 0,  # no early "acceptable" exit: converge to tol
@@ -154,6 +162,8 @@ class IpoptReference:
         nlp = {'x': w, 'p': e0, 'f': J, 'g': ca.vertcat(*g)}
         self._solver = ca.nlpsol('ocp', 'ipopt', nlp, options)
         self._warm_solver = ca.nlpsol('ocp_warm', 'ipopt', nlp, dict(options, **WARM_OPTIONS))
+        self._polish_solver = ca.nlpsol('ocp_polish', 'ipopt', nlp,
+                                        dict(options, **POLISH_OPTIONS))
         lbx = -np.inf * np.ones(w.shape[0])
         ubx = np.inf * np.ones(w.shape[0])
         lbu = np.tile(np.asarray(cfg.u_min), N)
@@ -179,12 +189,14 @@ class IpoptReference:
         self._warm = None
 
     def solve(
-        self, state: np.ndarray, init_inputs: np.ndarray | None = None, start: str = ''
+        self, state: np.ndarray, init_inputs: np.ndarray | None = None, start: str = '',
+        local: bool = False,
     ) -> IpoptSolution:
         """Solve at paper ``state``, from ``init_inputs`` (N, 2) or from zero inputs (cold).
 
         The initial shooting states are the rollout of the initial inputs, so the guess is
-        dynamically feasible (the input guess is clipped into the box first).
+        dynamically feasible (the input guess is clipped into the box first). ``local``: start
+        at the guess itself (``POLISH_OPTIONS``) instead of IPOPT's default start.
         """
         cfg, N = self.config, self.N
         s = check_state(state)
@@ -196,7 +208,7 @@ class IpoptReference:
         if not np.all(np.isfinite(e_init)):
             e_init = np.tile(initial_error(cfg, s), (N + 1, 1))
         x0 = np.concatenate((e_init.reshape(-1), u0.reshape(-1)))
-        return self._run(s, {'x0': x0}, self._solver, start)
+        return self._run(s, {'x0': x0}, self._polish_solver if local else self._solver, start)
 
     def _run(self, s: np.ndarray, init: dict, solver: ca.Function, start: str) -> IpoptSolution:
         cfg, N = self.config, self.N
@@ -247,9 +259,14 @@ class IpoptReference:
         self._warm = sol if sol.success else None
         return sol
 
-    def polish(self, state: np.ndarray, inputs: np.ndarray) -> IpoptSolution:
-        """IPOPT started from a given plan (e.g. ours): how much a local solver still gains."""
-        return self.solve(state, inputs, start='polish')
+    def polish(self, state: np.ndarray, inputs: np.ndarray, local: bool = True) -> IpoptSolution:
+        """IPOPT started from a given plan (e.g. ours): how much a local solver still gains.
+
+        ``local`` (the default) starts at the plan itself; ``local=False`` uses IPOPT's default
+        start options, which move inputs at their bounds inside the box first.
+        """
+        return self.solve(state, inputs, start='polish' if local else 'polish_default',
+                          local=local)
 
     def feasible(self, state: np.ndarray, inputs: np.ndarray, tol: float = 1e-6) -> bool:
         """True when the plan meets the input box and, if set, the pixel bounds (to ``tol``)."""
