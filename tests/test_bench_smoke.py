@@ -38,6 +38,8 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
         assert entry['solve_ms']['median'] <= entry['solve_ms']['p95'] <= entry['solve_ms']['max']
         assert math.isfinite(entry['ratio_to_ipopt']) and entry['ratio_to_ipopt'] > 0.0
         assert 0.0 <= entry['local_gap_ok_rate'] <= 1.0
+        if name != 'ipopt':  # both polishes of our plans: at the plan and from IPOPT's start
+            assert 0.0 <= entry['default_polish_gap_ok_rate'] <= 1.0
         assert entry['n_states'] == 2
         assert len(entry['per_state']['cost']) == 2
     assert res['solvers']['ipopt']['N']['20']['ratio_to_ipopt'] == pytest.approx(1.0)
@@ -47,6 +49,9 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
         assert all(g is not None and g >= -1e-7 for g in gaps), (name, gaps)
         best = res['solvers'][name]['N']['20']['per_state']['gap_best']
         assert all(b >= g - 1e-9 for b, g in zip(best, gaps, strict=True)), (name, best, gaps)
+        # the best of all starts includes the default-start polish too
+        dflt = res['solvers'][name]['N']['20']['per_state']['gap_default_polish']
+        assert all(b >= d - 1e-9 for b, d in zip(best, dflt, strict=True)), (name, best, dflt)
     # the box plan respects the input bounds before clamping; the table was written
     assert res['solvers']['ilqg_box']['N']['20']['max_violation_before_clamp'] <= 1e-9
     text = md.read_text()
