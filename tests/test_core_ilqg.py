@@ -245,10 +245,15 @@ def test_indefinite_q_uu_is_refused_then_regularised() -> None:
     assert isinstance(bad, NotPositiveDefinite) and bad.step == 19  # fails at the last step
     assert bad.min_eig < 0.0
     assert isinstance(backward_pass(*args, 1e3), BackwardResult)
-    # the solver regularises its way through a concave input cost bounded by the box
+    # the solver regularises its way through a concave input cost bounded by the box: from
+    # interior inputs its first step needs mu > -min_eig (at mu = 0 the pass is refused) ...
+    one = solve(model, _Concave(cost), e0, us, make_settings(CFG.replace(max_iterations=1)),
+                0.0, 1.0, CFG.u_min, CFG.u_max)
+    assert one.success and one.accepted == 1 and one.mu > 0.0
+    # ... and it converges inside the box (inputs held on their bounds then need no mu)
     res = solve(model, _Concave(cost), e0, us, make_settings(CFG), 0.0, 1.0, CFG.u_min, CFG.u_max)
-    assert res.success and res.mu > -bad.min_eig and res.accepted >= 1
-    assert np.all(np.abs(res.inputs) <= 1.0)
+    assert res.success and res.converged and res.accepted >= 1, res.message
+    assert np.all(np.abs(res.inputs) <= 1.0) and res.cost < one.cost < res.costs[0]
 
 
 class _Concave:
