@@ -27,11 +27,11 @@ LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', 
                '/ibvs/error', '/ibvs/predicted_path', '/sim/ground_truth', '/clock'}
 
 
-def _start(out, *extra):
+def _start(out, *extra, lockstep_timeout: float = 0.5):
     # A shorter lock-step timeout: an unanswered first image (see run_demo) costs less wall time.
     proc = subprocess.Popen(
-        [sys.executable, str(SCRIPT), '--out', str(out), '--set', 'sim_node.lockstep_timeout=0.5',
-         *extra],
+        [sys.executable, str(SCRIPT), '--out', str(out), '--set',
+         f'sim_node.lockstep_timeout={lockstep_timeout}', *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
     )
     lines: queue.Queue[str] = queue.Queue()
@@ -93,8 +93,12 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
 def test_in_process_and_processes_give_the_same_run(tmp_path):
     runs = {}
     for mode, extra in (('processes', ()), ('in-process', ('--in-process',))):
+        # The default 2 s lock-step timeout, plus margin: when the first answer takes longer
+        # than the timeout (once 1.3 s in CI, a fresh process on 2 loaded cores), step 0 is
+        # published again, its late answer (a Twist has no stamp) counts for the next image
+        # and the run differs from the one-process run from then on.
         proc, lines = _start(tmp_path / mode, '--duration', '1.5', '--timeout', '120',
-                             '--no-plots', *extra)
+                             '--no-plots', *extra, lockstep_timeout=3.0)
         try:
             text = _finish(proc, lines, timeout=120)
         finally:
