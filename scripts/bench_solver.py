@@ -181,8 +181,7 @@ def bench_problem(prob: dict, N: int, traj: np.ndarray, n_eval: int, rand: np.nd
     ref = IpoptReference(cfg, prob['bounds'])
     ctls = {name: MpcController(cfg.replace(**chg)) for name, chg in prob['solvers'].items()}
     keys = ('solve_ms', 'internal_ms', 'cost', 'gap_local', 'gap_default_polish', 'gap_best',
-            'violation',
-            'pixel_violation', 'iterations', 'success', 'kind', 'evaluated')
+            'violation', 'pixel_violation', 'iterations', 'success', 'kind', 'evaluated')
     rec: dict[str, dict[str, list]] = {name: {k: [] for k in keys}
                                        for name in [prob['ipopt'], *ctls]}
     chosen = set(np.linspace(0, len(traj) - 1, min(n_eval, len(traj))).round().astype(int))
@@ -374,18 +373,19 @@ def _fmt(x: float | None, spec: str) -> str:
     return '-' if x is None or not math.isfinite(x) else format(x, spec)
 
 
+def _rate(s: dict, key: str) -> str:
+    """'all % (trajectory / random)' of a rate and its per-kind versions."""
+    return (f'{100 * s[key]:.0f} % ({100 * s.get("trajectory_" + key, math.nan):.0f} / '
+            f'{100 * s.get("random_" + key, math.nan):.0f})')
+
+
 def _md_row(N: int, name: str, s: dict) -> str:
     gl = s['gap_local']
     gl_txt = '-' if gl is None else f'{_fmt(gl["median"], ".1e")} / {_fmt(gl["max"], ".1e")}'
     if gl is None:
         ok = dok = '-'
     else:
-        dok = (f'{100 * s["default_polish_gap_ok_rate"]:.0f} % ('
-               f'{100 * s.get("trajectory_default_polish_gap_ok_rate", math.nan):.0f} / '
-               f'{100 * s.get("random_default_polish_gap_ok_rate", math.nan):.0f})')
-        ok = (f'{100 * s["local_gap_ok_rate"]:.0f} % ('
-              f'{100 * s.get("trajectory_local_gap_ok_rate", math.nan):.0f} / '
-              f'{100 * s.get("random_local_gap_ok_rate", math.nan):.0f})')
+        ok, dok = _rate(s, 'local_gap_ok_rate'), _rate(s, 'default_polish_gap_ok_rate')
     viol = f'{s["max_violation_before_clamp"]:.3g}'
     if s['max_pixel_violation_px'] is not None:
         viol += f' (px {s["max_pixel_violation_px"]:.3g})'
