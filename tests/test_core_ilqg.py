@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.cost import LorentzianCost, StageDerivatives, TerminalDerivatives
+from ibvs_ilqg_ros.cost import (
+    LorentzianCost,
+    StageDerivatives,
+    TerminalDerivatives,
+    trajectory_cost,
+)
 from ibvs_ilqg_ros.ilqg import (
     BackwardResult,
     NotPositiveDefinite,
@@ -192,8 +197,7 @@ def test_box_reaches_a_lower_cost_than_clipping_the_unconstrained_plan() -> None
     boxed = solve(model, cost, e0, np.zeros((20, 2)), settings, 0.0, 1.0, CFG.u_min, CFG.u_max)
     assert np.max(np.abs(free.inputs)) > 1.0  # the bounds matter here
     clipped = np.clip(free.inputs, -1.0, 1.0)
-    es = rollout(model, e0, clipped)
-    j_clipped = float(np.sum(cost.stage_value(es[:-1], clipped)) + cost.terminal_value(es[-1]))
+    j_clipped = trajectory_cost(cost, rollout(model, e0, clipped), clipped)
     assert boxed.cost < j_clipped
 
 
@@ -335,8 +339,7 @@ def _projected_gradient(model, cost, e0, us, lo, hi, eps=1e-6) -> np.ndarray:
     """Central-difference gradient of J over the inputs, zero where an input sits on a bound
     and the gradient pushes it outwards (the KKT residual of the box-constrained problem)."""
     def J(u):
-        es = rollout(model, e0, u)
-        return float(np.sum(cost.stage_value(es[:-1], u)) + cost.terminal_value(es[-1]))
+        return trajectory_cost(cost, rollout(model, e0, u), u)
 
     g = np.zeros_like(us)
     for idx in np.ndindex(us.shape):
