@@ -3,7 +3,7 @@
 colcon reads setup.cfg's ``install_scripts`` and puts the console scripts in ``lib/<pkg>/``,
 where ``ros2 run`` looks. pip ignores it, so a wheel build also ships a small launcher per
 executable in ``lib/<pkg>/`` (data files land under the venv prefix) that runs the venv's
-Python. Executables are the ``*_node.py`` modules of the package, each with a ``main()``.
+Python. Executables are the ``nodes/*_node.py`` modules of the package, each with a ``main()``.
 """
 
 import sys
@@ -14,7 +14,7 @@ from setuptools import find_packages, setup
 
 package_name = 'ibvs_ilqg_ros'
 here = Path(__file__).resolve().parent
-nodes = sorted(p.stem for p in (here / package_name).glob('*_node.py'))
+nodes = sorted(p.stem for p in (here / package_name / 'nodes').glob('*_node.py'))
 
 data_files = [
     ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
@@ -24,7 +24,7 @@ data_files = [
 LAUNCHER = '''#!/bin/sh
 # ros2 run entry point of a pip install: <prefix>/lib/{pkg}/{exe} runs <prefix>/bin/python.
 prefix=$(cd "$(dirname "$0")/../.." && pwd)
-exec "$prefix/bin/python" -m {pkg}.{exe} "$@"
+exec "$prefix/bin/python" -m {pkg}.nodes.{exe} "$@"
 '''
 
 
@@ -56,6 +56,6 @@ setup(
     description='Image-based visual servoing with an iLQG non-linear MPC (Wu et al. 2020).',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [f'{n} = {package_name}.{n}:main' for n in nodes],
+        'console_scripts': [f'{n} = {package_name}.nodes.{n}:main' for n in nodes],
     },
 )

@@ -5,7 +5,7 @@
     bash scripts/env.sh python scripts/bench_controller_latency.py --N 30 --json out/lat.json
 
 Runs the node in-process (SingleThreadedExecutor, as the in-process demo does) in a closed loop
-from the paper's start: the plant is the exact unicycle of ``ibvs_ilqg_ros.geometry``, observed
+from the paper's start: the plant is the exact unicycle of ``ibvs_ilqg_ros.common.geometry``, observed
 through the paper's K, so every solve sees a new state as in a real run. Each step publishes
 odometry and then the feature with one stamp, and times from just before the feature's
 ``publish`` to the arrival of the answering ``cmd_vel`` (wall clock, ``perf_counter``); the
@@ -35,9 +35,9 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.controller_node import ControllerNode
-from ibvs_ilqg_ros.geometry import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
 
 PAPER_K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 START = (0.5, 0.1, 0.0)

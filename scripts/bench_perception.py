@@ -29,9 +29,9 @@ import cv2
 import numpy as np
 import yaml
 
-from ibvs_ilqg_ros import conventions
-from ibvs_ilqg_ros.feature import DetectorConfig, FeatureTracker, detect, find_feature
-from ibvs_sim_ros.render import render
+from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.perception.feature import DetectorConfig, FeatureTracker, detect, find_feature
+from ibvs_sim_ros.core.render import render
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -123,7 +123,7 @@ def bench_node(n: int) -> dict:
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import CameraInfo, Image
 
-    from ibvs_ilqg_ros.perception_node import PerceptionNode
+    from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 
     images, _ = frames(min(n, 400))
     ctx = Context()

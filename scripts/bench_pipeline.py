@@ -47,8 +47,8 @@ from rosgraph_msgs.msg import Clock
 from run_demo import InProcess
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.orchestration import (
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
     Console,
     NodeProcess,

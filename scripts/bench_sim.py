@@ -30,10 +30,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.geometry import pose_from_paper_state
-from ibvs_sim_ros.render import render
-from ibvs_sim_ros.simulator import Camera, Simulator
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
+from ibvs_sim_ros.core.render import render
+from ibvs_sim_ros.core.simulator import Camera, Simulator
 
 REPO = Path(__file__).resolve().parents[1]
 K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # SPEC 1
@@ -68,7 +68,7 @@ def core() -> dict[str, float]:
 
 def lockstep(steps: int, noise: float) -> dict[str, float]:
     """Steps per wall second of sim_node in lock-step, answered at once by a driver node."""
-    from ibvs_sim_ros.sim_node import SimNode
+    from ibvs_sim_ros.nodes.sim_node import SimNode
 
     ctx = Context()
     rclpy.init(context=ctx)

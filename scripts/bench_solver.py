@@ -42,12 +42,12 @@ import numpy as np
 from evaluate_controller import random_starts
 from ipopt_reference import IpoptReference, plan_cost, relative_gap
 
-from ibvs_ilqg_ros import closed_loop as cl
-from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.visibility import ImageBounds, pixels
-from ibvs_ilqg_ros.visibility import max_violation as pixel_violation
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
+from ibvs_ilqg_ros.core.visibility import max_violation as pixel_violation
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'

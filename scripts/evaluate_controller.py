@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Evaluate the controller's modes from seeded random starts (issue 4).
 
-Each start runs closed loop (``ibvs_ilqg_ros.closed_loop``: the exact unicycle observed through
+Each start runs closed loop (``ibvs_ilqg_ros.core.closed_loop``: the exact unicycle observed through
 the camera, optional pixel / heading noise) to the paper's target; success = within the time
 limit, below ``--success-px`` and ``--success-deg`` for 10 consecutive steps, with the feature
 inside the image at every step. Prints progress, then a report per mode; ``--plots DIR`` writes
@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ibvs_ilqg_ros import closed_loop as cl
-from ibvs_ilqg_ros import visibility as vis
-from ibvs_ilqg_ros.supervisor import GoalTolerance
-from ibvs_ilqg_ros.visibility import ImageBounds, pixels
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core import visibility as vis
+from ibvs_ilqg_ros.core.supervisor import GoalTolerance
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 
 JITTER_STEPS = 100  # steps run after settling (noise runs) over which the jitter is measured
 
@@ -48,11 +48,11 @@ def random_starts(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
 def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]:
     """Controller, LoopConfig changes and input bounds of one mode."""
     if name == 'ibvs':
-        from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs  # the ViSP law, gain 0.6
+        from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs  # the ViSP law, gain 0.6
 
         return ClassicIbvs(), {}, ((-1.0, -1.0), (1.0, 1.0))
-    from ibvs_ilqg_ros.config import ControllerConfig
-    from ibvs_ilqg_ros.mpc import MpcController
+    from ibvs_ilqg_ros.core.config import ControllerConfig
+    from ibvs_ilqg_ros.core.mpc import MpcController
 
     changes = {}
     for item in args.set:

@@ -23,12 +23,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.conventions import wrap_angle
-from ibvs_ilqg_ros.cost import trajectory_cost
-from ibvs_ilqg_ros.model import ErrorModel, check_state
-from ibvs_ilqg_ros.mpc import make_cost, violation
-from ibvs_ilqg_ros.visibility import ImageBounds
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.core.cost import trajectory_cost
+from ibvs_ilqg_ros.core.model import ErrorModel, check_state
+from ibvs_ilqg_ros.core.mpc import make_cost, violation
+from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 # Receding-horizon warm start: primal and dual values of the previous solution shifted by one
 # step, with IPOPT told to start near them (small barrier parameter and bound push).

@@ -21,8 +21,8 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ibvs_ilqg_ros.bag_io import Run, load_run  # noqa: E402
-from ibvs_ilqg_ros.conventions import normalized_to_pixel  # noqa: E402
+from ibvs_ilqg_ros.tools.bag_io import Run, load_run  # noqa: E402
+from ibvs_ilqg_ros.common.conventions import normalized_to_pixel  # noqa: E402
 
 
 def sim_time_of(run: Run, recv_s: np.ndarray) -> tuple[np.ndarray, str]:

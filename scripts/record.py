@@ -20,7 +20,7 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from ibvs_ilqg_ros.bag_recorder import BAG_VERSIONS, STORAGES, BagRecorder
+from ibvs_ilqg_ros.tools.bag_recorder import BAG_VERSIONS, STORAGES, BagRecorder
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -2,7 +2,7 @@
 """Reproduce the paper's simulation (section 4: Table 1, Fig. 5, Fig. 6) with the ROS-free core.
 
 Closed loop: ``MpcController`` plans with the Euler model of eq (9); the plant is the exact
-unicycle in the world (``ibvs_ilqg_ros.geometry``), observed through the camera, feature at the
+unicycle in the world (``ibvs_ilqg_ros.common.geometry``), observed through the camera, feature at the
 world origin, camera height h. Runs the paper's cost comparison at N = 20 and the horizon
 comparison N = 1, 10, 20, 30, each with the box-constrained iLQG and the paper's dual scheme.
 Prints a table like Table 1 (with per-step solve time statistics, the speed benchmark),
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.visibility import ImageBounds, pixels
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 
 START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground

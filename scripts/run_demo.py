@@ -35,9 +35,9 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from ibvs_ilqg_ros.bag_io import load_run
-from ibvs_ilqg_ros.bag_recorder import STORAGES
-from ibvs_ilqg_ros.orchestration import (
+from ibvs_ilqg_ros.tools.bag_io import load_run
+from ibvs_ilqg_ros.tools.bag_recorder import STORAGES
+from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
     SOURCE,
     START_ORDER,
@@ -52,7 +52,7 @@ from ibvs_ilqg_ros.orchestration import (
     ros_args,
     write_params,
 )
-from ibvs_ilqg_ros.run_summary import Goal, summarize
+from ibvs_ilqg_ros.tools.run_summary import Goal, summarize
 
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set):

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.visibility import ImageBounds, max_violation
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.visibility import ImageBounds, max_violation
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.classic_ibvs import (
+from ibvs_ilqg_ros.core.classic_ibvs import (
     ClassicIbvs,
     ClassicIbvsConfig,
     interaction_matrix,
     saturate,
 )
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.model import continuous
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.model import continuous
 
 FEATURE = np.zeros(2)
 H = 1.0

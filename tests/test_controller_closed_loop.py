@@ -22,19 +22,19 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.controller_node import (
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.nodes.controller_node import (
     ControllerNode,
     build_config,
     feature_filter,
     goal_tolerance,
 )
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.mpc import MpcController
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_ilqg_ros.ros_params import load_defaults
-from ibvs_ilqg_ros.supervisor import GoalLatch
-from ibvs_sim_ros.sim_node import SimNode
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
+from ibvs_ilqg_ros.node_support.ros_params import load_defaults
+from ibvs_ilqg_ros.core.supervisor import GoalLatch
+from ibvs_sim_ros.nodes.sim_node import SimNode
 
 START = (0.5, 0.1, 0.0)
 TARGET = (0.0, 0.35, math.pi / 4)

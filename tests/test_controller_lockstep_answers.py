@@ -17,10 +17,10 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from test_controller_node import START, Rig
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.controller_node import ControllerNode
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_sim_ros.sim_node import SimNode
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
+from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
+from ibvs_sim_ros.nodes.sim_node import SimNode
 
 TARGET = (0.0, 0.35, math.pi / 4)  # the controller's default target (config/controller.yaml)
 STEPS = 40

@@ -17,11 +17,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.controller_node import PARAMS, ControllerNode, build_config
-from ibvs_ilqg_ros.mpc import MpcResult
-from ibvs_ilqg_ros.ros_params import load_defaults
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
+from ibvs_ilqg_ros.core.mpc import MpcResult
+from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)

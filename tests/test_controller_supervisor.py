@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros import supervisor as sv
-from ibvs_ilqg_ros.geometry import Pose, integrate_unicycle, odom_pose
-from ibvs_ilqg_ros.plan_path import arc, plan_poses
+from ibvs_ilqg_ros.core import supervisor as sv
+from ibvs_ilqg_ros.common.geometry import Pose, integrate_unicycle, odom_pose
+from ibvs_ilqg_ros.core.plan_path import arc, plan_poses
 
 U_MIN, U_MAX = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
 

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from ibvs_ilqg_ros.config import ControllerConfig
+from ibvs_ilqg_ros.core.config import ControllerConfig
 
 
 def test_defaults_are_the_papers_values_and_spec_choices() -> None:

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.cost import (
+from ibvs_ilqg_ros.core.cost import (
     InputDualTerm,
     LorentzianCost,
     QuadraticCost,

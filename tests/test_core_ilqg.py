@@ -5,14 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.cost import (
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.cost import (
     LorentzianCost,
     StageDerivatives,
     TerminalDerivatives,
     trajectory_cost,
 )
-from ibvs_ilqg_ros.ilqg import (
+from ibvs_ilqg_ros.core.ilqg import (
     BackwardResult,
     NotPositiveDefinite,
     _box_qp,
@@ -21,8 +21,8 @@ from ibvs_ilqg_ros.ilqg import (
     rollout,
     solve,
 )
-from ibvs_ilqg_ros.model import ErrorModel
-from ibvs_ilqg_ros.mpc import make_cost, make_settings
+from ibvs_ilqg_ros.core.model import ErrorModel
+from ibvs_ilqg_ros.core.mpc import make_cost, make_settings
 
 CFG = ControllerConfig()
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.model import ErrorModel, check_state, continuous, interaction
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.model import ErrorModel, check_state, continuous, interaction
 
 TARGET = (0.0, 0.35, math.pi / 4)
 

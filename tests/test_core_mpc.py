@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.mpc import MpcController
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.mpc import MpcController
 
 START = np.array([0.5, 0.1, 0.0])
 FEATURE = np.zeros(2)

@@ -7,8 +7,8 @@ import math
 import pytest
 import yaml
 
-from ibvs_ilqg_ros.orchestration import DEMO_NODES, node_params, parse_sets, ros_args
-from ibvs_ilqg_ros.run_summary import Goal, GoalWatch
+from ibvs_ilqg_ros.tools.orchestration import DEMO_NODES, node_params, parse_sets, ros_args
+from ibvs_ilqg_ros.tools.run_summary import Goal, GoalWatch
 
 SIM, PERCEPTION, CONTROLLER = DEMO_NODES
 

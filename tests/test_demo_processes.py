@@ -12,8 +12,8 @@ import time
 import pytest
 from conftest import REPO
 
-from ibvs_ilqg_ros import orchestration
-from ibvs_ilqg_ros.orchestration import Console, NodeProcess, NodeSpec
+from ibvs_ilqg_ros.tools import orchestration
+from ibvs_ilqg_ros.tools.orchestration import Console, NodeProcess, NodeSpec
 
 SPEC = NodeSpec('fake_node', 'ibvs_ilqg_ros', 'none.yaml')
 

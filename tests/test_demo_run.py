@@ -20,7 +20,7 @@ import numpy as np
 from conftest import REPO
 from rosbags.rosbag2 import Reader
 
-from ibvs_ilqg_ros.bag_io import load_run
+from ibvs_ilqg_ros.tools.bag_io import load_run
 
 SCRIPT = REPO / 'scripts' / 'run_demo.py'
 LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', '/cmd_vel',

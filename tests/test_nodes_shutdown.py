@@ -21,8 +21,8 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import CameraInfo
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.node_main import StopSignals
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.node_support.node_main import StopSignals
 
 BIN = Path(sys.prefix) / 'bin'
 

@@ -14,9 +14,9 @@ import pytest
 import yaml
 from conftest import REPO
 
-from ibvs_ilqg_ros import feature
-from ibvs_ilqg_ros.conventions import camera_matrix, pixel_to_normalized
-from ibvs_ilqg_ros.feature import (
+from ibvs_ilqg_ros.perception import feature
+from ibvs_ilqg_ros.common.conventions import camera_matrix, pixel_to_normalized
+from ibvs_ilqg_ros.perception.feature import (
     Blob,
     DetectorConfig,
     FeatureTracker,
@@ -25,7 +25,7 @@ from ibvs_ilqg_ros.feature import (
     find_feature,
     to_gray,
 )
-from ibvs_sim_ros.render import project, render
+from ibvs_sim_ros.core.render import project, render
 
 PAPER_K = camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = camera_matrix(525.0, 520.0, 319.5, 239.5)

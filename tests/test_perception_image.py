@@ -10,7 +10,7 @@ import array
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.feature import ImageFormatError, image_from_fields, to_gray
+from ibvs_ilqg_ros.perception.feature import ImageFormatError, image_from_fields, to_gray
 
 
 def test_mono8_without_and_with_row_padding():

@@ -21,9 +21,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros import conventions
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_sim_ros.render import render
+from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
+from ibvs_sim_ros.core.render import render
 
 PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 REAL_K = conventions.camera_matrix(525.0, 520.0, 319.5, 239.5)
@@ -310,7 +310,7 @@ def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
     ],
 )
 def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text):
-    cmd = [sys.executable, '-m', 'ibvs_ilqg_ros.perception_node', '--ros-args', '-p', arg]
+    cmd = [sys.executable, '-m', 'ibvs_ilqg_ros.nodes.perception_node', '--ros-args', '-p', arg]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert text in done.stderr and 'Traceback' not in done.stderr, done.stderr

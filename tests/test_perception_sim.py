@@ -15,9 +15,9 @@ from geometry_msgs.msg import PointStamped
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 
-from ibvs_ilqg_ros import conventions
-from ibvs_ilqg_ros.perception_node import PerceptionNode
-from ibvs_sim_ros.sim_node import SimNode
+from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
+from ibvs_sim_ros.nodes.sim_node import SimNode
 
 
 def stamp(m: PointStamped) -> tuple[int, int]:

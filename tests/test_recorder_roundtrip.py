@@ -19,7 +19,7 @@ from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.bag_recorder import BagRecorder
+from ibvs_ilqg_ros.tools.bag_recorder import BagRecorder
 
 N = 12
 

@@ -5,7 +5,7 @@ import pytest
 import yaml
 from conftest import REPO
 
-from ibvs_sim_ros.sim_config import build_simulator
+from ibvs_sim_ros.core.sim_config import build_simulator
 
 
 def defaults() -> dict:

@@ -13,8 +13,8 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_sim_ros.sim_node import SIM_START_NS, SimNode
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_sim_ros.nodes.sim_node import SIM_START_NS, SimNode
 
 PERIOD_NS = 150_000_000
 

@@ -17,8 +17,8 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_sim_ros.sim_node import SIM_START_NS, SimNode
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_sim_ros.nodes.sim_node import SIM_START_NS, SimNode
 
 
 def params(**kw) -> list[Parameter]:
@@ -318,7 +318,7 @@ def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):
 
 def test_invalid_parameter_exits_with_message():
     proc = subprocess.run(
-        [sys.executable, '-m', 'ibvs_sim_ros.sim_node', '--ros-args', '-p', 'camera_height:=-1.0'],
+        [sys.executable, '-m', 'ibvs_sim_ros.nodes.sim_node', '--ros-args', '-p', 'camera_height:=-1.0'],
         capture_output=True,
         text=True,
         timeout=30,

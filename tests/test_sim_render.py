@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
-from ibvs_sim_ros.render import project, render
+from ibvs_ilqg_ros.common.conventions import camera_matrix, normalized_to_pixel
+from ibvs_sim_ros.core.render import project, render
 
 K_PAPER = camera_matrix(-542.5, -542.5, 320.0, 240.0)
 K_REAL = camera_matrix(525.0, 530.0, 319.5, 239.5)

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from ibvs_sim_ros.robot import CommandFilter, Limits, Verdict, clamp_to_limits, rate_limit
+from ibvs_sim_ros.core.robot import CommandFilter, Limits, Verdict, clamp_to_limits, rate_limit
 
 
 def test_clamp_to_limits():

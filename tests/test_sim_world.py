@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
-from ibvs_ilqg_ros.geometry import (
+from ibvs_ilqg_ros.common.conventions import camera_matrix, normalized_to_pixel
+from ibvs_ilqg_ros.common.geometry import (
     Pose,
     camera_point,
     integrate_unicycle,
@@ -14,8 +14,8 @@ from ibvs_ilqg_ros.geometry import (
     paper_state,
     pose_from_paper_state,
 )
-from ibvs_sim_ros.robot import Limits
-from ibvs_sim_ros.simulator import Camera, Simulator
+from ibvs_sim_ros.core.robot import Limits
+from ibvs_sim_ros.core.simulator import Camera, Simulator
 
 FEATURE = np.array([0.0, 0.0])
 H = 1.0

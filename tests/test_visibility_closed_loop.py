@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros import closed_loop as cl
-from ibvs_ilqg_ros import feature_filter as ff
-from ibvs_ilqg_ros.classic_ibvs import ClassicIbvs
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.supervisor import GoalTolerance
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core import feature_filter as ff
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 
 
 def test_prediction_is_the_plant():

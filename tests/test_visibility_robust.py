@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros import closed_loop as cl
-from ibvs_ilqg_ros import visibility as vis
-from ibvs_ilqg_ros.config import ControllerConfig
-from ibvs_ilqg_ros.mpc import MpcController
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core import visibility as vis
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.mpc import MpcController
 
 
 def test_presets_and_mode_validation():

@@ -25,8 +25,8 @@ PACKAGES = ('ibvs_ilqg_ros', 'ibvs_sim_ros')
 
 
 def executables(pkg: str) -> list[str]:
-    """The package's executables: one per ``*_node.py`` module (see its setup.py)."""
-    return sorted(p.stem for p in (REPO / pkg / pkg).glob('*_node.py'))
+    """The package's executables: one per ``nodes/*_node.py`` module (see its setup.py)."""
+    return sorted(p.stem for p in (REPO / pkg / pkg / 'nodes').glob('*_node.py'))
 
 
 def config_files(pkg: str) -> list[str]:
@@ -58,7 +58,7 @@ def test_package_xml_is_format_3_ament_python_with_its_real_dependencies(pkg):
     declared = {e.text for e in root.iter() if e.tag.endswith('depend')}
     # every ROS package the code imports is a declared dependency
     imported = set()
-    for source in (REPO / pkg / pkg).glob('*.py'):
+    for source in (REPO / pkg / pkg).rglob('*.py'):
         for node in ast.walk(ast.parse(source.read_text())):
             if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
                 imported.add(node.module.split('.')[0])
@@ -136,7 +136,7 @@ def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
         check_install_tree(prefix, pkg)
         for exe in executables(pkg):
             text = (prefix / 'lib' / pkg / exe).read_text()
-            assert f'-m {pkg}.{exe}' in text
+            assert f'-m {pkg}.nodes.{exe}' in text
 
 
 def test_colcon_build_install_tree(tmp_path):

@@ -5,7 +5,7 @@ Feature (pixels or normalised) + odometry heading -> paper state (SPEC 7) -> fea
 The solve runs on a worker thread that always takes the latest input, so a slow solve never
 backs up the subscriptions, with any executor (a SingleThreadedExecutor in-process included).
 What to do on stale input, at the goal or on a failed solve is decided
-by :mod:`ibvs_ilqg_ros.supervisor`; the node only moves data between ROS and the core.
+by :mod:`ibvs_ilqg_ros.core.supervisor`; the node only moves data between ROS and the core.
 """
 
 from __future__ import annotations
@@ -29,14 +29,14 @@ from rclpy.time import Time
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
-from ibvs_ilqg_ros.feature_filter import FeatureFilter
-from ibvs_ilqg_ros.mpc import MpcController, MpcResult
-from ibvs_ilqg_ros.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.plan_path import plan_poses
-from ibvs_ilqg_ros.ros_params import Param, checked_changes, declare, load_defaults
-from ibvs_ilqg_ros.supervisor import (
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
+from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.core.plan_path import plan_poses
+from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.core.supervisor import (
     STALE_FEATURE,
     GoalLatch,
     GoalTolerance,

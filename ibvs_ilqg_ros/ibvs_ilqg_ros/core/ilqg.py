@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
-from .model import ErrorModel
+from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
+from ibvs_ilqg_ros.core.model import ErrorModel
 
 INF = math.inf
 

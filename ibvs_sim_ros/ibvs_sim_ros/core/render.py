@@ -15,7 +15,7 @@ import math
 import cv2
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import pixel_to_normalized
+from ibvs_ilqg_ros.common.conventions import pixel_to_normalized
 
 ENCODINGS = ('mono8', 'bgr8', 'rgb8')
 # Points closer than this in front of the camera (m) are treated as behind it.

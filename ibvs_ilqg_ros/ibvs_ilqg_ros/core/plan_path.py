@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import twist_from_u, wrap_angle
+from ibvs_ilqg_ros.common.conventions import twist_from_u, wrap_angle
 
 
 def arc(x: float, y: float, yaw: float, vx: float, wz: float, dt: float) -> tuple[float, ...]:

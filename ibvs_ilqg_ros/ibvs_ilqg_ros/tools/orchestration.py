@@ -31,11 +31,11 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.bag_io import absolute, seconds
-from ibvs_ilqg_ros.bag_recorder import BagRecorder
-from ibvs_ilqg_ros.ros_params import config_path
-from ibvs_ilqg_ros.run_summary import Goal, GoalWatch
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.tools.bag_io import absolute, seconds
+from ibvs_ilqg_ros.tools.bag_recorder import BagRecorder
+from ibvs_ilqg_ros.node_support.ros_params import config_path
+from ibvs_ilqg_ros.tools.run_summary import Goal, GoalWatch
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class NodeSpec:
 
     @property
     def module(self) -> str:
-        return f'{self.package}.{self.name}'
+        return f'{self.package}.nodes.{self.name}'
 
 
 DEMO_NODES = (

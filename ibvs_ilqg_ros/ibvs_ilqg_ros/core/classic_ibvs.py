@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ibvs_ilqg_ros.model import check_state
+from ibvs_ilqg_ros.core.model import check_state
 
 INTERACTIONS = ('desired', 'current')
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.bag_io import Run, absolute, latencies_ms
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.tools.bag_io import Run, absolute, latencies_ms
 
 
 @dataclass(frozen=True)

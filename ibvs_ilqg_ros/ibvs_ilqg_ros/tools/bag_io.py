@@ -19,7 +19,7 @@ import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from ibvs_ilqg_ros import conventions as cv
+from ibvs_ilqg_ros.common import conventions as cv
 
 
 def absolute(topic: str, namespace: str = '') -> str:

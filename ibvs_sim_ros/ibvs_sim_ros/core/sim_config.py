@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.geometry import Pose, pose_from_paper_state
-from ibvs_sim_ros.robot import Limits
-from ibvs_sim_ros.simulator import Camera, Simulator
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common.geometry import Pose, pose_from_paper_state
+from ibvs_sim_ros.core.robot import Limits
+from ibvs_sim_ros.core.simulator import Camera, Simulator
 
 
 def validate(cfg: dict[str, Any]) -> None:

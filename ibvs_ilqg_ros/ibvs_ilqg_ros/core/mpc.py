@@ -16,13 +16,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .classic_ibvs import ClassicIbvs, ClassicIbvsConfig
-from .config import ControllerConfig
-from .conventions import wrap_angle
-from .cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost, trajectory_cost
-from .ilqg import IlqgResult, IlqgSettings, solve
-from .model import ErrorModel, check_state
-from .visibility import VisibilityTerm, max_violation, pixel_distance, solve_visible
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.core.cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost, trajectory_cost
+from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
+from ibvs_ilqg_ros.core.model import ErrorModel, check_state
+from ibvs_ilqg_ros.core.visibility import VisibilityTerm, max_violation, pixel_distance, solve_visible
 
 
 @dataclass

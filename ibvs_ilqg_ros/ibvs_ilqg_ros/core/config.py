@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-from .visibility import ImageBounds
+from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 COSTS = ('lorentzian', 'quadratic')
 CONSTRAINTS = ('box', 'dual')

@@ -1,6 +1,6 @@
 """sim_node: the simulated robot and camera, publishing what real hardware would.
 
-A thin ROS wrapper around :class:`ibvs_sim_ros.simulator.Simulator` (issue 5): ``cmd_vel`` in
+A thin ROS wrapper around :class:`ibvs_sim_ros.core.simulator.Simulator` (issue 5): ``cmd_vel`` in
 (SPEC 7 signs via ``conventions``), camera image, camera info, odometry, ground truth and, in
 simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
 ``simtime`` publishes ``/clock`` and steps on a steady timer at ``rate * speed`` (``speed`` 0:
@@ -33,11 +33,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros import conventions as cv
-from ibvs_ilqg_ros.node_main import run
-from ibvs_ilqg_ros.ros_params import Param, check, declare, load_defaults
-from ibvs_sim_ros.robot import CommandFilter, Verdict
-from ibvs_sim_ros.sim_config import apply_camera_settings, build_simulator, limits_from
+from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.node_support.node_main import run
+from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
+from ibvs_sim_ros.core.robot import CommandFilter, Verdict
+from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
 
 NODE_NAME = 'sim_node'
 MODES = ('realtime', 'simtime', 'lockstep')

@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import wrap_angle
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
 FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
 

@@ -1,7 +1,7 @@
 """A closed-loop run without ROS: the exact unicycle observed through the camera, a controller.
 
 Shared by ``scripts/evaluate_controller.py`` (issue 4) and ``scripts/reproduce_paper.py``
-(issue 3). The plant is the world of ``ibvs_ilqg_ros.geometry`` (exact arcs, not the Euler model
+(issue 3). The plant is the world of ``ibvs_ilqg_ros.common.geometry`` (exact arcs, not the Euler model
 eq 9 the controller predicts with); the measurement is the feature's pixel (eq 1) with optional
 Gaussian noise and the heading with optional noise; the controller node's feature filter
 (``feature_filter.FeatureFilter``) and goal hysteresis (``supervisor.GoalLatch``) sit between
@@ -18,11 +18,11 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import pixel_to_normalized, wrap_angle
-from ibvs_ilqg_ros.feature_filter import FEATURE, FeatureFilter
-from ibvs_ilqg_ros.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.supervisor import GoalLatch, GoalTolerance
-from ibvs_ilqg_ros.visibility import ImageBounds, in_view, pixel_distance, pixels
+from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
+from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance
+from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
 
 PAPER_START = (0.5, 0.1, 0.0)
 PAPER_TARGET = (0.0, 0.35, math.pi / 4)

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import normalized_to_pixel, wrap_angle
-from ibvs_ilqg_ros.geometry import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
-from ibvs_sim_ros.render import ENCODINGS, render
-from ibvs_sim_ros.robot import Limits, rate_limit
+from ibvs_ilqg_ros.common.conventions import normalized_to_pixel, wrap_angle
+from ibvs_ilqg_ros.common.geometry import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
+from ibvs_sim_ros.core.render import ENCODINGS, render
+from ibvs_sim_ros.core.robot import Limits, rate_limit
 
 
 @dataclass

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ibvs_ilqg_ros.conventions import camera_matrix, normalized_to_pixel
+from ibvs_ilqg_ros.common.conventions import camera_matrix, normalized_to_pixel
 
 N_CONSTRAINTS = 5
 
@@ -240,7 +240,7 @@ class VisibilityTerm:
         return float(self._values((e + self.target)[None, :], slice(-1, None))[0])
 
     def stage(self, e: np.ndarray, u: np.ndarray):  # -> cost.StageDerivatives
-        from ibvs_ilqg_ros.cost import StageDerivatives
+        from ibvs_ilqg_ros.core.cost import StageDerivatives
 
         n = len(e)
         val, grad, hess = self._terms(e + self.target, slice(0, n))
@@ -249,7 +249,7 @@ class VisibilityTerm:
                                 hess * m[:, None, None], np.zeros((n, 2, 2)), np.zeros((n, 2, 3)))
 
     def terminal(self, e: np.ndarray):  # -> cost.TerminalDerivatives
-        from ibvs_ilqg_ros.cost import TerminalDerivatives
+        from ibvs_ilqg_ros.core.cost import TerminalDerivatives
 
         val, grad, hess = self._terms((e + self.target)[None, :], slice(-1, None))
         return TerminalDerivatives(float(val[0]), grad[0], hess[0])
@@ -288,8 +288,8 @@ def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.
     """
     from dataclasses import replace
 
-    from ibvs_ilqg_ros.cost import SumCost, trajectory_cost
-    from ibvs_ilqg_ros.ilqg import solve
+    from ibvs_ilqg_ros.core.cost import SumCost, trajectory_cost
+    from ibvs_ilqg_ros.core.ilqg import solve
 
     cost = SumCost(base_cost, vis)
     vis.mu = mu0
