@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Latency that controller_node adds: feature message in -> cmd_vel out, median and p99 (issue 7).
+"""Latency that controller_node adds: feature message in -> cmd_vel out, median and p99.
 
     bash scripts/env.sh python scripts/bench_controller_latency.py            # N = 20, 200 steps
     bash scripts/env.sh python scripts/bench_controller_latency.py --N 30 --json out/lat.json
@@ -35,11 +35,11 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
 
-PAPER_K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)
+PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 START = (0.5, 0.1, 0.0)
 FEATURE = np.array([0.0, 0.0])  # world (X, Z) of the ground feature
 
@@ -78,13 +78,13 @@ class Bench:
             overrides.append(Parameter('mode', value=mode))
         self.node = ControllerNode(context=ctx, parameter_overrides=overrides)
         self.io = rclpy.create_node('bench_controller_io', context=ctx)
-        self.info_pub = self.io.create_publisher(CameraInfo, cv.CAMERA_INFO, 10)
-        self.odom_pub = self.io.create_publisher(Odometry, cv.ODOM, 10)
-        self.feature_pub = self.io.create_publisher(PointStamped, cv.FEATURE, 10)
+        self.info_pub = self.io.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
+        self.odom_pub = self.io.create_publisher(Odometry, conventions.ODOM, 10)
+        self.feature_pub = self.io.create_publisher(PointStamped, conventions.FEATURE, 10)
         self.cmd: tuple[float, Twist] | None = None
         self.solve_ms: float | None = None
-        self.io.create_subscription(Twist, cv.CMD_VEL, self._on_cmd, 10)
-        self.io.create_subscription(Float64MultiArray, cv.ERROR, self._on_error, 10)
+        self.io.create_subscription(Twist, conventions.CMD_VEL, self._on_cmd, 10)
+        self.io.create_subscription(Float64MultiArray, conventions.ERROR, self._on_error, 10)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         self.executor.add_node(self.io)
@@ -93,7 +93,7 @@ class Bench:
         self.cmd = (time.perf_counter(), msg)
 
     def _on_error(self, msg: Float64MultiArray) -> None:
-        self.solve_ms = msg.data[cv.ERROR_FIELDS.index('solve_ms')]
+        self.solve_ms = msg.data[conventions.ERROR_FIELDS.index('solve_ms')]
 
     def spin_until(self, done, timeout: float) -> bool:
         end = time.monotonic() + timeout
@@ -113,13 +113,13 @@ class Bench:
         """One feature -> cmd_vel round trip: (latency s, solve ms, (v, w))."""
         stamp = self.io.get_clock().now().to_msg()
         o = Odometry()
-        o.header.stamp, o.header.frame_id = stamp, cv.ODOM_FRAME
+        o.header.stamp, o.header.frame_id = stamp, conventions.ODOM_FRAME
         o.pose.pose.position.x, o.pose.pose.position.y = odom[0], odom[1]
         q = o.pose.pose.orientation
-        q.x, q.y, q.z, q.w = cv.quaternion_from_yaw(odom[2])
+        q.x, q.y, q.z, q.w = conventions.quaternion_from_yaw(odom[2])
         self.odom_pub.publish(o)
         f = PointStamped()
-        f.header.stamp, f.header.frame_id = stamp, cv.CAMERA_FRAME
+        f.header.stamp, f.header.frame_id = stamp, conventions.CAMERA_FRAME
         f.point.x, f.point.y = px, py
         self.cmd, self.solve_ms = None, None
         t0 = time.perf_counter()
@@ -128,7 +128,7 @@ class Bench:
             raise RuntimeError('no cmd_vel answered the feature within 10 s')
         t1, cmd = self.cmd
         self.spin_until(lambda: self.solve_ms is not None, 1.0)
-        return t1 - t0, self.solve_ms, cv.u_from_twist(cmd.linear.x, cmd.angular.z)
+        return t1 - t0, self.solve_ms, conventions.u_from_twist(cmd.linear.x, cmd.angular.z)
 
     def close(self) -> None:
         self.node.destroy_node()
@@ -160,7 +160,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         if state is None:
             print(f'step {k}: the feature went behind the camera, stopping')
             break
-        px, py = cv.normalized_to_pixel(state[0], state[1], PAPER_K)
+        px, py = conventions.normalized_to_pixel(state[0], state[1], PAPER_K)
         lat, solve_ms, (v, w) = bench.step(odom_pose(pose, origin), px, py)
         if not (math.isfinite(v) and math.isfinite(w)):
             raise RuntimeError(f'non-finite command at step {k}')
@@ -188,7 +188,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         'overhead': summary(overhead) if overhead else None,
         'sync_misses': bench.node.sync_misses,
         'final_error_px': float(np.hypot(542.5 * err[0], 542.5 * err[1])),
-        'final_error_deg': float(math.degrees(abs(cv.wrap_angle(err[2])))),
+        'final_error_deg': float(math.degrees(abs(conventions.wrap_angle(err[2])))),
         'latency_ms_all': latency,
     }
 

@@ -1,4 +1,4 @@
-"""Frames per second of the feature extraction, core and node, on 640 x 480 mono8 (issue 6).
+"""Frames per second of the feature extraction, core and node, on 640 x 480 mono8.
 
     bash scripts/env.sh python scripts/bench_perception.py [--frames 2000] [--out FILE.json]
 
@@ -35,7 +35,7 @@ from ibvs_sim_ros.core.render import render
 
 REPO = Path(__file__).resolve().parents[1]
 
-K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # the paper's intrinsics (SPEC 1)
+K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # the paper's intrinsics (docs/spec.md §1)
 
 
 def default_config(**changes) -> DetectorConfig:

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Pipeline figures of the whole ROS system (issue 9): latency, real-time factor, losses, CPU.
+"""Pipeline figures of the whole ROS system: latency, real-time factor, losses, CPU.
 
     bash scripts/env.sh python scripts/bench_pipeline.py --json out/bench_pipeline.json
     bash scripts/env.sh python scripts/bench_pipeline.py --quick          # a short smoke run
@@ -47,7 +47,7 @@ from rosgraph_msgs.msg import Clock
 from run_demo import InProcess
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
     Console,
@@ -81,11 +81,11 @@ class Probe:
         self.clock: list[tuple[int, int]] = []  # (sim ns, wall ns)
         self._cmd_wall: int | None = None  # latest cmd_vel not yet paired with an answer
         qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
-        node.create_subscription(PointStamped, cv.GROUND_TRUTH, self._on_frame, qos)
-        node.create_subscription(PointStamped, cv.FEATURE, self._on_feature, qos)
-        node.create_subscription(Twist, cv.CMD_VEL, self._on_cmd, qos)
-        node.create_subscription(Float64MultiArray, cv.ERROR, self._on_error, qos)
-        node.create_subscription(Clock, cv.CLOCK, self._on_clock, qos)
+        node.create_subscription(PointStamped, conventions.GROUND_TRUTH, self._on_frame, qos)
+        node.create_subscription(PointStamped, conventions.FEATURE, self._on_feature, qos)
+        node.create_subscription(Twist, conventions.CMD_VEL, self._on_cmd, qos)
+        node.create_subscription(Float64MultiArray, conventions.ERROR, self._on_error, qos)
+        node.create_subscription(Clock, conventions.CLOCK, self._on_clock, qos)
 
     def _on_frame(self, msg: PointStamped) -> None:
         t = time.time_ns()
@@ -106,9 +106,9 @@ class Probe:
         """The answer to the frame with this stamp: cmd_vel is published just before it."""
         t = time.time_ns()
         d = list(msg.data)
-        if len(d) < len(cv.ERROR_FIELDS):
+        if len(d) < len(conventions.ERROR_FIELDS):
             return
-        row = dict(zip(cv.ERROR_FIELDS, d, strict=False))
+        row = dict(zip(conventions.ERROR_FIELDS, d, strict=False))
         with self.lock:
             cmd = self._cmd_wall
             # a cmd_vel older than this frame answered an earlier one (this answer's cmd_vel is

@@ -1,4 +1,4 @@
-"""How fast the simulator renders and steps (issue 5): core frames and in-process lock-step.
+"""How fast the simulator renders and steps: core frames and in-process lock-step.
 
     bash scripts/env.sh python scripts/bench_sim.py [--steps 300] [--out FILE.json]
 
@@ -30,13 +30,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
 from ibvs_sim_ros.core.render import render
 from ibvs_sim_ros.core.simulator import Camera, Simulator
 
 REPO = Path(__file__).resolve().parents[1]
-K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # SPEC 1
+K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # docs/spec.md §1
 
 
 def best_ms(fn, number: int = 50, repeat: int = 5) -> float:
@@ -80,16 +80,16 @@ def lockstep(steps: int, noise: float) -> dict[str, float]:
         ],
     )
     drv = Node('bench_driver', context=ctx)
-    pub = drv.create_publisher(Twist, cv.CMD_VEL, 10)
+    pub = drv.create_publisher(Twist, conventions.CMD_VEL, 10)
     stamps: list[float] = []
 
     def on_image(_msg: Image) -> None:
         stamps.append(time.perf_counter())
         t = Twist()
-        t.linear.x, t.angular.z = cv.twist_from_u(0.2, 0.05)
+        t.linear.x, t.angular.z = conventions.twist_from_u(0.2, 0.05)
         pub.publish(t)
 
-    drv.create_subscription(Image, cv.IMAGE, on_image, 10)
+    drv.create_subscription(Image, conventions.IMAGE, on_image, 10)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(sim)
     ex.add_node(drv)

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""Benchmark our iLQG against CasADi + IPOPT on the same OCP, and the closed loops (issue 9).
+"""Benchmark our iLQG against CasADi + IPOPT on the same OCP, and the closed loops.
 
-Solver benchmark (default): the receding-horizon problem of SPEC 2-5 (same model, cost, input
+Solver benchmark (default): the receding-horizon problem of docs/spec.md §2-5 (same model, cost, input
 bounds, N and T) solved at the same states by our iLQG (``dual``: the paper's dual-gradient
-scheme; ``box``: box-constrained; ``robust``: the visibility-constrained mode of issue 4, when
+scheme; ``box``: box-constrained; ``robust``: the visibility-constrained mode (``visibility.py``), when
 the core has it) and by IPOPT (``scripts/ipopt_reference.py``: multiple shooting, warm started,
 tol 1e-10; with the same pixel bounds for ``robust``). States: the paper's closed-loop trajectory
 (solved in sequence, every solver warm-started from its own previous step) plus seeded random
@@ -51,7 +51,7 @@ from ibvs_ilqg_ros.core.visibility import max_violation as pixel_violation
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
-LOCAL_GAP_TOL = 1e-4  # the issue's threshold on the relative improvement IPOPT finds
+LOCAL_GAP_TOL = 1e-4  # our threshold on the relative improvement IPOPT finds
 HORIZONS = (5, 10, 20, 30, 50)
 PAPER_ITERATIONS = 10  # the paper's iLQG iterations per control step, L1 L2
 
@@ -522,7 +522,7 @@ def closed_loop_markdown(res: dict, command: str) -> str:
         f'Plant: the exact unicycle observed through the paper\'s camera (`closed_loop.run`), '
         f'T = 0.15 s, time limit {res["time_limit_s"]:g} s; starts: the paper\'s '
         f'(0.5, 0.1, 0) + {len(res["starts"]) - 1} seeded random starts (seed {res["seed"]}, '
-        'issue 4\'s distribution). Success = final pixel error below '
+        'the distribution of scripts/evaluate_controller.py). Success = final pixel error below '
         f'{s0["px"]:g} px and |etheta| below {s0["deg"]:g} deg for {s0["settle_steps"]} steps '
         'within the limit; "in view" = the feature inside the 640 x 480 image at every step '
         '(reported, not required). Errors: median / max over the starts.',

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Evaluate the controller's modes from seeded random starts (issue 4).
+"""Evaluate the controller's modes from seeded random starts.
 
 Each start runs closed loop (``ibvs_ilqg_ros.core.closed_loop``: the exact unicycle observed through
 the camera, optional pixel / heading noise) to the paper's target; success = within the time
@@ -73,7 +73,7 @@ def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]
 
 
 def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> dict:
-    """The per-mode figures of the issue's JSON schema, plus a few more."""
+    """The per-mode figures of JSON schema (docs/robust_mode.md), plus a few more."""
     n = len(results)
     fpx = np.array([r.final_error_px for r in results])
     fdeg = np.array([r.final_error_deg for r in results])

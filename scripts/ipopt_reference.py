@@ -1,11 +1,11 @@
-"""The optimality reference: the controller's receding-horizon OCP in CasADi + IPOPT (issue 9).
+"""The optimality reference: the controller's receding-horizon OCP in CasADi + IPOPT.
 
-The same problem the iLQG solves at each control step (SPEC 2-5), transcribed by multiple
+The same problem the iLQG solves at each control step (docs/spec.md §2-5), transcribed by multiple
 shooting: decision variables ``e_0..e_N`` and ``u_0..u_{N-1}``, ``e_0`` fixed to the current
 error, the Euler model eq (9) ``e_{k+1} = e_k + T Lcob(e_k + X*) u_k`` (depth ``zc = h / y``)
-as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of issue 4
+as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of ``visibility.py``
 (``margin <= px <= width - margin``, ``margin <= py <= height - margin``, ``y >= y_min``,
-through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: SPEC 3 exactly, the
+through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: docs/spec.md §3 exactly, the
 stage sum over ``k = 0..N-1`` plus the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
@@ -77,7 +77,7 @@ def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> 
 
 
 def plan_cost(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> float:
-    """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum SPEC 3's terms."""
+    """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum docs/spec.md §3's terms."""
     e = rollout(config, state, inputs)
     if not np.all(np.isfinite(e)):
         return math.inf

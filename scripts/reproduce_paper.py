@@ -94,7 +94,7 @@ def simulate(name: str, config: ControllerConfig, steps: int, start_dx: float = 
 
 
 def summarise(run: Run, bounds: ImageBounds, settle_px: float, settle_deg: float) -> dict:
-    """The JSON record of one run (issue 3 schema plus extra fields)."""
+    """The JSON record of one run (reproduction schema plus extra fields)."""
     c = run.config
     S = np.array(run.states)
     target = np.array(c.target)

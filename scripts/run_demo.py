@@ -57,8 +57,8 @@ from ibvs_ilqg_ros.tools.run_summary import Goal, summarize
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set):
 # - lock-step simulated time, so the run is reproducible and independent of the machine's speed;
-# - (the controller's robust mode, issue 4, is its package default: the paper's controller
-#   reaches the target only by letting the feature leave the 640 x 480 image (SPEC 6), where a
+# - (the controller's robust mode is its package default: the paper's controller
+#   reaches the target only by letting the feature leave the 640 x 480 image (docs/spec.md §6), where a
 #   camera loses it: `--set controller_node.mode=paper` shows that run);
 # - the controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's
 #   step: on a loaded machine a miss means a step solved with the previous heading, i.e. a

@@ -1,7 +1,7 @@
-"""Smoke test of scripts/bench_solver.py (issue 9): quick mode, JSON schema, IPOPT polishing.
+"""Smoke test of scripts/bench_solver.py: quick mode, JSON schema, IPOPT polishing.
 
 Checks the figures' shape, not their speed (timing assertions do not belong in tests): the
-JSON has the issue's schema, and IPOPT started from our plan never ends above our cost, i.e.
+JSON has the schema below, and IPOPT started from our plan never ends above our cost, i.e.
 the reference is at least as good as what it is compared with.
 """
 

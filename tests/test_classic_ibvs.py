@@ -1,4 +1,4 @@
-"""The classic IBVS baseline (issue 9): interaction matrix, saturation, convergence, errors."""
+"""The classic IBVS baseline: interaction matrix, saturation, convergence, errors."""
 
 import math
 
@@ -16,7 +16,7 @@ from ibvs_ilqg_ros.core.model import continuous
 
 FEATURE = np.zeros(2)
 H = 1.0
-FX = -542.5  # the paper's focal length (px), SPEC 1
+FX = -542.5  # the paper's focal length (px), docs/spec.md §1
 
 
 def features(state: np.ndarray) -> np.ndarray:

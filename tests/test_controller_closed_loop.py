@@ -7,7 +7,7 @@ and the same states within the perception's sub-pixel error. The comparison uses
 0.001 px difference in the measured feature into 100 px within 25 steps, which would test that
 sensitivity, not the node.
 Only the first steps are compared: the paper's cost later drives the feature out of the image
-(SPEC 6), where a camera loses it; the controller then holds (tested below).
+(docs/spec.md §6), where a camera loses it; the controller then holds (tested below).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.controller_node import (
     ControllerNode,
     build_config,
@@ -51,7 +51,7 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
-    K = cv.camera_matrix(FX, FX, 320.0, 240.0)
+    K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
     cfg = build_config(values, defaults, K, (640, 480))  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
@@ -66,7 +66,7 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
         s = filt.update(s, u)
         e = s - np.array(cfg.target)
         at_goal = goal.update(float(np.hypot(FX * e[0], FX * e[1])),
-                              math.degrees(abs(cv.wrap_angle(e[2]))))
+                              math.degrees(abs(conventions.wrap_angle(e[2]))))
         u = np.zeros(2) if at_goal else mpc.solve(s).u
         pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
     return np.array(states)
@@ -92,10 +92,10 @@ class Loop:
         self.truth: list[PointStamped] = []
         self.features: list[PointStamped] = []
         self.errors: list[Float64MultiArray] = []
-        self.io.create_subscription(Float64MultiArray, cv.ERROR, self.errors.append, 100)
-        self.io.create_subscription(Twist, cv.CMD_VEL, self.cmds.append, 100)
-        self.io.create_subscription(PointStamped, cv.GROUND_TRUTH, self.truth.append, 100)
-        self.io.create_subscription(PointStamped, cv.FEATURE, self.features.append, 100)
+        self.io.create_subscription(Float64MultiArray, conventions.ERROR, self.errors.append, 100)
+        self.io.create_subscription(Twist, conventions.CMD_VEL, self.cmds.append, 100)
+        self.io.create_subscription(PointStamped, conventions.GROUND_TRUTH, self.truth.append, 100)
+        self.io.create_subscription(PointStamped, conventions.FEATURE, self.features.append, 100)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.nodes = (self.sim, self.perception, self.controller, self.io)
         for n in self.nodes:

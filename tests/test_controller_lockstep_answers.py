@@ -17,7 +17,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from test_controller_node import START, Rig
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
@@ -46,10 +46,10 @@ def test_every_feature_is_answered_at_the_goal_while_regulating(rclpy_context):
     features: list[int] = []
     cmds: list[Twist] = []
     io.create_subscription(
-        PointStamped, cv.FEATURE,
+        PointStamped, conventions.FEATURE,
         lambda m: features.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), 100,
     )
-    io.create_subscription(Twist, cv.CMD_VEL, cmds.append, 100)
+    io.create_subscription(Twist, conventions.CMD_VEL, cmds.append, 100)
     nodes = [sim, perception, controller, io]
     ex = SingleThreadedExecutor(context=rclpy_context)
     for n in nodes:
@@ -91,7 +91,7 @@ def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy
         n = len(rig.cmds)
         for _ in range(3):  # the first is being solved, the third replaces the second
             stamp = rig.stamp()
-            rig.odom(cv.yaw_from_theta(START[2]), stamp)
+            rig.odom(conventions.yaw_from_theta(START[2]), stamp)
             rig.feature(*START[:2], stamp)
             rig.spin_for(0.1)
         rig.node._mpc.solve = real_solve

@@ -17,7 +17,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
 from ibvs_ilqg_ros.core.mpc import MpcResult
@@ -38,19 +38,19 @@ class Rig:
         params = [Parameter(k, value=v) for k, v in overrides.items()]
         self.node = ControllerNode(context=ctx, parameter_overrides=params)
         self.io = rclpy.create_node('controller_test_io', context=ctx)
-        self.K = cv.camera_matrix(*K)
-        self.info_pub = self.io.create_publisher(CameraInfo, cv.CAMERA_INFO, 10)
-        self.odom_pub = self.io.create_publisher(Odometry, cv.ODOM, 10)
-        self.feature_pub = self.io.create_publisher(PointStamped, cv.FEATURE, 10)
-        self.norm_pub = self.io.create_publisher(PointStamped, cv.FEATURE_NORMALIZED, 10)
+        self.K = conventions.camera_matrix(*K)
+        self.info_pub = self.io.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
+        self.odom_pub = self.io.create_publisher(Odometry, conventions.ODOM, 10)
+        self.feature_pub = self.io.create_publisher(PointStamped, conventions.FEATURE, 10)
+        self.norm_pub = self.io.create_publisher(PointStamped, conventions.FEATURE_NORMALIZED, 10)
         self.cmds: list[Twist] = []
         self.paths: list[Path] = []
         self.errors: list[Float64MultiArray] = []
         self.diags: list[DiagnosticArray] = []
-        self.io.create_subscription(Twist, cv.CMD_VEL, self.cmds.append, 100)
-        self.io.create_subscription(Path, cv.PREDICTED_PATH, self.paths.append, 100)
-        self.io.create_subscription(Float64MultiArray, cv.ERROR, self.errors.append, 100)
-        self.io.create_subscription(DiagnosticArray, cv.DIAGNOSTICS, self.diags.append, 100)
+        self.io.create_subscription(Twist, conventions.CMD_VEL, self.cmds.append, 100)
+        self.io.create_subscription(Path, conventions.PREDICTED_PATH, self.paths.append, 100)
+        self.io.create_subscription(Float64MultiArray, conventions.ERROR, self.errors.append, 100)
+        self.io.create_subscription(DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100)
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         self.executor.add_node(self.io)
@@ -81,21 +81,21 @@ class Rig:
     def odom(self, yaw: float, stamp=None, x: float = 0.0, y: float = 0.0) -> None:
         msg = Odometry()
         msg.header.stamp = stamp or self.stamp()
-        msg.header.frame_id = cv.ODOM_FRAME
+        msg.header.frame_id = conventions.ODOM_FRAME
         msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
         q = msg.pose.pose.orientation
-        q.x, q.y, q.z, q.w = cv.quaternion_from_yaw(yaw)
+        q.x, q.y, q.z, q.w = conventions.quaternion_from_yaw(yaw)
         self.odom_pub.publish(msg)
 
     def feature(self, x: float, y: float, stamp=None, normalized: bool = False) -> None:
         msg = PointStamped()
         msg.header.stamp = stamp or self.stamp()
-        msg.header.frame_id = cv.CAMERA_FRAME
+        msg.header.frame_id = conventions.CAMERA_FRAME
         if normalized:
             msg.point.x, msg.point.y = x, y
             self.norm_pub.publish(msg)
         else:
-            msg.point.x, msg.point.y = cv.normalized_to_pixel(x, y, self.K)
+            msg.point.x, msg.point.y = conventions.normalized_to_pixel(x, y, self.K)
             self.feature_pub.publish(msg)
 
     def step(self, state, normalized: bool = False, with_odom: bool = True) -> Twist:
@@ -103,7 +103,7 @@ class Rig:
         n = len(self.cmds)
         stamp = self.stamp()
         if with_odom:
-            self.odom(cv.yaw_from_theta(state[2]), stamp)
+            self.odom(conventions.yaw_from_theta(state[2]), stamp)
         self.feature(state[0], state[1], stamp, normalized)
         assert self.spin_until(lambda: len(self.cmds) > n), 'no cmd_vel answered the feature'
         self.spin_for(0.02)  # let path, error and diagnostics arrive too
@@ -130,7 +130,7 @@ def rig(rclpy_context, request):
 
 
 def u_of(cmd: Twist) -> np.ndarray:
-    return np.array(cv.u_from_twist(cmd.linear.x, cmd.angular.z))
+    return np.array(conventions.u_from_twist(cmd.linear.x, cmd.angular.z))
 
 
 def assert_safe(cmd: Twist) -> None:
@@ -149,7 +149,7 @@ ROBUST_ONLY = {'al_mu', 'al_phi', 'al_iterations', 'al_inner_iterations', 'secon
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
-    assert defaults['mode'] == 'robust', 'issues 4 and 7: robust is the node default'
+    assert defaults['mode'] == 'robust', 'robust is the node default'
     core = ControllerConfig.for_mode('paper')
     robust_core = ControllerConfig.for_mode('robust')
     for name, value in defaults.items():  # one default per fact: the file equals the core's
@@ -168,7 +168,7 @@ def test_defaults_are_the_papers():
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
     assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
-    # issue 4's feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
+    # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
     assert cfg.W1 == (1.0, 3.0, 0.5) and cfg.Rw == (0.05, 0.05)
@@ -178,13 +178,13 @@ def test_defaults_are_the_papers():
     assert cfg.target == pytest.approx(TARGET)
     # the pixel target of the config file is the normalised one through the paper's K
     pixel = build_config({**defaults, 'target_type': 'pixel'}, defaults,
-                         cv.camera_matrix(*PAPER_K))
+                         conventions.camera_matrix(*PAPER_K))
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
 
 
 def test_mode_presets_and_camera_info_reach_the_core_config():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    K = cv.camera_matrix(600.0, 610.0, 330.0, 250.0)
+    K = conventions.camera_matrix(600.0, 610.0, 330.0, 250.0)
     robust = build_config({**defaults, 'mode': 'robust'}, defaults, K, (800, 600))
     preset = ControllerConfig.for_mode('robust')
     assert robust.mode == 'robust' and robust.constraints == 'box'
@@ -225,13 +225,13 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
         assert_safe(cmd)
     assert cmd.linear.x > 0.1, 'the paper start needs the robot to move towards the feature'
     path = rig.paths[-1]
-    assert path.header.frame_id == cv.ODOM_FRAME and len(path.poses) == 21
+    assert path.header.frame_id == conventions.ODOM_FRAME and len(path.poses) == 21
     p0 = path.poses[0].pose.position
     assert (p0.x, p0.y) == (0.0, 0.0)
     assert path.poses[1].pose.position.x > 0.0  # moving forward first
     err = rig.errors[-1]
-    assert err.layout.dim[0].label == ','.join(cv.ERROR_FIELDS)
-    assert len(err.data) == len(cv.ERROR_FIELDS) and all(map(math.isfinite, err.data))
+    assert err.layout.dim[0].label == ','.join(conventions.ERROR_FIELDS)
+    assert len(err.data) == len(conventions.ERROR_FIELDS) and all(map(math.isfinite, err.data))
     np.testing.assert_allclose(err.data[1:4], np.subtract(START, TARGET), atol=1e-9)
     np.testing.assert_allclose(err.data[4:6], [-542.5 * 0.5, -542.5 * -0.25], atol=1e-6)
     assert err.data[0] == pytest.approx(
@@ -286,7 +286,7 @@ def test_feature_to_the_right_turns_the_robot_right(rclpy_context, K, mode):
         left = rig.step((-0.15, TARGET[1], TARGET[2]))
         assert right.angular.z < -0.05 and left.angular.z > 0.05
         if K[0] > 0:  # the usual camera: the feature right of the centre column
-            assert cv.normalized_to_pixel(0.15, 0.35, rig.K)[0] > K[2]
+            assert conventions.normalized_to_pixel(0.15, 0.35, rig.K)[0] > K[2]
     finally:
         rig.close()
 
@@ -454,9 +454,9 @@ def test_runtime_parameter_changes(rig):
 def test_pixel_target_through_camera_info(rig):
     rig.camera_info()
     rig.step(START)
-    x, y = cv.pixel_to_normalized(300.0, 100.0, rig.K)
+    x, y = conventions.pixel_to_normalized(300.0, 100.0, rig.K)
     assert rig.node._mpc.config.target == pytest.approx((x, y, math.pi / 4))
-    assert rig.errors[-1].data[4] == pytest.approx(cv.normalized_to_pixel(*START[:2], rig.K)[0]
+    assert rig.errors[-1].data[4] == pytest.approx(conventions.normalized_to_pixel(*START[:2], rig.K)[0]
                                                    - 300.0)
     # a pixel target above the horizon is refused with the reason
     res = rig.node.set_parameters([Parameter('target_py', value=400.0)])
@@ -488,7 +488,7 @@ def test_keep_regulating_at_the_goal(rig):
 def test_timer_trigger(rig):
     rig.camera_info()
     stamp = rig.stamp()
-    rig.odom(cv.yaw_from_theta(START[2]), stamp)
+    rig.odom(conventions.yaw_from_theta(START[2]), stamp)
     rig.feature(*START[:2], stamp)
     rig.spin_for(0.4)  # inside the 0.5 s feature timeout
     moving = [c for c in rig.cmds if c.linear.x > 0.0]
@@ -520,7 +520,7 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
     for _ in range(50):  # 0.5 s of features, each with its odometry
         stamp = rig.stamp()
         stamps.append(stamp.sec + stamp.nanosec * 1e-9)
-        rig.odom(cv.yaw_from_theta(START[2]), stamp)
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)
         rig.feature(*START[:2], stamp)
         rig.spin_for(0.01)
     last_feature = rig.node._feature.stamp.nanoseconds * 1e-9

@@ -1,4 +1,4 @@
-"""The iLQG solver (SPEC 4-5): LQ backward pass = Riccati, monotone cost, box QP and bounds."""
+"""The iLQG solver (docs/spec.md §4-5): LQ backward pass = Riccati, monotone cost, box QP and bounds."""
 
 import math
 

@@ -15,7 +15,7 @@ FX = 542.5  # |fx| = |fy| of the paper's camera, to express errors in pixels
 
 
 def closed_loop(config: ControllerConfig, steps: int) -> tuple[np.ndarray, list]:
-    """The paper's scenario with the exact unicycle as the plant (SPEC 6)."""
+    """The paper's scenario with the exact unicycle as the plant (docs/spec.md §6)."""
     ctl = MpcController(config)
     pose = pose_from_paper_state(START, FEATURE, config.h)
     state = START.copy()

@@ -21,7 +21,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import CameraInfo
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
 
 BIN = Path(sys.prefix) / 'bin'
@@ -105,11 +105,11 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
     the node stops the worker, publishes nothing after, exits 0."""
     proc = start('controller_node', '-p', 'N:=300', '-p', 'max_iterations:=50')
     try:
-        io.count(Twist, cv.CMD_VEL)
-        info = io.node.create_publisher(CameraInfo, cv.CAMERA_INFO, 10)
-        odom = io.node.create_publisher(Odometry, cv.ODOM, 10)
-        feature = io.node.create_publisher(PointStamped, cv.FEATURE, 10)
-        K = cv.camera_matrix(-542.5, -542.5, 320.0, 240.0)
+        io.count(Twist, conventions.CMD_VEL)
+        info = io.node.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
+        odom = io.node.create_publisher(Odometry, conventions.ODOM, 10)
+        feature = io.node.create_publisher(PointStamped, conventions.FEATURE, 10)
+        K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
         ci = CameraInfo(width=640, height=480, k=[float(v) for v in K.ravel()])
 
         def publish() -> None:
@@ -124,7 +124,7 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
             f.point.x, f.point.y = 500.0, 200.0  # paper start: far from the goal
             feature.publish(f)
 
-        assert io.spin_until(lambda: io.heard[cv.CMD_VEL] >= 1, 20.0, publish), 'no cmd_vel'
+        assert io.spin_until(lambda: io.heard[conventions.CMD_VEL] >= 1, 20.0, publish), 'no cmd_vel'
         io.spin_for(0.3, publish)  # the next solve is under way
         out = stop(proc, sig)
     finally:
@@ -141,8 +141,8 @@ def test_perception_and_sim_stop_cleanly_under_a_flood_of_images(io):
         'perception_node', '-p', 'use_sim_time:=true', '-p', 'publish_debug_image:=true'
     )
     try:
-        io.count(PointStamped, cv.FEATURE)
-        assert io.spin_until(lambda: io.heard[cv.FEATURE] >= 20, 20.0), 'no features'
+        io.count(PointStamped, conventions.FEATURE)
+        assert io.spin_until(lambda: io.heard[conventions.FEATURE] >= 20, 20.0), 'no features'
         io.spin_for(1.0)  # the flood at full rate
         out = stop(perception)
         assert_clean(perception, out, 'perception_node')

@@ -1,4 +1,4 @@
-"""The ROS-free feature extraction on the simulator's rendered images (issue 6).
+"""The ROS-free feature extraction on the simulator's rendered images.
 
 Accuracy is measured against the pixel the renderer projects the point to (cv2.projectPoints,
 eq (1)), across the image, with the paper's negative and a real camera's positive focal lengths.

@@ -13,7 +13,7 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_sim_ros.nodes.sim_node import SIM_START_NS, SimNode
 
 PERIOD_NS = 150_000_000
@@ -29,11 +29,11 @@ class LatePipeline:
         self.images: list[Image] = []
         self.odom: list[Odometry] = []
         self.clock: list[int] = []
-        self.pub = self.node.create_publisher(Twist, cv.CMD_VEL, 10)
-        self.node.create_subscription(Image, cv.IMAGE, self.on_image, 10)
-        self.node.create_subscription(Odometry, cv.ODOM, self.odom.append, 10)
+        self.pub = self.node.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self.node.create_subscription(Image, conventions.IMAGE, self.on_image, 10)
+        self.node.create_subscription(Odometry, conventions.ODOM, self.odom.append, 10)
         self.node.create_subscription(
-            Clock, cv.CLOCK, lambda m: self.clock.append(ns(m.clock)), 10
+            Clock, conventions.CLOCK, lambda m: self.clock.append(ns(m.clock)), 10
         )
 
     def on_image(self, msg: Image) -> None:
@@ -41,7 +41,7 @@ class LatePipeline:
         k = len(self.images) - 1 - self.deaf  # the k-th answer
         if k >= 0:
             t = Twist()
-            t.linear.x, t.angular.z = cv.twist_from_u(0.4, 0.1 * k)
+            t.linear.x, t.angular.z = conventions.twist_from_u(0.4, 0.1 * k)
             self.pub.publish(t)
 
 
@@ -110,7 +110,7 @@ def test_after_the_start_a_timeout_still_steps_with_the_last_command(rclpy_conte
         ],
     )
     node = Node('one_answer', context=rclpy_context)
-    pub = node.create_publisher(Twist, cv.CMD_VEL, 10)
+    pub = node.create_publisher(Twist, conventions.CMD_VEL, 10)
     images: list[int] = []
 
     def on_image(msg: Image) -> None:
@@ -118,7 +118,7 @@ def test_after_the_start_a_timeout_still_steps_with_the_last_command(rclpy_conte
         if len(images) == 1:
             pub.publish(Twist())
 
-    node.create_subscription(Image, cv.IMAGE, on_image, 10)
+    node.create_subscription(Image, conventions.IMAGE, on_image, 10)
     ex = SingleThreadedExecutor(context=rclpy_context)
     ex.add_node(sim)
     ex.add_node(node)

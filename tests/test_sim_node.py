@@ -17,7 +17,7 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_sim_ros.nodes.sim_node import SIM_START_NS, SimNode
 
 
@@ -34,14 +34,14 @@ class Driver:
         self.answer = answer
         self.got: dict[str, list] = {k: [] for k in ('image', 'info', 'odom', 'truth', 'clock')}
         self.diag: list[DiagnosticStatus] = []
-        self.pub = self.node.create_publisher(Twist, cv.CMD_VEL, 10)
+        self.pub = self.node.create_publisher(Twist, conventions.CMD_VEL, 10)
         sub = self.node.create_subscription
-        sub(Image, cv.IMAGE, self.on_image, 10)
-        sub(CameraInfo, cv.CAMERA_INFO, self.got['info'].append, 10)
-        sub(Odometry, cv.ODOM, self.got['odom'].append, 10)
-        sub(PointStamped, cv.GROUND_TRUTH, self.got['truth'].append, 10)
-        sub(Clock, cv.CLOCK, self.got['clock'].append, 10)
-        sub(DiagnosticArray, cv.DIAGNOSTICS, lambda m: self.diag.extend(m.status), 10)
+        sub(Image, conventions.IMAGE, self.on_image, 10)
+        sub(CameraInfo, conventions.CAMERA_INFO, self.got['info'].append, 10)
+        sub(Odometry, conventions.ODOM, self.got['odom'].append, 10)
+        sub(PointStamped, conventions.GROUND_TRUTH, self.got['truth'].append, 10)
+        sub(Clock, conventions.CLOCK, self.got['clock'].append, 10)
+        sub(DiagnosticArray, conventions.DIAGNOSTICS, lambda m: self.diag.extend(m.status), 10)
 
     def on_image(self, msg: Image) -> None:
         self.got['image'].append(msg)
@@ -53,7 +53,7 @@ class Driver:
 
 def twist(v: float, w: float) -> Twist:
     t = Twist()
-    t.linear.x, t.angular.z = cv.twist_from_u(v, w)
+    t.linear.x, t.angular.z = conventions.twist_from_u(v, w)
     return t
 
 
@@ -74,7 +74,7 @@ def stamp_ns(msg) -> int:
 
 
 def odom_twist(msg: Odometry) -> tuple[float, float]:
-    return cv.u_from_twist(msg.twist.twist.linear.x, msg.twist.twist.angular.z)
+    return conventions.u_from_twist(msg.twist.twist.linear.x, msg.twist.twist.angular.z)
 
 
 def test_default_scenario_realtime(rclpy_context):
@@ -88,7 +88,7 @@ def test_default_scenario_realtime(rclpy_context):
         drv.node.destroy_node()
     img, info, truth = drv.got['image'][0], drv.got['info'][0], drv.got['truth'][0]
     assert (img.width, img.height, img.encoding, img.step) == (640, 480, 'mono8', 640)
-    assert img.header.frame_id == info.header.frame_id == cv.CAMERA_FRAME
+    assert img.header.frame_id == info.header.frame_id == conventions.CAMERA_FRAME
     np.testing.assert_array_equal(info.k, [-542.5, 0, 320, 0, -542.5, 240, 0, 0, 1])
     assert info.distortion_model == 'plumb_bob' and not any(info.d)
     assert (truth.point.x, truth.point.y, truth.point.z) == pytest.approx((0.5, 0.1, 0.0))
@@ -159,9 +159,9 @@ def test_lockstep_is_reproducible_bit_for_bit(rclpy_context):
     assert img1 != img3  # the seed does drive the noise
     assert len(set(odom1)) == steps and odom1[-1][1] != odom1[0][1]  # the robot moved
     assert np.all(np.diff([o[0] for o in odom1]) == 150_000_000)
-    # each step applied the answer to the previous image (SPEC 7 signs round-trip)
+    # each step applied the answer to the previous image (docs/spec.md §7 signs round-trip)
     for n in range(1, steps):
-        u = cv.u_from_twist(odom1[n][5], odom1[n][6])
+        u = conventions.u_from_twist(odom1[n][5], odom1[n][6])
         k = n - 1
         assert u == pytest.approx((0.6 * math.cos(0.2 * k), 0.8 * math.sin(0.3 * k)))
 

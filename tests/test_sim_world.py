@@ -22,7 +22,7 @@ H = 1.0
 
 
 def lcob(x: float, y: float, h: float) -> np.ndarray:
-    """SPEC 2, eqs (6)-(8): X_dot = Lcob(x, y) u with zc = h / y."""
+    """docs/spec.md §2, eqs (6)-(8): X_dot = Lcob(x, y) u with zc = h / y."""
     zc = h / y
     return np.array([[x / zc, -(1.0 + x * x)], [y / zc, -x * y], [0.0, 1.0]])
 
@@ -53,7 +53,7 @@ def test_tiny_turn_branch_is_continuous():
 
 
 def test_image_motion_matches_paper_model():
-    """Central differences of the exact motion equal L(x, y) u (SPEC 2) to 1e-6."""
+    """Central differences of the exact motion equal L(x, y) u (docs/spec.md §2) to 1e-6."""
     rng = np.random.default_rng(3)
     dt = 1e-5
     checked = 0
@@ -79,7 +79,7 @@ def test_paper_state_round_trip_and_scenario():
         h = rng.uniform(0.5, 2.0)
         pose = pose_from_paper_state(state, feature, h)
         np.testing.assert_allclose(paper_state(pose, feature, h), state, atol=1e-12)
-    # SPEC 6: the paper's start and target poses
+    # docs/spec.md §6: the paper's start and target poses
     start = pose_from_paper_state([0.5, 0.1, 0.0], FEATURE, H)
     assert (start.X, start.Z, start.theta) == pytest.approx((-5.0, -10.0, 0.0), abs=1e-12)
     target = pose_from_paper_state([0.0, 0.35, math.pi / 4], FEATURE, H)
@@ -94,7 +94,7 @@ def test_behind_camera_has_no_state():
 
 
 def test_odometry_signs():
-    """SPEC 7: forward at theta = 0 is +x, a positive w (clockwise) is a negative yaw."""
+    """docs/spec.md §7: forward at theta = 0 is +x, a positive w (clockwise) is a negative yaw."""
     origin = Pose(-5.0, -10.0, 0.0)
     x, y, yaw = odom_pose(integrate_unicycle(origin, 1.0, 0.0, 1.0), origin)
     assert (x, y, yaw) == pytest.approx((1.0, 0.0, 0.0))

@@ -1,4 +1,4 @@
-"""The ROS-free closed loop of issue 4: plant, measurement, feature filter, run bookkeeping."""
+"""The ROS-free closed loop of plant, measurement, feature filter, run bookkeeping."""
 
 import math
 

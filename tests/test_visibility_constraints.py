@@ -1,4 +1,4 @@
-"""Pixel-bound constraints of issue 4: values, analytic derivatives against finite differences."""
+"""Pixel-bound constraints of values, analytic derivatives against finite differences."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Robust mode (issue 4): the pixel bounds inside iLQG, the mode switch, infeasibility reports."""
+"""Robust mode: the pixel bounds inside iLQG, the mode switch, infeasibility reports."""
 
 import math
 

@@ -1,12 +1,12 @@
 # Defaults of controller_node, the only place they are written (ibvs_ilqg_ros/controller_node.py
 # declares each with a description and a range). Core parameters carry the names of
 # ControllerConfig's fields (ibvs_ilqg_ros/config.py) and the paper's values (Wu et al. 2020,
-# section 4; SPEC.md 6), with T = 0.15 s, the choice of SPEC 6.
+# section 4; docs/spec.md §6), with T = 0.15 s, the choice of docs/spec.md §6.
 controller_node:
   ros__parameters:
-    # --- the iLQG-NMPC core (SPEC 2-6) ---
-    mode: robust               # robust (the default: feature kept in view, issue 4) | paper.
-                               # The values below are the paper's (SPEC 6). A field that the
+    # --- the iLQG-NMPC core (docs/spec.md §2-6) ---
+    mode: robust               # robust (the default: feature kept in view) | paper.
+                               # The values below are the paper's (docs/spec.md §6). A field that the
                                # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
                                # follows the preset while it keeps the value written here, so
                                # robust actually runs with constraints: box, WN: 2000,
@@ -14,7 +14,7 @@ controller_node:
                                # below); paper with constraints: dual and the values written
                                # here. Another value overrides the preset in either mode.
     N: 20                      # prediction steps
-    T: 0.15                    # sampling period (s), SPEC 6 choice
+    T: 0.15                    # sampling period (s), docs/spec.md §6 choice
     h: 1.0                     # camera height above the feature plane (m)
     cost: lorentzian           # lorentzian | quadratic (eq 10)
     W1: [1.0, 3.0, 0.5]        # diagonal of W1 (Lorentzian cost)
@@ -28,7 +28,7 @@ controller_node:
                                # robust: box, the only method it allows)
     L1: 2                      # dual: iLQG iterations per dual update
     L2: 5                      # dual: dual updates per control step
-    dual_rate: 0.1             # 'a' of the dual update (SPEC 5 choice)
+    dual_rate: 0.1             # 'a' of the dual update (docs/spec.md §5 choice)
     u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
     u_max: [1.0, 1.0]          # upper bounds of (v, w)
     max_iterations: 100        # box: most iLQG iterations per control step; it stops at
@@ -65,7 +65,7 @@ controller_node:
     target_px: 320.0           # pixel target, through CameraInfo K (paper K: (0, 0.35))
     target_py: 50.125
     target_theta: 0.7853981633974483   # theta* (rad, paper convention), pi/4
-    yaw0: 0.0                  # odometry yaw of the paper's theta = 0 (SPEC 7)
+    yaw0: 0.0                  # odometry yaw of the paper's theta = 0 (docs/spec.md §7)
     # --- the node ---
     input: pixels              # pixels: subscribe feature | normalized: feature/normalized
     trigger: on_feature        # on_feature: one solve and one cmd_vel per feature | timer
@@ -80,7 +80,7 @@ controller_node:
     resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
     resume_tolerance_deg: 1.0  # ... or this heading error (deg)
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
-    # --- the feature filter (feature_filter.py, issue 4; docs/robust_mode.md) ---
+    # --- the feature filter (feature_filter.py; docs/robust_mode.md) ---
     filter_gain: [0.1, 0.1, 0.1]   # (x, y, theta) gains in (0, 1]: 0.1 averages 0.5 px noise
                                    # that WN = 2000 would turn into ~20 px of jitter; [1, 1, 1]
                                    # feeds the raw measurement (the paper's controller)

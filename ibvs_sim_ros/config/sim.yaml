@@ -1,4 +1,4 @@
-# sim_node defaults: the paper's scenario (SPEC 6). The only place these defaults are written;
+# sim_node defaults: the paper's scenario (docs/spec.md §6). The only place these defaults are written;
 # ranges and descriptions are in ibvs_sim_ros/sim_node.py, documented in msg_conventions.md.
 sim_node:
   ros__parameters:
@@ -15,7 +15,7 @@ sim_node:
     # world
     features: [0.0, 0.0]      # ground points X, Z (m), flattened pairs; the first one is the ground truth's
     camera_height: 1.0        # m above the feature plane
-    # camera (SPEC 1)
+    # camera (docs/spec.md §1)
     fx: -542.5
     fy: -542.5
     cx: 320.0
@@ -29,7 +29,7 @@ sim_node:
     foreground: 255
     noise_sigma: 0.0          # grey levels, Gaussian pixel noise
     seed: 0                   # noise seed; -1 = unseeded
-    # hardware limits (SPEC 5: |v| <= 1 m/s, |w| <= 1 rad/s)
+    # hardware limits (docs/spec.md §5: |v| <= 1 m/s, |w| <= 1 rad/s)
     v_max: 1.0
     w_max: 1.0
     a_max: 0.0                # m/s^2, 0 = unlimited

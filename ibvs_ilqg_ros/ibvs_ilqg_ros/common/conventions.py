@@ -1,7 +1,7 @@
 """The contract between the nodes, in one place: topic names, frames and sign conventions.
 
 ``msg_conventions.md`` at the repository root documents the same facts for people; this
-module is the only place in code that states them (SPEC.md sections 1 and 7). No rclpy import:
+module is the only place in code that states them (docs/spec.md §1 and §7). No rclpy import:
 the ROS-free core, the scripts and the nodes all use it.
 """
 
@@ -42,7 +42,7 @@ def wrap_angle(a: float) -> float:
 
 
 def twist_from_u(v: float, w: float) -> tuple[float, float]:
-    """Paper input (v, w) -> (Twist.linear.x, Twist.angular.z); SPEC 7: angular.z = -w."""
+    """Paper input (v, w) -> (Twist.linear.x, Twist.angular.z); docs/spec.md §7: angular.z = -w."""
     return float(v), float(-w)
 
 
@@ -72,14 +72,14 @@ def quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:
 
 
 def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """3x3 camera matrix K; focal lengths may be negative (the paper's are, SPEC 1)."""
+    """3x3 camera matrix K; focal lengths may be negative (the paper's are, docs/spec.md §1)."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 def camera_matrix_from_k(k: object) -> np.ndarray:
     """K from CameraInfo.k (9 numbers, row-major), or ValueError saying why it is unusable.
 
-    Eq (1) needs finite entries and fx, fy != 0; a negative focal length is fine (SPEC 1).
+    Eq (1) needs finite entries and fx, fy != 0; a negative focal length is fine (docs/spec.md §1).
     """
     k = np.array(k, dtype=np.float64)  # a copy: K outlives the message
     if k.size != 9 or not np.all(np.isfinite(k)):

@@ -1,8 +1,8 @@
-"""The classic IBVS law a ViSP user would put on this robot: the baseline of issue 9.
+"""The classic IBVS law a ViSP user would put on this robot: the baseline of docs/benchmarks.md.
 
 ViSP's Pioneer tutorial (``tutorial-simu-pioneer.cpp``, ``vpServo::EYEINHAND_L_cVe_eJe`` with
 ``vpServo::DESIRED``) servoes ``s = (x, log(Z / Z*))`` to ``s* = (x*, 0)`` with the proportional
-law ``u = -lambda L^+ (s - s*)`` on the unicycle's two inputs ``u = (v, w)`` (SPEC 2: ``v``
+law ``u = -lambda L^+ (s - s*)`` on the unicycle's two inputs ``u = (v, w)`` (docs/spec.md §2: ``v``
 along the camera z axis, ``w`` about the camera y axis, camera at the rotation centre). From
 eqs (6)-(8) with ``zc = Z = h / y``:
 

@@ -1,7 +1,7 @@
 """A closed-loop run without ROS: the exact unicycle observed through the camera, a controller.
 
-Shared by ``scripts/evaluate_controller.py`` (issue 4) and ``scripts/reproduce_paper.py``
-(issue 3). The plant is the world of ``ibvs_ilqg_ros.common.geometry`` (exact arcs, not the Euler model
+Shared by ``scripts/evaluate_controller.py`` and ``scripts/reproduce_paper.py``.
+The plant is the world of ``ibvs_ilqg_ros.common.geometry`` (exact arcs, not the Euler model
 eq 9 the controller predicts with); the measurement is the feature's pixel (eq 1) with optional
 Gaussian noise and the heading with optional noise; the controller node's feature filter
 (``feature_filter.FeatureFilter``) and goal hysteresis (``supervisor.GoalLatch``) sit between

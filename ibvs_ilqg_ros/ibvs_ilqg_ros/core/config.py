@@ -1,9 +1,9 @@
-"""The controller's configuration: every parameter of SPEC 2-6 with its documented default.
+"""The controller's configuration: every parameter of docs/spec.md §2-6 with its documented default.
 
 One frozen dataclass, validated on construction, so a bad value is refused where it is made
 (``ValueError`` naming the field and the allowed range) and a running solver never sees it.
-The defaults are the paper's values (section 4 of the paper) and the choices of SPEC:
-``T = 0.15 s`` (SPEC 6: shorter periods leave no path to the target within N T seconds).
+The defaults are the paper's values (section 4 of the paper) and the choices of docs/spec.md:
+``T = 0.15 s`` (docs/spec.md §6: shorter periods leave no path to the target within N T seconds).
 No rclpy import.
 """
 
@@ -27,10 +27,10 @@ MODE_PRESETS: dict[str, dict[str, object]] = {
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Parameters of the iLQG-NMPC (SPEC 2-6); see docs/controller.md for each choice."""
+    """Parameters of the iLQG-NMPC (docs/spec.md §2-6); see docs/controller.md for each choice."""
 
     N: int = 20  # prediction steps
-    T: float = 0.15  # sampling period (s), SPEC 6 choice
+    T: float = 0.15  # sampling period (s), docs/spec.md §6 choice
     h: float = 1.0  # camera height above the feature plane (m)
     cost: str = 'lorentzian'  # or 'quadratic' (eq 10)
     W1: tuple[float, float, float] = (1.0, 3.0, 0.5)  # diagonal of W1 (Lorentzian)
@@ -43,11 +43,11 @@ class ControllerConfig:
     constraints: str = 'box'  # 'box' (projected Newton) or 'dual' (the paper's eqs 11-15)
     L1: int = 2  # dual: iLQG iterations per dual update
     L2: int = 5  # dual: dual updates per control step
-    dual_rate: float = 0.1  # 'a' of the dual update (SPEC 5 choice)
+    dual_rate: float = 0.1  # 'a' of the dual update (docs/spec.md §5 choice)
     u_min: tuple[float, float] = (-1.0, -1.0)  # (v, w) lower bounds (m/s, rad/s)
     u_max: tuple[float, float] = (1.0, 1.0)  # (v, w) upper bounds
     target: tuple[float, float, float] = (0.0, 0.35, math.pi / 4)  # (x*, y*, theta*)
-    # Solver settings (SPEC 4: what the paper leaves out).
+    # Solver settings (docs/spec.md §4: what the paper leaves out).
     max_iterations: int = 100  # box: iLQG iterations per control step (upper bound: converged
     # warm steps stop after 1-2; a cold start needs ~16, docs/controller.md)
     tol_cost: float = 1e-9  # stop when the relative cost reduction falls below this
@@ -59,7 +59,7 @@ class ControllerConfig:
     line_search_factor: float = 0.5  # step shrink factor of the backtracking line search
     line_search_steps: int = 10  # number of trial steps (1, f, f^2, ...)
     accept_ratio: float = 0.1  # accept a step when actual / expected reduction exceeds this
-    second_order: bool = True  # iLQG with the model's second derivatives (SPEC 4); False: iLQR
+    second_order: bool = True  # iLQG with the model's second derivatives (docs/spec.md §4); False: iLQR
     warm_start: bool = True  # start from the previous solution shifted by one step
     # Issue 4 (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
     # state constraints, augmented Lagrangian) and retries from a second initial guess.
@@ -130,9 +130,9 @@ class ControllerConfig:
 
     @classmethod
     def for_mode(cls, mode: str, /, **changes: object) -> ControllerConfig:
-        """The preset of a mode (issue 4), with ``changes`` on top.
+        """The preset of a mode, with ``changes`` on top.
 
-        ``paper``: the paper's cost, weights and dual scheme (SPEC 3-6), no visibility.
+        ``paper``: the paper's cost, weights and dual scheme (docs/spec.md §3-6), no visibility.
         ``robust``: box inputs, pixel bounds, terminal weight and second guess as measured in
         docs/robust_mode.md.
         """
@@ -217,7 +217,7 @@ def _check_vector(
 
 
 def _check_robust(cfg: ControllerConfig) -> None:
-    """The fields of issue 4: mode, camera, visibility and augmented-Lagrangian settings."""
+    """The fields of mode, camera, visibility and augmented-Lagrangian settings."""
     _check_choice(cfg, 'mode', MODES)
     for name in ('fx', 'fy', 'cx', 'cy'):
         _check_float(cfg, name, -math.inf, math.inf, open_low=True, open_high=True)

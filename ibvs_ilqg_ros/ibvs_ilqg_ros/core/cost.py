@@ -1,10 +1,10 @@
-"""The performance indices of SPEC 3: quadratic (eq 10) and the Lorentzian rho-function cost.
+"""The performance indices of docs/spec.md §3: quadratic (eq 10) and the Lorentzian rho-function cost.
 
 A cost is an object with ``stage(e, u)`` / ``terminal(e)`` returning value, gradients and exact
 Hessians, vectorised over the horizon (row k of ``e`` (N, 3), ``u`` (N, 2) is step k), and the
 cheaper ``stage_value`` / ``terminal_value`` for line-search trials. Extra terms (the dual
-variables of eqs 11-15, the visibility constraints of issue 4) are added with :class:`SumCost`
-without touching the solver. Weights are diagonal (SPEC 6). No rclpy import.
+variables of eqs 11-15, the visibility constraints of ``visibility.py``) are added with :class:`SumCost`
+without touching the solver. Weights are diagonal (docs/spec.md §6). No rclpy import.
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ class QuadraticCost:
 
 
 class LorentzianCost:
-    """SPEC 3: ``l_k = q + u'Rw u + W2 log(q + r)``, ``l_N = q + WN log(q + r)``, ``q = e'W1 e``.
+    """docs/spec.md §3: ``l_k = q + u'Rw u + W2 log(q + r)``, ``l_N = q + WN log(q + r)``, ``q = e'W1 e``.
 
     With ``g = 2 W1 e`` the exact Hessian of ``q + c log(q + r)`` is
     ``(1 + c/(q+r)) 2 W1 - c/(q+r)^2 g g'``: indefinite for part of the range, hence the
@@ -194,7 +194,7 @@ class InputDualTerm:
 
 
 class SumCost:
-    """The sum of cost terms: how constraints and penalties join the base cost (issue 4)."""
+    """The sum of cost terms: how constraints and penalties join the base cost."""
 
     def __init__(self, *terms: Cost) -> None:
         if not terms:

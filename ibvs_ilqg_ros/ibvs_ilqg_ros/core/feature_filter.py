@@ -1,4 +1,4 @@
-"""The feature filter of robust mode (issue 4): measured state averaged, motion predicted.
+"""The feature filter of robust mode: measured state averaged, motion predicted.
 
 With 0.5 px pixel noise the robust mode's stiff terminal cost (WN = 2000) turns the noise into
 20 px of jitter; this filter (gain 0.1) plus the goal hysteresis makes the loop settle and stand
@@ -13,7 +13,7 @@ import numpy as np
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 
-FEATURE = np.zeros(2)  # the feature at the world origin on the ground (SPEC 6)
+FEATURE = np.zeros(2)  # the feature at the world origin on the ground (docs/spec.md §6)
 
 
 def predict_state(state: np.ndarray, u: np.ndarray, T: float, h: float) -> np.ndarray | None:
@@ -32,7 +32,7 @@ class FeatureFilter:
     ``predict`` the prior ``s_pred`` is the previous estimate moved along the exact arc of the
     applied input, so the filter lags no motion and only averages the noise (an alpha filter,
     a fixed-gain Kalman filter); without it ``s_pred`` is the previous estimate (the plain
-    low-pass of the issue's reference runs). ``gain`` per component ``(x, y, theta)``.
+    low-pass of the reference runs of docs/robust_mode.md). ``gain`` per component ``(x, y, theta)``.
     """
 
     def __init__(self, gain: tuple[float, float, float], T: float, h: float, predict: bool = True):

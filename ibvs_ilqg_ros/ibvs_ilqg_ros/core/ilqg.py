@@ -1,4 +1,4 @@
-"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (SPEC 4, paper eqs 16-23).
+"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (docs/spec.md §4, paper eqs 16-23).
 
 Textbook structure (Tassa, Erez, Todorov IROS 2012; Tassa, Mansard, Todorov ICRA 2014): a
 backward pass computing gains from the value function's expansion, a forward pass applying them
@@ -393,7 +393,7 @@ def solve(
     u_min: tuple[float, float] | None = None,
     u_max: tuple[float, float] | None = None,
 ) -> IlqgResult:
-    """Minimise ``J = sum l_k + l_N`` (SPEC 3) over inputs from the initial guess ``us`` (N, 2).
+    """Minimise ``J = sum l_k + l_N`` (docs/spec.md §3) over inputs from the initial guess ``us`` (N, 2).
 
     With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
     Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative

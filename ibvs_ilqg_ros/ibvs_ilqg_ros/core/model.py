@@ -1,4 +1,4 @@
-"""The IBVS error model of SPEC 2 (paper eqs 6-9) and its analytic derivatives.
+"""The IBVS error model of docs/spec.md §2 (paper eqs 6-9) and its analytic derivatives.
 
 State ``X = (x, y, theta)``: the feature's normalised image coordinates and the heading;
 input ``u = (v, w)``. With the feature on the plane ``h`` below the camera, the depth is
@@ -126,7 +126,7 @@ class ErrorModel:
     def hessians(self, e: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Second derivatives ``f_ee`` (n, 3, 3, 3) and ``f_ue`` (n, 3, 2, 3), index [k, i, a, b].
 
-        ``f_uu = 0`` (the model is linear in u). Used by the full iLQG variant (SPEC 4).
+        ``f_uu = 0`` (the model is linear in u). Used by the full iLQG variant (docs/spec.md §4).
         """
         n = e.shape[0]
         x = e[:, 0] + self._xs

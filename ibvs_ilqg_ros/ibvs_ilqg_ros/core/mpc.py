@@ -1,4 +1,4 @@
-"""The receding-horizon controller (SPEC 4-5): one iLQG solve per control step, warm started.
+"""The receding-horizon controller (docs/spec.md §4-5): one iLQG solve per control step, warm started.
 
 ``MpcController.solve(state)`` takes the current paper state ``(x, y, theta)``, optimises the
 inputs over the next N steps towards the configured target and returns the first input,
@@ -41,14 +41,14 @@ class MpcResult:
     success: bool  # False on a failed solve: then u is a safe stop, not the plan
     solve_time_s: float
     message: str
-    # issue 4: the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
+    # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
     # and whether it satisfies the bounds within al_tol_px (robust mode; paper: reported only)
     visibility_violation: float = math.nan
     feasible: bool = True
 
 
 def make_cost(config: ControllerConfig) -> Cost:
-    """The configured performance index (SPEC 3)."""
+    """The configured performance index (docs/spec.md §3)."""
     if config.cost == 'quadratic':
         return QuadraticCost(config.Qw, config.Rw, config.Pw)
     return LorentzianCost(config.W1, config.Rw, config.W2, config.r, config.WN)
@@ -238,7 +238,7 @@ class MpcController:
         return res, it
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
-        """The paper's scheme (SPEC 5): L2 dual updates, each after up to L1 iLQG iterations.
+        """The paper's scheme (docs/spec.md §5): L2 dual updates, each after up to L1 iLQG iterations.
 
         The inner problem is unconstrained with the dual term of eq (12); then
         ``lambda <- max(0, lambda + a (u_min - u))``, ``eta <- max(0, eta + a (u - u_max))``.

@@ -4,7 +4,7 @@ The iLQG core only maps a state to a plan. A node driving a robot must also deci
 trust its input (a feature or an odometry message older than a timeout, or none yet), when the
 goal is reached (with hysteresis, so pixel noise does not toggle the robot between stopping and
 moving), and what to send when a solve fails (the previous plan's next input while it is still
-valid, else zero; issue 7). Those decisions live here, as plain Python that tests can drive
+valid, else zero). Those decisions live here, as plain Python that tests can drive
 without ROS. Times are seconds on the node's clock (simulated time when ``use_sim_time``).
 No rclpy import.
 """
@@ -91,7 +91,7 @@ class GoalTolerance:
 
 
 class GoalLatch:
-    """Whether the robot is at the goal, from the pixel and heading errors (issue 4 hysteresis)."""
+    """Whether the robot is at the goal, from the pixel and heading errors (goal hysteresis)."""
 
     def __init__(self, tolerance: GoalTolerance) -> None:
         self.tolerance = tolerance

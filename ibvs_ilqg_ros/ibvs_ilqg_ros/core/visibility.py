@@ -1,6 +1,6 @@
-"""Keeping the feature in the image: pixel-bound state constraints for the iLQG (issue 4).
+"""Keeping the feature in the image: pixel-bound state constraints for the iLQG.
 
-The paper (SPEC 6) lets the feature leave the 640 x 480 image during its manoeuvre; a real
+The paper (docs/spec.md §6) lets the feature leave the 640 x 480 image during its manoeuvre; a real
 camera then loses it. Here every predicted state must see the feature inside the image with a
 margin, through eq (1) with the intrinsics the node gets from CameraInfo::
 

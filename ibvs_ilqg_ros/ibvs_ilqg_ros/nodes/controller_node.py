@@ -1,7 +1,7 @@
-"""controller_node: the iLQG-NMPC (issues 3 and 4) as a ROS 2 node (issue 7).
+"""controller_node: the iLQG-NMPC as a ROS 2 node.
 
-Feature (pixels or normalised) + odometry heading -> paper state (SPEC 7) -> feature filter
-(``feature_filter.FeatureFilter``, issue 4) -> ``MpcController.solve`` -> clamped ``cmd_vel``.
+Feature (pixels or normalised) + odometry heading -> paper state (docs/spec.md §7) -> feature filter
+(``feature_filter.FeatureFilter``) -> ``MpcController.solve`` -> clamped ``cmd_vel``.
 The solve runs on a worker thread that always takes the latest input, so a slow solve never
 backs up the subscriptions, with any executor (a SingleThreadedExecutor in-process included).
 What to do on stale input, at the goal or on a failed solve is decided
@@ -29,7 +29,7 @@ from rclpy.time import Time
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
@@ -60,7 +60,7 @@ CORE_PARAMS = [
     Param('N', 'prediction steps', 1, 1000),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
-    Param('cost', 'stage and terminal cost (SPEC 3)', choices=COSTS),
+    Param('cost', 'stage and terminal cost (docs/spec.md §3)', choices=COSTS),
     Param('W1', 'diagonal of W1, Lorentzian cost, 3 values', 0.0, BIG),
     Param('Rw', 'diagonal of Rw, 2 values > 0', 1e-12, BIG),
     Param('W2', 'weight of the stage log term', 0.0, BIG),
@@ -68,7 +68,7 @@ CORE_PARAMS = [
     Param('WN', 'weight of the terminal log term', 0.0, BIG),
     Param('Qw', 'quadratic cost: diagonal of Qw, 3 values', 0.0, BIG),
     Param('Pw', 'quadratic cost: diagonal of Pw, 3 values', 0.0, BIG),
-    Param('constraints', 'input constraint method (SPEC 5)', choices=CONSTRAINTS),
+    Param('constraints', 'input constraint method (docs/spec.md §5)', choices=CONSTRAINTS),
     Param('L1', 'dual: iLQG iterations per dual update', 1, 1000),
     Param('L2', 'dual: dual updates per control step', 1, 1000),
     Param('dual_rate', "'a' of the dual update", 1e-12, BIG),
@@ -162,7 +162,7 @@ def build_config(
         changes.update(width=float(size[0]), height=float(size[1]))
     x, y = values['target_x'], values['target_y']
     if values['target_type'] == 'pixel' and K is not None:
-        x, y = cv.pixel_to_normalized(values['target_px'], values['target_py'], K)
+        x, y = conventions.pixel_to_normalized(values['target_px'], values['target_py'], K)
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
         return ControllerConfig.for_mode(mode, **changes)
@@ -245,16 +245,16 @@ class ControllerNode(Node):
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-        topic = cv.FEATURE if self._values['input'] == 'pixels' else cv.FEATURE_NORMALIZED
+        topic = conventions.FEATURE if self._values['input'] == 'pixels' else conventions.FEATURE_NORMALIZED
         # odometry and camera_info first: an executor serves ready subscriptions in creation
         # order, so a step's odometry is usually in before its feature wakes the worker
-        self.create_subscription(Odometry, cv.ODOM, self._on_odom, latest)
-        self.create_subscription(CameraInfo, cv.CAMERA_INFO, self._on_camera_info, latest)
+        self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
+        self.create_subscription(CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, latest)
         self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self._cmd_pub = self.create_publisher(Twist, cv.CMD_VEL, 10)
-        self._path_pub = self.create_publisher(Path, cv.PREDICTED_PATH, 10)
-        self._error_pub = self.create_publisher(Float64MultiArray, cv.ERROR, 10)
-        self._diag_pub = self.create_publisher(DiagnosticArray, cv.DIAGNOSTICS, 10)
+        self._cmd_pub = self.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
+        self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         if self._values['trigger'] == 'timer':
             self.create_timer(1.0 / self._values['rate'], self._on_tick)
         else:  # features drive the solves; this notices when they stop coming
@@ -294,8 +294,8 @@ class ControllerNode(Node):
 
     def _on_odom(self, msg: Odometry) -> None:
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        yaw = cv.yaw_from_quaternion(q.x, q.y, q.z, q.w)
-        frame = msg.header.frame_id or cv.ODOM_FRAME
+        yaw = conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w)
+        frame = msg.header.frame_id or conventions.ODOM_FRAME
         o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw, frame)
         if not all(math.isfinite(v) for v in (o.x, o.y, o.yaw)):
             self._warn(f'ignoring odometry with non-finite pose ({o.x}, {o.y}, yaw {o.yaw})')
@@ -306,7 +306,7 @@ class ControllerNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            K = cv.camera_matrix_from_k(msg.k)
+            K = conventions.camera_matrix_from_k(msg.k)
         except ValueError:
             self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
             return
@@ -440,12 +440,12 @@ class ControllerNode(Node):
         cfg = self._mpc.config
         u_min, u_max = np.array(cfg.u_min), np.array(cfg.u_max)
         if values['input'] == 'pixels':
-            x, y = cv.pixel_to_normalized(f.a, f.b, K)
+            x, y = conventions.pixel_to_normalized(f.a, f.b, K)
         else:
             x, y = f.a, f.b
         target = np.array(cfg.target)
-        theta_raw = cv.theta_from_yaw(odom.yaw, values['yaw0'])
-        theta = target[2] + cv.wrap_angle(theta_raw - target[2])  # e_theta in [-pi, pi)
+        theta_raw = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
+        theta = target[2] + conventions.wrap_angle(theta_raw - target[2])  # e_theta in [-pi, pi)
         state = np.array([x, y, theta], dtype=float)
         if not (np.all(np.isfinite(state)) and y > 0.0):
             reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
@@ -506,7 +506,7 @@ class ControllerNode(Node):
             converged=str(result.converged),
             u=f'({u[0]:.4f}, {u[1]:.4f})',
         )
-        # issue 4: a plan that leaves the image is applied (it is the best there is) but never
+        # a plan that leaves the image is applied (it is the best there is) but never
         # silently: WARN with its excess, and a count for the run's statistics
         violation = result.visibility_violation
         if math.isfinite(violation):
@@ -522,7 +522,7 @@ class ControllerNode(Node):
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
 
     def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
-        """The feature filter's estimate (issue 4: noise x WN = 2000 would be jitter).
+        """The feature filter's estimate (noise x WN = 2000 would be jitter).
 
         Each feature is fused once, predicted with the last cmd_vel over the time between the
         stamps; a feature solved again (timer trigger) reuses its estimate.
@@ -539,7 +539,7 @@ class ControllerNode(Node):
         if not (np.all(np.isfinite(est)) and est[1] > 0.0):  # never hand the solver less
             self._filter.reset()
             est = self._filter.update(state, None)
-        est[2] = state[2] + cv.wrap_angle(est[2] - state[2])  # stay within pi of theta*
+        est[2] = state[2] + conventions.wrap_angle(est[2] - state[2])  # stay within pi of theta*
         return est
 
     def _reset_filter(self) -> None:
@@ -561,7 +561,7 @@ class ControllerNode(Node):
             u = np.zeros(2)
         self._u_applied = u
         msg = Twist()
-        msg.linear.x, msg.angular.z = cv.twist_from_u(u[0], u[1])
+        msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
         self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:
@@ -576,7 +576,7 @@ class ControllerNode(Node):
             p.header.stamp = Time(nanoseconds=stamp.nanoseconds + round(k * T * 1e9)).to_msg()
             p.header.frame_id = odom.frame
             p.pose.position.x, p.pose.position.y = float(x), float(y)
-            qx, qy, qz, qw = cv.quaternion_from_yaw(float(yaw))
+            qx, qy, qz, qw = conventions.quaternion_from_yaw(float(yaw))
             o = p.pose.orientation
             o.x, o.y, o.z, o.w = qx, qy, qz, qw
             msg.poses.append(p)
@@ -590,8 +590,8 @@ class ControllerNode(Node):
         if not all(math.isfinite(v) for v in data):
             return
         msg = Float64MultiArray()
-        n = len(cv.ERROR_FIELDS)
-        msg.layout.dim = [MultiArrayDimension(label=','.join(cv.ERROR_FIELDS), size=n, stride=n)]
+        n = len(conventions.ERROR_FIELDS)
+        msg.layout.dim = [MultiArrayDimension(label=','.join(conventions.ERROR_FIELDS), size=n, stride=n)]
         msg.data = [float(v) for v in data]
         self._send(self._error_pub, msg)
 

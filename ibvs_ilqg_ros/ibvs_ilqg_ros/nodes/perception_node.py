@@ -2,7 +2,7 @@
 
 A thin ROS wrapper around :mod:`ibvs_ilqg_ros.perception.feature`. Publishes ``feature`` (pixels, eq (1)'s
 ``(px, py)``, area in ``point.z``) and ``feature/normalized`` (``(x, y)`` through CameraInfo's K,
-SPEC 7), both with the image's header so latency can be traced end to end. Bad input (a
+docs/spec.md §7), both with the image's header so latency can be traced end to end. Bad input (a
 malformed image, no feature, no CameraInfo) never stops it: a throttled warning, a status on
 ``/diagnostics`` and nothing (or only pixels) published.
 """

@@ -19,7 +19,7 @@ import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 
 
 def absolute(topic: str, namespace: str = '') -> str:
@@ -57,7 +57,7 @@ class Run:
     # feature: recv_s, stamp_s, px, py
     feature: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     # error: recv_s, then conventions.ERROR_FIELDS
-    error: np.ndarray = field(default_factory=lambda: np.zeros((0, 1 + len(cv.ERROR_FIELDS))))
+    error: np.ndarray = field(default_factory=lambda: np.zeros((0, 1 + len(conventions.ERROR_FIELDS))))
     # cmd: recv_s, v, w (the paper's inputs, through conventions.u_from_twist)
     cmd: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     # odom: recv_s, stamp_s, x, y, yaw
@@ -73,7 +73,7 @@ class Run:
 
     def column(self, name: str) -> np.ndarray:
         """A column of ``error`` by its ERROR_FIELDS name."""
-        return self.error[:, 1 + cv.ERROR_FIELDS.index(name)]
+        return self.error[:, 1 + conventions.ERROR_FIELDS.index(name)]
 
 
 def storage_of(path: Path) -> str:
@@ -86,8 +86,8 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
     path = Path(path)
     ts = get_typestore(Stores.ROS2_JAZZY)
     name = {k: absolute(v, namespace) for k, v in {
-        'feature': cv.FEATURE, 'error': cv.ERROR, 'cmd': cv.CMD_VEL, 'odom': cv.ODOM,
-        'truth': cv.GROUND_TRUTH, 'image': cv.IMAGE, 'info': cv.CAMERA_INFO, 'clock': cv.CLOCK,
+        'feature': conventions.FEATURE, 'error': conventions.ERROR, 'cmd': conventions.CMD_VEL, 'odom': conventions.ODOM,
+        'truth': conventions.GROUND_TRUTH, 'image': conventions.IMAGE, 'info': conventions.CAMERA_INFO, 'clock': conventions.CLOCK,
     }.items()}
     rows: dict[str, list] = {k: [] for k in name}
     with Reader(path) as reader:
@@ -108,15 +108,15 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
             if k == 'feature':
                 rows[k].append((t, seconds(m.header.stamp), m.point.x, m.point.y))
             elif k == 'error':
-                d = list(m.data)[: len(cv.ERROR_FIELDS)]
-                d += [math.nan] * (len(cv.ERROR_FIELDS) - len(d))
+                d = list(m.data)[: len(conventions.ERROR_FIELDS)]
+                d += [math.nan] * (len(conventions.ERROR_FIELDS) - len(d))
                 rows[k].append((t, *d))
             elif k == 'cmd':
-                rows[k].append((t, *cv.u_from_twist(m.linear.x, m.angular.z)))
+                rows[k].append((t, *conventions.u_from_twist(m.linear.x, m.angular.z)))
             elif k == 'odom':
                 q = m.pose.pose.orientation
                 rows[k].append((t, seconds(m.header.stamp), m.pose.pose.position.x,
-                                m.pose.pose.position.y, cv.yaw_from_quaternion(q.x, q.y, q.z, q.w)))
+                                m.pose.pose.position.y, conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w)))
             elif k == 'truth':
                 rows[k].append((t, seconds(m.header.stamp), m.point.x, m.point.y, m.point.z))
             elif k == 'clock':

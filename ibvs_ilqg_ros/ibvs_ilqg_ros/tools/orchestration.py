@@ -31,7 +31,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.tools.bag_io import absolute, seconds
 from ibvs_ilqg_ros.tools.bag_recorder import BagRecorder
 from ibvs_ilqg_ros.node_support.ros_params import config_path
@@ -64,17 +64,17 @@ STOP_ORDER = ('sim_node', 'perception_node', 'controller_node')
 # The closed loop's topics (msg_conventions.md), subscribed by the recorder before any node
 # starts, so that a node's first messages are not lost to topic discovery.
 LOOP_TOPICS = {
-    cv.IMAGE: 'sensor_msgs/msg/Image',
-    cv.CAMERA_INFO: 'sensor_msgs/msg/CameraInfo',
-    cv.ODOM: 'nav_msgs/msg/Odometry',
-    cv.GROUND_TRUTH: 'geometry_msgs/msg/PointStamped',
-    cv.CLOCK: 'rosgraph_msgs/msg/Clock',
-    cv.FEATURE: 'geometry_msgs/msg/PointStamped',
-    cv.FEATURE_NORMALIZED: 'geometry_msgs/msg/PointStamped',
-    cv.CMD_VEL: 'geometry_msgs/msg/Twist',
-    cv.ERROR: 'std_msgs/msg/Float64MultiArray',
-    cv.PREDICTED_PATH: 'nav_msgs/msg/Path',
-    cv.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+    conventions.IMAGE: 'sensor_msgs/msg/Image',
+    conventions.CAMERA_INFO: 'sensor_msgs/msg/CameraInfo',
+    conventions.ODOM: 'nav_msgs/msg/Odometry',
+    conventions.GROUND_TRUTH: 'geometry_msgs/msg/PointStamped',
+    conventions.CLOCK: 'rosgraph_msgs/msg/Clock',
+    conventions.FEATURE: 'geometry_msgs/msg/PointStamped',
+    conventions.FEATURE_NORMALIZED: 'geometry_msgs/msg/PointStamped',
+    conventions.CMD_VEL: 'geometry_msgs/msg/Twist',
+    conventions.ERROR: 'std_msgs/msg/Float64MultiArray',
+    conventions.PREDICTED_PATH: 'nav_msgs/msg/Path',
+    conventions.DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
 }
 
 
@@ -302,24 +302,24 @@ class Monitor:
         self.cmd: tuple[float, float] | None = None
         self.errors = 0
         self.last_error_wall = math.nan
-        node.create_subscription(Float64MultiArray, name(cv.ERROR), self._on_error, 100)
-        node.create_subscription(Twist, name(cv.CMD_VEL), self._on_cmd, 100)
-        node.create_subscription(Clock, cv.CLOCK, self._on_clock, 100)
+        node.create_subscription(Float64MultiArray, name(conventions.ERROR), self._on_error, 100)
+        node.create_subscription(Twist, name(conventions.CMD_VEL), self._on_cmd, 100)
+        node.create_subscription(Clock, conventions.CLOCK, self._on_clock, 100)
 
     def _on_error(self, msg: Float64MultiArray) -> None:
         d = list(msg.data)
-        if len(d) < len(cv.ERROR_FIELDS):
+        if len(d) < len(conventions.ERROR_FIELDS):
             return
-        row = dict(zip(cv.ERROR_FIELDS, d, strict=False))
+        row = dict(zip(conventions.ERROR_FIELDS, d, strict=False))
         with self._lock:
-            self.error = tuple(d[: len(cv.ERROR_FIELDS)])
+            self.error = tuple(d[: len(conventions.ERROR_FIELDS)])
             self.errors += 1
             self.last_error_wall = time.monotonic()
             self.watch.update(row['stamp_s'], row['ex_px'], row['ey_px'], row['etheta'])
 
     def _on_cmd(self, msg: Twist) -> None:
         with self._lock:
-            self.cmd = cv.u_from_twist(msg.linear.x, msg.angular.z)
+            self.cmd = conventions.u_from_twist(msg.linear.x, msg.angular.z)
 
     def _on_clock(self, msg: Clock) -> None:
         with self._lock:
@@ -350,7 +350,7 @@ class Monitor:
             t = self.sim_time - self.sim_start
             parts = [f't={t:7.2f} s' if math.isfinite(t) else 't=   -   ']
             if self.error is not None:
-                e = dict(zip(cv.ERROR_FIELDS, self.error, strict=True))
+                e = dict(zip(conventions.ERROR_FIELDS, self.error, strict=True))
                 parts.append(f'e=({e["ex_px"]:+8.2f}, {e["ey_px"]:+8.2f}) px '
                              f'{math.degrees(e["etheta"]):+7.2f} deg')
                 parts.append(f'solve {e["solve_ms"]:6.1f} ms')

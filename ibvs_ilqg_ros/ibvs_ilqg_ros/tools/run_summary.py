@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.tools.bag_io import Run, absolute, latencies_ms
 
 
@@ -65,7 +65,7 @@ def goal_held(run: Run, goal: Goal) -> bool:
 
 def summarize(run: Run, goal: Goal, *, wall_time_s: float, nodes_exit: dict[str, int],
               bag: str = 'bag', namespace: str = '') -> dict:
-    """The summary schema of issue 8, computed from the bag's series."""
+    """The summary schema (msg_conventions.md), computed from the bag's series."""
     if len(run.clock):
         sim_time = float(run.clock[-1, 1] - run.clock[0, 1])
     elif len(run.error):
@@ -104,5 +104,5 @@ def summarize(run: Run, goal: Goal, *, wall_time_s: float, nodes_exit: dict[str,
             'median': float(np.median(solve)) if len(solve) else math.nan,
             'max': float(np.max(solve)) if len(solve) else math.nan,
         },
-        'cmd_vel_count': run.counts.get(absolute(cv.CMD_VEL, namespace), 0),
+        'cmd_vel_count': run.counts.get(absolute(conventions.CMD_VEL, namespace), 0),
     }

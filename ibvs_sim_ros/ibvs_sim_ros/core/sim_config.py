@@ -1,14 +1,14 @@
 """Building the Simulator from sim_node's parameters, and the checks ranges cannot express.
 
 ROS-free (a plain dict of parameter values), so start-up validation is testable without a node;
-every error names the parameter, as a start-up refusal must (issue 5).
+every error names the parameter, as a start-up refusal must.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.geometry import Pose, pose_from_paper_state
 from ibvs_sim_ros.core.robot import Limits
 from ibvs_sim_ros.core.simulator import Camera, Simulator
@@ -28,7 +28,7 @@ def validate(cfg: dict[str, Any]) -> None:
     if cfg['initial_state_source'] == 'paper' and not cfg['initial_state'][1] > 0.0:
         raise ValueError(
             f'parameter initial_state = {cfg["initial_state"]!r}: y must be > 0 '
-            '(the feature below the horizon, SPEC 1)'
+            '(the feature below the horizon, docs/spec.md §1)'
         )
 
 
@@ -42,7 +42,7 @@ def build_simulator(cfg: dict[str, Any]) -> Simulator:
     else:
         pose = Pose(*(float(v) for v in cfg['initial_pose']))
     camera = Camera(
-        K=cv.camera_matrix(cfg['fx'], cfg['fy'], cfg['cx'], cfg['cy']),
+        K=conventions.camera_matrix(cfg['fx'], cfg['fy'], cfg['cx'], cfg['cy']),
         width=cfg['width'],
         height=cfg['height'],
         encoding=cfg['encoding'],

@@ -2,7 +2,7 @@
 
 Stepping integrates the unicycle exactly (``world.integrate_unicycle``) with the command held
 over the period, after the acceleration limits; observing renders the camera image
-(``render.render``) and the ground truth of the first feature (SPEC 1: ``(x, y, theta)``).
+(``render.render``) and the ground truth of the first feature (docs/spec.md §1: ``(x, y, theta)``).
 Noise comes from one seeded generator drawn in a fixed order, so a run with the same seed and
 the same commands is reproducible bit for bit. No rclpy import: ``sim_node`` is a thin wrapper.
 """

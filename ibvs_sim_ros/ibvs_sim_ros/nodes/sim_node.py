@@ -1,7 +1,7 @@
 """sim_node: the simulated robot and camera, publishing what real hardware would.
 
-A thin ROS wrapper around :class:`ibvs_sim_ros.core.simulator.Simulator` (issue 5): ``cmd_vel`` in
-(SPEC 7 signs via ``conventions``), camera image, camera info, odometry, ground truth and, in
+A thin ROS wrapper around :class:`ibvs_sim_ros.core.simulator.Simulator`: ``cmd_vel`` in
+(docs/spec.md §7 signs via ``conventions``), camera image, camera info, odometry, ground truth and, in
 simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
 ``simtime`` publishes ``/clock`` and steps on a steady timer at ``rate * speed`` (``speed`` 0:
 as fast as possible); ``lockstep`` steps once per answered image (or after
@@ -33,7 +33,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros.common import conventions as cv
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import run
 from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
@@ -167,15 +167,15 @@ class SimNode(Node):
             reliability=ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.TRANSIENT_LOCAL,
         )
-        self.pub_image = self.create_publisher(Image, cv.IMAGE, QoSProfile(depth=5))
-        self.pub_info = self.create_publisher(CameraInfo, cv.CAMERA_INFO, latched)
-        self.pub_odom = self.create_publisher(Odometry, cv.ODOM, reliable)
-        self.pub_truth = self.create_publisher(PointStamped, cv.GROUND_TRUTH, reliable)
-        self.pub_diag = self.create_publisher(DiagnosticArray, cv.DIAGNOSTICS, reliable)
+        self.pub_image = self.create_publisher(Image, conventions.IMAGE, QoSProfile(depth=5))
+        self.pub_info = self.create_publisher(CameraInfo, conventions.CAMERA_INFO, latched)
+        self.pub_odom = self.create_publisher(Odometry, conventions.ODOM, reliable)
+        self.pub_truth = self.create_publisher(PointStamped, conventions.GROUND_TRUTH, reliable)
+        self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, reliable)
         self.pub_clock = (
-            self.create_publisher(ClockMsg, cv.CLOCK, reliable) if self.mode != 'realtime' else None
+            self.create_publisher(ClockMsg, conventions.CLOCK, reliable) if self.mode != 'realtime' else None
         )
-        self.sub_cmd = self.create_subscription(Twist, cv.CMD_VEL, self.on_cmd, reliable)
+        self.sub_cmd = self.create_subscription(Twist, conventions.CMD_VEL, self.on_cmd, reliable)
         self.info_msg = self.camera_info()
 
         self.step_timer = None
@@ -292,7 +292,7 @@ class SimNode(Node):
 
     def on_cmd(self, msg: Twist) -> None:
         """Take a command; in lock-step it answers the current image and triggers a step."""
-        v, w = cv.u_from_twist(msg.linear.x, msg.angular.z)
+        v, w = conventions.u_from_twist(msg.linear.x, msg.angular.z)
         verdict = self.filter.receive(v, w, self.now_ns() * 1e-9)
         lim = self.filter.limits
         if verdict is Verdict.REJECTED:
@@ -340,7 +340,7 @@ class SimNode(Node):
         else:
             msg = PointStamped()
             msg.header.stamp = stamp
-            msg.header.frame_id = cv.CAMERA_FRAME
+            msg.header.frame_id = conventions.CAMERA_FRAME
             msg.point.x, msg.point.y, msg.point.z = (float(c) for c in truth)
             self.pub_truth.publish(msg)
             if self.sim.feature_in_image():
@@ -354,7 +354,7 @@ class SimNode(Node):
         c = self.sim.camera
         K = c.K
         msg = CameraInfo()
-        msg.header.frame_id = cv.CAMERA_FRAME
+        msg.header.frame_id = conventions.CAMERA_FRAME
         msg.width, msg.height = c.width, c.height
         msg.distortion_model = 'plumb_bob'
         msg.d = [0.0] * 5
@@ -369,7 +369,7 @@ class SimNode(Node):
         c = self.sim.camera
         msg = Image()
         msg.header.stamp = stamp
-        msg.header.frame_id = cv.CAMERA_FRAME
+        msg.header.frame_id = conventions.CAMERA_FRAME
         msg.height, msg.width = c.height, c.width
         msg.encoding = c.encoding
         msg.is_bigendian = 0
@@ -378,17 +378,17 @@ class SimNode(Node):
         return msg
 
     def odom_msg(self, stamp: Time) -> Odometry:
-        """Odometry in odom (fixed at the start pose), twist in base_link (SPEC 7)."""
+        """Odometry in odom (fixed at the start pose), twist in base_link (docs/spec.md §7)."""
         x, y, yaw = self.sim.odometry()
         msg = Odometry()
         msg.header.stamp = stamp
-        msg.header.frame_id = cv.ODOM_FRAME
-        msg.child_frame_id = cv.BASE_FRAME
+        msg.header.frame_id = conventions.ODOM_FRAME
+        msg.child_frame_id = conventions.BASE_FRAME
         msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
-        q = cv.quaternion_from_yaw(yaw)
+        q = conventions.quaternion_from_yaw(yaw)
         o = msg.pose.pose.orientation
         o.x, o.y, o.z, o.w = q
-        msg.twist.twist.linear.x, msg.twist.twist.angular.z = cv.twist_from_u(
+        msg.twist.twist.linear.x, msg.twist.twist.angular.z = conventions.twist_from_u(
             self.sim.v, self.sim.w
         )
         return msg
