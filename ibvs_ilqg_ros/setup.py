@@ -21,11 +21,11 @@ data_files = [
     ('share/' + package_name, ['package.xml']),
     ('share/' + package_name + '/config', sorted(glob('config/*.yaml'))),
 ]
-LAUNCHER = '''#!/bin/sh
+LAUNCHER = """#!/bin/sh
 # ros2 run entry point of a pip install: <prefix>/lib/{pkg}/{exe} runs <prefix>/bin/python.
 prefix=$(cd "$(dirname "$0")/../.." && pwd)
 exec "$prefix/bin/python" -m {pkg}.nodes.{exe} "$@"
-'''
+"""
 
 
 def launchers() -> list[str]:

@@ -5,9 +5,9 @@
     bash scripts/env.sh python scripts/bench_controller_latency.py --N 30 --json out/lat.json
 
 Runs the node in-process (SingleThreadedExecutor, as the in-process demo does) in a closed loop
-from the paper's start: the plant is the exact unicycle of ``ibvs_ilqg_ros.common.geometry``, observed
-through the paper's K, so every solve sees a new state as in a real run. Each step publishes
-odometry and then the feature with one stamp, and times from just before the feature's
+from the paper's start: the plant is the exact unicycle of ``ibvs_ilqg_ros.common.geometry``,
+observed through the paper's K, so every solve sees a new state as in a real run. Each step
+publishes odometry and then the feature with one stamp, and times from just before the feature's
 ``publish`` to the arrival of the answering ``cmd_vel`` (wall clock, ``perf_counter``); the
 solve time the node reports on ``ibvs/error`` splits that into solve and node overhead
 (subscription, hand-over to the worker thread, conversions, publishing, DDS in both directions).
@@ -36,8 +36,13 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.geometry import (
+    integrate_unicycle,
+    odom_pose,
+    paper_state,
+    pose_from_paper_state,
+)
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
-from ibvs_ilqg_ros.common.geometry import integrate_unicycle, odom_pose, paper_state, pose_from_paper_state
 
 PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 START = (0.5, 0.1, 0.0)
@@ -47,13 +52,20 @@ FEATURE = np.array([0.0, 0.0])  # world (X, Z) of the ground feature
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--N', type=int, default=20, help='prediction steps (default 20)')
-    ap.add_argument('--mode', choices=('paper', 'robust'), default=None,
-                    help="controller mode (default: config/controller.yaml's)")
+    ap.add_argument(
+        '--mode',
+        choices=('paper', 'robust'),
+        default=None,
+        help="controller mode (default: config/controller.yaml's)",
+    )
     ap.add_argument('--steps', type=int, default=200, help='closed-loop steps to time')
     ap.add_argument('--warmup', type=int, default=5, help='first steps left out of the figures')
     ap.add_argument('--json', default='out/bench_controller_latency.json', help='JSON output')
-    ap.add_argument('--plot', default='out/bench_controller_latency.png',
-                    help='histogram PNG (needs matplotlib; empty string: none)')
+    ap.add_argument(
+        '--plot',
+        default='out/bench_controller_latency.png',
+        help='histogram PNG (needs matplotlib; empty string: none)',
+    )
     return ap.parse_args(argv)
 
 
@@ -72,8 +84,12 @@ class Bench:
     """The controller plus a node that plays camera, perception and robot base."""
 
     def __init__(self, ctx: Context, N: int, mode: str | None) -> None:
-        overrides = [Parameter('N', value=N), Parameter('stop_at_goal', value=False),
-                     Parameter('feature_timeout', value=5.0), Parameter('odom_timeout', value=5.0)]
+        overrides = [
+            Parameter('N', value=N),
+            Parameter('stop_at_goal', value=False),
+            Parameter('feature_timeout', value=5.0),
+            Parameter('odom_timeout', value=5.0),
+        ]
         if mode is not None:
             overrides.append(Parameter('mode', value=mode))
         self.node = ControllerNode(context=ctx, parameter_overrides=overrides)
@@ -182,7 +198,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         'steps': len(latency),
         'executor': 'SingleThreadedExecutor, in-process',
         'machine': f'{platform.machine()}, {platform.python_implementation()} '
-                   f'{platform.python_version()}, shared cores (noisy)',
+        f'{platform.python_version()}, shared cores (noisy)',
         'latency': summary(latency),
         'solve': summary(solve) if solve else None,
         'overhead': summary(overhead) if overhead else None,
@@ -196,17 +212,23 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
 def report(result: dict) -> None:
     def line(name: str, s: dict | None) -> None:
         if s:
-            print(f'{name:>9}: median {s["median_ms"]:7.3f} ms   p99 {s["p99_ms"]:7.3f} ms   '
-                  f'max {s["max_ms"]:7.3f} ms')
+            print(
+                f'{name:>9}: median {s["median_ms"]:7.3f} ms   p99 {s["p99_ms"]:7.3f} ms   '
+                f'max {s["max_ms"]:7.3f} ms'
+            )
 
-    print(f'controller_node latency, feature in -> cmd_vel out, N = {result["N"]}, mode '
-          f'{result["mode"]} ({result["constraints"]}), {result["steps"]} closed-loop steps '
-          f'({result["executor"]})')
+    print(
+        f'controller_node latency, feature in -> cmd_vel out, N = {result["N"]}, mode '
+        f'{result["mode"]} ({result["constraints"]}), {result["steps"]} closed-loop steps '
+        f'({result["executor"]})'
+    )
     line('latency', result['latency'])
     line('solve', result['solve'])
     line('overhead', result['overhead'])
-    print(f'closed loop ended at {result["final_error_px"]:.3f} px, '
-          f'{result["final_error_deg"]:.3f} deg')
+    print(
+        f'closed loop ended at {result["final_error_px"]:.3f} px, '
+        f'{result["final_error_deg"]:.3f} deg'
+    )
 
 
 def plot(result: dict, path: str) -> None:

@@ -35,7 +35,9 @@ from ibvs_sim_ros.core.render import render
 
 REPO = Path(__file__).resolve().parents[1]
 
-K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # the paper's intrinsics (docs/spec.md §1)
+K = conventions.camera_matrix(
+    -542.5, -542.5, 320.0, 240.0
+)  # the paper's intrinsics (docs/spec.md §1)
 
 
 def default_config(**changes) -> DetectorConfig:

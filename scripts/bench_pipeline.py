@@ -142,8 +142,9 @@ class Probe:
         secs = frames * 1e-9
         for stamp_s, cmd, solve in answers:
             i = int(np.searchsorted(secs, stamp_s))
-            best = min((j for j in (i - 1, i) if 0 <= j < len(secs)),
-                       key=lambda j: abs(secs[j] - stamp_s))
+            best = min(
+                (j for j in (i - 1, i) if 0 <= j < len(secs)), key=lambda j: abs(secs[j] - stamp_s)
+            )
             if abs(secs[best] - stamp_s) <= tol_s:
                 out.setdefault(int(frames[best]), (cmd, solve))
         return out
@@ -163,8 +164,9 @@ def cpu_seconds(pid: int) -> float:
 class System:
     """The three nodes, as processes or in this process, plus the probe."""
 
-    def __init__(self, out: Path, in_process: bool, overrides: dict[str, dict],
-                 console: Console) -> None:
+    def __init__(
+        self, out: Path, in_process: bool, overrides: dict[str, dict], console: Console
+    ) -> None:
         self.in_process = in_process
         self.console = console
         sim_time = overrides.get('sim_node', {}).get('mode', 'realtime') != 'realtime'
@@ -185,8 +187,9 @@ class System:
             self.inproc.start()
         for spec in DEMO_NODES:
             params = node_params(spec, sets=overrides.get(spec.name))
-            args = ros_args(write_params(out / 'params' / f'{spec.name}.yaml', params),
-                            use_sim_time=sim_time)
+            args = ros_args(
+                write_params(out / 'params' / f'{spec.name}.yaml', params), use_sim_time=sim_time
+            )
             if in_process:
                 assert self.inproc is not None
                 self.inproc.add(spec, args, self.context)
@@ -246,8 +249,9 @@ def controller_overrides(mode: str) -> dict:
     return out
 
 
-def stream_run(out: Path, in_process: bool, rate: float, frames: int, console: Console,
-               ctrl: dict) -> dict:
+def stream_run(
+    out: Path, in_process: bool, rate: float, frames: int, console: Console, ctrl: dict
+) -> dict:
     """The camera-rate run on the wall clock: latency, losses, CPU per step."""
     overrides = {'sim_node': {'mode': 'realtime', 'rate': rate}, 'controller_node': ctrl}
     system = System(out, in_process, overrides, console)
@@ -267,8 +271,10 @@ def stream_run(out: Path, in_process: bool, rate: float, frames: int, console: C
                 raise RuntimeError(f'crashed: {system.crashed()}')
             if time.monotonic() - last > 5.0:
                 last = time.monotonic()
-                console.status(f'[bench_pipeline] {"in-process" if in_process else "processes"}'
-                               f' stream: {pr.n_frames() - n0}/{frames} frames')
+                console.status(
+                    f'[bench_pipeline] {"in-process" if in_process else "processes"}'
+                    f' stream: {pr.n_frames() - n0}/{frames} frames'
+                )
             time.sleep(0.05)
         cpu1, w1 = system.cpu(), time.monotonic()
         with pr.lock:
@@ -325,12 +331,17 @@ def _lat_stats(v: list[float]) -> dict:
     a = np.asarray(v, dtype=float)
     if a.size == 0:
         return {'median': math.nan, 'p99': math.nan, 'max': math.nan, 'n': 0}
-    return {'median': float(np.median(a)), 'p99': float(np.percentile(a, 99)),
-            'max': float(np.max(a)), 'n': int(a.size)}
+    return {
+        'median': float(np.median(a)),
+        'p99': float(np.percentile(a, 99)),
+        'max': float(np.max(a)),
+        'n': int(a.size),
+    }
 
 
-def lockstep_run(out: Path, in_process: bool, sim_seconds: float, console: Console,
-                 ctrl: dict) -> dict:
+def lockstep_run(
+    out: Path, in_process: bool, sim_seconds: float, console: Console, ctrl: dict
+) -> dict:
     """Lock-step on simulated time: simulated seconds per wall second."""
     overrides = {'sim_node': {'mode': 'lockstep'}, 'controller_node': ctrl}
     system = System(out, in_process, overrides, console)
@@ -341,8 +352,12 @@ def lockstep_run(out: Path, in_process: bool, sim_seconds: float, console: Conso
             s0, w0 = pr.clock[-1]
         cpu0 = system.cpu()
         target = s0 + int(sim_seconds * 1e9)
-        wait_until(lambda: pr.clock[-1][0] >= target, 20.0 * sim_seconds + 60.0,
-                   f'{sim_seconds} simulated s', system)
+        wait_until(
+            lambda: pr.clock[-1][0] >= target,
+            20.0 * sim_seconds + 60.0,
+            f'{sim_seconds} simulated s',
+            system,
+        )
         with pr.lock:
             s1, w1 = pr.clock[-1]
             n_steps = sum(1 for s, _ in pr.clock if s0 < s <= s1)
@@ -366,7 +381,7 @@ def markdown(res: dict, command: str) -> str:
     lines += [
         f'Stream run: the simulator on the wall clock at {res["rate_hz"]:g} Hz, '
         f'{res["frames_requested"]} frames after {WARMUP_FRAMES} warm-up frames; latency = '
-        'arrival of the answering `cmd_vel` minus the frame\'s stamp (taken when the simulator '
+        "arrival of the answering `cmd_vel` minus the frame's stamp (taken when the simulator "
         'steps: rendering, image transport, perception, control and `cmd_vel` transport); lost = '
         'frames without a feature / without an answer. Lock-step run: one simulated step (0.15 s) '
         f'per answered image over {res["sim_seconds"]:g} simulated s. CPU = user + system time '
@@ -386,12 +401,18 @@ def markdown(res: dict, command: str) -> str:
             f'| {r["mode"]}, {r["rate_hz"]:g} Hz | {lat["median"]:.2f} | {lat["p99"]:.2f} '
             f'| {lat["max"]:.2f} | {r["frames"]} | {r["lost_at_perception"]} '
             f'| {r["lost_total"]} ({100 * r["lost_rate"]:.2f} %) '
-            f'| {r["solve_ms"]["median"]:.2f} | {cpu} |')
-    lines += ['', f'The same over the first {APPROACH_S:g} s of the stream window (the robot still '
-              'approaching the target, where solves are longest; a long run spends the rest '
-              'regulating at the goal):', '',
-              '| run | frames | latency median ms | latency p99 ms | latency max ms | lost '
-              '| solve median ms | solve p99 ms |', '|---|---|---|---|---|---|---|---|']
+            f'| {r["solve_ms"]["median"]:.2f} | {cpu} |'
+        )
+    lines += [
+        '',
+        f'The same over the first {APPROACH_S:g} s of the stream window (the robot still '
+        'approaching the target, where solves are longest; a long run spends the rest '
+        'regulating at the goal):',
+        '',
+        '| run | frames | latency median ms | latency p99 ms | latency max ms | lost '
+        '| solve median ms | solve p99 ms |',
+        '|---|---|---|---|---|---|---|---|',
+    ]
     for r in res['stream']:
         a = r['approach']
         if not a.get('frames'):
@@ -400,13 +421,19 @@ def markdown(res: dict, command: str) -> str:
             f'| {r["mode"]}, {r["rate_hz"]:g} Hz | {a["frames"]} | {a["latency_ms"]["median"]:.2f} '
             f'| {a["latency_ms"]["p99"]:.2f} | {a["latency_ms"]["max"]:.2f} '
             f'| {a["lost_total"]} ({100 * a["lost_total"] / a["frames"]:.1f} %) '
-            f'| {a["solve_ms"]["median"]:.2f} | {a["solve_ms"]["p99"]:.2f} |')
-    lines += ['', '| lock-step run | real-time factor | wall ms per step | steps '
-              '| CPU ms per step |', '|---|---|---|---|---|']
+            f'| {a["solve_ms"]["median"]:.2f} | {a["solve_ms"]["p99"]:.2f} |'
+        )
+    lines += [
+        '',
+        '| lock-step run | real-time factor | wall ms per step | steps | CPU ms per step |',
+        '|---|---|---|---|---|',
+    ]
     for r in res['lockstep']:
         cpu = ', '.join(f'{n} {v:.2f}' for n, v in r['cpu_ms_per_step'].items())
-        lines.append(f'| {r["mode"]} | {r["real_time_factor"]:.2f} '
-                     f'| {r["wall_ms_per_step"]:.2f} | {r["steps"]} | {cpu} |')
+        lines.append(
+            f'| {r["mode"]} | {r["real_time_factor"]:.2f} '
+            f'| {r["wall_ms_per_step"]:.2f} | {r["steps"]} | {cpu} |'
+        )
     return '\n'.join(lines) + '\n'
 
 
@@ -415,18 +442,31 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--quick', action='store_true', help='smoke mode: 150 frames, 15 sim s')
     ap.add_argument('--frames', type=int, default=10_000, help='frames of the stream run')
     ap.add_argument('--rate', type=float, default=30.0, help='camera rate of the stream run (Hz)')
-    ap.add_argument('--sim-seconds', type=float, default=60.0,
-                    help='simulated seconds of the lock-step run')
-    ap.add_argument('--modes', default='processes,in-process',
-                    help='comma list: processes, in-process')
-    ap.add_argument('--controller-mode', default='robust',
-                    help='controller_node mode (when it has one; "" = its default): robust keeps '
-                         'the feature in view, the paper mode loses it for a while')
-    ap.add_argument('--out', type=Path, default=Path('out/bench_pipeline'),
-                    help='folder for the runs\' params and logs')
+    ap.add_argument(
+        '--sim-seconds', type=float, default=60.0, help='simulated seconds of the lock-step run'
+    )
+    ap.add_argument(
+        '--modes', default='processes,in-process', help='comma list: processes, in-process'
+    )
+    ap.add_argument(
+        '--controller-mode',
+        default='robust',
+        help='controller_node mode (when it has one; "" = its default): robust keeps '
+        'the feature in view, the paper mode loses it for a while',
+    )
+    ap.add_argument(
+        '--out',
+        type=Path,
+        default=Path('out/bench_pipeline'),
+        help="folder for the runs' params and logs",
+    )
     ap.add_argument('--json', type=Path, default=None, help='write the figures here')
-    ap.add_argument('--markdown', type=Path, default=DOC,
-                    help='markdown file whose pipeline section is regenerated ("-": none)')
+    ap.add_argument(
+        '--markdown',
+        type=Path,
+        default=DOC,
+        help='markdown file whose pipeline section is regenerated ("-": none)',
+    )
     args = ap.parse_args(argv)
     if args.quick:
         args.frames, args.sim_seconds = 150, 15.0
@@ -436,31 +476,44 @@ def main(argv: list[str] | None = None) -> int:
     if not modes or any(m not in ('processes', 'in-process') for m in modes):
         ap.error(f'--modes {args.modes!r}: a comma list of processes, in-process')
     console = Console(sys.stderr)
-    res: dict = {'machine': machine_info(), 'rate_hz': args.rate, 'frames_requested': args.frames,
-                 'sim_seconds': args.sim_seconds, 'stream': [], 'lockstep': []}
+    res: dict = {
+        'machine': machine_info(),
+        'rate_hz': args.rate,
+        'frames_requested': args.frames,
+        'sim_seconds': args.sim_seconds,
+        'stream': [],
+        'lockstep': [],
+    }
     ctrl = controller_overrides(args.controller_mode)
     res['controller_overrides'] = ctrl
     t0 = time.perf_counter()
     for m in modes:
         inp = m == 'in-process'
         console.line(f'[bench_pipeline] {m}: stream run, {args.frames} frames at {args.rate:g} Hz')
-        res['stream'].append(stream_run(args.out / f'{m}-stream', inp, args.rate, args.frames,
-                                        console, ctrl))
+        res['stream'].append(
+            stream_run(args.out / f'{m}-stream', inp, args.rate, args.frames, console, ctrl)
+        )
         console.line(f'[bench_pipeline] {m}: lock-step run, {args.sim_seconds:g} simulated s')
-        res['lockstep'].append(lockstep_run(args.out / f'{m}-lockstep', inp, args.sim_seconds,
-                                            console, ctrl))
+        res['lockstep'].append(
+            lockstep_run(args.out / f'{m}-lockstep', inp, args.sim_seconds, console, ctrl)
+        )
     res['elapsed_s'] = time.perf_counter() - t0
     for r in res['stream']:
         lat = r['latency_ms']
-        print(f'{r["mode"]:<11} stream {r["rate_hz"]:g} Hz: latency median {lat["median"]:.2f} '
-              f'ms p99 {lat["p99"]:.2f} ms; frames {r["frames"]}, lost {r["lost_total"]} '
-              f'(at perception {r["lost_at_perception"]}); CPU ms/step {r["cpu_ms_per_step"]}')
+        print(
+            f'{r["mode"]:<11} stream {r["rate_hz"]:g} Hz: latency median {lat["median"]:.2f} '
+            f'ms p99 {lat["p99"]:.2f} ms; frames {r["frames"]}, lost {r["lost_total"]} '
+            f'(at perception {r["lost_at_perception"]}); CPU ms/step {r["cpu_ms_per_step"]}'
+        )
     for r in res['lockstep']:
-        print(f'{r["mode"]:<11} lock-step: real-time factor {r["real_time_factor"]:.2f} '
-              f'({r["steps"]} steps, {r["wall_ms_per_step"]:.2f} ms per step); '
-              f'CPU ms/step {r["cpu_ms_per_step"]}')
+        print(
+            f'{r["mode"]:<11} lock-step: real-time factor {r["real_time_factor"]:.2f} '
+            f'({r["steps"]} steps, {r["wall_ms_per_step"]:.2f} ms per step); '
+            f'CPU ms/step {r["cpu_ms_per_step"]}'
+        )
     command = 'bash scripts/env.sh python scripts/bench_pipeline.py ' + ' '.join(
-        sys.argv[1:] if argv is None else argv)
+        sys.argv[1:] if argv is None else argv
+    )
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(finite_or_null(res), indent=1, allow_nan=False))

@@ -105,10 +105,10 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
         },
         # plans beyond the pixel bounds by more than 0.5 px (al_tol_px), and the worst excess
         'infeasible_plans': int(sum(x.max_violation > 0.5 for r in results for x in r.records)),
-        'worst_plan_excess_px': float(np.nanmax([x.max_violation for r in results
-                                                 for x in r.records] + [-np.inf])),
-        'worst_true_excess_px': float(max(vis.max_violation(r.states(), bounds)
-                                          for r in results)),
+        'worst_plan_excess_px': float(
+            np.nanmax([x.max_violation for r in results for x in r.records] + [-np.inf])
+        ),
+        'worst_true_excess_px': float(max(vis.max_violation(r.states(), bounds) for r in results)),
     }
     if noisy:
         jit = np.array([cl.pixel_jitter(r, bounds, JITTER_STEPS) for r in results if r.success])
@@ -124,26 +124,38 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
 
 
 def print_report(name: str, s: dict) -> None:
-    print(f'\n== {name}: {s["successes"]}/{s["n"]} succeed ({100 * s["success_rate"]:.0f} %), '
-          f'in view throughout {100 * s["in_view_rate"]:.0f} % of runs '
-          f'({100 * s["time_in_view"]:.1f} % of steps), lost {s["lost"]}')
-    print(f'   final error px  median {s["final_error_px"]["median"]:.3g}  '
-          f'worst {s["final_error_px"]["max"]:.3g}')
-    print(f'   final error deg median {s["final_error_deg"]["median"]:.3g}  '
-          f'worst {s["final_error_deg"]["max"]:.3g}')
+    print(
+        f'\n== {name}: {s["successes"]}/{s["n"]} succeed ({100 * s["success_rate"]:.0f} %), '
+        f'in view throughout {100 * s["in_view_rate"]:.0f} % of runs '
+        f'({100 * s["time_in_view"]:.1f} % of steps), lost {s["lost"]}'
+    )
+    print(
+        f'   final error px  median {s["final_error_px"]["median"]:.3g}  '
+        f'worst {s["final_error_px"]["max"]:.3g}'
+    )
+    print(
+        f'   final error deg median {s["final_error_deg"]["median"]:.3g}  '
+        f'worst {s["final_error_deg"]["max"]:.3g}'
+    )
     st = s['settle_steps']
     print(f'   settle steps    median {st["median"]}  max {st["max"]}')
     print(f'   max |u|         v {s["max_abs_u"][0]:.3f}  w {s["max_abs_u"][1]:.3f}')
-    print(f'   solve ms        median {s["solve_ms"]["median"]:.2f}  '
-          f'p95 {s["solve_ms"]["p95"]:.2f}   failed solves {s["failed_solves"]}   '
-          f'iterations median {s["iterations"]["median"]:.0f} p95 {s["iterations"]["p95"]:.0f}')
-    print(f'   pixel bounds    plans beyond them {s["infeasible_plans"]} steps (worst '
-          f'{s["worst_plan_excess_px"]:.1f} px); true feature beyond the margin by up to '
-          f'{s["worst_true_excess_px"]:.1f} px')
+    print(
+        f'   solve ms        median {s["solve_ms"]["median"]:.2f}  '
+        f'p95 {s["solve_ms"]["p95"]:.2f}   failed solves {s["failed_solves"]}   '
+        f'iterations median {s["iterations"]["median"]:.0f} p95 {s["iterations"]["p95"]:.0f}'
+    )
+    print(
+        f'   pixel bounds    plans beyond them {s["infeasible_plans"]} steps (worst '
+        f'{s["worst_plan_excess_px"]:.1f} px); true feature beyond the margin by up to '
+        f'{s["worst_true_excess_px"]:.1f} px'
+    )
     if 'jitter_px' in s:
-        print(f'   jitter (p-p, last {JITTER_STEPS} steps of successful runs) '
-              f'px median {s["jitter_px"]["median"]}  max {s["jitter_px"]["max"]}; '
-              f'deg median {s["jitter_deg"]["median"]}  max {s["jitter_deg"]["max"]}')
+        print(
+            f'   jitter (p-p, last {JITTER_STEPS} steps of successful runs) '
+            f'px median {s["jitter_px"]["median"]}  max {s["jitter_px"]["max"]}; '
+            f'deg median {s["jitter_deg"]["median"]}  max {s["jitter_deg"]["max"]}'
+        )
 
 
 def plot_tracks(path: Path, starts: np.ndarray, runs: dict, bounds: ImageBounds) -> None:
@@ -168,8 +180,14 @@ def plot_tracks(path: Path, starts: np.ndarray, runs: dict, bounds: ImageBounds)
         for j, (name, results) in enumerate(runs.items()):
             p = pixels(results[i].states(), bounds)
             ok = results[i].success
-            ax.plot(p[:, 0], p[:, 1], color=f'C{j}', lw=0.7, ls='-' if ok else ':',
-                    label=name if i == 0 else None)
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                color=f'C{j}',
+                lw=0.7,
+                ls='-' if ok else ':',
+                label=name if i == 0 else None,
+            )
         ax.plot(*target, 'k+', ms=5)
         ax.set_xlim(-200, bounds.width + 200)
         ax.set_ylim(bounds.height + 150, -150)
@@ -194,13 +212,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--theta-noise', type=float, default=0.0, help='sigma (deg)')
     ap.add_argument('--success-px', type=float, default=1.0)
     ap.add_argument('--success-deg', type=float, default=0.3)
-    ap.add_argument('--filter-gain', type=float, default=None,
-                    help='robust: feature filter gain (default 1 without noise, 0.1 with)')
-    ap.add_argument('--no-hold', dest='hold', action='store_false',
-                    help='robust: no stop / resume hysteresis at the goal')
-    ap.add_argument('--set', action='append', default=[], metavar='FIELD=VALUE',
-                    help='change a ControllerConfig field of the MPC modes (repeatable), '
-                    'e.g. --set N=40 --set WN=200.0')
+    ap.add_argument(
+        '--filter-gain',
+        type=float,
+        default=None,
+        help='robust: feature filter gain (default 1 without noise, 0.1 with)',
+    )
+    ap.add_argument(
+        '--no-hold',
+        dest='hold',
+        action='store_false',
+        help='robust: no stop / resume hysteresis at the goal',
+    )
+    ap.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='FIELD=VALUE',
+        help='change a ControllerConfig field of the MPC modes (repeatable), '
+        'e.g. --set N=40 --set WN=200.0',
+    )
     ap.add_argument('--json', type=Path, default=None, help='write the figures here')
     ap.add_argument('--plots', type=Path, default=None, help='write tracks.png here')
     args = ap.parse_args(argv)
@@ -208,19 +239,28 @@ def main(argv: list[str] | None = None) -> int:
     if args.filter_gain is None:
         args.filter_gain = 0.1 if noisy else 1.0
     bounds = ImageBounds()
-    starts = (np.array([cl.PAPER_START]) if args.paper_start
-              else random_starts(args.n, args.seed, bounds))
+    starts = (
+        np.array([cl.PAPER_START]) if args.paper_start else random_starts(args.n, args.seed, bounds)
+    )
     base = cl.LoopConfig(
-        time_limit_s=args.time_limit, pixel_noise_px=args.pixel_noise,
-        theta_noise_deg=args.theta_noise, success_px=args.success_px,
-        success_deg=args.success_deg, extra_steps=JITTER_STEPS if noisy else 0,
+        time_limit_s=args.time_limit,
+        pixel_noise_px=args.pixel_noise,
+        theta_noise_deg=args.theta_noise,
+        success_px=args.success_px,
+        success_deg=args.success_deg,
+        extra_steps=JITTER_STEPS if noisy else 0,
     )
     modes = [m.strip() for m in args.modes.split(',') if m.strip()]
     runs: dict[str, list[cl.RunResult]] = {}
-    report: dict = {'modes': {}, 'seed': args.seed, 'set': args.set,
-                    'pixel_noise_px': args.pixel_noise, 'theta_noise_deg': args.theta_noise,
-                    'time_limit_s': args.time_limit,
-                    'starts': starts.tolist()}
+    report: dict = {
+        'modes': {},
+        'seed': args.seed,
+        'set': args.set,
+        'pixel_noise_px': args.pixel_noise,
+        'theta_noise_deg': args.theta_noise,
+        'time_limit_s': args.time_limit,
+        'starts': starts.tolist(),
+    }
     for name in modes:
         ctl, loop, u_bounds = make_mode(name, args)
         results: list[cl.RunResult] = []
@@ -230,11 +270,15 @@ def main(argv: list[str] | None = None) -> int:
             r = cl.run(ctl, s, cfg, u_bounds)
             results.append(r)
             ok = sum(x.success for x in results)
-            print(f'[{name}] {i + 1}/{len(starts)}  {"ok  " if r.success else "FAIL"} '
-                  f'end {r.final_error_px:8.3f} px {r.final_error_deg:7.3f} deg '
-                  f'steps {len(r.records):4d} in view {r.in_view_all!s:5}  '
-                  f'success so far {ok}/{i + 1} ({100 * ok / (i + 1):.0f} %)  '
-                  f'{time.perf_counter() - t0:6.1f} s', file=sys.stderr, flush=True)
+            print(
+                f'[{name}] {i + 1}/{len(starts)}  {"ok  " if r.success else "FAIL"} '
+                f'end {r.final_error_px:8.3f} px {r.final_error_deg:7.3f} deg '
+                f'steps {len(r.records):4d} in view {r.in_view_all!s:5}  '
+                f'success so far {ok}/{i + 1} ({100 * ok / (i + 1):.0f} %)  '
+                f'{time.perf_counter() - t0:6.1f} s',
+                file=sys.stderr,
+                flush=True,
+            )
         runs[name] = results
         summary = summarise(results, bounds, noisy)
         summary['wall_s'] = time.perf_counter() - t0

@@ -3,10 +3,10 @@
 The same problem the iLQG solves at each control step (docs/spec.md §2-5), transcribed by multiple
 shooting: decision variables ``e_0..e_N`` and ``u_0..u_{N-1}``, ``e_0`` fixed to the current
 error, the Euler model eq (9) ``e_{k+1} = e_k + T Lcob(e_k + X*) u_k`` (depth ``zc = h / y``)
-as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of ``visibility.py``
-(``margin <= px <= width - margin``, ``margin <= py <= height - margin``, ``y >= y_min``,
-through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: docs/spec.md §3 exactly, the
-stage sum over ``k = 0..N-1`` plus the terminal term.
+as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of
+``visibility.py`` (``margin <= px <= width - margin``, ``margin <= py <= height - margin``, ``y >=
+y_min``, through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: docs/spec.md §3
+exactly, the stage sum over ``k = 0..N-1`` plus the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
 eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of ``mpc.make_cost``), and
@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.cost import trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.mpc import make_cost, violation
@@ -77,7 +77,8 @@ def rollout(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> 
 
 
 def plan_cost(config: ControllerConfig, state: np.ndarray, inputs: np.ndarray) -> float:
-    """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum docs/spec.md §3's terms."""
+    """OUR cost ``J`` of an input plan: simulate eq (9) from ``state``, sum the terms of
+    docs/spec.md §3."""
     e = rollout(config, state, inputs)
     if not np.all(np.isfinite(e)):
         return math.inf
@@ -162,13 +163,12 @@ class IpoptReference:
         nlp = {'x': w, 'p': e0, 'f': J, 'g': ca.vertcat(*g)}
         self._solver = ca.nlpsol('ocp', 'ipopt', nlp, options)
         self._warm_solver = ca.nlpsol('ocp_warm', 'ipopt', nlp, dict(options, **WARM_OPTIONS))
-        self._polish_solver = ca.nlpsol('ocp_polish', 'ipopt', nlp,
-                                        dict(options, **POLISH_OPTIONS))
+        self._polish_solver = ca.nlpsol('ocp_polish', 'ipopt', nlp, dict(options, **POLISH_OPTIONS))
         lbx = -np.inf * np.ones(w.shape[0])
         ubx = np.inf * np.ones(w.shape[0])
         lbu = np.tile(np.asarray(cfg.u_min), N)
         ubu = np.tile(np.asarray(cfg.u_max), N)
-        lbx[self._nE:], ubx[self._nE:] = lbu, ubu
+        lbx[self._nE :], ubx[self._nE :] = lbu, ubu
         if self.image_bounds is not None:
             (xl, xu), (yl, yu) = self._pixel_box(self.image_bounds)
             for k in range(1, N + 1):  # e_0 is the measurement, not a decision
@@ -189,7 +189,10 @@ class IpoptReference:
         self._warm = None
 
     def solve(
-        self, state: np.ndarray, init_inputs: np.ndarray | None = None, start: str = '',
+        self,
+        state: np.ndarray,
+        init_inputs: np.ndarray | None = None,
+        start: str = '',
         local: bool = False,
     ) -> IpoptSolution:
         """Solve at paper ``state``, from ``init_inputs`` (N, 2) or from zero inputs (cold).
@@ -214,23 +217,40 @@ class IpoptReference:
         cfg, N = self.config, self.N
         p = initial_error(cfg, s)
         t0 = time.perf_counter()
-        out = solver(p=p, lbx=self._lbx, ubx=self._ubx, lbg=np.zeros(self._ng),
-                     ubg=np.zeros(self._ng), **init)
+        out = solver(
+            p=p,
+            lbx=self._lbx,
+            ubx=self._ubx,
+            lbg=np.zeros(self._ng),
+            ubg=np.zeros(self._ng),
+            **init,
+        )
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
         w = np.asarray(out['x']).reshape(-1)
         errors = w[: self._nE].reshape(N + 1, 3)
-        raw = w[self._nE:].reshape(N, 2)
+        raw = w[self._nE :].reshape(N, 2)
         inputs = np.clip(raw, cfg.u_min, cfg.u_max)
         cost = plan_cost(cfg, s, inputs)
         ok = bool(stats.get('success', False)) and math.isfinite(cost)
         sol = IpoptSolution(
-            inputs, errors, cost, float(out['f']), elapsed, int(stats.get('iter_count', -1)),
-            ok, str(stats.get('return_status', '')), violation(raw, cfg.u_min, cfg.u_max), start,
+            inputs,
+            errors,
+            cost,
+            float(out['f']),
+            elapsed,
+            int(stats.get('iter_count', -1)),
+            ok,
+            str(stats.get('return_status', '')),
+            violation(raw, cfg.u_min, cfg.u_max),
+            start,
         )
         sol.internal_time_s = float(stats.get('t_wall_total', math.nan))
-        sol.primal_dual = (w, np.asarray(out['lam_x']).reshape(-1),
-                           np.asarray(out['lam_g']).reshape(-1))
+        sol.primal_dual = (
+            w,
+            np.asarray(out['lam_x']).reshape(-1),
+            np.asarray(out['lam_g']).reshape(-1),
+        )
         return sol
 
     def _shifted(self, s: np.ndarray) -> dict:
@@ -265,8 +285,7 @@ class IpoptReference:
         ``local`` (the default) starts at the plan itself; ``local=False`` uses IPOPT's default
         start options, which move inputs at their bounds inside the box first.
         """
-        return self.solve(state, inputs, start='polish' if local else 'polish_default',
-                          local=local)
+        return self.solve(state, inputs, start='polish' if local else 'polish_default', local=local)
 
     def feasible(self, state: np.ndarray, inputs: np.ndarray, tol: float = 1e-6) -> bool:
         """True when the plan meets the input box and, if set, the pixel bounds (to ``tol``)."""
@@ -276,7 +295,7 @@ class IpoptReference:
         if np.any(u > np.asarray(self.config.u_max) + tol):
             return False
         e = rollout(self.config, state, u)
-        lo, hi = self._lbx[3: self._nE], self._ubx[3: self._nE]
+        lo, hi = self._lbx[3 : self._nE], self._ubx[3 : self._nE]
         flat = e[1:].reshape(-1)
         return bool(np.all(flat >= lo - tol) and np.all(flat <= hi + tol))
 

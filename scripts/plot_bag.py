@@ -21,8 +21,8 @@ matplotlib.use('Agg')
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ibvs_ilqg_ros.tools.bag_io import Run, load_run  # noqa: E402
 from ibvs_ilqg_ros.common.conventions import normalized_to_pixel  # noqa: E402
+from ibvs_ilqg_ros.tools.bag_io import Run, load_run  # noqa: E402
 
 
 def sim_time_of(run: Run, recv_s: np.ndarray) -> tuple[np.ndarray, str]:
@@ -37,9 +37,16 @@ def target_pixel(run: Run) -> np.ndarray | None:
     if not len(run.error) or not len(run.feature):
         return None
     by_stamp = {round(s, 6): (px, py) for _, s, px, py in run.feature}
-    t = [(by_stamp[k][0] - ex, by_stamp[k][1] - ey)
-         for k, ex, ey in zip(np.round(run.column('stamp_s'), 6), run.column('ex_px'),
-                              run.column('ey_px'), strict=True) if k in by_stamp]
+    t = [
+        (by_stamp[k][0] - ex, by_stamp[k][1] - ey)
+        for k, ex, ey in zip(
+            np.round(run.column('stamp_s'), 6),
+            run.column('ex_px'),
+            run.column('ey_px'),
+            strict=True,
+        )
+        if k in by_stamp
+    ]
     return np.median(np.asarray(t), axis=0) if t else None
 
 
@@ -48,8 +55,11 @@ def plot_image_plane(run: Run, path: Path) -> None:
     px, py = run.feature[:, 2], run.feature[:, 3]
     if run.image_size is not None:
         w, h = run.image_size
-        ax.add_patch(plt.Rectangle((0, 0), w, h, fill=False, color='0.3', lw=1.5,
-                                   label=f'image border {w} x {h}'))
+        ax.add_patch(
+            plt.Rectangle(
+                (0, 0), w, h, fill=False, color='0.3', lw=1.5, label=f'image border {w} x {h}'
+            )
+        )
     if len(run.truth) and run.K is not None:
         # The true feature through K (eq 1), also where the camera cannot see it.
         tx, ty = normalized_to_pixel(run.truth[:, 2], run.truth[:, 3], run.K)
@@ -76,8 +86,17 @@ def plot_world_path(run: Run, path: Path) -> None:
     x, y, yaw = run.odom[:, 2], run.odom[:, 3], run.odom[:, 4]
     ax.plot(x, y, '-', color='tab:blue', lw=1.2, label='robot (odom)')
     step = max(1, len(x) // 25)
-    ax.quiver(x[::step], y[::step], np.cos(yaw[::step]), np.sin(yaw[::step]), angles='xy',
-              scale=30, width=0.003, color='tab:blue', alpha=0.6)
+    ax.quiver(
+        x[::step],
+        y[::step],
+        np.cos(yaw[::step]),
+        np.sin(yaw[::step]),
+        angles='xy',
+        scale=30,
+        width=0.003,
+        color='tab:blue',
+        alpha=0.6,
+    )
     ax.plot(x[0], y[0], 'o', color='tab:green', ms=8, label='start')
     ax.plot(x[-1], y[-1], 's', color='tab:red', ms=7, label='end')
     ax.set_xlabel('x (m, odom: forward at the start)')

@@ -31,10 +31,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument('--exclude', nargs='+', default=[], metavar='TOPIC', help='never record')
     ap.add_argument('--out', default='bag', help='bag directory to create (must not exist)')
     ap.add_argument('--storage', choices=tuple(STORAGES), default='mcap')
-    ap.add_argument('--version', type=int, choices=BAG_VERSIONS, default=9,
-                    help='rosbag2 metadata version (Jazzy writes 9)')
-    ap.add_argument('--duration', type=float, default=0.0,
-                    help='stop after this many wall seconds (0: until a signal)')
+    ap.add_argument(
+        '--version',
+        type=int,
+        choices=BAG_VERSIONS,
+        default=9,
+        help='rosbag2 metadata version (Jazzy writes 9)',
+    )
+    ap.add_argument(
+        '--duration',
+        type=float,
+        default=0.0,
+        help='stop after this many wall seconds (0: until a signal)',
+    )
     return ap.parse_args(argv)
 
 
@@ -55,8 +64,14 @@ def main(argv: list[str] | None = None) -> int:
     recorder = None
     announced: set[str] = set()
     try:
-        recorder = BagRecorder(node, args.out, topics=args.topics, exclude=args.exclude,
-                               storage=args.storage, version=args.version)
+        recorder = BagRecorder(
+            node,
+            args.out,
+            topics=args.topics,
+            exclude=args.exclude,
+            storage=args.storage,
+            version=args.version,
+        )
         print(f'recording to {args.out} ({args.storage})', file=sys.stderr, flush=True)
         end = time.monotonic() + args.duration if args.duration > 0 else float('inf')
         while stop['signal'] is None and time.monotonic() < end:

@@ -2,8 +2,8 @@
 """Reproduce the paper's simulation (section 4: Table 1, Fig. 5, Fig. 6) with the ROS-free core.
 
 Closed loop: ``MpcController`` plans with the Euler model of eq (9); the plant is the exact
-unicycle in the world (``ibvs_ilqg_ros.common.geometry``), observed through the camera, feature at the
-world origin, camera height h. Runs the paper's cost comparison at N = 20 and the horizon
+unicycle in the world (``ibvs_ilqg_ros.common.geometry``), observed through the camera, feature at
+the world origin, camera height h. Runs the paper's cost comparison at N = 20 and the horizon
 comparison N = 1, 10, 20, 30, each with the box-constrained iLQG and the paper's dual scheme.
 Prints a table like Table 1 (with per-step solve time statistics, the speed benchmark),
 ``--json FILE`` writes the numbers, ``--plots DIR`` the figures (matplotlib, optional extra).
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 
@@ -57,8 +57,10 @@ def scenarios() -> list[tuple[str, dict]]:
         ('lorentzian W2=0.1 N=20', {'cost': 'lorentzian', 'W2': 0.1, 'N': 20}),
         ('quadratic N=20', {'cost': 'quadratic', 'N': 20}),
     ]
-    runs += [(f'lorentzian W2=0.01 N={n}', {'cost': 'lorentzian', 'W2': 0.01, 'N': n})
-             for n in (1, 10, 30)]
+    runs += [
+        (f'lorentzian W2=0.01 N={n}', {'cost': 'lorentzian', 'W2': 0.01, 'N': n})
+        for n in (1, 10, 30)
+    ]
     return runs
 
 
@@ -103,8 +105,9 @@ def summarise(run: Run, bounds: ImageBounds, settle_px: float, settle_deg: float
     px_t = pixels(target, bounds)
     err_px = px - px_t
     err_deg = np.degrees(err[:, 2])
-    inside = ((px[:, 0] >= 0) & (px[:, 0] < bounds.width)
-              & (px[:, 1] >= 0) & (px[:, 1] < bounds.height))
+    inside = (
+        (px[:, 0] >= 0) & (px[:, 0] < bounds.width) & (px[:, 1] >= 0) & (px[:, 1] < bounds.height)
+    )
     ok = (np.max(np.abs(err_px), axis=1) <= settle_px) & (np.abs(err_deg) <= settle_deg)
     settle = None
     if ok[-1]:
@@ -159,26 +162,32 @@ def summarise(run: Run, bounds: ImageBounds, settle_px: float, settle_deg: float
 
 def print_table(records: list[dict], T: float) -> None:
     """A table like the paper's Table 1, one row per run."""
-    head = (f'{"run":<26} {"cons":<4} {"N":>3} {"total s":>8} {"med ms":>7} {"p95 ms":>7} '
-            f'{"cpu med":>7} {"cpu p95":>7} '
-            f'{"it":>4} {"ex":>8} {"ey":>8} {"e deg":>7} {"ex px":>7} {"ey px":>7} '
-            f'{"settle":>6} {"viol":>6} {"fail":>4} {"in view":>7} {"out":>4}')
-    print(f'\nT = {T} s; final errors at the last step; settle = first step after which the '
-          'error stays within the tolerances; ms = solve time per control step (wall, CPU); '
-          'it = median iterations; viol = largest bound excess of a plan before clamping; '
-          'fail = failed solves; out = steps with the feature outside the image')
+    head = (
+        f'{"run":<26} {"cons":<4} {"N":>3} {"total s":>8} {"med ms":>7} {"p95 ms":>7} '
+        f'{"cpu med":>7} {"cpu p95":>7} '
+        f'{"it":>4} {"ex":>8} {"ey":>8} {"e deg":>7} {"ex px":>7} {"ey px":>7} '
+        f'{"settle":>6} {"viol":>6} {"fail":>4} {"in view":>7} {"out":>4}'
+    )
+    print(
+        f'\nT = {T} s; final errors at the last step; settle = first step after which the '
+        'error stays within the tolerances; ms = solve time per control step (wall, CPU); '
+        'it = median iterations; viol = largest bound excess of a plan before clamping; '
+        'fail = failed solves; out = steps with the feature outside the image'
+    )
     print(head)
     print('-' * len(head))
     for r in records:
         e, p = r['final_error'], r['final_error_px']
         settle = '-' if r['settle_step'] is None else str(r['settle_step'])
-        print(f'{r["name"]:<26} {r["constraints"]:<4} {r["N"]:>3} {r["total_s"]:>8.3f} '
-              f'{r["solve_ms"]["median"]:>7.3f} {r["solve_ms"]["p95"]:>7.3f} '
-              f'{r["solve_cpu_ms"]["median"]:>7.3f} {r["solve_cpu_ms"]["p95"]:>7.3f} '
-              f'{r["iterations_median"]:>4.0f} {e[0]:>8.4f} {e[1]:>8.4f} '
-              f'{r["final_error_deg"]:>7.2f} {p[0]:>7.1f} {p[1]:>7.1f} {settle:>6} '
-              f'{r["max_violation_before_clamp"]:>6.3f} {r["failed_solves"]:>4} '
-              f'{str(r["feature_in_view"]):>7} {r["steps_out_of_view"]:>4}')
+        print(
+            f'{r["name"]:<26} {r["constraints"]:<4} {r["N"]:>3} {r["total_s"]:>8.3f} '
+            f'{r["solve_ms"]["median"]:>7.3f} {r["solve_ms"]["p95"]:>7.3f} '
+            f'{r["solve_cpu_ms"]["median"]:>7.3f} {r["solve_cpu_ms"]["p95"]:>7.3f} '
+            f'{r["iterations_median"]:>4.0f} {e[0]:>8.4f} {e[1]:>8.4f} '
+            f'{r["final_error_deg"]:>7.2f} {p[0]:>7.1f} {p[1]:>7.1f} {settle:>6} '
+            f'{r["max_violation_before_clamp"]:>6.3f} {r["failed_solves"]:>4} '
+            f'{str(r["feature_in_view"]):>7} {r["steps_out_of_view"]:>4}'
+        )
 
 
 def plot(runs: list[Run], bounds: ImageBounds, out: Path) -> list[Path]:
@@ -210,8 +219,9 @@ def plot(runs: list[Run], bounds: ImageBounds, out: Path) -> list[Path]:
             c = runs[0].config
             tp = pixels(np.array(c.target), bounds)
             sp = pixels(np.array(START), bounds)
-            ax[0].add_patch(plt.Rectangle((0, 0), bounds.width, bounds.height, fill=False,
-                                          color='k', lw=1.5))
+            ax[0].add_patch(
+                plt.Rectangle((0, 0), bounds.width, bounds.height, fill=False, color='k', lw=1.5)
+            )
             ax[0].plot(*tp, 'k*', ms=12, label='target')
             ax[0].plot(*sp, 'ko', label='start')
             ax[0].invert_yaxis()
@@ -252,20 +262,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--height', type=int, default=480, help='image height (px)')
     p.add_argument('--settle-px', type=float, default=5.0, help='settling tolerance (px)')
     p.add_argument('--settle-deg', type=float, default=1.0, help='settling tolerance (deg)')
-    p.add_argument('--first-order', action='store_true',
-                   help='iLQR: drop the second-order dynamics terms (default: iLQG)')
+    p.add_argument(
+        '--first-order',
+        action='store_true',
+        help='iLQR: drop the second-order dynamics terms (default: iLQG)',
+    )
     p.add_argument('--max-iterations', type=int, default=ControllerConfig.max_iterations)
-    p.add_argument('--start-dx', type=float, default=0.0,
-                   help='shift the start x by this (e.g. 1e-9: how sensitive the loop is)')
+    p.add_argument(
+        '--start-dx',
+        type=float,
+        default=0.0,
+        help='shift the start x by this (e.g. 1e-9: how sensitive the loop is)',
+    )
     p.add_argument('--json', type=Path, help='write the results here')
     p.add_argument('--plots', type=Path, help='write Fig. 5 / Fig. 6 like PNGs to this directory')
     args = p.parse_args(argv)
     if args.steps < 1:
         p.error('--steps must be >= 1')
-    bounds = ImageBounds(fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, width=args.width,
-                         height=args.height, margin=0.0)  # the whole image, as before
-    base = ControllerConfig(T=args.T, second_order=not args.first_order,
-                            max_iterations=args.max_iterations)
+    bounds = ImageBounds(
+        fx=args.fx,
+        fy=args.fy,
+        cx=args.cx,
+        cy=args.cy,
+        width=args.width,
+        height=args.height,
+        margin=0.0,
+    )  # the whole image, as before
+    base = ControllerConfig(
+        T=args.T, second_order=not args.first_order, max_iterations=args.max_iterations
+    )
     runs: list[Run] = []
     records: list[dict] = []
     todo = [(n, kw, c) for c in args.constraints for n, kw in scenarios()]
@@ -274,25 +299,40 @@ def main(argv: list[str] | None = None) -> int:
         print(f'[{i}/{len(todo)}] {name}, {cons} ...', end=' ', file=sys.stderr, flush=True)
         run = simulate(name, cfg, args.steps, args.start_dx)
         rec = summarise(run, bounds, args.settle_px, args.settle_deg)
-        print(f'{rec["total_s"]:.2f} s, final {rec["final_error_deg"]:.2f} deg, '
-              f'{np.hypot(*rec["final_error_px"]):.1f} px', file=sys.stderr, flush=True)
+        print(
+            f'{rec["total_s"]:.2f} s, final {rec["final_error_deg"]:.2f} deg, '
+            f'{np.hypot(*rec["final_error_px"]):.1f} px',
+            file=sys.stderr,
+            flush=True,
+        )
         runs.append(run)
         records.append(rec)
     print_table(records, args.T)
     print()
     for cons in args.constraints:
-        rec = next(r for r in records if r['constraints'] == cons and r['N'] == 20
-                   and r['cost'] == 'lorentzian' and r['W2'] == 0.01)
+        rec = next(
+            r
+            for r in records
+            if r['constraints'] == cons
+            and r['N'] == 20
+            and r['cost'] == 'lorentzian'
+            and r['W2'] == 0.01
+        )
         w, c = rec['solve_ms'], rec['solve_cpu_ms']
-        print(f'speed, {cons}, N = 20, W2 = 0.01, {rec["steps"]} steps: solve per step wall '
-              f'median {w["median"]:.3f} ms, p95 {w["p95"]:.3f}, max {w["max"]:.3f}; '
-              f'CPU median {c["median"]:.3f} ms, p95 {c["p95"]:.3f}, max {c["max"]:.3f}')
+        print(
+            f'speed, {cons}, N = 20, W2 = 0.01, {rec["steps"]} steps: solve per step wall '
+            f'median {w["median"]:.3f} ms, p95 {w["p95"]:.3f}, max {w["max"]:.3f}; '
+            f'CPU median {c["median"]:.3f} ms, p95 {c["p95"]:.3f}, max {c["max"]:.3f}'
+        )
     print('(wall clock on 2 shared cores: noisy; CPU = thread time of the solve)')
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(
-            {'T': args.T, 'steps': args.steps, 'start_dx': args.start_dx, 'runs': records},
-            indent=1))
+        args.json.write_text(
+            json.dumps(
+                {'T': args.T, 'steps': args.steps, 'start_dx': args.start_dx, 'runs': records},
+                indent=1,
+            )
+        )
         print(f'wrote {args.json}')
     if args.plots:
         for path in plot(runs, bounds, args.plots):

@@ -58,8 +58,8 @@ OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set):
 # - lock-step simulated time, so the run is reproducible and independent of the machine's speed;
 # - (the controller's robust mode is its package default: the paper's controller
-#   reaches the target only by letting the feature leave the 640 x 480 image (docs/spec.md §6), where a
-#   camera loses it: `--set controller_node.mode=paper` shows that run);
+#   reaches the target only by letting the feature leave the 640 x 480 image (docs/spec.md §6),
+#   where a camera loses it: `--set controller_node.mode=paper` shows that run);
 # - the controller waits up to 1 s of wall time (not 0.1) for the odometry of each image's
 #   step: on a loaded machine a miss means a step solved with the previous heading, i.e. a
 #   different run. Waiting costs nothing in lock-step.
@@ -74,35 +74,83 @@ DRAIN_S = 0.5  # wall s for the messages in flight to reach the recorder at the 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--out', default='out/demo', help='output folder (default: out/demo)')
-    ap.add_argument('--in-process', action='store_true',
-                    help='run the nodes in this process with one executor')
-    ap.add_argument('--params', action='append', default=[], metavar='FILE',
-                    help='params file(s) (<node_name>: ros__parameters: ...), applied in order')
-    ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
-                    help='one parameter, value read as YAML (e.g. controller_node.N=30)')
+    ap.add_argument(
+        '--in-process', action='store_true', help='run the nodes in this process with one executor'
+    )
+    ap.add_argument(
+        '--params',
+        action='append',
+        default=[],
+        metavar='FILE',
+        help='params file(s) (<node_name>: ros__parameters: ...), applied in order',
+    )
+    ap.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='NODE.PARAM=VALUE',
+        help='one parameter, value read as YAML (e.g. controller_node.N=30)',
+    )
     ap.add_argument('--namespace', default='', help='namespace of every node')
-    ap.add_argument('--remap', action='append', default=[], metavar='FROM:=TO',
-                    help='a remapping given to every node')
-    ap.add_argument('--duration', type=float, default=120.0,
-                    help='stop after this many simulated seconds (default 120)')
-    ap.add_argument('--timeout', type=float, default=900.0,
-                    help='stop after this many wall seconds whatever happens (default 900)')
-    ap.add_argument('--startup-timeout', type=float, default=60.0,
-                    help='wall seconds for every node to appear (default 60)')
+    ap.add_argument(
+        '--remap',
+        action='append',
+        default=[],
+        metavar='FROM:=TO',
+        help='a remapping given to every node',
+    )
+    ap.add_argument(
+        '--duration',
+        type=float,
+        default=120.0,
+        help='stop after this many simulated seconds (default 120)',
+    )
+    ap.add_argument(
+        '--timeout',
+        type=float,
+        default=900.0,
+        help='stop after this many wall seconds whatever happens (default 900)',
+    )
+    ap.add_argument(
+        '--startup-timeout',
+        type=float,
+        default=60.0,
+        help='wall seconds for every node to appear (default 60)',
+    )
     ap.add_argument('--goal-px', type=float, default=1.0, help='goal: pixel error below (px)')
     ap.add_argument('--goal-deg', type=float, default=0.5, help='goal: heading error below (deg)')
-    ap.add_argument('--hold', type=float, default=2.0,
-                    help='goal: held for this many simulated seconds (default 2)')
-    ap.add_argument('--no-stop-at-goal', action='store_true',
-                    help='run the whole --duration even after the goal is held')
+    ap.add_argument(
+        '--hold',
+        type=float,
+        default=2.0,
+        help='goal: held for this many simulated seconds (default 2)',
+    )
+    ap.add_argument(
+        '--no-stop-at-goal',
+        action='store_true',
+        help='run the whole --duration even after the goal is held',
+    )
     ap.add_argument('--storage', choices=tuple(STORAGES), default='mcap')
-    ap.add_argument('--exclude', nargs='+', default=[], metavar='TOPIC',
-                    help='topics not to record (default: record every topic)')
-    ap.add_argument('--stall-timeout', type=float, default=15.0,
-                    help='stop when the controller has been silent for this many wall seconds '
-                         '(e.g. the feature left the image; default 15)')
-    ap.add_argument('--grace', type=float, default=5.0,
-                    help='wall seconds between SIGINT and SIGTERM at shutdown (default 5)')
+    ap.add_argument(
+        '--exclude',
+        nargs='+',
+        default=[],
+        metavar='TOPIC',
+        help='topics not to record (default: record every topic)',
+    )
+    ap.add_argument(
+        '--stall-timeout',
+        type=float,
+        default=15.0,
+        help='stop when the controller has been silent for this many wall seconds '
+        '(e.g. the feature left the image; default 15)',
+    )
+    ap.add_argument(
+        '--grace',
+        type=float,
+        default=5.0,
+        help='wall seconds between SIGINT and SIGTERM at shutdown (default 5)',
+    )
     ap.add_argument('--no-plots', action='store_true', help='skip the plots')
     args = ap.parse_args(argv)
     for name in ('duration', 'timeout', 'startup_timeout', 'stall_timeout', 'grace'):
@@ -201,9 +249,12 @@ def run(args: argparse.Namespace) -> int:
     specs = DEMO_NODES
     try:
         sets = parse_sets(args.set, specs)
-        params = {s.name: node_params(s, [Path(p) for p in args.params], sets.get(s.name),
-                                      base=RUN_DEFAULTS.get(s.name))
-                  for s in specs}
+        params = {
+            s.name: node_params(
+                s, [Path(p) for p in args.params], sets.get(s.name), base=RUN_DEFAULTS.get(s.name)
+            )
+            for s in specs
+        }
     except (ValueError, OSError) as e:
         print(f'run_demo: {e}', file=sys.stderr)
         return 2
@@ -217,8 +268,12 @@ def run(args: argparse.Namespace) -> int:
             p.unlink()
     out.mkdir(parents=True, exist_ok=True)
     node_args = {
-        s.name: ros_args(write_params(out / 'params' / f'{s.name}.yaml', params[s.name]),
-                         use_sim_time=sim_time, namespace=args.namespace, remaps=args.remap)
+        s.name: ros_args(
+            write_params(out / 'params' / f'{s.name}.yaml', params[s.name]),
+            use_sim_time=sim_time,
+            namespace=args.namespace,
+            remaps=args.remap,
+        )
         for s in specs
     }
 
@@ -234,8 +289,14 @@ def run(args: argparse.Namespace) -> int:
     monitor_node = rclpy.create_node('run_demo', context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(monitor_node)
-    monitor = Monitor(monitor_node, out / 'bag', goal, storage=args.storage,
-                      namespace=args.namespace, exclude=args.exclude)
+    monitor = Monitor(
+        monitor_node,
+        out / 'bag',
+        goal,
+        storage=args.storage,
+        namespace=args.namespace,
+        exclude=args.exclude,
+    )
     console.line(f'[run_demo] recording every topic to {out / "bag"} ({args.storage})')
 
     wall_start = time.monotonic()
@@ -301,7 +362,7 @@ def run(args: argparse.Namespace) -> int:
         period = 0.25 if console.tty else 2.0
         while not reason:
             time.sleep(0.02)
-            if (reason := interrupted()):
+            if reason := interrupted():
                 break
             if monitor.held and not args.no_stop_at_goal:
                 reason = 'goal reached and held'
@@ -310,8 +371,10 @@ def run(args: argparse.Namespace) -> int:
             elif time.monotonic() - wall_start > args.timeout:
                 reason = f'--timeout {args.timeout} s of wall time'
             elif monitor.silent_s() > args.stall_timeout:
-                reason = (f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
-                          'see the logs)')
+                reason = (
+                    f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
+                    'see the logs)'
+                )
             if time.monotonic() - last_status >= period:
                 last_status = time.monotonic()
                 console.status(monitor.progress())
@@ -354,22 +417,26 @@ def run(args: argparse.Namespace) -> int:
     for name in dead:
         console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
     run_data = load_run(out / 'bag', args.namespace)
-    summary = summarize(run_data, goal, wall_time_s=wall, nodes_exit=nodes_exit, bag='bag',
-                        namespace=args.namespace)
+    summary = summarize(
+        run_data, goal, wall_time_s=wall, nodes_exit=nodes_exit, bag='bag', namespace=args.namespace
+    )
     ctl = params['controller_node']
     lo, hi = np.asarray(ctl['u_min'], dtype=float), np.asarray(ctl['u_max'], dtype=float)
     cmd = run_data.cmd[:, 1:]
-    summary.update({
-        'mode': 'in-process' if args.in_process else 'processes',
-        'stop_reason': reason,
-        'crashed': dead,
-        'loop_wall_time_s': loop_wall,
-        'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
-        'u_bounds': [lo.tolist(), hi.tolist()],
-        'overrides': {s.name: {**RUN_DEFAULTS.get(s.name, {}), **sets.get(s.name, {})}
-                      for s in specs},
-        'params_files': list(args.params),
-    })
+    summary.update(
+        {
+            'mode': 'in-process' if args.in_process else 'processes',
+            'stop_reason': reason,
+            'crashed': dead,
+            'loop_wall_time_s': loop_wall,
+            'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
+            'u_bounds': [lo.tolist(), hi.tolist()],
+            'overrides': {
+                s.name: {**RUN_DEFAULTS.get(s.name, {}), **sets.get(s.name, {})} for s in specs
+            },
+            'params_files': list(args.params),
+        }
+    )
     (out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
     if not args.no_plots:
         try:
@@ -383,7 +450,8 @@ def run(args: argparse.Namespace) -> int:
         f'[run_demo] converged: {str(summary["converged"]).lower()}  '
         f'sim {summary["sim_time_s"]:.2f} s  wall {wall:.1f} s  steps {summary["steps"]}  '
         f'final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg  '
-        f'-> {out / "summary.json"}')
+        f'-> {out / "summary.json"}'
+    )
     if dead:
         console.line(f'[run_demo] FAILED: crashed node(s): {", ".join(dead)}')
         return 1

@@ -23,9 +23,21 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
     out, md = tmp_path / 'bench.json', tmp_path / 'bench.md'
     proc = subprocess.run(
-        [sys.executable, str(ROOT / 'scripts' / 'bench_solver.py'), '--quick', '--no-robust',
-         '--per-state', '--json', str(out), '--markdown', str(md)],
-        capture_output=True, text=True, timeout=120, cwd=ROOT,
+        [
+            sys.executable,
+            str(ROOT / 'scripts' / 'bench_solver.py'),
+            '--quick',
+            '--no-robust',
+            '--per-state',
+            '--json',
+            str(out),
+            '--markdown',
+            str(md),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(out.read_text())

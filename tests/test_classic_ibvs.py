@@ -5,13 +5,13 @@ import math
 import numpy as np
 import pytest
 
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.classic_ibvs import (
     ClassicIbvs,
     ClassicIbvsConfig,
     interaction_matrix,
     saturate,
 )
-from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.model import continuous
 
 FEATURE = np.zeros(2)
@@ -33,8 +33,7 @@ def test_interaction_matrix_matches_the_model() -> None:
         dt = 1e-6
         xdot = continuous(s, u, H)
         fd = (features(s + dt * xdot) - features(s - dt * xdot)) / (2 * dt)
-        np.testing.assert_allclose(interaction_matrix(s[0], s[1], H) @ u, fd, rtol=1e-6,
-                                   atol=1e-8)
+        np.testing.assert_allclose(interaction_matrix(s[0], s[1], H) @ u, fd, rtol=1e-6, atol=1e-8)
 
 
 def test_zero_input_at_the_target_and_exponential_decay_near_it() -> None:
@@ -52,8 +51,7 @@ def test_zero_input_at_the_target_and_exponential_decay_near_it() -> None:
 
 def test_saturation_keeps_the_direction_and_the_bounds() -> None:
     np.testing.assert_allclose(saturate(np.array([2.0, 1.0]), (-1, -1), (1, 1)), [1.0, 0.5])
-    np.testing.assert_allclose(saturate(np.array([-0.5, 3.0]), (-1, -1), (1, 1)),
-                               [-0.5 / 3, 1.0])
+    np.testing.assert_allclose(saturate(np.array([-0.5, 3.0]), (-1, -1), (1, 1)), [-0.5 / 3, 1.0])
     np.testing.assert_allclose(saturate(np.array([0.2, -0.1]), (-1, -1), (1, 1)), [0.2, -0.1])
     ctrl = ClassicIbvs(ClassicIbvsConfig(u_min=(-0.3, -0.2), u_max=(0.3, 0.2)))
     r = ctrl.solve([0.5, 0.1, 0.0])

@@ -23,17 +23,17 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.supervisor import GoalLatch
+from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 from ibvs_ilqg_ros.nodes.controller_node import (
     ControllerNode,
     build_config,
     feature_filter,
     goal_tolerance,
 )
-from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
-from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-from ibvs_ilqg_ros.core.supervisor import GoalLatch
 from ibvs_sim_ros.nodes.sim_node import SimNode
 
 START = (0.5, 0.1, 0.0)
@@ -65,8 +65,9 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
         states.append(s)
         s = filt.update(s, u)
         e = s - np.array(cfg.target)
-        at_goal = goal.update(float(np.hypot(FX * e[0], FX * e[1])),
-                              math.degrees(abs(conventions.wrap_angle(e[2]))))
+        at_goal = goal.update(
+            float(np.hypot(FX * e[0], FX * e[1])), math.degrees(abs(conventions.wrap_angle(e[2])))
+        )
         u = np.zeros(2) if at_goal else mpc.solve(s).u
         pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
     return np.array(states)
@@ -75,18 +76,28 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
 class Loop:
     """The three nodes and a recorder in one SingleThreadedExecutor."""
 
-    def __init__(self, ctx, lockstep_timeout: float, controller: dict | None = None,
-                 sim: dict | None = None) -> None:
+    def __init__(
+        self, ctx, lockstep_timeout: float, controller: dict | None = None, sim: dict | None = None
+    ) -> None:
         sim_time = Parameter('use_sim_time', value=True)
-        self.sim = SimNode(context=ctx, parameter_overrides=[
-            Parameter('mode', value='lockstep'),
-            Parameter('lockstep_timeout', value=lockstep_timeout),
-            *(Parameter(k, value=v) for k, v in (sim or {}).items())])
+        self.sim = SimNode(
+            context=ctx,
+            parameter_overrides=[
+                Parameter('mode', value='lockstep'),
+                Parameter('lockstep_timeout', value=lockstep_timeout),
+                *(Parameter(k, value=v) for k, v in (sim or {}).items()),
+            ],
+        )
         self.perception = PerceptionNode(context=ctx, parameter_overrides=[sim_time])
         # a generous odometry wait: a loaded machine must not change which odometry is used
-        self.controller = ControllerNode(context=ctx, parameter_overrides=[
-            sim_time, Parameter('sync_timeout', value=1.0),
-            *(Parameter(k, value=v) for k, v in (controller or {}).items())])
+        self.controller = ControllerNode(
+            context=ctx,
+            parameter_overrides=[
+                sim_time,
+                Parameter('sync_timeout', value=1.0),
+                *(Parameter(k, value=v) for k, v in (controller or {}).items()),
+            ],
+        )
         self.io = rclpy.create_node('closed_loop_io', context=ctx)
         self.cmds: list[Twist] = []
         self.truth: list[PointStamped] = []
@@ -178,8 +189,12 @@ def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
     stop the robot instead of jittering; the filtered error the node uses varies less than the
     measured feature."""
     steps = 200
-    loop = Loop(rclpy_context, lockstep_timeout=10.0, controller={'mode': 'robust'},
-                sim={'noise_sigma': 10.0, 'seed': 3})
+    loop = Loop(
+        rclpy_context,
+        lockstep_timeout=10.0,
+        controller={'mode': 'robust'},
+        sim={'noise_sigma': 10.0, 'seed': 3},
+    )
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
         at_goal = loop.controller._goal.at_goal

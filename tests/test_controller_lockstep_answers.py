@@ -28,26 +28,34 @@ STEPS = 40
 
 def test_every_feature_is_answered_at_the_goal_while_regulating(rclpy_context):
     sim_time = Parameter('use_sim_time', value=True)
-    sim = SimNode(context=rclpy_context, parameter_overrides=[
-        sim_time,
-        Parameter('mode', value='lockstep'),
-        Parameter('lockstep_timeout', value=1.0),
-        Parameter('initial_state', value=list(TARGET)),
-        Parameter('noise_sigma', value=4.0),
-        Parameter('seed', value=3),
-    ])
+    sim = SimNode(
+        context=rclpy_context,
+        parameter_overrides=[
+            sim_time,
+            Parameter('mode', value='lockstep'),
+            Parameter('lockstep_timeout', value=1.0),
+            Parameter('initial_state', value=list(TARGET)),
+            Parameter('noise_sigma', value=4.0),
+            Parameter('seed', value=3),
+        ],
+    )
     perception = PerceptionNode(context=rclpy_context, parameter_overrides=[sim_time])
-    controller = ControllerNode(context=rclpy_context, parameter_overrides=[
-        sim_time,
-        Parameter('stop_at_goal', value=False),
-        Parameter('sync_timeout', value=1.0),
-    ])
+    controller = ControllerNode(
+        context=rclpy_context,
+        parameter_overrides=[
+            sim_time,
+            Parameter('stop_at_goal', value=False),
+            Parameter('sync_timeout', value=1.0),
+        ],
+    )
     io = Node('answers_probe', context=rclpy_context)
     features: list[int] = []
     cmds: list[Twist] = []
     io.create_subscription(
-        PointStamped, conventions.FEATURE,
-        lambda m: features.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec), 100,
+        PointStamped,
+        conventions.FEATURE,
+        lambda m: features.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec),
+        100,
     )
     io.create_subscription(Twist, conventions.CMD_VEL, cmds.append, 100)
     nodes = [sim, perception, controller, io]

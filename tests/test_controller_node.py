@@ -19,9 +19,9 @@ from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
 from ibvs_ilqg_ros.core.mpc import MpcResult
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
+from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -50,7 +50,9 @@ class Rig:
         self.io.create_subscription(Twist, conventions.CMD_VEL, self.cmds.append, 100)
         self.io.create_subscription(Path, conventions.PREDICTED_PATH, self.paths.append, 100)
         self.io.create_subscription(Float64MultiArray, conventions.ERROR, self.errors.append, 100)
-        self.io.create_subscription(DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100)
+        self.io.create_subscription(
+            DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100
+        )
         self.executor = SingleThreadedExecutor(context=ctx)
         self.executor.add_node(self.node)
         self.executor.add_node(self.io)
@@ -134,16 +136,30 @@ def u_of(cmd: Twist) -> np.ndarray:
 
 
 def assert_safe(cmd: Twist) -> None:
-    for v in (cmd.linear.x, cmd.linear.y, cmd.linear.z, cmd.angular.x, cmd.angular.y,
-              cmd.angular.z):
+    for v in (
+        cmd.linear.x,
+        cmd.linear.y,
+        cmd.linear.z,
+        cmd.angular.x,
+        cmd.angular.y,
+        cmd.angular.z,
+    ):
         assert math.isfinite(v)
     assert abs(cmd.linear.x) <= 1.0 and abs(cmd.angular.z) <= 1.0
     assert cmd.linear.y == cmd.linear.z == cmd.angular.x == cmd.angular.y == 0.0
 
 
 # ControllerConfig fields that only robust mode's solve reads (mpc._solve_box, _second_guess)
-ROBUST_ONLY = {'al_mu', 'al_phi', 'al_iterations', 'al_inner_iterations', 'second_guess',
-               'stall_px', 'guess_iterations', 'step_iterations'}
+ROBUST_ONLY = {
+    'al_mu',
+    'al_phi',
+    'al_iterations',
+    'al_inner_iterations',
+    'second_guess',
+    'stall_px',
+    'guess_iterations',
+    'step_iterations',
+}
 
 
 def test_defaults_are_the_papers():
@@ -160,7 +176,11 @@ def test_defaults_are_the_papers():
     # the default mode runs the robust preset over those values
     robust = build_config(defaults, defaults)
     assert (robust.mode, robust.constraints, robust.WN, robust.max_iterations) == (
-        'robust', 'box', 2000.0, 30)
+        'robust',
+        'box',
+        2000.0,
+        30,
+    )
     assert robust.second_guess is True
     assert (robust.N, robust.T, robust.W1, robust.Rw) == (20, 0.15, (1.0, 3.0, 0.5), (0.05, 0.05))
     # paper mode, one parameter away, is exactly the paper's
@@ -177,8 +197,9 @@ def test_defaults_are_the_papers():
     assert cfg.u_min == (-1.0, -1.0) and cfg.u_max == (1.0, 1.0)
     assert cfg.target == pytest.approx(TARGET)
     # the pixel target of the config file is the normalised one through the paper's K
-    pixel = build_config({**defaults, 'target_type': 'pixel'}, defaults,
-                         conventions.camera_matrix(*PAPER_K))
+    pixel = build_config(
+        {**defaults, 'target_type': 'pixel'}, defaults, conventions.camera_matrix(*PAPER_K)
+    )
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
 
 
@@ -197,8 +218,13 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
     paper_box = build_config({**defaults, 'mode': 'paper', 'constraints': 'box'}, defaults)
     assert (paper_box.mode, paper_box.constraints, paper_box.WN) == ('paper', 'box', 2.0)
     # the robust knobs reach the core, both ways (second_guess is robust's own value in the file)
-    knobs = {'second_guess': False, 'stall_px': 12.0, 'guess_iterations': 7,
-             'al_inner_iterations': 4, 'step_iterations': 60}
+    knobs = {
+        'second_guess': False,
+        'stall_px': 12.0,
+        'guess_iterations': 7,
+        'al_inner_iterations': 4,
+        'step_iterations': 60,
+    }
     tuned = build_config({**defaults, **knobs}, defaults)
     assert {k: getattr(tuned, k) for k in knobs} == knobs and tuned.mode == 'robust'
     assert build_config(defaults, defaults).second_guess is True
@@ -210,12 +236,17 @@ def test_startup_refuses_bad_parameters(rclpy_context):
     with pytest.raises(ParameterException, match='T out of range'):  # the descriptor's range
         ControllerNode(context=rclpy_context, parameter_overrides=[Parameter('T', value=-0.1)])
     with pytest.raises(ValueError, match='trigger'):  # choices, by ros_params.check
-        ControllerNode(context=rclpy_context,
-                       parameter_overrides=[Parameter('trigger', value='sometimes')])
+        ControllerNode(
+            context=rclpy_context, parameter_overrides=[Parameter('trigger', value='sometimes')]
+        )
     with pytest.raises(ValueError, match='u_min'):  # each in range, inconsistent together
-        ControllerNode(context=rclpy_context,
-                       parameter_overrides=[Parameter('u_min', value=[0.5, -1.0]),
-                                            Parameter('u_max', value=[0.2, 1.0])])
+        ControllerNode(
+            context=rclpy_context,
+            parameter_overrides=[
+                Parameter('u_min', value=[0.5, -1.0]),
+                Parameter('u_max', value=[0.2, 1.0]),
+            ],
+        )
 
 
 def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
@@ -235,7 +266,8 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
     np.testing.assert_allclose(err.data[1:4], np.subtract(START, TARGET), atol=1e-9)
     np.testing.assert_allclose(err.data[4:6], [-542.5 * 0.5, -542.5 * -0.25], atol=1e-6)
     assert err.data[0] == pytest.approx(
-        path.header.stamp.sec + path.header.stamp.nanosec * 1e-9, abs=1e-6)
+        path.header.stamp.sec + path.header.stamp.nanosec * 1e-9, abs=1e-6
+    )
     assert err.data[8] >= 1 and err.data[6] > 0.0
     status = rig.last_status()
     assert status.level == DiagnosticStatus.OK and status.message == 'controlling'
@@ -245,8 +277,14 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
 
 @pytest.mark.parametrize(
     'state',
-    [(-1.5, 0.9, -3.0), (1.5, 0.01, 3.1), (0.0, 5.0, 0.0), (0.59, 0.44, 2.0), (-0.6, 0.001, -2.5),
-     (0.0, 0.35, math.pi / 4 + math.pi)],
+    [
+        (-1.5, 0.9, -3.0),
+        (1.5, 0.01, 3.1),
+        (0.0, 5.0, 0.0),
+        (0.59, 0.44, 2.0),
+        (-0.6, 0.001, -2.5),
+        (0.0, 0.35, math.pi / 4 + math.pi),
+    ],
 )
 def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state):
     rig = Rig(rclpy_context)
@@ -261,8 +299,12 @@ def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state)
 def test_bad_features_give_zero_without_crashing(rig):
     rig.camera_info()
     rig.step(START)
-    for state in [(0.1, -0.2, 0.0), (float('nan'), 0.2, 0.0), (0.1, float('inf'), 0.0),
-                  (0.1, 0.0, 0.0)]:
+    for state in [
+        (0.1, -0.2, 0.0),
+        (float('nan'), 0.2, 0.0),
+        (0.1, float('inf'), 0.0),
+        (0.1, 0.0, 0.0),
+    ]:
         cmd = rig.step(state)
         assert_safe(cmd)
         assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
@@ -298,8 +340,7 @@ def test_normalized_input(rclpy_context):
         cmd = rig.step(START, normalized=True)
         assert_safe(cmd)
         assert cmd.linear.x > 0.1
-        np.testing.assert_allclose(rig.errors[-1].data[1:4], np.subtract(START, TARGET),
-                                   atol=1e-12)
+        np.testing.assert_allclose(rig.errors[-1].data[1:4], np.subtract(START, TARGET), atol=1e-12)
     finally:
         rig.close()
 
@@ -348,10 +389,20 @@ def test_feature_loss_sends_one_zero_then_holds_until_it_returns(rig):
 
 def failing_result(N: int = 20) -> MpcResult:
     nan = np.full(2, np.nan)
-    return MpcResult(u=np.zeros(2), u_unclamped=nan, states=np.full((N + 1, 3), np.nan),
-                     inputs=np.full((N, 2), np.nan), cost=math.inf, iterations=3,
-                     regularization=1e10, max_violation=0.0, converged=False, success=False,
-                     solve_time_s=0.001, message='forced failure (test)')
+    return MpcResult(
+        u=np.zeros(2),
+        u_unclamped=nan,
+        states=np.full((N + 1, 3), np.nan),
+        inputs=np.full((N, 2), np.nan),
+        cost=math.inf,
+        iterations=3,
+        regularization=1e10,
+        max_violation=0.0,
+        converged=False,
+        success=False,
+        solve_time_s=0.001,
+        message='forced failure (test)',
+    )
 
 
 def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
@@ -412,17 +463,24 @@ def test_runtime_parameter_changes(rig):
     rig.camera_info()
     rig.step(START)
     # accepted: the target moves at the next solve
-    res = rig.node.set_parameters([Parameter('target_theta', value=0.3),
-                                   Parameter('target_x', value=0.1)])
+    res = rig.node.set_parameters(
+        [Parameter('target_theta', value=0.3), Parameter('target_x', value=0.1)]
+    )
     assert all(r.successful for r in res)
     rig.step(START)
     assert rig.node._mpc.config.target == pytest.approx((0.1, 0.35, 0.3))
-    np.testing.assert_allclose(rig.errors[-1].data[1:4], np.subtract(START, (0.1, 0.35, 0.3)),
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        rig.errors[-1].data[1:4], np.subtract(START, (0.1, 0.35, 0.3)), atol=1e-12
+    )
     # rejected with a reason, nothing changes
-    for name, value, why in [('N', 0, 'N'), ('target_y', -0.2, 'target_y'),
-                             ('u_max', [-2.0, 1.0], 'u_min'), ('Rw', [0.05], 'Rw'),
-                             ('cost', 'cubic', 'cost'), ('resume_tolerance_px', 0.1, 'resume')]:
+    for name, value, why in [
+        ('N', 0, 'N'),
+        ('target_y', -0.2, 'target_y'),
+        ('u_max', [-2.0, 1.0], 'u_min'),
+        ('Rw', [0.05], 'Rw'),
+        ('cost', 'cubic', 'cost'),
+        ('resume_tolerance_px', 0.1, 'resume'),
+    ]:
         res = rig.node.set_parameters([Parameter(name, value=value)])
         assert not res[0].successful and why in res[0].reason, (name, res[0].reason)
     res = rig.node.set_parameters([Parameter('input', value='normalized')])
@@ -449,15 +507,17 @@ def test_runtime_parameter_changes(rig):
     assert 'robust' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
 
 
-@pytest.mark.parametrize('rig', [{'target_type': 'pixel', 'target_px': 300.0,
-                                  'target_py': 100.0}], indirect=True)
+@pytest.mark.parametrize(
+    'rig', [{'target_type': 'pixel', 'target_px': 300.0, 'target_py': 100.0}], indirect=True
+)
 def test_pixel_target_through_camera_info(rig):
     rig.camera_info()
     rig.step(START)
     x, y = conventions.pixel_to_normalized(300.0, 100.0, rig.K)
     assert rig.node._mpc.config.target == pytest.approx((x, y, math.pi / 4))
-    assert rig.errors[-1].data[4] == pytest.approx(conventions.normalized_to_pixel(*START[:2], rig.K)[0]
-                                                   - 300.0)
+    assert rig.errors[-1].data[4] == pytest.approx(
+        conventions.normalized_to_pixel(*START[:2], rig.K)[0] - 300.0
+    )
     # a pixel target above the horizon is refused with the reason
     res = rig.node.set_parameters([Parameter('target_py', value=400.0)])
     assert not res[0].successful and 'target' in res[0].reason
@@ -559,8 +619,12 @@ def test_works_on_a_multithreaded_executor(rclpy_context):
 def test_feature_filter_averages_noisy_features(rclpy_context, gain):
     """Noisy features of a robot standing at the target: the state the node uses (ibvs/error)
     varies far less than the measurement with the default gain 0.1, and is it with gain 1."""
-    wide = {'goal_tolerance_px': 20.0, 'goal_tolerance_deg': 5.0,  # always at the goal: u = 0
-            'resume_tolerance_px': 50.0, 'resume_tolerance_deg': 10.0}
+    wide = {
+        'goal_tolerance_px': 20.0,
+        'goal_tolerance_deg': 5.0,  # always at the goal: u = 0
+        'resume_tolerance_px': 50.0,
+        'resume_tolerance_deg': 10.0,
+    }
     rig = Rig(rclpy_context, {**wide, 'filter_gain': [gain] * 3})
     try:
         assert rig.node.get_parameter('filter_predict').value is True  # the default

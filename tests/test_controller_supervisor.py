@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.core import supervisor as sv
 from ibvs_ilqg_ros.common.geometry import Pose, integrate_unicycle, odom_pose
+from ibvs_ilqg_ros.core import supervisor as sv
 from ibvs_ilqg_ros.core.plan_path import arc, plan_poses
 
 U_MIN, U_MAX = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
@@ -100,8 +100,7 @@ def test_plan_path_arcs_match_the_simulator_world(v, w):
         pose = integrate_unicycle(pose, v, w, 0.15)
         x, y, yaw = odom_pose(pose, origin)
         np.testing.assert_allclose(poses[k + 1, :2], (x, y), atol=1e-12)
-        assert math.isclose(math.remainder(poses[k + 1, 2] - yaw, 2 * math.pi), 0.0,
-                            abs_tol=1e-12)
+        assert math.isclose(math.remainder(poses[k + 1, 2] - yaw, 2 * math.pi), 0.0, abs_tol=1e-12)
 
 
 def test_plan_path_signs():

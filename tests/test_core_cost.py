@@ -1,4 +1,5 @@
-"""The costs of docs/spec.md §3: analytic gradients and exact Hessians against central differences."""
+"""The costs of docs/spec.md §3: analytic gradients and exact Hessians against central
+differences."""
 
 import math
 
@@ -94,7 +95,7 @@ def test_lorentzian_values_are_the_papers_formula() -> None:
 
 
 def test_lorentzian_terminal_hessian_is_indefinite_in_the_middle_range() -> None:
-    """The reason the solver regularises Q_uu (docs/spec.md §3): eigenvalue < 0 along the gradient."""
+    """Why the solver regularises Q_uu (docs/spec.md §3): eigenvalue < 0 along the gradient."""
     c = LorentzianCost((1.0, 3.0, 0.5), (0.05, 0.05), 0.01, 0.001, 2.0)
     assert np.min(np.linalg.eigvalsh(c.terminal(np.array([0.1, 0.05, 0.2])).lee)) < 0.0
     assert np.min(np.linalg.eigvalsh(c.terminal(np.array([2.0, 1.0, 1.0])).lee)) > 0.0

@@ -1,4 +1,5 @@
-"""The iLQG solver (docs/spec.md §4-5): LQ backward pass = Riccati, monotone cost, box QP and bounds."""
+"""The iLQG solver (docs/spec.md §4-5): LQ backward pass = Riccati, monotone cost, box QP and
+bounds."""
 
 import math
 
@@ -59,8 +60,13 @@ class QuadraticTest:
         self.Q, self.R, self.S, self.q, self.r, self.P = Q, R, S, q, r, P
 
     def stage_value(self, e, u):
-        return (np.einsum('ki,ij,kj->k', e, self.Q, e) + np.einsum('ki,ij,kj->k', u, self.R, u)
-                + 2 * np.einsum('ki,ij,kj->k', u, self.S, e) + e @ self.q + u @ self.r)
+        return (
+            np.einsum('ki,ij,kj->k', e, self.Q, e)
+            + np.einsum('ki,ij,kj->k', u, self.R, u)
+            + 2 * np.einsum('ki,ij,kj->k', u, self.S, e)
+            + e @ self.q
+            + u @ self.r
+        )
 
     def terminal_value(self, e):
         return float(e @ self.P @ e)
@@ -99,8 +105,11 @@ def test_lq_backward_pass_equals_discrete_riccati(seed: int) -> None:
     N = 15
     e, u = np.zeros((N + 1, 3)), np.zeros((N, 2))
     bp = backward_pass(
-        np.broadcast_to(A, (N, 3, 3)).copy(), np.broadcast_to(B, (N, 3, 2)).copy(),
-        c.stage(e[:-1], u), c.terminal(e[-1]), mu=0.0,
+        np.broadcast_to(A, (N, 3, 3)).copy(),
+        np.broadcast_to(B, (N, 3, 2)).copy(),
+        c.stage(e[:-1], u),
+        c.terminal(e[-1]),
+        mu=0.0,
     )
     assert isinstance(bp, BackwardResult)
     _, K = bp.gains()
@@ -137,7 +146,7 @@ def test_one_iteration_solves_an_lq_problem_exactly(seed: int) -> None:
     gs = np.zeros(2 * N)
     for k in range(N):
         Ek = np.zeros((2, 2 * N))
-        Ek[:, 2 * k:2 * k + 2] = np.eye(2)
+        Ek[:, 2 * k : 2 * k + 2] = np.eye(2)
         X, x0 = Gam[k], Phi[k] @ e0
         Hs += X.T @ c.Q @ X + Ek.T @ c.R @ Ek + Ek.T @ c.S @ X + X.T @ c.S.T @ Ek
         gs += X.T @ c.Q @ x0 + Ek.T @ c.S @ x0 + 0.5 * (X.T @ c.q + Ek.T @ c.r)
@@ -154,8 +163,9 @@ def paper_problem(N: int = 20) -> tuple[ErrorModel, object]:
 
 def random_states(seed: int, n: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
-    X = np.column_stack((rng.uniform(-0.6, 0.6, n), rng.uniform(0.1, 0.6, n),
-                         rng.uniform(-1.5, 1.5, n)))
+    X = np.column_stack(
+        (rng.uniform(-0.6, 0.6, n), rng.uniform(0.1, 0.6, n), rng.uniform(-1.5, 1.5, n))
+    )
     return [x - np.array(CFG.target) for x in X]
 
 
@@ -227,8 +237,9 @@ def test_forward_pass_with_zero_step_reproduces_the_trajectory() -> None:
     e0 = random_states(12, 1)[0]
     us = np.random.default_rng(12).uniform(-1, 1, (20, 2))
     es = rollout(model, e0, us)
-    bp = backward_pass(*model.jacobians(es[:-1], us), cost.stage(es[:-1], us),
-                       cost.terminal(es[-1]), mu=1.0)
+    bp = backward_pass(
+        *model.jacobians(es[:-1], us), cost.stage(es[:-1], us), cost.terminal(es[-1]), mu=1.0
+    )
     assert isinstance(bp, BackwardResult)
     es2, us2 = forward_pass(model, e0, es.tolist(), us.tolist(), bp, 0.0)
     np.testing.assert_allclose(es2, es, atol=1e-14)
@@ -251,8 +262,17 @@ def test_indefinite_q_uu_is_refused_then_regularised() -> None:
     assert isinstance(backward_pass(*args, 1e3), BackwardResult)
     # the solver regularises its way through a concave input cost bounded by the box: from
     # interior inputs its first step needs mu > -min_eig (at mu = 0 the pass is refused) ...
-    one = solve(model, _Concave(cost), e0, us, make_settings(CFG.replace(max_iterations=1)),
-                0.0, 1.0, CFG.u_min, CFG.u_max)
+    one = solve(
+        model,
+        _Concave(cost),
+        e0,
+        us,
+        make_settings(CFG.replace(max_iterations=1)),
+        0.0,
+        1.0,
+        CFG.u_min,
+        CFG.u_max,
+    )
     assert one.success and one.accepted == 1 and one.mu > 0.0
     # ... and it converges inside the box (inputs held on their bounds then need no mu)
     res = solve(model, _Concave(cost), e0, us, make_settings(CFG), 0.0, 1.0, CFG.u_min, CFG.u_max)
@@ -289,8 +309,11 @@ def test_second_order_ilqg_reaches_the_same_optimum_as_ilqr() -> None:
     us = np.zeros((10, 2))
     out = []
     for second in (False, True):
-        s = make_settings(CFG.replace(N=10, max_iterations=200, second_order=second,
-                                      tol_cost=1e-14, tol_grad=1e-10))
+        s = make_settings(
+            CFG.replace(
+                N=10, max_iterations=200, second_order=second, tol_cost=1e-14, tol_grad=1e-10
+            )
+        )
         out.append(solve(model, cost, e0, us, s, 0.0, 1.0, CFG.u_min, CFG.u_max))
     assert all(r.success for r in out)
     assert out[0].cost == pytest.approx(out[1].cost, rel=1e-7)
@@ -317,8 +340,9 @@ def test_indefinite_q_uu_along_an_input_held_at_its_bound_needs_no_regularisatio
     lu = np.tile([-3.0, 0.5], (n, 1))  # the gradient wants v larger than its bound
 
     def stage(lu):
-        return StageDerivatives(np.zeros(n), np.zeros((n, 3)), lu, np.zeros((n, 3, 3)), luu,
-                                np.zeros((n, 2, 3)))
+        return StageDerivatives(
+            np.zeros(n), np.zeros((n, 3)), lu, np.zeros((n, 3, 3)), luu, np.zeros((n, 2, 3))
+        )
 
     terminal = TerminalDerivatives(0.0, np.zeros(3), np.eye(3))
     us = np.tile([1.0, 0.0], (n, 1))  # v on its upper bound
@@ -331,13 +355,15 @@ def test_indefinite_q_uu_along_an_input_held_at_its_bound_needs_no_regularisatio
     assert k[-1, 1] == pytest.approx(-0.5 / (1.0 + 0.01))  # free w: its Newton step
     assert bp.n_clamped == n
     inwards = lu * np.array([-1.0, 1.0])  # the gradient pushes v back into the box
-    assert isinstance(backward_pass(fe, fu, stage(inwards), terminal, 0.0, us, lo, hi),
-                      NotPositiveDefinite)
+    assert isinstance(
+        backward_pass(fe, fu, stage(inwards), terminal, 0.0, us, lo, hi), NotPositiveDefinite
+    )
 
 
 def _projected_gradient(model, cost, e0, us, lo, hi, eps=1e-6) -> np.ndarray:
     """Central-difference gradient of J over the inputs, zero where an input sits on a bound
     and the gradient pushes it outwards (the KKT residual of the box-constrained problem)."""
+
     def J(u):
         return trajectory_cost(cost, rollout(model, e0, u), u)
 
@@ -360,8 +386,7 @@ def test_box_ilqg_converges_to_a_kkt_point_from_cold_starts() -> None:
     model, cost = paper_problem()
     settings = make_settings(CFG.replace(max_iterations=60))
     for e0 in random_states(21, 16):
-        res = solve(model, cost, e0, np.zeros((20, 2)), settings, 0.0, 1.0,
-                    CFG.u_min, CFG.u_max)
+        res = solve(model, cost, e0, np.zeros((20, 2)), settings, 0.0, 1.0, CFG.u_min, CFG.u_max)
         assert res.success and res.converged, res.message
         pg = _projected_gradient(model, cost, e0, res.inputs, CFG.u_min, CFG.u_max)
         assert np.max(np.abs(pg)) < 1e-3 * max(1.0, abs(res.cost)), (e0, res.message)

@@ -1,4 +1,5 @@
-"""The IBVS error model (docs/spec.md §2, eqs 6-9): derivatives, Euler vs continuous, and the geometry."""
+"""The IBVS error model (docs/spec.md §2, eqs 6-9): derivatives, Euler vs continuous, and the
+geometry."""
 
 import math
 

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
 
 START = np.array([0.5, 0.1, 0.0])
@@ -55,8 +55,15 @@ def test_heading_error_is_wrapped() -> None:
 
 
 @pytest.mark.parametrize(
-    'state', [(0.1, 0.0, 0.0), (0.1, -0.3, 0.0), (math.nan, 0.2, 0.0), (0.0, 0.2, math.inf),
-              (0.1, 0.2), 'abc']
+    'state',
+    [
+        (0.1, 0.0, 0.0),
+        (0.1, -0.3, 0.0),
+        (math.nan, 0.2, 0.0),
+        (0.0, 0.2, math.inf),
+        (0.1, 0.2),
+        'abc',
+    ],
 )
 def test_invalid_state_raises(state: object) -> None:
     with pytest.raises(ValueError):

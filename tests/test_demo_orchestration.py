@@ -14,10 +14,14 @@ SIM, PERCEPTION, CONTROLLER = DEMO_NODES
 
 
 def test_parse_sets_reads_yaml_values_and_names_bad_items():
-    sets = parse_sets(['controller_node.N=30', 'controller_node.u_max=[0.5, 0.5]',
-                       'sim_node.mode=lockstep'], DEMO_NODES)
-    assert sets == {'controller_node': {'N': 30, 'u_max': [0.5, 0.5]},
-                    'sim_node': {'mode': 'lockstep'}}
+    sets = parse_sets(
+        ['controller_node.N=30', 'controller_node.u_max=[0.5, 0.5]', 'sim_node.mode=lockstep'],
+        DEMO_NODES,
+    )
+    assert sets == {
+        'controller_node': {'N': 30, 'u_max': [0.5, 0.5]},
+        'sim_node': {'mode': 'lockstep'},
+    }
     with pytest.raises(ValueError, match='unknown node'):
         parse_sets(['robot.N=3'], DEMO_NODES)
     with pytest.raises(ValueError, match='node.param=value'):
@@ -28,8 +32,14 @@ def test_node_params_precedence_installed_base_file_set(tmp_path):
     installed = node_params(CONTROLLER)
     assert installed['N'] == 20 and installed['T'] == 0.15  # the package's config file
     f = tmp_path / 'p.yaml'
-    f.write_text(yaml.safe_dump({'controller_node': {'ros__parameters': {'N': 25, 'W2': 0.1}},
-                                 'sim_node': {'ros__parameters': {'rate': 5.0}}}))
+    f.write_text(
+        yaml.safe_dump(
+            {
+                'controller_node': {'ros__parameters': {'N': 25, 'W2': 0.1}},
+                'sim_node': {'ros__parameters': {'rate': 5.0}},
+            }
+        )
+    )
     p = node_params(CONTROLLER, [f], {'N': 30}, base={'N': 10, 'WN': 3.0})
     assert (p['N'], p['W2'], p['WN'], p['T']) == (30, 0.1, 3.0, 0.15)
     assert node_params(SIM, [f])['rate'] == 5.0
@@ -45,10 +55,20 @@ def test_node_params_refuses_unknown_names(tmp_path):
 
 
 def test_ros_args(tmp_path):
-    args = ros_args(tmp_path / 'x.yaml', use_sim_time=True, namespace='robot1/',
-                    remaps=['cmd_vel:=cmd'])
-    assert args == ['--ros-args', '--params-file', str(tmp_path / 'x.yaml'),
-                    '-p', 'use_sim_time:=true', '-r', '__ns:=/robot1', '-r', 'cmd_vel:=cmd']
+    args = ros_args(
+        tmp_path / 'x.yaml', use_sim_time=True, namespace='robot1/', remaps=['cmd_vel:=cmd']
+    )
+    assert args == [
+        '--ros-args',
+        '--params-file',
+        str(tmp_path / 'x.yaml'),
+        '-p',
+        'use_sim_time:=true',
+        '-r',
+        '__ns:=/robot1',
+        '-r',
+        'cmd_vel:=cmd',
+    ]
     assert '-p' not in ros_args(tmp_path / 'x.yaml', use_sim_time=False)
     with pytest.raises(ValueError, match='from:=to'):
         ros_args(tmp_path / 'x.yaml', use_sim_time=False, remaps=['cmd_vel'])

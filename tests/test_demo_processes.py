@@ -44,8 +44,11 @@ def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
 
 
 def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
-    monkeypatch.setattr(orchestration, 'node_command',
-                        lambda spec: [sys.executable, '-c', 'print("bye"); raise SystemExit(3)'])
+    monkeypatch.setattr(
+        orchestration,
+        'node_command',
+        lambda spec: [sys.executable, '-c', 'print("bye"); raise SystemExit(3)'],
+    )
     p = NodeProcess(SPEC, [], tmp_path, Console())
     p.proc.wait(timeout=10)
     assert p.crashed() and p.poll() == 3
@@ -81,8 +84,9 @@ def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
 
     executor = SingleThreadedExecutor(context=rclpy_context)
     inproc = InProcess(executor, Console())
-    monkeypatch.setattr('run_demo.create_in_process',
-                        lambda spec, args, context: Faulty(context=context))
+    monkeypatch.setattr(
+        'run_demo.create_in_process', lambda spec, args, context: Faulty(context=context)
+    )
     try:
         inproc.add(SPEC, [], rclpy_context)
         inproc.start()

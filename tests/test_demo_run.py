@@ -23,16 +23,35 @@ from rosbags.rosbag2 import Reader
 from ibvs_ilqg_ros.tools.bag_io import load_run
 
 SCRIPT = REPO / 'scripts' / 'run_demo.py'
-LOOP_TOPICS = {'/camera/image_raw', '/camera/camera_info', '/odom', '/feature', '/cmd_vel',
-               '/ibvs/error', '/ibvs/predicted_path', '/sim/ground_truth', '/clock'}
+LOOP_TOPICS = {
+    '/camera/image_raw',
+    '/camera/camera_info',
+    '/odom',
+    '/feature',
+    '/cmd_vel',
+    '/ibvs/error',
+    '/ibvs/predicted_path',
+    '/sim/ground_truth',
+    '/clock',
+}
 
 
 def _start(out, *extra, lockstep_timeout: float = 0.5):
     # A shorter lock-step timeout: an unanswered first image (see run_demo) costs less wall time.
     proc = subprocess.Popen(
-        [sys.executable, str(SCRIPT), '--out', str(out), '--set',
-         f'sim_node.lockstep_timeout={lockstep_timeout}', *extra],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+        [
+            sys.executable,
+            str(SCRIPT),
+            '--out',
+            str(out),
+            '--set',
+            f'sim_node.lockstep_timeout={lockstep_timeout}',
+            *extra,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=REPO,
     )
     lines: queue.Queue[str] = queue.Queue()
     threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
@@ -65,8 +84,9 @@ def _finish(proc, lines, timeout=60.0) -> str:
 
 def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
     out = tmp_path / 'run'
-    proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-plots',
-                         '--no-stop-at-goal')
+    proc, lines = _start(
+        out, '--duration', '60', '--timeout', '120', '--no-plots', '--no-stop-at-goal'
+    )
     try:
         m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
         pid = int(m.group(1))
@@ -97,8 +117,16 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
         # than the timeout (once 1.3 s in CI, a fresh process on 2 loaded cores), step 0 is
         # published again, its late answer (a Twist has no stamp) counts for the next image
         # and the run differs from the one-process run from then on.
-        proc, lines = _start(tmp_path / mode, '--duration', '1.5', '--timeout', '120',
-                             '--no-plots', *extra, lockstep_timeout=3.0)
+        proc, lines = _start(
+            tmp_path / mode,
+            '--duration',
+            '1.5',
+            '--timeout',
+            '120',
+            '--no-plots',
+            *extra,
+            lockstep_timeout=3.0,
+        )
         try:
             text = _finish(proc, lines, timeout=120)
         finally:
@@ -126,7 +154,7 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
     k = next(k for k in range(3) if np.array_equal(e_i[k], e_p[0]))
     n = min(len(e_p), len(e_i) - k)
     assert n >= 8
-    assert np.array_equal(e_p[:n], e_i[k:k + n])
+    assert np.array_equal(e_p[:n], e_i[k : k + n])
     assert r_i.error[0, 1] == r_i.clock[0, 1]  # in one process the first step is answered
 
 
@@ -139,7 +167,8 @@ def _decode_with_mcap(bag) -> dict[str, int]:
     (path,) = bag.glob('*.mcap')
     with path.open('rb') as f:
         for _, channel, _, msg in make_reader(
-                f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
             assert msg is not None
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
     return counts
@@ -168,16 +197,31 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     assert all((out / 'plots' / p).stat().st_size > 10_000 for p in pngs)
     # scripts/plot_bag.py makes the same figures from the bag alone.
     again = tmp_path / 'again'
-    subprocess.run([sys.executable, str(REPO / 'scripts' / 'plot_bag.py'), str(out / 'bag'),
-                    '--out', str(again)], check=True, capture_output=True, timeout=60)
+    subprocess.run(
+        [
+            sys.executable,
+            str(REPO / 'scripts' / 'plot_bag.py'),
+            str(out / 'bag'),
+            '--out',
+            str(again),
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
     assert sorted(p.name for p in again.glob('*.png')) == pngs
 
 
 def test_default_run_converges_as_the_issue_requires(tmp_path):
     """The README's first command (only --out differs): the paper's scenario to the goal."""
     out = tmp_path / 'demo'
-    proc = subprocess.run([sys.executable, str(SCRIPT), '--out', str(out), '--no-plots'],
-                          capture_output=True, text=True, cwd=REPO, timeout=240)
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), '--out', str(out), '--no-plots'],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:]
     s = json.loads((out / 'summary.json').read_text())
     assert s['converged'] is True and s['stop_reason'] == 'goal reached and held'

@@ -124,7 +124,9 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
             f.point.x, f.point.y = 500.0, 200.0  # paper start: far from the goal
             feature.publish(f)
 
-        assert io.spin_until(lambda: io.heard[conventions.CMD_VEL] >= 1, 20.0, publish), 'no cmd_vel'
+        assert io.spin_until(lambda: io.heard[conventions.CMD_VEL] >= 1, 20.0, publish), (
+            'no cmd_vel'
+        )
         io.spin_for(0.3, publish)  # the next solve is under way
         out = stop(proc, sig)
     finally:

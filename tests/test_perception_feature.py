@@ -14,8 +14,8 @@ import pytest
 import yaml
 from conftest import REPO
 
-from ibvs_ilqg_ros.perception import feature
 from ibvs_ilqg_ros.common.conventions import camera_matrix, pixel_to_normalized
+from ibvs_ilqg_ros.perception import feature
 from ibvs_ilqg_ros.perception.feature import (
     Blob,
     DetectorConfig,

@@ -1,7 +1,8 @@
 """perception_node on sim_node's images: the feature matches the simulator's ground truth.
 
 Both nodes in one process; the ground truth (normalised ``(x, y)``) and ``feature/normalized``
-of the same image share its stamp, so they are paired by stamp (docs/spec.md §6 start, noise sigma 5).
+of the same image share its stamp, so they are paired by stamp (docs/spec.md §6 start, noise sigma
+5).
 """
 
 from __future__ import annotations

@@ -73,8 +73,9 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
     }
     bag = tmp_path / 'bag'
     try:
-        rec = BagRecorder(rec_node, bag, topics=list(msgs), storage=storage,
-                          discovery_period_s=0.05)
+        rec = BagRecorder(
+            rec_node, bag, topics=list(msgs), storage=storage, discovery_period_s=0.05
+        )
         assert _spin_until(executor, lambda: len(rec.topics()) == 4), rec.topics()
         assert _spin_until(executor, lambda: all(p.get_subscription_count() for p in pubs.values()))
         for i in range(N):
@@ -91,8 +92,10 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
         rec_node.destroy_node()
 
     expected_types = {
-        '/rt/point': 'geometry_msgs/msg/PointStamped', '/rt/twist': 'geometry_msgs/msg/Twist',
-        '/rt/image': 'sensor_msgs/msg/Image', '/rt/array': 'std_msgs/msg/Float64MultiArray',
+        '/rt/point': 'geometry_msgs/msg/PointStamped',
+        '/rt/twist': 'geometry_msgs/msg/Twist',
+        '/rt/image': 'sensor_msgs/msg/Image',
+        '/rt/array': 'std_msgs/msg/Float64MultiArray',
     }
     typestore = get_typestore(Stores.ROS2_JAZZY)
     with Reader(bag) as reader:
@@ -113,8 +116,10 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
 
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
     assert meta['storage_identifier'] == storage and meta['message_count'] == 4 * N
-    qos = {t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
-           for t in meta['topics_with_message_count']}
+    qos = {
+        t['topic_metadata']['name']: t['topic_metadata']['offered_qos_profiles']
+        for t in meta['topics_with_message_count']
+    }
     assert qos['/rt/image'][0]['reliability'] == 'best_effort'
     assert qos['/rt/point'][0]['reliability'] == 'reliable'
     assert qos['/rt/point'][0]['durability'] == 'volatile'  # (DDS discovery does not carry depth)
@@ -131,10 +136,12 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
                 decoded[channel.topic].append(m)
         assert [m.point.y for m in decoded['/rt/point']] == [-2.0 * i for i in range(N)]
         assert [m.angular.z for m in decoded['/rt/twist']] == [-0.02 * i for i in range(N)]
-        assert [bytes(m.data) for m in decoded['/rt/image']] == [bytes(m.data)
-                                                                 for m in msgs['/rt/image']]
-        assert [list(m.data) for m in decoded['/rt/array']] == [list(m.data)
-                                                                for m in msgs['/rt/array']]
+        assert [bytes(m.data) for m in decoded['/rt/image']] == [
+            bytes(m.data) for m in msgs['/rt/image']
+        ]
+        assert [list(m.data) for m in decoded['/rt/array']] == [
+            list(m.data) for m in msgs['/rt/array']
+        ]
 
 
 def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
@@ -146,16 +153,24 @@ def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
     executor.add_node(pub_node)
     executor.add_node(rec_node)
     try:
-        rec = BagRecorder(rec_node, tmp_path / 'bag', exclude=['/disc/b'], discovery_period_s=0.05,
-                          expected={'/disc/early': 'geometry_msgs/msg/Twist',
-                                    '/disc/lossy': 'geometry_msgs/msg/Twist'})
+        rec = BagRecorder(
+            rec_node,
+            tmp_path / 'bag',
+            exclude=['/disc/b'],
+            discovery_period_s=0.05,
+            expected={
+                '/disc/early': 'geometry_msgs/msg/Twist',
+                '/disc/lossy': 'geometry_msgs/msg/Twist',
+            },
+        )
         assert '/disc/early' in rec.topics()  # subscribed before any publisher exists
         pub_node.create_publisher(Twist, '/disc/a', 10)  # appears after the recorder started
         pub_node.create_publisher(Twist, '/disc/b', 10)
         early = pub_node.create_publisher(Twist, '/disc/early', 10)
         # Expected, but its publisher is best-effort: the reliable subscription is replaced.
         lossy = pub_node.create_publisher(
-            Twist, '/disc/lossy', QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+            Twist, '/disc/lossy', QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        )
         assert _spin_until(executor, lambda: lossy.get_subscription_count() == 1)
         assert _spin_until(executor, lambda: '/disc/a' in rec.topics() and rec.caught_up())
         _spin_until(executor, lambda: False, timeout=0.3)

@@ -22,18 +22,33 @@ TOPIC = '/sig/seq'
 BEFORE = 40  # messages published at least 0.5 s before the signal
 
 
-@pytest.mark.parametrize(('signum', 'storage'), [
-    (signal.SIGINT, 'mcap'), (signal.SIGTERM, 'mcap'),
-    (signal.SIGINT, 'sqlite3'), (signal.SIGTERM, 'sqlite3'),
-])
+@pytest.mark.parametrize(
+    ('signum', 'storage'),
+    [
+        (signal.SIGINT, 'mcap'),
+        (signal.SIGTERM, 'mcap'),
+        (signal.SIGINT, 'sqlite3'),
+        (signal.SIGTERM, 'sqlite3'),
+    ],
+)
 def test_signal_mid_run_leaves_readable_bag(rclpy_context, tmp_path, signum, storage):
     import rclpy
 
     bag = tmp_path / 'bag'
     proc = subprocess.Popen(
-        [sys.executable, str(REPO / 'scripts' / 'record.py'), '--topics', TOPIC,
-         '--out', str(bag), '--storage', storage],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            str(REPO / 'scripts' / 'record.py'),
+            '--topics',
+            TOPIC,
+            '--out',
+            str(bag),
+            '--storage',
+            storage,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     node = rclpy.create_node('sig_publisher', context=rclpy_context)
     executor = SingleThreadedExecutor(context=rclpy_context)
@@ -70,8 +85,9 @@ def test_signal_mid_run_leaves_readable_bag(rclpy_context, tmp_path, signum, sto
 
     typestore = get_typestore(Stores.ROS2_JAZZY)
     with Reader(bag) as reader:
-        values = [typestore.deserialize_cdr(raw, c.msgtype).data[0]
-                  for c, _, raw in reader.messages()]
+        values = [
+            typestore.deserialize_cdr(raw, c.msgtype).data[0] for c, _, raw in reader.messages()
+        ]
     # Reliable QoS: what arrived is the sequence from the start, without a gap, and it holds at
     # least everything published well before the signal.
     assert len(values) >= BEFORE

@@ -93,8 +93,15 @@ def test_unanswered_first_images_repeat_step_0_and_the_run_is_unchanged(rclpy_co
     assert [bytes(m.data) for m in late.images[2:8]] == [bytes(m.data) for m in prompt.images[:6]]
 
     def poses(p):
-        return [(ns(m.header.stamp), m.pose.pose.position.x, m.pose.pose.position.y,
-                 m.pose.pose.orientation.z) for m in p]
+        return [
+            (
+                ns(m.header.stamp),
+                m.pose.pose.position.x,
+                m.pose.pose.position.y,
+                m.pose.pose.orientation.z,
+            )
+            for m in p
+        ]
 
     assert poses(late.odom[2:8]) == poses(prompt.odom[:6])
     assert late.odom[7].pose.pose.position.x != late.odom[2].pose.pose.position.x  # it moved

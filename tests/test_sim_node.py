@@ -318,7 +318,14 @@ def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):
 
 def test_invalid_parameter_exits_with_message():
     proc = subprocess.run(
-        [sys.executable, '-m', 'ibvs_sim_ros.nodes.sim_node', '--ros-args', '-p', 'camera_height:=-1.0'],
+        [
+            sys.executable,
+            '-m',
+            'ibvs_sim_ros.nodes.sim_node',
+            '--ros-args',
+            '-p',
+            'camera_height:=-1.0',
+        ],
         capture_output=True,
         text=True,
         timeout=30,

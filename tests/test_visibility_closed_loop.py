@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core import feature_filter as ff
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs
-from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 
 
@@ -84,8 +84,13 @@ def test_failed_solves_apply_zero():
 def test_goal_hysteresis_holds_still_and_noise_is_seeded():
     ctl = ClassicIbvs()
     cfg = cl.LoopConfig(  # this law cannot steer the heading: judge the pixels only
-        time_limit_s=30.0, pixel_noise_px=0.5, seed=3, filter_gain=(0.1, 0.1, 1.0),
-        goal=GoalTolerance(deg=180.0, resume_deg=180.0), success_deg=180.0, extra_steps=40,
+        time_limit_s=30.0,
+        pixel_noise_px=0.5,
+        seed=3,
+        filter_gain=(0.1, 0.1, 1.0),
+        goal=GoalTolerance(deg=180.0, resume_deg=180.0),
+        success_deg=180.0,
+        extra_steps=40,
     )
     a = cl.run(ctl, (0.2, 0.3, 0.0), cfg)
     b = cl.run(ctl, (0.2, 0.3, 0.0), cfg)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.core import visibility as vis
 from ibvs_ilqg_ros.common.conventions import normalized_to_pixel
+from ibvs_ilqg_ros.core import visibility as vis
 
 PAPER = vis.ImageBounds()  # fx = fy = -542.5, 640 x 480, margin 10
 OPENCV = vis.ImageBounds(fx=525.0, fy=520.0, cx=319.5, cy=239.5, margin=15.0, y_min=0.05)

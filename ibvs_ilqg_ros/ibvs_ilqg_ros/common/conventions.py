@@ -32,7 +32,15 @@ CAMERA_FRAME = 'camera_optical_frame'
 
 # Field order of the Float64MultiArray on ERROR (see msg_conventions.md).
 ERROR_FIELDS = (
-    'stamp_s', 'ex', 'ey', 'etheta', 'ex_px', 'ey_px', 'solve_ms', 'cost', 'iterations',
+    'stamp_s',
+    'ex',
+    'ey',
+    'etheta',
+    'ex_px',
+    'ey_px',
+    'solve_ms',
+    'cost',
+    'iterations',
 )
 
 

@@ -3,8 +3,8 @@
 The controller's closed-loop tools (exact-arc prediction, evaluation) and the simulator both
 build on it, so it lives in the controller package, which the simulator depends on.
 
-World frame (docs/spec.md §6): ground-plane coordinates ``(X, Z)``, X to the right and Z forward of the
-paper's ``theta = 0`` heading; the camera's y axis points down, so a ground point lies ``h``
+World frame (docs/spec.md §6): ground-plane coordinates ``(X, Z)``, X to the right and Z forward of
+the paper's ``theta = 0`` heading; the camera's y axis points down, so a ground point lies ``h``
 below the camera. The robot pose is ``(X, Z, theta)`` with theta the paper's heading
 (positive turns clockwise seen from above, docs/spec.md §2): the camera looks along
 ``(sin theta, cos theta)`` and its x axis points along ``(cos theta, -sin theta)``.

@@ -126,13 +126,16 @@ class ClassicIbvs:
         x, y, _ = check_state(state)
         xs, ys, _ = cfg.target
         err = np.array([x - xs, math.log(ys / y)])  # log(Z / Z*) with Z = h / y
-        L = interaction_matrix(xs, ys, cfg.h) if cfg.interaction == 'desired' else (
-            interaction_matrix(x, y, cfg.h)
+        L = (
+            interaction_matrix(xs, ys, cfg.h)
+            if cfg.interaction == 'desired'
+            else (interaction_matrix(x, y, cfg.h))
         )
         u_raw = -cfg.gain * (np.linalg.pinv(L) @ err)
         if not np.all(np.isfinite(u_raw)):
             zero = np.clip(np.zeros(2), cfg.u_min, cfg.u_max)
-            return ClassicIbvsResult(zero, u_raw, err, time.perf_counter() - t0, False,
-                                     'non-finite control law: stopped')
+            return ClassicIbvsResult(
+                zero, u_raw, err, time.perf_counter() - t0, False, 'non-finite control law: stopped'
+            )
         u = saturate(u_raw, cfg.u_min, cfg.u_max)
         return ClassicIbvsResult(u, u_raw, err, time.perf_counter() - t0, True, 'ok')

@@ -19,8 +19,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
-from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
 from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance
 from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
 
@@ -189,8 +189,20 @@ def run(
                 failed += 1
                 controller.reset()
         rec = StepRecord(
-            k, state.copy(), z, est, u, in_view(state, cfg.bounds), epx, edeg, holding,
-            solve_ms, solved, iters, cost, viol,
+            k,
+            state.copy(),
+            z,
+            est,
+            u,
+            in_view(state, cfg.bounds),
+            epx,
+            edeg,
+            holding,
+            solve_ms,
+            solved,
+            iters,
+            cost,
+            viol,
         )
         records.append(rec)
         if progress is not None:

@@ -20,8 +20,13 @@ MODES = ('paper', 'robust')
 # The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
 MODE_PRESETS: dict[str, dict[str, object]] = {
     'paper': {'mode': 'paper', 'constraints': 'dual'},
-    'robust': {'mode': 'robust', 'constraints': 'box', 'WN': 2000.0, 'max_iterations': 30,
-               'second_guess': True},
+    'robust': {
+        'mode': 'robust',
+        'constraints': 'box',
+        'WN': 2000.0,
+        'max_iterations': 30,
+        'second_guess': True,
+    },
 }
 
 
@@ -59,7 +64,9 @@ class ControllerConfig:
     line_search_factor: float = 0.5  # step shrink factor of the backtracking line search
     line_search_steps: int = 10  # number of trial steps (1, f, f^2, ...)
     accept_ratio: float = 0.1  # accept a step when actual / expected reduction exceeds this
-    second_order: bool = True  # iLQG with the model's second derivatives (docs/spec.md §4); False: iLQR
+    second_order: bool = (
+        True  # iLQG with the model's second derivatives (docs/spec.md §4); False: iLQR
+    )
     warm_start: bool = True  # start from the previous solution shifted by one step
     # Issue 4 (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
     # state constraints, augmented Lagrangian) and retries from a second initial guess.
@@ -144,8 +151,9 @@ class ControllerConfig:
 
     def image_bounds(self) -> ImageBounds:
         """The pixel bounds of the visibility constraints (visibility.py)."""
-        return ImageBounds(self.fx, self.fy, self.cx, self.cy, self.width, self.height,
-                           self.margin, self.y_min)
+        return ImageBounds(
+            self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.margin, self.y_min
+        )
 
     def replace(self, **changes: object) -> ControllerConfig:
         """A validated copy with some fields changed (unknown names raise ValueError)."""
@@ -181,8 +189,9 @@ def _check_float(
     v = getattr(cfg, name)
     ok = isinstance(v, int | float) and not isinstance(v, bool)
     if not ok or not _in_range(float(v), low, high, open_low, open_high):
-        raise _value_error(name, v, 'a finite number in ' + _range_text(low, high, open_low,
-                                                                       open_high))
+        raise _value_error(
+            name, v, 'a finite number in ' + _range_text(low, high, open_low, open_high)
+        )
     object.__setattr__(cfg, name, float(v))
 
 
@@ -198,12 +207,13 @@ def _check_choice(cfg: ControllerConfig, name: str, choices: tuple[str, ...]) ->
         raise _value_error(name, v, 'one of ' + ', '.join(repr(c) for c in choices))
 
 
-def _check_vector(
-    cfg: ControllerConfig, name: str, size: int, low: float, open_low: bool
-) -> None:
+def _check_vector(cfg: ControllerConfig, name: str, size: int, low: float, open_low: bool) -> None:
     v = getattr(cfg, name)
-    allowed = (f'{size} finite numbers, each ' + ('>' if open_low else '>=') + f' {low}'
-               if math.isfinite(low) else f'{size} finite numbers')
+    allowed = (
+        f'{size} finite numbers, each ' + ('>' if open_low else '>=') + f' {low}'
+        if math.isfinite(low)
+        else f'{size} finite numbers'
+    )
     try:
         values = tuple(float(x) for x in v)
     except (TypeError, ValueError):
@@ -239,5 +249,8 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_int(cfg, 'al_inner_iterations', 1, 100_000)
     _check_int(cfg, 'step_iterations', 0, 100_000)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
-        raise _value_error('constraints', cfg.constraints,
-                           "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)")
+        raise _value_error(
+            'constraints',
+            cfg.constraints,
+            "'box' in mode 'robust' (the pixel bounds join box-constrained iLQG)",
+        )

@@ -1,10 +1,12 @@
-"""The performance indices of docs/spec.md §3: quadratic (eq 10) and the Lorentzian rho-function cost.
+"""The performance indices of docs/spec.md §3: quadratic (eq 10) and the Lorentzian rho-function
+cost.
 
 A cost is an object with ``stage(e, u)`` / ``terminal(e)`` returning value, gradients and exact
 Hessians, vectorised over the horizon (row k of ``e`` (N, 3), ``u`` (N, 2) is step k), and the
 cheaper ``stage_value`` / ``terminal_value`` for line-search trials. Extra terms (the dual
-variables of eqs 11-15, the visibility constraints of ``visibility.py``) are added with :class:`SumCost`
-without touching the solver. Weights are diagonal (docs/spec.md §6). No rclpy import.
+variables of eqs 11-15, the visibility constraints of ``visibility.py``) are added with
+:class:`SumCost` without touching the solver. Weights are diagonal (docs/spec.md §6). No rclpy
+import.
 """
 
 from __future__ import annotations
@@ -99,7 +101,8 @@ class QuadraticCost:
 
 
 class LorentzianCost:
-    """docs/spec.md §3: ``l_k = q + u'Rw u + W2 log(q + r)``, ``l_N = q + WN log(q + r)``, ``q = e'W1 e``.
+    """docs/spec.md §3: ``l_k = q + u'Rw u + W2 log(q + r)``, ``l_N = q + WN log(q + r)``, ``q =
+    e'W1 e``.
 
     With ``g = 2 W1 e`` the exact Hessian of ``q + c log(q + r)`` is
     ``(1 + c/(q+r)) 2 W1 - c/(q+r)^2 g g'``: indefinite for part of the range, hence the
@@ -117,9 +120,7 @@ class LorentzianCost:
             raise ValueError(f'WN = {WN} must be a finite number >= 0')
         self.W2, self.r, self.WN = float(W2), float(r), float(WN)
 
-    def _rho(
-        self, e: np.ndarray, c: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _rho(self, e: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Value, gradient and Hessian of ``q + c log(q + r)`` for rows of e (n, 3)."""
         W1 = self.W1
         q = (e * e) @ W1
@@ -154,11 +155,13 @@ class LorentzianCost:
         qr = q + self.r
         a = 1.0 + self.WN / qr
         b = -self.WN / (qr * qr)
-        hess = np.array([
-            [2.0 * a * w0 + b * g0 * g0, b * g0 * g1, b * g0 * g2],
-            [b * g1 * g0, 2.0 * a * w1 + b * g1 * g1, b * g1 * g2],
-            [b * g2 * g0, b * g2 * g1, 2.0 * a * w2 + b * g2 * g2],
-        ])
+        hess = np.array(
+            [
+                [2.0 * a * w0 + b * g0 * g0, b * g0 * g1, b * g0 * g2],
+                [b * g1 * g0, 2.0 * a * w1 + b * g1 * g1, b * g1 * g2],
+                [b * g2 * g0, b * g2 * g1, 2.0 * a * w2 + b * g2 * g2],
+            ]
+        )
         return TerminalDerivatives(
             q + self.WN * math.log(qr), np.array([a * g0, a * g1, a * g2]), hess
         )
@@ -185,8 +188,12 @@ class InputDualTerm:
     def stage(self, e: np.ndarray, u: np.ndarray) -> StageDerivatives:
         n = e.shape[0]
         return StageDerivatives(
-            self.stage_value(e, u), np.zeros((n, 3)), self.eta - self.lam,
-            np.zeros((n, 3, 3)), np.zeros((n, 2, 2)), np.zeros((n, 2, 3)),
+            self.stage_value(e, u),
+            np.zeros((n, 3)),
+            self.eta - self.lam,
+            np.zeros((n, 3, 3)),
+            np.zeros((n, 2, 2)),
+            np.zeros((n, 2, 3)),
         )
 
     def terminal(self, e: np.ndarray) -> TerminalDerivatives:
@@ -211,7 +218,11 @@ class SumCost:
         parts = [t.stage(e, u) for t in self.terms]
         out = parts[0]
         acc = StageDerivatives(
-            out.value.copy(), out.le.copy(), out.lu.copy(), out.lee.copy(), out.luu.copy(),
+            out.value.copy(),
+            out.le.copy(),
+            out.lu.copy(),
+            out.lee.copy(),
+            out.luu.copy(),
             out.lue.copy(),
         )
         for p in parts[1:]:

@@ -32,7 +32,8 @@ class FeatureFilter:
     ``predict`` the prior ``s_pred`` is the previous estimate moved along the exact arc of the
     applied input, so the filter lags no motion and only averages the noise (an alpha filter,
     a fixed-gain Kalman filter); without it ``s_pred`` is the previous estimate (the plain
-    low-pass of the reference runs of docs/robust_mode.md). ``gain`` per component ``(x, y, theta)``.
+    low-pass of the reference runs of docs/robust_mode.md). ``gain`` per component ``(x, y,
+    theta)``.
     """
 
     def __init__(self, gain: tuple[float, float, float], T: float, h: float, predict: bool = True):

@@ -1,4 +1,5 @@
-"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (docs/spec.md §4, paper eqs 16-23).
+"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (docs/spec.md §4, paper eqs
+16-23).
 
 Textbook structure (Tassa, Erez, Todorov IROS 2012; Tassa, Mansard, Todorov ICRA 2014): a
 backward pass computing gains from the value function's expansion, a forward pass applying them
@@ -105,8 +106,15 @@ def rollout(model: ErrorModel, e0: np.ndarray, us: np.ndarray) -> np.ndarray:
 
 
 def _box_qp(
-    h00: float, h01: float, h11: float, g0: float, g1: float,
-    lo0: float, hi0: float, lo1: float, hi1: float,
+    h00: float,
+    h01: float,
+    h11: float,
+    g0: float,
+    g1: float,
+    lo0: float,
+    hi0: float,
+    lo1: float,
+    hi1: float,
 ) -> tuple[float, float, bool, bool]:
     """Exact minimiser of ``d'Hd/2 + g'd`` over the box (2-D, ``H`` positive definite).
 
@@ -393,7 +401,8 @@ def solve(
     u_min: tuple[float, float] | None = None,
     u_max: tuple[float, float] | None = None,
 ) -> IlqgResult:
-    """Minimise ``J = sum l_k + l_N`` (docs/spec.md §3) over inputs from the initial guess ``us`` (N, 2).
+    """Minimise ``J = sum l_k + l_N`` (docs/spec.md §3) over inputs from the initial guess ``us``
+    (N, 2).
 
     With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
     Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative
@@ -423,8 +432,18 @@ def _solve(
     e0 = np.asarray(e0, dtype=float)
     es = rollout(model, e0, us)
     if not model.valid(es):
-        return IlqgResult(es, us, INF, 0, 0, mu, delta, False, False,
-                          'initial rollout is not finite or reaches y <= 0')
+        return IlqgResult(
+            es,
+            us,
+            INF,
+            0,
+            0,
+            mu,
+            delta,
+            False,
+            False,
+            'initial rollout is not finite or reaches y <= 0',
+        )
     J = trajectory_cost(cost, es, us)
     if not math.isfinite(J):
         return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
@@ -493,5 +512,6 @@ def _solve(
     success = finite and (accepted > 0 or converged)
     if not success and finite and message == 'maximum iterations':
         message = 'no accepted step within max_iterations'
-    return IlqgResult(es, us, J, iterations, accepted, reg.mu, reg.delta, converged, success,
-                      message, costs)
+    return IlqgResult(
+        es, us, J, iterations, accepted, reg.mu, reg.delta, converged, success, message, costs
+    )

@@ -1,4 +1,5 @@
-"""The receding-horizon controller (docs/spec.md §4-5): one iLQG solve per control step, warm started.
+"""The receding-horizon controller (docs/spec.md §4-5): one iLQG solve per control step, warm
+started.
 
 ``MpcController.solve(state)`` takes the current paper state ``(x, y, theta)``, optimises the
 inputs over the next N steps towards the configured target and returns the first input,
@@ -16,13 +17,25 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.common.conventions import wrap_angle
-from ibvs_ilqg_ros.core.cost import Cost, InputDualTerm, LorentzianCost, QuadraticCost, SumCost, trajectory_cost
+from ibvs_ilqg_ros.core.cost import (
+    Cost,
+    InputDualTerm,
+    LorentzianCost,
+    QuadraticCost,
+    SumCost,
+    trajectory_cost,
+)
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.visibility import VisibilityTerm, max_violation, pixel_distance, solve_visible
+from ibvs_ilqg_ros.core.visibility import (
+    VisibilityTerm,
+    max_violation,
+    pixel_distance,
+    solve_visible,
+)
 
 
 @dataclass
@@ -115,8 +128,11 @@ class MpcController:
         self._cost = make_cost(c)
         self._target = np.asarray(c.target, dtype=float)
         self._bounds = c.image_bounds()
-        self._vis = (VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu)
-                     if c.mode == 'robust' else None)
+        self._vis = (
+            VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu)
+            if c.mode == 'robust'
+            else None
+        )
         self.reset()
 
     def _apply_pending(self) -> None:
@@ -155,8 +171,11 @@ class MpcController:
         u_plan = res.inputs[0].copy() if res.inputs.shape[0] else np.zeros(2)
         if res.success and np.all(np.isfinite(u_plan)):
             u = np.clip(u_plan, c.u_min, c.u_max)
-            self._us = np.vstack((res.inputs[1:], res.inputs[-1:])) if c.warm_start else \
-                np.zeros_like(res.inputs)
+            self._us = (
+                np.vstack((res.inputs[1:], res.inputs[-1:]))
+                if c.warm_start
+                else np.zeros_like(res.inputs)
+            )
             if c.constraints == 'dual' and c.warm_start:
                 self._lam = np.vstack((self._lam[1:], self._lam[-1:]))
                 self._eta = np.vstack((self._eta[1:], self._eta[-1:]))
@@ -190,20 +209,44 @@ class MpcController:
         c = self._config
         if self._vis is not None:
             budget = c.step_iterations or None
-            res, it = solve_visible(self._model, self._cost, self._vis, e0, self._us,
-                                    make_settings(c), self._mu, self._delta, c.u_min, c.u_max,
-                                    c.al_iterations, c.al_mu, c.al_phi, c.al_tol_px,
-                                    make_settings(c, c.al_inner_iterations), budget)
+            res, it = solve_visible(
+                self._model,
+                self._cost,
+                self._vis,
+                e0,
+                self._us,
+                make_settings(c),
+                self._mu,
+                self._delta,
+                c.u_min,
+                c.u_max,
+                c.al_iterations,
+                c.al_mu,
+                c.al_phi,
+                c.al_tol_px,
+                make_settings(c, c.al_inner_iterations),
+                budget,
+            )
             left = None if budget is None else budget - it
             if c.second_guess and res.success and (left is None or left >= 1):
                 res, it = self._second_guess(e0, res, it, left)
             return res, it
-        res = solve(self._model, self._cost, e0, self._us, make_settings(c),
-                    self._mu, self._delta, c.u_min, c.u_max)
+        res = solve(
+            self._model,
+            self._cost,
+            e0,
+            self._us,
+            make_settings(c),
+            self._mu,
+            self._delta,
+            c.u_min,
+            c.u_max,
+        )
         return res, res.iterations
 
-    def _second_guess(self, e0: np.ndarray, res: IlqgResult, it: int,
-                      budget: int | None = None) -> tuple[IlqgResult, int]:
+    def _second_guess(
+        self, e0: np.ndarray, res: IlqgResult, it: int, budget: int | None = None
+    ) -> tuple[IlqgResult, int]:
         """Robust mode: when the warm-started plan ends ``stall_px`` or more from the target,
         solve again from the classic IBVS law rolled out on the model and keep the plan of
         lower base cost that satisfies the pixel bounds (docs/robust_mode.md: this is what
@@ -215,8 +258,11 @@ class MpcController:
         end = res.states[-1] + self._target
         if pixel_distance(end, self._target, self._bounds) < c.stall_px:
             return res, it
-        law = ClassicIbvs(ClassicIbvsConfig(h=c.h, target=c.target, u_min=c.u_min,
-                                            u_max=c.u_max, interaction='current'))
+        law = ClassicIbvs(
+            ClassicIbvsConfig(
+                h=c.h, target=c.target, u_min=c.u_min, u_max=c.u_max, interaction='current'
+            )
+        )
         e = e0.copy()
         guess = np.zeros((c.N, 2))
         for k in range(c.N):
@@ -227,18 +273,33 @@ class MpcController:
         lam = self._vis.lam.copy()
         self._vis.reset()
         settings = make_settings(c, c.guess_iterations)  # first and later inner solves alike
-        alt, more = solve_visible(self._model, self._cost, self._vis, e0, guess, settings,
-                                  c.mu_init, 1.0, c.u_min, c.u_max, c.al_iterations, c.al_mu,
-                                  c.al_phi, c.al_tol_px, settings, budget)
+        alt, more = solve_visible(
+            self._model,
+            self._cost,
+            self._vis,
+            e0,
+            guess,
+            settings,
+            c.mu_init,
+            1.0,
+            c.u_min,
+            c.u_max,
+            c.al_iterations,
+            c.al_mu,
+            c.al_phi,
+            c.al_tol_px,
+            settings,
+            budget,
+        )
         it += more
-        if (alt.success and self._vis.violation(alt.states) <= c.al_tol_px
-                and alt.cost < res.cost):
+        if alt.success and self._vis.violation(alt.states) <= c.al_tol_px and alt.cost < res.cost:
             return alt, it
         self._vis.lam = lam
         return res, it
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
-        """The paper's scheme (docs/spec.md §5): L2 dual updates, each after up to L1 iLQG iterations.
+        """The paper's scheme (docs/spec.md §5): L2 dual updates, each after up to L1 iLQG
+        iterations.
 
         The inner problem is unconstrained with the dual term of eq (12); then
         ``lambda <- max(0, lambda + a (u_min - u))``, ``eta <- max(0, eta + a (u - u_max))``.

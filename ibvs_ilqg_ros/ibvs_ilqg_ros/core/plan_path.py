@@ -1,7 +1,7 @@
 """The plan as robot poses in the odometry frame, for ``ibvs/predicted_path``.
 
-The iLQG plan lives in image space (docs/spec.md §2): its predicted states say where the feature will be,
-not where the robot goes. RViz and Foxglove show robot poses, so the planned inputs are
+The iLQG plan lives in image space (docs/spec.md §2): its predicted states say where the feature
+will be, not where the robot goes. RViz and Foxglove show robot poses, so the planned inputs are
 integrated from the current odometry pose as the robot would move: exact unicycle arcs at
 constant ``(v, w)`` over each period ``T``, in REP 103 (x forward, y left, yaw CCW), with the
 paper's ``w`` turned into ``Twist.angular.z`` by ``conventions.twist_from_u``. No rclpy import.

@@ -212,8 +212,16 @@ class VisibilityTerm:
     between solves (:meth:`update_multipliers`); 'barrier': the relaxed log barrier.
     """
 
-    def __init__(self, bounds: ImageBounds, target: np.ndarray, N: int, kind: str = 'al',
-                 mu: float = 1.0, weight: float = 1e-3, delta: float = 5.0) -> None:
+    def __init__(
+        self,
+        bounds: ImageBounds,
+        target: np.ndarray,
+        N: int,
+        kind: str = 'al',
+        mu: float = 1.0,
+        weight: float = 1e-3,
+        delta: float = 5.0,
+    ) -> None:
         if kind not in ('al', 'barrier'):
             raise ValueError(f"visibility kind must be 'al' or 'barrier', got {kind!r}")
         self.bounds, self.kind = bounds, kind
@@ -245,8 +253,14 @@ class VisibilityTerm:
         n = len(e)
         val, grad, hess = self._terms(e + self.target, slice(0, n))
         m = self._mask[:n]
-        return StageDerivatives(val * m, grad * m[:, None], np.zeros((n, 2)),
-                                hess * m[:, None, None], np.zeros((n, 2, 2)), np.zeros((n, 2, 3)))
+        return StageDerivatives(
+            val * m,
+            grad * m[:, None],
+            np.zeros((n, 2)),
+            hess * m[:, None, None],
+            np.zeros((n, 2, 2)),
+            np.zeros((n, 2, 3)),
+        )
 
     def terminal(self, e: np.ndarray):  # -> cost.TerminalDerivatives
         from ibvs_ilqg_ros.core.cost import TerminalDerivatives
@@ -272,10 +286,24 @@ class VisibilityTerm:
         return max_violation(states_e[1:] + self.target, self.bounds)
 
 
-def solve_visible(model, base_cost, vis: VisibilityTerm, e0: np.ndarray, us: np.ndarray,
-                  settings, mu: float, delta: float, u_min, u_max, outer: int, mu0: float,
-                  phi: float, tol_px: float, later_settings=None,
-                  budget: int | None = None):  # -> (IlqgResult, int)
+def solve_visible(
+    model,
+    base_cost,
+    vis: VisibilityTerm,
+    e0: np.ndarray,
+    us: np.ndarray,
+    settings,
+    mu: float,
+    delta: float,
+    u_min,
+    u_max,
+    outer: int,
+    mu0: float,
+    phi: float,
+    tol_px: float,
+    later_settings=None,
+    budget: int | None = None,
+):  # -> (IlqgResult, int)
     """Box-constrained iLQG with the pixel bounds by augmented Lagrangian (ALTRO's outer loop).
 
     Up to ``outer`` inner solves; after each one whose plan exceeds the bounds by more than

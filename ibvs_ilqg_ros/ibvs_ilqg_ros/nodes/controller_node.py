@@ -33,9 +33,7 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.core.plan_path import plan_poses
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.core.supervisor import (
     STALE_FEATURE,
     GoalLatch,
@@ -45,6 +43,8 @@ from ibvs_ilqg_ros.core.supervisor import (
     input_problem,
     safe_command,
 )
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'controller_node'
 BIG = 1e6
@@ -54,9 +54,12 @@ BIG = 1e6
 # preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
 # the preset, one set to another value overrides it.
 CORE_PARAMS = [
-    Param('mode', 'paper: the paper\'s cost and dual scheme; robust: feature kept in view '
-          '(fields a mode presets follow it unless set to another value than their default)',
-          choices=MODES),
+    Param(
+        'mode',
+        "paper: the paper's cost and dual scheme; robust: feature kept in view "
+        '(fields a mode presets follow it unless set to another value than their default)',
+        choices=MODES,
+    ),
     Param('N', 'prediction steps', 1, 1000),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
@@ -88,20 +91,30 @@ CORE_PARAMS = [
     Param('warm_start', 'start from the previous plan shifted by one step'),
     Param('margin', 'robust: px kept between the feature and the image border', 0.0, 1e4),
     Param('y_min', 'robust: smallest normalised y of a predicted state', 1e-9, 100.0),
-    Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration',
-          1e-12, BIG),
+    Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration', 1e-12, BIG),
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
     Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
     Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
-    Param('al_inner_iterations', 'robust: iLQG iterations of each outer iteration after the '
-          'first', 1, 100_000),
+    Param(
+        'al_inner_iterations',
+        'robust: iLQG iterations of each outer iteration after the first',
+        1,
+        100_000,
+    ),
     Param('second_guess', 'robust: on a stall also solve from the classic IBVS rollout'),
-    Param('stall_px', 'robust: a plan ending this far from the target (px) has stalled',
-          0.0, BIG),
-    Param('guess_iterations', 'robust: iLQG iterations per inner solve of the second guess',
-          1, 100_000),
-    Param('step_iterations', 'robust: cap on all iLQG iterations of a control step (0: none)',
-          0, 100_000),
+    Param('stall_px', 'robust: a plan ending this far from the target (px) has stalled', 0.0, BIG),
+    Param(
+        'guess_iterations',
+        'robust: iLQG iterations per inner solve of the second guess',
+        1,
+        100_000,
+    ),
+    Param(
+        'step_iterations',
+        'robust: cap on all iLQG iterations of a control step (0: none)',
+        0,
+        100_000,
+    ),
 ]
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
@@ -123,8 +136,12 @@ NODE_PARAMS = [
     Param('resume_tolerance_px', 'pixel error that ends a goal hold (px)', 0.0, 1e4),
     Param('resume_tolerance_deg', 'heading error that ends a goal hold (deg)', 0.0, 180.0),
     Param('diagnostics_period', 'seconds between unchanged /diagnostics', 0.01, 60.0),
-    Param('filter_gain', 'feature filter gain per (x, y, theta), 3 values in (0, 1]; '
-          '1 = raw measurement', 1e-6, 1.0),
+    Param(
+        'filter_gain',
+        'feature filter gain per (x, y, theta), 3 values in (0, 1]; 1 = raw measurement',
+        1e-6,
+        1.0,
+    ),
     Param('filter_predict', 'feature filter predicts with the last cmd_vel along the exact arc'),
 ]
 PARAMS = CORE_PARAMS + NODE_PARAMS
@@ -153,7 +170,8 @@ def build_config(
     changes = {
         name: _plain(v)
         for name, v in values.items()
-        if name in _CORE_FIELDS and name != 'mode'
+        if name in _CORE_FIELDS
+        and name != 'mode'
         and not (name in preset and _plain(v) == _plain(defaults.get(name)))
     }
     if K is not None:
@@ -245,7 +263,11 @@ class ControllerNode(Node):
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
-        topic = conventions.FEATURE if self._values['input'] == 'pixels' else conventions.FEATURE_NORMALIZED
+        topic = (
+            conventions.FEATURE
+            if self._values['input'] == 'pixels'
+            else conventions.FEATURE_NORMALIZED
+        )
         # odometry and camera_info first: an executor serves ready subscriptions in creation
         # order, so a step's odometry is usually in before its feature wakes the worker
         self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
@@ -583,7 +605,12 @@ class ControllerNode(Node):
         self._send(self._path_pub, msg)
 
     def _publish_error(
-        self, stamp: Time, e: np.ndarray, e_px: np.ndarray, solve_ms: float, cost: float,
+        self,
+        stamp: Time,
+        e: np.ndarray,
+        e_px: np.ndarray,
+        solve_ms: float,
+        cost: float,
         iterations: int,
     ) -> None:
         data = [stamp.nanoseconds * 1e-9, *e, *e_px, solve_ms, cost, float(iterations)]
@@ -591,7 +618,9 @@ class ControllerNode(Node):
             return
         msg = Float64MultiArray()
         n = len(conventions.ERROR_FIELDS)
-        msg.layout.dim = [MultiArrayDimension(label=','.join(conventions.ERROR_FIELDS), size=n, stride=n)]
+        msg.layout.dim = [
+            MultiArrayDimension(label=','.join(conventions.ERROR_FIELDS), size=n, stride=n)
+        ]
         msg.data = [float(v) for v in data]
         self._send(self._error_pub, msg)
 

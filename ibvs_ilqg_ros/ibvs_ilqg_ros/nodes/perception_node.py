@@ -1,10 +1,10 @@
 """perception_node: camera images -> the feature's pixel and normalised coordinates.
 
-A thin ROS wrapper around :mod:`ibvs_ilqg_ros.perception.feature`. Publishes ``feature`` (pixels, eq (1)'s
-``(px, py)``, area in ``point.z``) and ``feature/normalized`` (``(x, y)`` through CameraInfo's K,
-docs/spec.md §7), both with the image's header so latency can be traced end to end. Bad input (a
-malformed image, no feature, no CameraInfo) never stops it: a throttled warning, a status on
-``/diagnostics`` and nothing (or only pixels) published.
+A thin ROS wrapper around :mod:`ibvs_ilqg_ros.perception.feature`. Publishes ``feature`` (pixels,
+eq (1)'s ``(px, py)``, area in ``point.z``) and ``feature/normalized`` (``(x, y)`` through
+CameraInfo's K, docs/spec.md §7), both with the image's header so latency can be traced end to end.
+Bad input (a malformed image, no feature, no CameraInfo) never stops it: a throttled warning, a
+status on ``/diagnostics`` and nothing (or only pixels) published.
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -34,8 +36,6 @@ from ibvs_ilqg_ros.perception.feature import (
     image_from_fields,
     to_gray,
 )
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'perception_node'
 DETECTOR_PARAMS = [

@@ -1,7 +1,7 @@
 """Feature extraction: the one disc in a camera image -> its sub-pixel centroid and area.
 
-The controller needs the feature's pixel coordinates ``(px, py)`` of eq (1) (docs/spec.md §1, 7). This
-module finds them in an 8-bit image: threshold (fixed or Otsu, bright or dark blobs), connected
+The controller needs the feature's pixel coordinates ``(px, py)`` of eq (1) (docs/spec.md §1, 7).
+This module finds them in an 8-bit image: threshold (fixed or Otsu, bright or dark blobs), connected
 components, then grey-level image moments around each component, which is what makes the
 centroid sub-pixel accurate (an anti-aliased edge pixel carries its coverage as intensity).
 Area, circularity, contrast and signal-to-noise bounds reject noise; when several blobs

@@ -57,7 +57,9 @@ class Run:
     # feature: recv_s, stamp_s, px, py
     feature: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     # error: recv_s, then conventions.ERROR_FIELDS
-    error: np.ndarray = field(default_factory=lambda: np.zeros((0, 1 + len(conventions.ERROR_FIELDS))))
+    error: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 1 + len(conventions.ERROR_FIELDS)))
+    )
     # cmd: recv_s, v, w (the paper's inputs, through conventions.u_from_twist)
     cmd: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     # odom: recv_s, stamp_s, x, y, yaw
@@ -85,10 +87,19 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
     """Read the topics of the closed loop (under ``namespace``) from a bag."""
     path = Path(path)
     ts = get_typestore(Stores.ROS2_JAZZY)
-    name = {k: absolute(v, namespace) for k, v in {
-        'feature': conventions.FEATURE, 'error': conventions.ERROR, 'cmd': conventions.CMD_VEL, 'odom': conventions.ODOM,
-        'truth': conventions.GROUND_TRUTH, 'image': conventions.IMAGE, 'info': conventions.CAMERA_INFO, 'clock': conventions.CLOCK,
-    }.items()}
+    name = {
+        k: absolute(v, namespace)
+        for k, v in {
+            'feature': conventions.FEATURE,
+            'error': conventions.ERROR,
+            'cmd': conventions.CMD_VEL,
+            'odom': conventions.ODOM,
+            'truth': conventions.GROUND_TRUTH,
+            'image': conventions.IMAGE,
+            'info': conventions.CAMERA_INFO,
+            'clock': conventions.CLOCK,
+        }.items()
+    }
     rows: dict[str, list] = {k: [] for k in name}
     with Reader(path) as reader:
         counts = {c.topic: 0 for c in reader.connections}
@@ -115,8 +126,15 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
                 rows[k].append((t, *conventions.u_from_twist(m.linear.x, m.angular.z)))
             elif k == 'odom':
                 q = m.pose.pose.orientation
-                rows[k].append((t, seconds(m.header.stamp), m.pose.pose.position.x,
-                                m.pose.pose.position.y, conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w)))
+                rows[k].append(
+                    (
+                        t,
+                        seconds(m.header.stamp),
+                        m.pose.pose.position.x,
+                        m.pose.pose.position.y,
+                        conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w),
+                    )
+                )
             elif k == 'truth':
                 rows[k].append((t, seconds(m.header.stamp), m.point.x, m.point.y, m.point.z))
             elif k == 'clock':
@@ -124,8 +142,15 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
             elif k == 'info' and K is None:
                 K = np.asarray(m.k, dtype=float).reshape(3, 3)
                 size = (int(m.width), int(m.height))
-    run = Run(path=path, storage=storage_of(path), counts=counts, types=types,
-              start_recv_s=start, K=K, image_size=size)
+    run = Run(
+        path=path,
+        storage=storage_of(path),
+        counts=counts,
+        types=types,
+        start_recv_s=start,
+        K=K,
+        image_size=size,
+    )
     for k in ('feature', 'error', 'cmd', 'odom', 'truth', 'image', 'clock'):
         if rows[k]:
             setattr(run, k, np.asarray(rows[k], dtype=float))

@@ -191,8 +191,11 @@ class BagRecorder:
         best-effort): subscribe again with a QoS they match."""
         sub = self._subs[topic]
         infos = self.node.get_publishers_info_by_topic(topic)
-        if not infos or sub.get_publisher_count() or all(
-                i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos):
+        if (
+            not infos
+            or sub.get_publisher_count()
+            or all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+        ):
             return
         self.node.destroy_subscription(sub)
         qos = subscription_qos([i.qos_profile for i in infos])
@@ -202,8 +205,11 @@ class BagRecorder:
 
     def _wants(self, topic: str) -> bool:
         """Neither skipped nor excluded, and wanted (every topic when none were named)."""
-        return (topic not in self._skipped and topic not in self._exclude
-                and (self._wanted is None or topic in self._wanted))
+        return (
+            topic not in self._skipped
+            and topic not in self._exclude
+            and (self._wanted is None or topic in self._wanted)
+        )
 
     def _raw_subscription(self, topic: str, cls: type, qos: QoSProfile) -> object:
         """A raw subscription whose messages go to the bag."""
@@ -230,8 +236,11 @@ class BagRecorder:
             self.types[topic] = type_name
             if offered is not None:
                 self._add_connection(topic, offered)
-        qos = subscription_qos(offered) if offered is not None else QoSProfile(
-            depth=SUBSCRIPTION_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        qos = (
+            subscription_qos(offered)
+            if offered is not None
+            else QoSProfile(depth=SUBSCRIPTION_DEPTH, reliability=ReliabilityPolicy.RELIABLE)
+        )
         sub = self._raw_subscription(topic, cls, qos)
         with self._lock:  # topics() and caught_up() read it from other threads
             self._subs[topic] = sub

@@ -32,9 +32,9 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.node_support.ros_params import config_path
 from ibvs_ilqg_ros.tools.bag_io import absolute, seconds
 from ibvs_ilqg_ros.tools.bag_recorder import BagRecorder
-from ibvs_ilqg_ros.node_support.ros_params import config_path
 from ibvs_ilqg_ros.tools.run_summary import Goal, GoalWatch
 
 
@@ -102,16 +102,20 @@ def parse_sets(items: Iterable[str], nodes: Iterable[NodeSpec]) -> dict[str, dic
     return out
 
 
-def node_params(spec: NodeSpec, params_files: Iterable[Path] = (),
-                sets: dict[str, Any] | None = None,
-                base: dict[str, Any] | None = None) -> dict[str, Any]:
+def node_params(
+    spec: NodeSpec,
+    params_files: Iterable[Path] = (),
+    sets: dict[str, Any] | None = None,
+    base: dict[str, Any] | None = None,
+) -> dict[str, Any]:
     """Defaults from the installed config, then ``base``, params files, ``--set``, in that order.
 
     A name that is not in the node's config file is refused here: a node would silently
     ignore an undeclared parameter.
     """
-    defaults = _section(yaml.safe_load(config_path(spec.package, spec.config).read_text()),
-                        spec.name)
+    defaults = _section(
+        yaml.safe_load(config_path(spec.package, spec.config).read_text()), spec.name
+    )
     params = dict(defaults)
     overrides: list[tuple[str, dict[str, Any]]] = [('defaults of the run', base or {})]
     overrides += [
@@ -121,8 +125,10 @@ def node_params(spec: NodeSpec, params_files: Iterable[Path] = (),
     for origin, values in overrides:
         for k, v in values.items():
             if k not in defaults and k != 'use_sim_time':
-                raise ValueError(f'{origin}: {spec.name} has no parameter {k!r} '
-                                 f'(see {spec.package}/config/{spec.config})')
+                raise ValueError(
+                    f'{origin}: {spec.name} has no parameter {k!r} '
+                    f'(see {spec.package}/config/{spec.config})'
+                )
             params[k] = v
     return params
 
@@ -134,8 +140,9 @@ def write_params(path: Path, params: dict[str, Any]) -> Path:
     return path
 
 
-def ros_args(params_file: Path, *, use_sim_time: bool, namespace: str = '',
-             remaps: Iterable[str] = ()) -> list[str]:
+def ros_args(
+    params_file: Path, *, use_sim_time: bool, namespace: str = '', remaps: Iterable[str] = ()
+) -> list[str]:
     """The ``--ros-args`` of one node."""
     args = ['--ros-args', '--params-file', str(params_file)]
     if use_sim_time:
@@ -208,8 +215,13 @@ class NodeProcess:
         self._log.flush()
         # A session of its own: Ctrl-C in the terminal reaches us, and we stop the nodes in order.
         self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
-            env={**os.environ, 'PYTHONUNBUFFERED': '1'}, start_new_session=True,
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            bufsize=1,
+            env={**os.environ, 'PYTHONUNBUFFERED': '1'},
+            start_new_session=True,
         )
         self._pump = threading.Thread(target=self._read, name=f'{spec.name}-output', daemon=True)
         self._pump.start()
@@ -266,8 +278,11 @@ class NodeProcess:
 def node_class(spec: NodeSpec) -> type[Node]:
     """The Node subclass defined in a node module (thin nodes define exactly one)."""
     module = importlib.import_module(spec.module)
-    found = [c for _, c in inspect.getmembers(module, inspect.isclass)
-             if issubclass(c, Node) and c is not Node and c.__module__ == module.__name__]
+    found = [
+        c
+        for _, c in inspect.getmembers(module, inspect.isclass)
+        if issubclass(c, Node) and c is not Node and c.__module__ == module.__name__
+    ]
     if len(found) != 1:
         raise RuntimeError(f'{spec.module}: expected one Node subclass, found {found}')
     return found[0]
@@ -284,16 +299,29 @@ class Monitor:
     Runs on system time (never ``use_sim_time``) so that it works before ``/clock`` exists.
     """
 
-    def __init__(self, node: Node, bag: Path, goal: Goal, *, storage: str = 'mcap',
-                 namespace: str = '', exclude: Iterable[str] = ()) -> None:
+    def __init__(
+        self,
+        node: Node,
+        bag: Path,
+        goal: Goal,
+        *,
+        storage: str = 'mcap',
+        namespace: str = '',
+        exclude: Iterable[str] = (),
+    ) -> None:
         self.node = node
 
         def name(topic: str) -> str:
             return absolute(topic, namespace)
 
         self.recorder = BagRecorder(
-            node, bag, storage=storage, exclude=[name(t) for t in exclude],
-            expected={name(t): m for t, m in LOOP_TOPICS.items()}, discovery_period_s=0.1)
+            node,
+            bag,
+            storage=storage,
+            exclude=[name(t) for t in exclude],
+            expected={name(t): m for t, m in LOOP_TOPICS.items()},
+            discovery_period_s=0.1,
+        )
         self.watch = GoalWatch(goal)
         self._lock = threading.Lock()
         self.sim_time = math.nan
@@ -351,8 +379,10 @@ class Monitor:
             parts = [f't={t:7.2f} s' if math.isfinite(t) else 't=   -   ']
             if self.error is not None:
                 e = dict(zip(conventions.ERROR_FIELDS, self.error, strict=True))
-                parts.append(f'e=({e["ex_px"]:+8.2f}, {e["ey_px"]:+8.2f}) px '
-                             f'{math.degrees(e["etheta"]):+7.2f} deg')
+                parts.append(
+                    f'e=({e["ex_px"]:+8.2f}, {e["ey_px"]:+8.2f}) px '
+                    f'{math.degrees(e["etheta"]):+7.2f} deg'
+                )
                 parts.append(f'solve {e["solve_ms"]:6.1f} ms')
             if self.cmd is not None:
                 parts.append(f'u=({self.cmd[0]:+.3f} m/s, {self.cmd[1]:+.3f} rad/s)')

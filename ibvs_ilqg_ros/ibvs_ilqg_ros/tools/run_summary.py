@@ -31,8 +31,7 @@ class Goal:
                 raise ValueError(f'goal {name} = {v}: must be finite and >= 0')
 
     def inside(self, ex_px: float, ey_px: float, etheta: float) -> bool:
-        return (math.hypot(ex_px, ey_px) < self.px_tol
-                and abs(math.degrees(etheta)) < self.deg_tol)
+        return math.hypot(ex_px, ey_px) < self.px_tol and abs(math.degrees(etheta)) < self.deg_tol
 
 
 class GoalWatch:
@@ -63,8 +62,15 @@ def goal_held(run: Run, goal: Goal) -> bool:
     return watch.held
 
 
-def summarize(run: Run, goal: Goal, *, wall_time_s: float, nodes_exit: dict[str, int],
-              bag: str = 'bag', namespace: str = '') -> dict:
+def summarize(
+    run: Run,
+    goal: Goal,
+    *,
+    wall_time_s: float,
+    nodes_exit: dict[str, int],
+    bag: str = 'bag',
+    namespace: str = '',
+) -> dict:
     """The summary schema (msg_conventions.md), computed from the bag's series."""
     if len(run.clock):
         sim_time = float(run.clock[-1, 1] - run.clock[0, 1])

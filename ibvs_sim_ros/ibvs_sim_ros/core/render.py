@@ -1,8 +1,8 @@
 """Camera images of world points: OpenCV's pinhole projection and anti-aliased discs.
 
 The simulator must give the perception node what a real camera would: pixels through eq (1)
-(docs/spec.md §1, ``px = cx + fx x``, ``py = cy + fy y``), computed by ``cv2.projectPoints`` so the same
-code path a real pipeline uses is exercised, with the paper's negative focal lengths or a real
+(docs/spec.md §1, ``px = cx + fx x``, ``py = cy + fy y``), computed by ``cv2.projectPoints`` so the
+same code path a real pipeline uses is exercised, with the paper's negative focal lengths or a real
 camera's positive ones. Discs are drawn with analytic (or super-sampled) pixel coverage, so the
 intensity centroid is sub-pixel accurate; a point behind the camera or off the image is simply
 absent. Pixel centres are at integer coordinates (OpenCV's convention). No rclpy import.

@@ -3,7 +3,8 @@
 A real base protects itself from its controller: a command with a NaN or infinite
 field is ignored, one beyond the hardware limits is clamped, and with no command for longer than
 ``timeout`` the robot stops. Optional acceleration limits shape the applied velocity from step
-to step, as a motor controller would. Commands are the paper's ``(v, w)`` (docs/spec.md §2). No rclpy.
+to step, as a motor controller would. Commands are the paper's ``(v, w)`` (docs/spec.md §2). No
+rclpy.
 """
 
 from __future__ import annotations

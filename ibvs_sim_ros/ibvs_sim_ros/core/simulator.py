@@ -14,7 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import normalized_to_pixel, wrap_angle
-from ibvs_ilqg_ros.common.geometry import Pose, camera_point, integrate_unicycle, odom_pose, paper_state
+from ibvs_ilqg_ros.common.geometry import (
+    Pose,
+    camera_point,
+    integrate_unicycle,
+    odom_pose,
+    paper_state,
+)
 from ibvs_sim_ros.core.render import ENCODINGS, render
 from ibvs_sim_ros.core.robot import Limits, rate_limit
 

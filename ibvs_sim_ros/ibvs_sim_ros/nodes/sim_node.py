@@ -1,8 +1,8 @@
 """sim_node: the simulated robot and camera, publishing what real hardware would.
 
 A thin ROS wrapper around :class:`ibvs_sim_ros.core.simulator.Simulator`: ``cmd_vel`` in
-(docs/spec.md §7 signs via ``conventions``), camera image, camera info, odometry, ground truth and, in
-simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
+(docs/spec.md §7 signs via ``conventions``), camera image, camera info, odometry, ground truth and,
+in simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
 ``simtime`` publishes ``/clock`` and steps on a steady timer at ``rate * speed`` (``speed`` 0:
 as fast as possible); ``lockstep`` steps once per answered image (or after
 ``lockstep_timeout`` wall seconds with the last command), after the image publisher and the
@@ -153,7 +153,11 @@ class SimNode(Node):
         self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
         self.started = False
         self.counts = {
-            'steps': 0, 'rejected': 0, 'clamped': 0, 'lockstep_timeouts': 0, 'start_repeats': 0
+            'steps': 0,
+            'rejected': 0,
+            'clamped': 0,
+            'lockstep_timeouts': 0,
+            'start_repeats': 0,
         }
         self.events: dict[str, tuple[int, str]] = {}
         self.last_diag = -math.inf
@@ -173,7 +177,9 @@ class SimNode(Node):
         self.pub_truth = self.create_publisher(PointStamped, conventions.GROUND_TRUTH, reliable)
         self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, reliable)
         self.pub_clock = (
-            self.create_publisher(ClockMsg, conventions.CLOCK, reliable) if self.mode != 'realtime' else None
+            self.create_publisher(ClockMsg, conventions.CLOCK, reliable)
+            if self.mode != 'realtime'
+            else None
         )
         self.sub_cmd = self.create_subscription(Twist, conventions.CMD_VEL, self.on_cmd, reliable)
         self.info_msg = self.camera_info()
