@@ -7,6 +7,13 @@ message definition and RIHS01 type hash that ``ros2 bag`` and the MCAP tools nee
 bag without our code, and the publishers' offered QoS profiles go into ``metadata.yaml``.
 Writing is serialised by a lock, so any executor may call the callbacks; :meth:`close` is
 idempotent and leaves a complete, readable bag.
+
+Crash safety: rosbags writes the MCAP summary and ``metadata.yaml`` only in ``Writer.close()``,
+and buffers an MCAP chunk until it holds 1 MiB (sqlite3: one transaction for the whole bag).
+The recorder closes the chunk and flushes it to the file (sqlite3: commits) at least every
+``flush_period_s``, so a recorder killed without warning loses at most that last fraction of a
+second; :func:`ibvs_ilqg_ros.tools.bag_recovery.recover` (``scripts/record.py --recover``)
+then makes the file a complete bag.
 """
 
 from __future__ import annotations
@@ -41,6 +48,9 @@ from rosbags.typesys import Stores, get_typestore
 STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 # Version 9 is what Jazzy's rosbag2 (0.26) writes; 8 is accepted for older readers.
 BAG_VERSIONS = (8, 9)
+# s of wall time between two flushes to the file: what a SIGKILL can lose at most, plus the
+# callback latency.
+FLUSH_PERIOD_S = 0.5
 # Deep enough that a burst (images, lock-step bursts) is not dropped while the writer is busy.
 SUBSCRIPTION_DEPTH = 500
 
@@ -101,7 +111,8 @@ class BagRecorder:
     publisher's very first message is not lost to discovery; their connection (with the offered
     QoS) is added at the first message. ``stamp_ns`` gives each message's bag timestamp
     (default: system time at reception, as ``ros2 bag``). Other topics are (re-)discovered
-    every ``discovery_period_s`` seconds of wall time.
+    every ``discovery_period_s`` seconds of wall time. What was received is on disk (page cache)
+    within ``flush_period_s`` seconds of wall time.
     """
 
     def __init__(
@@ -115,6 +126,7 @@ class BagRecorder:
         storage: str = 'mcap',
         version: int = 9,
         discovery_period_s: float = 0.5,
+        flush_period_s: float = FLUSH_PERIOD_S,
         stamp_ns: Callable[[], int] | None = None,
     ) -> None:
         if storage not in STORAGES:
@@ -123,6 +135,8 @@ class BagRecorder:
             raise ValueError(f'bag version {version}: must be one of {BAG_VERSIONS}')
         if not discovery_period_s > 0.0:
             raise ValueError(f'discovery_period_s = {discovery_period_s}: must be > 0')
+        if not flush_period_s > 0.0:
+            raise ValueError(f'flush_period_s = {flush_period_s}: must be > 0')
         self.node = node
         self.path = Path(path)
         self.storage = storage
@@ -139,9 +153,12 @@ class BagRecorder:
         self.types: dict[str, str] = {}
         self._writer = Writer(self.path, version=version, storage_plugin=STORAGES[storage])
         self._writer.open()
-        self._timer = node.create_timer(
-            discovery_period_s, self.discover, clock=Clock(clock_type=ClockType.STEADY_TIME)
-        )
+        self._flush_period_s = flush_period_s
+        self._last_flush = time.monotonic()
+        self.flushes = 0
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = node.create_timer(discovery_period_s, self.discover, clock=steady)
+        self._flush_timer = node.create_timer(flush_period_s / 2.0, self._flush_due, clock=steady)
         for topic, type_name in (expected or {}).items():
             topic = node.resolve_topic_name(topic)
             if topic not in self._exclude:
@@ -267,6 +284,33 @@ class BagRecorder:
                 self._add_connection(topic, offered or [])
             self._writer.write(self._connections[topic], stamp, data)
             self.counts[topic] += 1
+            if time.monotonic() - self._last_flush >= self._flush_period_s:
+                self._flush_locked()
+
+    def _flush_due(self) -> None:
+        """Timer: flush when the messages stopped coming before a flush was due."""
+        with self._lock:
+            if not self._closed and time.monotonic() - self._last_flush >= self._flush_period_s:
+                self._flush_locked()
+
+    def flush(self) -> None:
+        """Put every message received so far into the file (no summary yet: see recover)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        # rosbags has no public flush: its storage writers' own members are used (rosbags 0.11,
+        # rosbag2/storage_mcap.py McapWriter and storage_sqlite3.py Sqlite3Writer).
+        storage = self._writer.storage
+        if self.storage == 'mcap':
+            if storage.chunk.msgs:  # schemas and channels alone wait for their first message
+                storage.close_chunk()
+            storage.bio.flush()
+        else:
+            storage.conn.commit()
+        self._last_flush = time.monotonic()
+        self.flushes += 1
 
     def close(self) -> None:
         """Stop recording and finish the bag (index, metadata.yaml); safe to call again."""
@@ -277,6 +321,7 @@ class BagRecorder:
             self._writer.close()
         try:
             self.node.destroy_timer(self._timer)
+            self.node.destroy_timer(self._flush_timer)
             for sub in self._subs.values():
                 self.node.destroy_subscription(sub)
         except Exception:  # the node may already be destroyed; the bag is closed anyway
