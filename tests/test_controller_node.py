@@ -308,7 +308,8 @@ def test_bad_features_give_zero_without_crashing(rig):
         cmd = rig.step(state)
         assert_safe(cmd)
         assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
-        assert 'bad feature' in rig.last_status().message
+        message = rig.last_status().message  # y <= 0: bad feature; not finite: refused
+        assert 'bad feature' in message or 'refused feature' in message
     assert_safe(rig.step(START))
     assert rig.cmds[-1].linear.x > 0.0, 'recovers on a good feature'
 

@@ -80,6 +80,13 @@ controller_node:
     resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
     resume_tolerance_deg: 1.0  # ... or this heading error (deg)
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
+    # --- safety (docs/reliability.md) ---
+    v_limit: 1.0               # the base's hardware limit |v| (m/s, docs/spec.md §5); read-only:
+    w_limit: 1.0               # ... and |w| (rad/s); u_min, u_max must stay within, around 0
+    feature_tolerance_px: 10.0 # px a feature may lie outside the camera_info image; farther:
+                               # refused (zero cmd_vel, ERROR on /diagnostics)
+    stamp_tolerance: 5.0       # s between a feature's or odometry's stamp and the node clock;
+                               # farther: refused
     # --- the feature filter (feature_filter.py; docs/robust_mode.md) ---
     filter_gain: [0.1, 0.1, 0.1]   # (x, y, theta) gains in (0, 1]: 0.1 averages 0.5 px noise
                                    # that WN = 2000 would turn into ~20 px of jitter; [1, 1, 1]

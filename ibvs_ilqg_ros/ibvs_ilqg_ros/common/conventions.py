@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from ibvs_ilqg_ros.common.text import plain
+
 # Topics (relative names, so a namespace or remapping moves them all).
 CMD_VEL = 'cmd_vel'
 IMAGE = 'camera/image_raw'
@@ -91,10 +93,11 @@ def camera_matrix_from_k(k: object) -> np.ndarray:
     """
     k = np.array(k, dtype=np.float64)  # a copy: K outlives the message
     if k.size != 9 or not np.all(np.isfinite(k)):
-        raise ValueError(f'CameraInfo.k must hold 9 finite numbers, got {list(k)}')
+        raise ValueError(f'CameraInfo.k must hold 9 finite numbers, got {plain(k)}')
     K = k.reshape(3, 3)
     if K[0, 0] == 0.0 or K[1, 1] == 0.0:
-        raise ValueError(f'CameraInfo.k has a zero focal length (fx {K[0, 0]}, fy {K[1, 1]})')
+        fx, fy = plain(K[0, 0]), plain(K[1, 1])
+        raise ValueError(f'CameraInfo.k has a zero focal length (fx {fx}, fy {fy})')
     return K
 
 

@@ -22,6 +22,8 @@ NO_FEATURE = 'no feature yet'
 NO_ODOM = 'no odometry yet'
 STALE_FEATURE = 'feature stale (lost)'
 STALE_ODOM = 'odometry stale'
+WALL_STALE_FEATURE = 'feature stale (lost) on wall time: no feature since the last answer'
+WALL_STALE_ODOM = 'odometry stale on wall time: none since the last answer'
 
 
 def input_problem(
@@ -47,6 +49,28 @@ def input_problem(
         return NO_ODOM
     if now - odom_time > odom_timeout:
         return STALE_ODOM
+    return None
+
+
+def wall_input_problem(
+    now: float,
+    feature_wall: float,
+    odom_wall: float,
+    answered_wall: float,
+    feature_timeout: float,
+    odom_timeout: float,
+) -> str | None:
+    """The same timeouts on wall time (``time.monotonic()`` seconds), or None.
+
+    With ``use_sim_time`` the node clock is ``/clock``: a simulator that dies stops it, and
+    ages measured on it never grow. A stopped clock is itself a lost input, so the ages are
+    also measured on wall time, from the later of the arrival and the node's last answer (in
+    lock-step the next input only comes after the answer, however long the solve took).
+    """
+    if now - max(feature_wall, answered_wall) > feature_timeout:
+        return WALL_STALE_FEATURE
+    if now - max(odom_wall, answered_wall) > odom_timeout:
+        return WALL_STALE_ODOM
     return None
 
 

@@ -17,6 +17,8 @@ from ament_index_python.packages import get_package_share_directory
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 
+from ibvs_ilqg_ros.common.text import plain
+
 
 @dataclass(frozen=True)
 class Param:
@@ -78,14 +80,18 @@ def check(p: Param, value: Any) -> None:
     values = value if isinstance(value, (list, tuple)) else [value]
     for v in values:
         if p.choices is not None and v not in p.choices:
-            raise ValueError(f'parameter {p.name!r} = {value!r}: must be one of {p.choices}')
+            raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be one of {p.choices}')
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             if v != v or v in (float('inf'), float('-inf')):
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be finite')
+                raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be finite')
             if p.min is not None and v < p.min:
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be >= {p.min}')
+                raise ValueError(
+                    f'parameter {p.name!r} = {plain(value)}: must be >= {plain(p.min)}'
+                )
             if p.max is not None and v > p.max:
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be <= {p.max}')
+                raise ValueError(
+                    f'parameter {p.name!r} = {plain(value)}: must be <= {plain(p.max)}'
+                )
 
 
 def checked_changes(specs: dict[str, Param], params: list[Any]) -> dict[str, Any]:

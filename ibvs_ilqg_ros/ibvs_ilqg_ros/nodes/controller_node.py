@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -22,6 +23,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -30,24 +32,38 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.text import plain
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
+from ibvs_ilqg_ros.core.input_checks import (
+    camera_info_problem,
+    feature_problem,
+    input_bounds_problem,
+    planar_odometry_problem,
+    stamp_problem,
+)
 from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
 from ibvs_ilqg_ros.core.plan_path import plan_poses
 from ibvs_ilqg_ros.core.supervisor import (
     STALE_FEATURE,
+    WALL_STALE_FEATURE,
     GoalLatch,
     GoalTolerance,
     HoldLatch,
     PlanFallback,
     input_problem,
     safe_command,
+    wall_input_problem,
 )
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'controller_node'
 BIG = 1e6
+# "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
+# took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
+OVERRUN_WINDOW = 5
+OVERRUN_COUNT = 3
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
 # field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
@@ -75,8 +91,18 @@ CORE_PARAMS = [
     Param('L1', 'dual: iLQG iterations per dual update', 1, 1000),
     Param('L2', 'dual: dual updates per control step', 1, 1000),
     Param('dual_rate', "'a' of the dual update", 1e-12, BIG),
-    Param('u_min', 'lower bounds of (v, w) (m/s, rad/s), <= u_max', -BIG, BIG),
-    Param('u_max', 'upper bounds of (v, w) (m/s, rad/s), >= u_min', -BIG, BIG),
+    Param(
+        'u_min',
+        'lower bounds of (v, w) (m/s, rad/s): -(v_limit, w_limit) <= u_min <= 0',
+        -BIG,
+        BIG,
+    ),
+    Param(
+        'u_max',
+        'upper bounds of (v, w) (m/s, rad/s): 0 <= u_max <= (v_limit, w_limit)',
+        -BIG,
+        BIG,
+    ),
     Param('max_iterations', 'iLQG iterations per control step', 1, 100_000),
     Param('tol_cost', 'stop on a relative cost reduction below this', 0.0, BIG),
     Param('tol_grad', 'stop on a feedforward step below this', 0.0, BIG),
@@ -143,6 +169,32 @@ NODE_PARAMS = [
         1.0,
     ),
     Param('filter_predict', 'feature filter predicts with the last cmd_vel along the exact arc'),
+    Param(
+        'v_limit',
+        "the base's hardware limit |v| (m/s): u_min and u_max stay within it",
+        1e-6,
+        100.0,
+        read_only=True,
+    ),
+    Param(
+        'w_limit',
+        "the base's hardware limit |w| (rad/s): u_min and u_max stay within it",
+        1e-6,
+        100.0,
+        read_only=True,
+    ),
+    Param(
+        'feature_tolerance_px',
+        'px beyond the camera_info image a feature may lie; farther: refused, zero cmd_vel',
+        0.0,
+        1e4,
+    ),
+    Param(
+        'stamp_tolerance',
+        's between a feature or odometry stamp and the node clock; farther: refused',
+        1e-3,
+        1e6,
+    ),
 ]
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
@@ -196,7 +248,7 @@ def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureF
     """The node's feature filter from parameter values; ValueError on a bad gain."""
     gain = tuple(float(g) for g in values['filter_gain'])
     if len(gain) != 3:
-        raise ValueError(f'filter_gain = {list(gain)}: must be 3 numbers in (0, 1]')
+        raise ValueError(f'filter_gain = {plain(gain)}: must be 3 numbers in (0, 1]')
     return FeatureFilter(gain, config.T, config.h, bool(values['filter_predict']))
 
 
@@ -210,12 +262,23 @@ def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
     )
 
 
+def check_input_bounds(values: dict[str, Any]) -> None:
+    """ValueError with the reason when u_min / u_max could not stop the robot or exceed the
+    base's hardware limits (v_limit, w_limit)."""
+    problem = input_bounds_problem(
+        values['u_min'], values['u_max'], (values['v_limit'], values['w_limit'])
+    )
+    if problem is not None:
+        raise ValueError(problem)
+
+
 @dataclass(frozen=True)
 class _Feature:
     stamp: Time
     arrival: float
     a: float  # px or normalised x, as received
     b: float
+    wall: float = 0.0  # time.monotonic() at arrival: timeouts also run on wall time
 
 
 @dataclass(frozen=True)
@@ -226,6 +289,7 @@ class _Odom:
     y: float
     yaw: float
     frame: str  # the odometry's frame, odom by convention: the predicted path is drawn in it
+    wall: float = 0.0  # time.monotonic() at arrival
 
 
 class ControllerNode(Node):
@@ -236,6 +300,7 @@ class ControllerNode(Node):
         self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
         declare(self, PARAMS, self._defaults)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+        check_input_bounds(self._values)
         config = build_config(self._values, self._defaults)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
@@ -261,6 +326,13 @@ class ControllerNode(Node):
         # features replaced by a newer one before their solve began: one answer for both
         self.superseded_features = 0
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
+        # impossible input (input_checks), by input: the node holds (zero) while any is set
+        self._faults: dict[str, str] = {}
+        self.refused_inputs = 0
+        self._fault_warned: dict[str, float] = {}
+        self._answer_wall = -math.inf  # time.monotonic() of the last answer to a feature
+        self._hold_key_sent: str | None = None  # the hold whose zero was sent last
+        self._overruns: deque[bool] = deque(maxlen=OVERRUN_WINDOW)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = (
@@ -279,9 +351,14 @@ class ControllerNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         if self._values['trigger'] == 'timer':
             self.create_timer(1.0 / self._values['rate'], self._on_tick)
-        else:  # features drive the solves; this notices when they stop coming
-            timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
-            self.create_timer(min(max(timeout / 4.0, 0.01), 0.25), self._on_watchdog)
+        # notices when the inputs stop coming; on the steady clock, so that it also runs when a
+        # simulated /clock stops (use_sim_time): a stopped clock is itself a lost input
+        timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
+        self.create_timer(
+            min(max(timeout / 4.0, 0.01), 0.25),
+            self._on_watchdog,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
@@ -296,9 +373,17 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_feature(self, msg: PointStamped) -> None:
-        f = _Feature(Time.from_msg(msg.header.stamp), self._now(), msg.point.x, msg.point.y)
+        f = _Feature(
+            Time.from_msg(msg.header.stamp),
+            self._now(),
+            msg.point.x,
+            msg.point.y,
+            time.monotonic(),
+        )
         superseded = False
         with self._lock:
+            problem = self._feature_fault(f)
+            self._set_fault('feature', problem)
             self._feature = f
             if self._values['trigger'] == 'on_feature':
                 # a pending feature is answered by this newer one's solve (never a queue of
@@ -318,26 +403,78 @@ class ControllerNode(Node):
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         yaw = conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w)
         frame = msg.header.frame_id or conventions.ODOM_FRAME
-        o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw, frame)
-        if not all(math.isfinite(v) for v in (o.x, o.y, o.yaw)):
-            self._warn(f'ignoring odometry with non-finite pose ({o.x}, {o.y}, yaw {o.yaw})')
-            return
+        now = self._now()
+        o = _Odom(Time.from_msg(msg.header.stamp), now, p.x, p.y, yaw, frame, time.monotonic())
+        problem = (
+            planar_odometry_problem(q.x, q.y, q.z, q.w)
+            or stamp_problem(
+                'odometry', o.stamp.nanoseconds * 1e-9, now, self._values['stamp_tolerance']
+            )
+            or (
+                None
+                if all(math.isfinite(v) for v in (o.x, o.y))
+                else f'odometry position ({plain(o.x)}, {plain(o.y)}) is not finite'
+            )
+        )
         with self._lock:
-            self._odom = o
+            self._set_fault('odometry', problem)
+            if problem is None:  # a refused message never replaces the last good one
+                self._odom = o
             self._lock.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        try:
-            K = conventions.camera_matrix_from_k(msg.k)
-        except ValueError:
-            self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
-            return
         size = (int(msg.width), int(msg.height))
+        problem = camera_info_problem(list(msg.k), size[0], size[1])
+        with self._lock:
+            self._set_fault('camera_info', problem)
+            if problem is not None:  # K stays the last plausible one; the node holds meanwhile
+                self._lock.notify_all()
+                return
+        K = conventions.camera_matrix_from_k(msg.k)
         with self._lock:
             if self._K is None or not np.array_equal(K, self._K) or size != self._size:
                 self._K, self._size = K, size
                 self._config_dirty = True
             self._lock.notify_all()
+
+    # --- impossible input (core/input_checks.py): refused, zero, a warning per input ---
+    def _feature_fault(self, f: _Feature) -> str | None:
+        """Why a feature cannot be true (outside the camera_info image, stamp far from the
+        clock), or None. Called with the lock held."""
+        problem = stamp_problem(
+            'feature', f.stamp.nanoseconds * 1e-9, f.arrival, self._values['stamp_tolerance']
+        )
+        if problem is not None or self._K is None or self._size is None:
+            return problem  # before camera_info the node holds anyway (no camera_info yet)
+        K = self._K
+        if self._values['input'] == 'pixels':
+            px, py = f.a, f.b
+        else:  # normalised input: back to pixels through K to compare with the image
+            px, py = K[0, 0] * f.a + K[0, 2], K[1, 1] * f.b + K[1, 2]
+        return feature_problem(
+            float(px), float(py), *self._size, self._values['feature_tolerance_px']
+        )
+
+    def _set_fault(self, kind: str, problem: str | None) -> None:
+        """Record (or clear) the refusal of one input; warns at most every 2 s per input."""
+        if problem is None:
+            if self._faults.pop(kind, None) is not None:
+                self.get_logger().info(f'{kind}: plausible again')
+            return
+        self._faults[kind] = problem
+        self.refused_inputs += 1
+        now = time.monotonic()
+        if now - self._fault_warned.get(kind, -math.inf) >= 2.0:
+            self._fault_warned[kind] = now
+            self.get_logger().warning(f'refused {kind}: {problem}; sending zero cmd_vel')
+        self._want_check = True  # the worker holds at once, even between solves
+
+    def _fault(self) -> tuple[str, str] | None:
+        """(input, reason) of the first refused input, in a fixed order; lock held."""
+        for kind in ('camera_info', 'feature', 'odometry'):
+            if kind in self._faults:
+                return kind, self._faults[kind]
+        return None
 
     def _on_tick(self) -> None:
         with self._lock:
@@ -355,6 +492,7 @@ class ControllerNode(Node):
             values, K, size = dict(self._values), self._K, self._size
         try:
             values.update(checked_changes(_SPECS, params))
+            check_input_bounds(values)
             feature_filter(values, build_config(values, self._defaults, K, size))
             goal_tolerance(values)
         except ValueError as exc:
@@ -387,9 +525,34 @@ class ControllerNode(Node):
             feature, odom, K, size = self._feature, self._odom, self._K, self._size
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
+            fault = self._fault()
         if dirty:
             self._apply_config(values, K, size)
+        try:
+            self._decide(solve, feature, odom, K, values, fault)
+        finally:
+            if solve:  # answered (a command or a hold's zero): wall timeouts count from here
+                self._answer_wall = time.monotonic()
+
+    def _decide(
+        self,
+        solve: bool,
+        feature: _Feature | None,
+        odom: _Odom | None,
+        K: np.ndarray | None,
+        values: dict[str, Any],
+        fault: tuple[str, str] | None,
+    ) -> None:
         now = self._now()
+        if fault is not None:  # impossible input: zero and ERROR until plausible input returns
+            self._enter_hold(
+                f'refused {fault[0]}: {fault[1]}',
+                answer=solve,
+                values=values,
+                level=DiagnosticStatus.ERROR,
+                message=f'holding: refused {fault[0]}',
+            )
+            return
         # an arrival at time 0 came before the first /clock (use_sim_time): it is fresh now
         problem = self._config_error or input_problem(
             now,
@@ -399,8 +562,20 @@ class ControllerNode(Node):
             values['feature_timeout'],
             values['odom_timeout'],
         )
+        if problem is None and feature is not None and odom is not None:
+            # the same timeouts on wall time: with use_sim_time a /clock that stops (a killed
+            # simulator) freezes the ages above; the age counts from the last answer, since
+            # in lock-step the next input only comes after it
+            problem = wall_input_problem(
+                time.monotonic(),
+                feature.wall,
+                odom.wall,
+                self._answer_wall,
+                values['feature_timeout'],
+                values['odom_timeout'],
+            )
         if problem is not None:
-            if solve or problem == STALE_FEATURE:
+            if solve or problem in (STALE_FEATURE, WALL_STALE_FEATURE):
                 self._enter_hold(problem, answer=solve, values=values)
             else:  # watchdog: nothing was commanded yet, or each feature gets its own answer
                 self._diagnose(DiagnosticStatus.WARN, f'waiting: {problem}', {'mode': self._mode()})
@@ -408,6 +583,7 @@ class ControllerNode(Node):
         if not solve:
             return
         if self._hold.release():  # fresh input after a hold: the old plan is for another state
+            self._hold_key_sent = None
             self._mpc.reset()
             self._fallback.clear()
             self._reset_filter()
@@ -446,15 +622,28 @@ class ControllerNode(Node):
                     return
                 self._lock.wait(left)
 
-    def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
-        """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
+    def _enter_hold(
+        self,
+        reason: str,
+        answer: bool,
+        values: dict[str, Any],
+        level: bytes = DiagnosticStatus.WARN,
+        message: str | None = None,
+    ) -> None:
+        """Zero once when a hold starts; in on_feature mode answer every feature (lock-step).
+
+        A new reason (another input refused, a timeout after a refusal) sends zero again.
+        """
         first = self._hold.enter(reason)
+        key = message or reason
         self._reset_filter()  # stale or lost input: the estimate no longer describes the robot
-        if first or (answer and values['trigger'] == 'on_feature'):
+        if first or key != self._hold_key_sent or (answer and values['trigger'] == 'on_feature'):
+            self._hold_key_sent = key
             self._publish_cmd(np.zeros(2))
         if first:
             self._warn(f'holding (zero cmd_vel): {reason}')
-        self._diagnose(DiagnosticStatus.WARN, f'holding: {reason}', {'mode': self._mode()})
+        info = {'mode': self._mode(), 'reason': reason, 'refused_inputs': str(self.refused_inputs)}
+        self._diagnose(level, message or f'holding: {reason}', info)
 
     def _control(
         self, f: _Feature, odom: _Odom, K: np.ndarray, values: dict[str, Any], now: float
@@ -470,7 +659,10 @@ class ControllerNode(Node):
         theta = target[2] + conventions.wrap_angle(theta_raw - target[2])  # e_theta in [-pi, pi)
         state = np.array([x, y, theta], dtype=float)
         if not (np.all(np.isfinite(state)) and y > 0.0):
-            reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
+            reason = (
+                f'bad feature ({plain(f.a)}, {plain(f.b)}) -> (x, y) = ({plain(x)}, {plain(y)}): '
+                'needs finite y > 0'
+            )
             self._warn(reason + ', sent zero')
             self._reset_filter()
             self._publish_cmd(np.zeros(2))
@@ -505,7 +697,7 @@ class ControllerNode(Node):
         solve_ms = (time.perf_counter() - t0) * 1e3
         u = safe_command(result.u, u_min, u_max) if failure is None else None
         if failure is None and u is None:
-            failure = f'solve returned a non-finite input {result.u}'
+            failure = f'solve returned a non-finite input {plain(result.u)}'
         if u is None:
             u = self._fallback.next_input(now, u_min, u_max)
             used = 'the previous plan' if u is not None else 'zero'
@@ -518,6 +710,9 @@ class ControllerNode(Node):
             return
         self._fallback.store(result.inputs, now, cfg.T)
         self._publish_cmd(u)
+        overrun = self._overrun(solve_ms, cfg.T)
+        if overrun:
+            info['overrun'] = overrun
         self._publish_path(f.stamp, odom, result.inputs, cfg.T)
         cost = result.cost if math.isfinite(result.cost) else -1.0
         self._publish_error(f.stamp, e, e_px, solve_ms, cost, result.iterations)
@@ -538,10 +733,25 @@ class ControllerNode(Node):
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
+        elif overrun:
+            self._warn(overrun)
+            self._diagnose(DiagnosticStatus.ERROR, 'controlling, solves overrun the period', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
+
+    def _overrun(self, solve_ms: float, T: float) -> str | None:
+        """The reason for ERROR when OVERRUN_COUNT of the last OVERRUN_WINDOW solves took
+        longer than the sampling period T (wall time), else None."""
+        self._overruns.append(solve_ms > 1e3 * T)
+        n = sum(self._overruns)
+        if n < OVERRUN_COUNT:
+            return None
+        return (
+            f'{n} of the last {len(self._overruns)} solves took longer than the period '
+            f'T = {plain(T)} s (last {solve_ms:.1f} ms)'
+        )
 
     def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
         """The feature filter's estimate (noise x WN = 2000 would be jitter).
@@ -578,7 +788,10 @@ class ControllerNode(Node):
 
     def _publish_cmd(self, u: np.ndarray) -> None:
         cfg = self._mpc.config
-        u = safe_command(u, np.array(cfg.u_min), np.array(cfg.u_max))
+        limit = np.array([self._values['v_limit'], self._values['w_limit']])
+        lo = np.maximum(np.array(cfg.u_min), -limit)
+        hi = np.minimum(np.array(cfg.u_max), limit)
+        u = safe_command(u, lo, hi)
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
         self._u_applied = u
