@@ -342,7 +342,8 @@ def run(args: argparse.Namespace) -> int:
             console.line(f'[run_demo] started {s.name} ({where})')
             deadline = time.monotonic() + args.startup_timeout
             while not (reason := interrupted()):
-                if not monitor.nodes_up([s.name], args.namespace) and monitor.recorder.caught_up():
+                missing = monitor.nodes_missing([s.name], args.namespace)
+                if not missing and monitor.recorder.caught_up():
                     break
                 if time.monotonic() > deadline:
                     reason = f'start-up timeout: {s.name} not up after {args.startup_timeout} s'

@@ -91,7 +91,7 @@ def test_safe_command():
 
 @pytest.mark.parametrize('v, w', [(0.5, 0.0), (0.4, 0.8), (-0.3, -1.0), (0.0, 0.5), (0.7, 1e-12)])
 def test_plan_path_arcs_match_the_simulator_world(v, w):
-    """The odom-frame arcs equal world.integrate_unicycle seen through world.odom_pose."""
+    """The odom-frame arcs equal geometry.integrate_unicycle seen through geometry.odom_pose."""
     origin = Pose(1.0, -2.0, 0.0)
     pose = Pose(0.3, -1.5, 0.4)
     inputs = np.array([[v, w]] * 6)

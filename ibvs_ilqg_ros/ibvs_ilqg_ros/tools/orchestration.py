@@ -389,7 +389,7 @@ class Monitor:
             parts.append(f'steps {self.errors}')
         return '  '.join(parts)
 
-    def nodes_up(self, names: Iterable[str], namespace: str = '') -> list[str]:
+    def nodes_missing(self, names: Iterable[str], namespace: str = '') -> list[str]:
         """The names among ``names`` not yet in the ROS graph."""
         ns = '/' + namespace.strip('/')
         present = {(n, s) for n, s in self.node.get_node_names_and_namespaces()}

@@ -1,6 +1,6 @@
 """The simulated world as one object: robot pose, ground features, camera and its images.
 
-Stepping integrates the unicycle exactly (``world.integrate_unicycle``) with the command held
+Stepping integrates the unicycle exactly (``geometry.integrate_unicycle``) with the command held
 over the period, after the acceleration limits; observing renders the camera image
 (``render.render``) and the ground truth of the first feature (docs/spec.md §1: ``(x, y, theta)``).
 Noise comes from one seeded generator drawn in a fixed order, so a run with the same seed and

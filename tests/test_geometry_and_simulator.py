@@ -1,4 +1,4 @@
-"""World geometry and the Simulator core: exact arcs, image motion vs eq (6)-(8), round trips."""
+"""common/geometry.py and the Simulator core: exact arcs, image motion vs eqs (6)-(8)."""
 
 import math
 
