@@ -9,7 +9,7 @@ tol 1e-10; with the same pixel bounds for ``robust``). States: the paper's close
 (solved in sequence, every solver warm-started from its own previous step) plus seeded random
 valid states (feature in view; every solver cold). Per solver and N: solve time (median, p95,
 max), cost, relative gaps to IPOPT polished from our plan (local optimality) and to the best of
-several IPOPT starts, largest bound violation before clamping, time ratio to IPOPT.
+several IPOPT starts, largest input-bound excess before clamping, time ratio to IPOPT.
 
 Closed-loop comparison (``--closed-loop``): the classic IBVS law (``classic_ibvs``), the
 quadratic NMPC, the Lorentzian NMPC (and ``robust``) from the paper's start and seeded starts,
@@ -46,8 +46,7 @@ from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
-from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
-from ibvs_ilqg_ros.core.visibility import max_violation as pixel_violation
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess, pixels
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
@@ -223,8 +222,8 @@ def bench_problem(
         'gap_local',
         'gap_default_polish',
         'gap_best',
-        'violation',
-        'pixel_violation',
+        'input_excess',
+        'pixel_excess',
         'iterations',
         'success',
         'kind',
@@ -267,7 +266,7 @@ def bench_problem(
                 0.0,
                 0.0,
                 relative_gap(own.cost, j_best),
-                own.max_violation,
+                own.input_bound_excess,
                 _pix(ref, cfg, s, own.errors),
                 own.iterations,
                 own.success,
@@ -287,7 +286,7 @@ def bench_problem(
                     gap_local,
                     gap_default,
                     relative_gap(j, j_best),
-                    r.max_violation,
+                    r.input_bound_excess,
                     _pix(ref, cfg, s, r.states - np.asarray(cfg.target)),
                     r.iterations,
                     r.success,
@@ -299,7 +298,7 @@ def _pix(ref: IpoptReference, cfg: ControllerConfig, s: np.ndarray, errors: np.n
     """Largest pixel-bound excess (px) of a plan's states 1..N; nan without pixel bounds."""
     if ref.image_bounds is None:
         return math.nan
-    return pixel_violation(np.asarray(errors)[1:] + np.asarray(cfg.target), ref.image_bounds)
+    return pixel_bound_excess(np.asarray(errors)[1:] + np.asarray(cfg.target), ref.image_bounds)
 
 
 def _append(
@@ -326,8 +325,8 @@ def _append(
         ('gap_local', gl),
         ('gap_default_polish', gd),
         ('gap_best', gb),
-        ('violation', viol),
-        ('pixel_violation', pix),
+        ('input_excess', viol),
+        ('pixel_excess', pix),
         ('iterations', it),
         ('success', bool(ok)),
     ):
@@ -361,11 +360,9 @@ def summarise_solver(r: dict, ipopt_median_ms: float, is_ipopt: bool) -> dict:
         'default_polish_gap_ok_rate': None if is_ipopt else _ok_rate(gd[ev]),
         'gap_best': stats(gb[ev]),
         'best_gap_ok_rate': _ok_rate(gb[ev]),
-        'max_violation_before_clamp': float(np.max(r['violation'])),
-        'max_pixel_violation_px': (
-            None
-            if np.all(np.isnan(r['pixel_violation']))
-            else float(np.nanmax(r['pixel_violation']))
+        'max_input_excess_before_clamp': float(np.max(r['input_excess'])),
+        'max_pixel_excess_px': (
+            None if np.all(np.isnan(r['pixel_excess'])) else float(np.nanmax(r['pixel_excess']))
         ),
         'iterations': {
             'median': float(np.median(r['iterations'])),
@@ -453,7 +450,7 @@ def solver_markdown(res: dict, command: str) -> str:
         f'its warm start, zero, {res["ipopt_options"]["random_starts"]} random starts and '
         'every polish. '
         "Ratio = our median solve time / IPOPT's median on the same states in the same run "
-        '(IPOPT: wall time of the CasADi call, tol 1e-10). Violation = largest input-bound '
+        '(IPOPT: wall time of the CasADi call, tol 1e-10). Input excess = largest input-bound '
         'excess of the plan before clamping.',
         '',
     ]
@@ -466,7 +463,7 @@ def solver_markdown(res: dict, command: str) -> str:
             '',
             '| N | solver | median ms (traj / random) | p95 ms | max ms | ratio to IPOPT '
             '| local gap ok (traj / random) | local gap median / max '
-            '| default-start polish ok | best gap median / max | violation '
+            '| default-start polish ok | best gap median / max | input excess '
             '| iterations median / max | median cost |',
             '|---|---|---|---|---|---|---|---|---|---|---|---|---|',
         ]
@@ -498,9 +495,9 @@ def _md_row(N: int, name: str, s: dict) -> str:
         ok = dok = '-'
     else:
         ok, dok = _rate(s, 'local_gap_ok_rate'), _rate(s, 'default_polish_gap_ok_rate')
-    viol = f'{s["max_violation_before_clamp"]:.3g}'
-    if s['max_pixel_violation_px'] is not None:
-        viol += f' (px {s["max_pixel_violation_px"]:.3g})'
+    viol = f'{s["max_input_excess_before_clamp"]:.3g}'
+    if s['max_pixel_excess_px'] is not None:
+        viol += f' (px {s["max_pixel_excess_px"]:.3g})'
     ms = s['solve_ms']
     tr, ra = s.get('trajectory_solve_ms', {}), s.get('random_solve_ms', {})
     return (
@@ -781,7 +778,7 @@ def print_solver_table(res: dict) -> None:
                     f'{s["ratio_to_ipopt"]:6.2f} {100 * s["local_gap_ok_rate"]:5.0f}% '
                     f'{"-" if gl is None else format(gl["median"], ".1e"):>11} '
                     f'{s["gap_best"]["median"]:12.1e} '
-                    f'{s["max_violation_before_clamp"]:7.3g} {s["cost"]["median"]:9.4g}'
+                    f'{s["max_input_excess_before_clamp"]:7.3g} {s["cost"]["median"]:9.4g}'
                 )
 
 

@@ -104,11 +104,15 @@ def summarise(results: list[cl.RunResult], bounds: ImageBounds, noisy: bool) -> 
             'p95': float(np.percentile(iters, 95)) if iters.size else 0.0,
         },
         # plans beyond the pixel bounds by more than 0.5 px (al_tol_px), and the worst excess
-        'infeasible_plans': int(sum(x.max_violation > 0.5 for r in results for x in r.records)),
-        'worst_plan_excess_px': float(
-            np.nanmax([x.max_violation for r in results for x in r.records] + [-np.inf])
+        'infeasible_plans': int(
+            sum(x.pixel_bound_excess > 0.5 for r in results for x in r.records)
         ),
-        'worst_true_excess_px': float(max(vis.max_violation(r.states(), bounds) for r in results)),
+        'worst_plan_excess_px': float(
+            np.nanmax([x.pixel_bound_excess for r in results for x in r.records] + [-np.inf])
+        ),
+        'worst_true_excess_px': float(
+            max(vis.pixel_bound_excess(r.states(), bounds) for r in results)
+        ),
     }
     if noisy:
         jit = np.array([cl.pixel_jitter(r, bounds, JITTER_STEPS) for r in results if r.success])

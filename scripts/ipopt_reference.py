@@ -27,7 +27,7 @@ from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.cost import trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.mpc import make_cost, violation
+from ibvs_ilqg_ros.core.mpc import input_bound_excess, make_cost
 from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 # Receding-horizon warm start: primal and dual values of the previous solution shifted by one
@@ -106,7 +106,7 @@ class IpoptSolution:
     iterations: int
     success: bool
     status: str
-    max_violation: float  # largest input-bound excess of IPOPT's raw plan, before clipping
+    input_bound_excess: float  # largest input-bound excess of IPOPT's raw plan, before clipping
     start: str = ''  # which initial guess produced it
     primal_dual: tuple = ()  # IPOPT's (x, lam_x, lam_g), for the next warm start
     internal_time_s: float = math.nan  # IPOPT's own wall time (CasADi's t_wall_total), no call
@@ -242,7 +242,7 @@ class IpoptReference:
             int(stats.get('iter_count', -1)),
             ok,
             str(stats.get('return_status', '')),
-            violation(raw, cfg.u_min, cfg.u_max),
+            input_bound_excess(raw, cfg.u_min, cfg.u_max),
             start,
         )
         sol.internal_time_s = float(stats.get('t_wall_total', math.nan))

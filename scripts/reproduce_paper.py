@@ -44,7 +44,7 @@ class Run:
     solve_s: list[float] = field(default_factory=list)  # wall clock (MpcResult.solve_time_s)
     solve_cpu_s: list[float] = field(default_factory=list)  # this thread's CPU time
     iterations: list[int] = field(default_factory=list)
-    violations: list[float] = field(default_factory=list)
+    input_excess: list[float] = field(default_factory=list)
     failures: int = 0
     total_s: float = 0.0
     lost: bool = False  # the feature went behind the camera: the run had to stop
@@ -79,7 +79,7 @@ def simulate(name: str, config: ControllerConfig, steps: int, start_dx: float = 
         run.solve_cpu_s.append(time.thread_time() - c0)
         run.solve_s.append(r.solve_time_s)
         run.iterations.append(r.iterations)
-        run.violations.append(r.max_violation)
+        run.input_excess.append(r.input_bound_excess)
         run.failures += not r.success
         run.inputs.append(r.u.copy())
         pose = integrate_unicycle(pose, float(r.u[0]), float(r.u[1]), config.T)
@@ -130,9 +130,9 @@ def summarise(run: Run, bounds: ImageBounds, settle_px: float, settle_deg: float
         'final_error_px': err_px[-1].tolist(),
         'final_error_deg': float(err_deg[-1]),
         'max_abs_u': np.max(np.abs(U), axis=0).tolist(),
-        'max_violation_before_clamp': float(max(run.violations)),
-        'max_violation_step': int(np.argmax(run.violations)),
-        'steps_violating': int(np.sum(np.array(run.violations) > 1e-3)),
+        'max_input_excess_before_clamp': float(max(run.input_excess)),
+        'max_input_excess_step': int(np.argmax(run.input_excess)),
+        'steps_exceeding_input_bounds': int(np.sum(np.array(run.input_excess) > 1e-3)),
         'solve_ms': {
             'median': float(np.median(solve_ms)),
             'p95': float(np.percentile(solve_ms, 95)),
@@ -185,7 +185,7 @@ def print_table(records: list[dict], T: float) -> None:
             f'{r["solve_cpu_ms"]["median"]:>7.3f} {r["solve_cpu_ms"]["p95"]:>7.3f} '
             f'{r["iterations_median"]:>4.0f} {e[0]:>8.4f} {e[1]:>8.4f} '
             f'{r["final_error_deg"]:>7.2f} {p[0]:>7.1f} {p[1]:>7.1f} {settle:>6} '
-            f'{r["max_violation_before_clamp"]:>6.3f} {r["failed_solves"]:>4} '
+            f'{r["max_input_excess_before_clamp"]:>6.3f} {r["failed_solves"]:>4} '
             f'{str(r["feature_in_view"]):>7} {r["steps_out_of_view"]:>4}'
         )
 

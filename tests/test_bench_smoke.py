@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.visibility import ImageBounds, max_violation
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -65,7 +65,7 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
         dflt = res['solvers'][name]['N']['20']['per_state']['gap_default_polish']
         assert all(b >= d - 1e-9 for b, d in zip(best, dflt, strict=True)), (name, best, dflt)
     # the box plan respects the input bounds before clamping; the table was written
-    assert res['solvers']['ilqg_box']['N']['20']['max_violation_before_clamp'] <= 1e-9
+    assert res['solvers']['ilqg_box']['N']['20']['max_input_excess_before_clamp'] <= 1e-9
     text = md.read_text()
     assert '<!-- solver:begin -->' in text and '| 20 | ilqg_box |' in text
 
@@ -86,5 +86,5 @@ def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> 
     bounds = ImageBounds()
     vis = IpoptReference(cfg, bounds).solve(start)
     assert vis.success, vis.status
-    assert max_violation(vis.errors[1:] + np.asarray(cfg.target), bounds) <= 1e-6
-    assert np.all(np.abs(vis.inputs) <= 1.0) and vis.max_violation <= 1e-6
+    assert pixel_bound_excess(vis.errors[1:] + np.asarray(cfg.target), bounds) <= 1e-6
+    assert np.all(np.abs(vis.inputs) <= 1.0) and vis.input_bound_excess <= 1e-6

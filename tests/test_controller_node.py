@@ -397,7 +397,7 @@ def failing_result(N: int = 20) -> MpcResult:
         cost=math.inf,
         iterations=3,
         regularization=1e10,
-        max_violation=0.0,
+        input_bound_excess=0.0,
         converged=False,
         success=False,
         solve_time_s=0.001,
@@ -446,7 +446,7 @@ def test_infeasible_plan_is_applied_but_reported(rig):
 
     def infeasible(state):
         res = real_solve(state)
-        res.feasible, res.visibility_violation = False, 42.0
+        res.feasible, res.pixel_bound_excess = False, 42.0
         return res
 
     rig.node._mpc.solve = infeasible
@@ -456,7 +456,7 @@ def test_infeasible_plan_is_applied_but_reported(rig):
     status = rig.last_status()
     values = {kv.key: kv.value for kv in status.values}
     assert status.level == DiagnosticStatus.WARN and 'infeasible' in status.message
-    assert values['visibility_violation_px'] == '42.000' and values['infeasible_plans'] == '1'
+    assert values['pixel_bound_excess_px'] == '42.000' and values['infeasible_plans'] == '1'
 
 
 def test_runtime_parameter_changes(rig):

@@ -34,7 +34,7 @@ def test_result_contract() -> None:
     assert r.success and r.u.shape == (2,) and np.all(np.isfinite(r.u))
     assert r.states.shape == (c.N + 1, 3) and r.inputs.shape == (c.N, 2)
     np.testing.assert_allclose(r.states[0], START)
-    assert np.all(np.abs(r.u) <= 1.0) and r.max_violation == 0.0
+    assert np.all(np.abs(r.u) <= 1.0) and r.input_bound_excess == 0.0
     np.testing.assert_allclose(r.u, r.inputs[0])
     assert r.iterations >= 1 and math.isfinite(r.cost) and r.solve_time_s > 0.0
 
@@ -110,7 +110,7 @@ def test_box_n20_reaches_the_target_like_the_exact_optimum() -> None:
     assert abs(math.degrees(e[2])) < 1.0
     assert abs(e[0]) * FX < 5.0 and abs(e[1]) * FX < 5.0
     assert all(np.all(np.abs(r.u) <= 1.0) and r.success for r in results)
-    assert max(r.max_violation for r in results) == 0.0
+    assert max(r.input_bound_excess for r in results) == 0.0
 
 
 def test_short_horizon_stalls_and_quadratic_cost_keeps_a_static_error() -> None:
@@ -124,14 +124,14 @@ def test_short_horizon_stalls_and_quadratic_cost_keeps_a_static_error() -> None:
         assert np.max(np.abs(np.array([r.u for r in results[-20:]]))) < 0.02
 
 
-def test_dual_scheme_reports_its_bound_violation_and_clamps() -> None:
+def test_dual_scheme_reports_its_input_bound_excess_and_clamps() -> None:
     c = ControllerConfig(constraints='dual')
     _, results = closed_loop(c, 30)
     assert all(np.all(np.abs(r.u) <= 1.0) for r in results)
-    worst = max(results, key=lambda r: r.max_violation)
-    assert worst.max_violation > 0.0  # the paper's scheme lets the plan exceed the bounds
+    worst = max(results, key=lambda r: r.input_bound_excess)
+    assert worst.input_bound_excess > 0.0  # the paper's scheme lets the plan exceed the bounds
     excess = np.max(np.abs(worst.u_unclamped)) - 1.0
-    assert excess <= worst.max_violation + 1e-12
+    assert excess <= worst.input_bound_excess + 1e-12
 
 
 @pytest.mark.parametrize('constraints', ['box', 'dual'])

@@ -52,10 +52,10 @@ def test_constraint_values_match_eq1(bounds):
 
 
 def test_target_of_paper_is_inside_and_start_is_inside():
-    assert vis.max_violation(np.array([0.0, 0.35, 0.8]), PAPER) < 0.0
-    assert vis.max_violation(np.array([0.5, 0.1, 0.0]), PAPER) < 0.0
+    assert vis.pixel_bound_excess(np.array([0.0, 0.35, 0.8]), PAPER) < 0.0
+    assert vis.pixel_bound_excess(np.array([0.5, 0.1, 0.0]), PAPER) < 0.0
     # px = 320 - 542.5 * x: x = -1 puts the feature at px = 862.5, beyond the 640 px edge
-    assert vis.max_violation(np.array([-1.0, 0.2, 0.0]), PAPER) == pytest.approx(862.5 - 630.0)
+    assert vis.pixel_bound_excess(np.array([-1.0, 0.2, 0.0]), PAPER) == pytest.approx(862.5 - 630.0)
     assert not vis.in_view(np.array([-1.0, 0.2, 0.0]), PAPER)
     assert vis.in_view(np.array([0.0, 0.35, 0.0]), PAPER)
     assert not vis.in_view(np.array([0.0, -0.1, 0.0]), PAPER)  # above the horizon

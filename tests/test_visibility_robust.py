@@ -63,11 +63,11 @@ def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it
     free = cl.run(MpcController(unconstrained), start, cl.LoopConfig(time_limit_s=20))
     kept = cl.run(MpcController(robust), start, cl.LoopConfig(time_limit_s=20))
     assert not free.in_view_all
-    assert max(vis.max_violation(r.state, bounds) for r in free.records) > 20.0  # px beyond
+    assert max(vis.pixel_bound_excess(r.state, bounds) for r in free.records) > 20.0  # px beyond
     assert kept.in_view_all and kept.success
     assert kept.final_error_px < 1.0 and kept.final_error_deg < 0.3
     # the plant moves in exact arcs, the plan in Euler steps: a pixel or two into the margin
-    assert max(vis.max_violation(r.state, bounds) for r in kept.records) < 5.0
+    assert max(vis.pixel_bound_excess(r.state, bounds) for r in kept.records) < 5.0
 
 
 def test_mode_switch_at_run_time():
@@ -78,8 +78,8 @@ def test_mode_switch_at_run_time():
     assert ctl.config.mode == 'robust'
     r_robust = ctl.solve(state)
     assert r_paper.success and r_robust.success
-    assert math.isfinite(r_paper.visibility_violation)  # reported in both modes
-    assert r_robust.feasible and r_robust.visibility_violation <= ctl.config.al_tol_px
+    assert math.isfinite(r_paper.pixel_bound_excess)  # reported in both modes
+    assert r_robust.feasible and r_robust.pixel_bound_excess <= ctl.config.al_tol_px
     assert r_robust.inputs.shape == (ctl.config.N, 2)
 
 
@@ -90,7 +90,7 @@ def test_infeasible_bounds_are_reported():
     res = MpcController(cfg).solve(state)
     assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= 1.0)
     assert not res.feasible
-    assert res.visibility_violation > cfg.al_tol_px
+    assert res.pixel_bound_excess > cfg.al_tol_px
 
 
 def test_second_guess_beats_a_stalled_local_solve():

@@ -90,7 +90,7 @@ class StepRecord:
     solved: bool  # a solve ran and succeeded
     iterations: int
     cost: float
-    max_violation: float  # the plan's largest pixel-bound excess (px), nan when unknown
+    pixel_bound_excess: float  # the plan's largest pixel-bound excess (px), nan when unknown
 
 
 @dataclass
@@ -180,7 +180,7 @@ def run(
                 solve_ms = 1e3 * float(getattr(res, 'solve_time_s', 0.0))
                 iters = int(getattr(res, 'iterations', 0))
                 cost = float(getattr(res, 'cost', math.nan))
-                viol = float(getattr(res, 'visibility_violation', math.nan))
+                viol = float(getattr(res, 'pixel_bound_excess', math.nan))
             except ValueError:  # a state the model refuses (y <= 0 estimate)
                 ok, u_res = False, np.zeros(2)
             if ok and u_res.shape == (2,) and np.all(np.isfinite(u_res)):

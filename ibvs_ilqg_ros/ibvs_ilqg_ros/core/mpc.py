@@ -32,7 +32,7 @@ from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.visibility import (
     VisibilityTerm,
-    max_violation,
+    pixel_bound_excess,
     pixel_distance,
     solve_visible,
 )
@@ -49,14 +49,14 @@ class MpcResult:
     cost: float
     iterations: int
     regularization: float
-    max_violation: float  # largest bound excess of the plan before clamping
+    input_bound_excess: float  # largest input-bound excess of the plan before clamping
     converged: bool
     success: bool  # False on a failed solve: then u is a safe stop, not the plan
     solve_time_s: float
     message: str
     # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
     # and whether it satisfies the bounds within al_tol_px (robust mode; paper: reported only)
-    visibility_violation: float = math.nan
+    pixel_bound_excess: float = math.nan
     feasible: bool = True
 
 
@@ -83,7 +83,7 @@ def make_settings(config: ControllerConfig, max_iterations: int | None = None) -
     )
 
 
-def violation(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
+def input_bound_excess(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
     """Largest excess of any planned input over its bounds (0 when all are inside)."""
     lo = np.asarray(u_min, dtype=float)
     hi = np.asarray(u_max, dtype=float)
@@ -186,7 +186,7 @@ class MpcController:
             u = np.zeros(2)
             self.reset()
         states = res.states + self._target
-        vis_excess = max_violation(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        vis_excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         return MpcResult(
             u=u,
             u_unclamped=u_plan,
@@ -195,12 +195,12 @@ class MpcController:
             cost=float(res.cost),
             iterations=int(iterations),
             regularization=float(res.mu),
-            max_violation=violation(res.inputs, c.u_min, c.u_max),
+            input_bound_excess=input_bound_excess(res.inputs, c.u_min, c.u_max),
             converged=bool(res.converged),
             success=bool(res.success and np.all(np.isfinite(u_plan))),
             solve_time_s=time.perf_counter() - t0,
             message=res.message,
-            visibility_violation=vis_excess,
+            pixel_bound_excess=vis_excess,
             feasible=bool(vis_excess <= c.al_tol_px),
         )
 
@@ -292,7 +292,11 @@ class MpcController:
             budget,
         )
         it += more
-        if alt.success and self._vis.violation(alt.states) <= c.al_tol_px and alt.cost < res.cost:
+        if (
+            alt.success
+            and self._vis.pixel_bound_excess(alt.states) <= c.al_tol_px
+            and alt.cost < res.cost
+        ):
             return alt, it
         self._vis.lam = lam
         return res, it

@@ -114,7 +114,7 @@ def jacobian(bounds: ImageBounds) -> np.ndarray:
     )
 
 
-def max_violation(states: np.ndarray, bounds: ImageBounds) -> float:
+def pixel_bound_excess(states: np.ndarray, bounds: ImageBounds) -> float:
     """Largest pixel-bound excess (px) over the states; <= 0 when all are inside the margin."""
     return float(np.max(constraints(np.atleast_2d(states), bounds)))
 
@@ -281,9 +281,9 @@ class VisibilityTerm:
         """Warm start for the next control step: multipliers shifted by one step."""
         self.lam = np.vstack((self.lam[1:], self.lam[-1:]))
 
-    def violation(self, states_e: np.ndarray) -> float:
+    def pixel_bound_excess(self, states_e: np.ndarray) -> float:
         """Largest pixel-bound excess (px) of the plan's predicted states 1..N."""
-        return max_violation(states_e[1:] + self.target, self.bounds)
+        return pixel_bound_excess(states_e[1:] + self.target, self.bounds)
 
 
 def solve_visible(
@@ -335,7 +335,7 @@ def solve_visible(
             break
         best = res
         us, mu, delta = res.inputs, res.mu, res.delta
-        if vis.violation(res.states) <= tol_px:
+        if vis.pixel_bound_excess(res.states) <= tol_px:
             break
         vis.update_multipliers(res.states)
         vis.mu *= phi

@@ -530,13 +530,13 @@ class ControllerNode(Node):
         )
         # a plan that leaves the image is applied (it is the best there is) but never
         # silently: WARN with its excess, and a count for the run's statistics
-        violation = result.visibility_violation
-        if math.isfinite(violation):
-            info['visibility_violation_px'] = f'{violation:.3f}'
+        excess = result.pixel_bound_excess
+        if math.isfinite(excess):
+            info['pixel_bound_excess_px'] = f'{excess:.3f}'
         if not result.feasible:
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
-            self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
+            self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
