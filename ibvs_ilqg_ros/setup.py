@@ -49,7 +49,10 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test']),
     data_files=data_files,
-    install_requires=['setuptools'],
+    # What the package imports at runtime, besides rclpy and the ROS message packages (those
+    # come from ROS, not from PyPI: package.xml lists them). rosbags only for the tools/ modules.
+    install_requires=['setuptools', 'numpy', 'opencv-python-headless', 'PyYAML'],
+    extras_require={'tools': ['rosbags']},
     zip_safe=True,
     maintainer='ibvs_ilqg_ros maintainers',
     maintainer_email='maintainers@example.org',

@@ -49,7 +49,9 @@ setup(
     version='0.1.0',
     packages=find_packages(exclude=['test']),
     data_files=data_files,
-    install_requires=['setuptools'],
+    # What the package imports at runtime, besides rclpy and the ROS message packages (those
+    # come from ROS, not from PyPI: package.xml lists them).
+    install_requires=['setuptools', 'ibvs_ilqg_ros', 'numpy', 'opencv-python-headless'],
     zip_safe=True,
     maintainer='ibvs_sim_ros maintainers',
     maintainer_email='maintainers@example.org',
