@@ -1,0 +1,173 @@
+"""The package boundaries the layout promises, checked on the source tree.
+
+- ``ibvs_ilqg_ros.core``, ``.perception`` and ``.common`` are ROS-free: every module imports in a
+  Python where ``rclpy`` cannot be imported.
+- ``ibvs_sim_ros`` uses of ``ibvs_ilqg_ros`` only the shared surface (``common``) and the node
+  plumbing (``node_support``).
+- ``install_requires`` names every third-party module the ROS-free subpackages import.
+"""
+
+from __future__ import annotations
+
+import ast
+import importlib.metadata
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import REPO
+
+ROS_FREE = ('core', 'perception', 'common')
+PKG_SRC = REPO / 'ibvs_ilqg_ros' / 'ibvs_ilqg_ros'
+SIM_SRC = REPO / 'ibvs_sim_ros' / 'ibvs_sim_ros'
+
+# Runs in a fresh interpreter: a finder placed first on sys.meta_path refuses rclpy (and its
+# submodules) before anything is imported, then every module of the ROS-free subpackages is
+# imported, enumerated with pkgutil so that new modules are covered without editing this test.
+NO_RCLPY = r"""
+import importlib, importlib.abc, json, pkgutil, sys
+
+class NoRclpy(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == 'rclpy' or name.startswith('rclpy.'):
+            raise ImportError(f'{name} is not importable in this test')
+        return None
+
+sys.meta_path.insert(0, NoRclpy())
+try:
+    import rclpy  # noqa: F401
+except ImportError:
+    pass
+else:
+    raise SystemExit('the rclpy blocker did not work')
+imported, failed = [], {}
+for sub in sys.argv[1:]:
+    pkg = importlib.import_module(f'ibvs_ilqg_ros.{sub}')
+    names = [pkg.__name__] + [
+        m.name for m in pkgutil.walk_packages(pkg.__path__, prefix=pkg.__name__ + '.')
+    ]
+    for name in names:
+        try:
+            importlib.import_module(name)
+            imported.append(name)
+        except Exception as exc:  # reported, not raised: the test lists every offender
+            failed[name] = f'{type(exc).__name__}: {exc}'
+loaded = any(m == 'rclpy' or m.startswith('rclpy.') for m in sys.modules)
+print(json.dumps({'imported': imported, 'failed': failed, 'rclpy_loaded': loaded}))
+"""
+
+
+def modules_of(src: Path) -> list[Path]:
+    return sorted(p for p in src.rglob('*.py') if '__pycache__' not in p.parts)
+
+
+def imported_names(path: Path) -> list[tuple[int, str]]:
+    """(line, module) of every absolute import in a file; ``from a.b import c`` gives ``a.b.c``
+    as well as ``a.b``, so that importing a subpackage by name is seen too."""
+    out = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.append((node.lineno, node.module))
+            out += [(node.lineno, f'{node.module}.{a.name}') for a in node.names]
+    return out
+
+
+def test_ros_free_subpackages_import_without_rclpy():
+    proc = subprocess.run(
+        [sys.executable, '-c', NO_RCLPY, *ROS_FREE],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO / 'tests',  # not the repo root: import the installed packages, like a user
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res['failed'] == {}, res['failed']
+    assert not res['rclpy_loaded']
+    expected = {
+        'ibvs_ilqg_ros.' + '.'.join(p.relative_to(PKG_SRC).with_suffix('').parts)
+        for sub in ROS_FREE
+        for p in modules_of(PKG_SRC / sub)
+    }
+    expected = {n.removesuffix('.__init__') for n in expected}
+    # the installed wheel holds the same modules as the source tree (env.sh reinstalls it)
+    assert set(res['imported']) == expected
+
+
+@pytest.mark.parametrize('sub', ROS_FREE)
+def test_ros_free_sources_do_not_name_rclpy_or_ros_messages(sub):
+    """The same boundary read from the source: no import of rclpy or of a ROS message package."""
+    ros = ('rclpy', 'rcl_interfaces', 'builtin_interfaces', 'ament_index_python')
+    bad = [
+        f'{p.relative_to(REPO)}:{line} imports {name}'
+        for p in modules_of(PKG_SRC / sub)
+        for line, name in imported_names(p)
+        if name.split('.')[0] in ros or name.split('.')[0].endswith('_msgs')
+    ]
+    assert bad == []
+
+
+def test_sim_uses_only_the_shared_surface_of_the_controller_package():
+    allowed = ('ibvs_ilqg_ros.common', 'ibvs_ilqg_ros.node_support')
+    bad = []
+    for p in modules_of(SIM_SRC):
+        for line, name in imported_names(p):
+            if name.split('.')[0] != 'ibvs_ilqg_ros':
+                continue
+            ok = any(name == a or name.startswith(a + '.') for a in allowed)
+            # ``from ibvs_ilqg_ros import common`` names the package itself; its members decide
+            if not ok and name != 'ibvs_ilqg_ros':
+                bad.append(f'{p.relative_to(REPO)}:{line} imports {name}')
+    assert bad == []
+    # the test can fail: the simulator does import from the shared surface
+    assert any(
+        name.startswith('ibvs_ilqg_ros.common')
+        for p in modules_of(SIM_SRC)
+        for _, name in imported_names(p)
+    )
+
+
+def requirement_names(dist: str) -> set[str]:
+    reqs = importlib.metadata.requires(dist) or []
+    return {
+        r.split(';')[0]
+        .split('[')[0]
+        .split('=')[0]
+        .split('>')[0]
+        .split('<')[0]
+        .strip()
+        .lower()
+        .replace('_', '-')
+        for r in reqs
+        if 'extra ==' not in r
+    }
+
+
+# top-level import name -> distribution name on PyPI
+DISTRIBUTION = {'cv2': 'opencv-python-headless', 'yaml': 'pyyaml', 'numpy': 'numpy'}
+
+
+def test_install_requires_covers_the_runtime_imports():
+    """A pip user of the ROS-free core gets what it imports (rclpy comes from ROS, not PyPI)."""
+    stdlib = set(sys.stdlib_module_names)
+    third_party = (
+        {
+            name.split('.')[0]
+            for sub in ROS_FREE
+            for p in modules_of(PKG_SRC / sub)
+            for _, name in imported_names(p)
+        }
+        - stdlib
+        - {'ibvs_ilqg_ros', '__future__'}
+    )
+    assert third_party, 'the core imports numpy at least'
+    unknown = third_party - set(DISTRIBUTION)
+    assert unknown == set(), f'add the PyPI name of {unknown} to DISTRIBUTION and setup.py'
+    need = {DISTRIBUTION[m] for m in third_party}
+    assert need <= requirement_names('ibvs_ilqg_ros')
+    assert {'numpy', 'opencv-python-headless', 'pyyaml'} <= requirement_names('ibvs_ilqg_ros')
+    assert {'ibvs-ilqg-ros', 'numpy', 'opencv-python-headless'} <= requirement_names('ibvs_sim_ros')
