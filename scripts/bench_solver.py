@@ -189,7 +189,7 @@ def problems(include_robust: bool) -> list[dict]:
 
 
 def random_states(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """Issue 4's starts (``evaluate_controller.random_starts``) as an ``(n, 3)`` array."""
+    """The seeded random starts (``evaluate_controller.random_starts``) as an ``(n, 3)`` array."""
     return random_starts(n, seed, bounds).reshape(-1, 3)
 
 
@@ -472,7 +472,7 @@ def solver_markdown(res: dict, command: str) -> str:
                 s = res['solvers'][name]['N'][str(N)]
                 lines.append(_md_row(N, name, s))
         lines.append('')
-    lines += must_show(res)
+    lines += solver_targets(res)
     return '\n'.join(lines)
 
 
@@ -510,11 +510,12 @@ def _md_row(N: int, name: str, s: dict) -> str:
     )
 
 
-def must_show(res: dict) -> list[str]:
-    """The issue's two targets at N = 20, stated from the figures (whatever they are)."""
+def solver_targets(res: dict) -> list[str]:
+    """The two solver targets at N = 20 (local gap ok >= 95 %, time <= 0.33 x IPOPT), stated
+    from the figures (whatever they are)."""
     if '20' not in {str(n) for n in res['horizons']}:
         return []
-    out = ["### The issue's targets at N = 20 (from the table above)", '']
+    out = ['### The solver targets at N = 20 (from the table above)', '']
     ipopt_of = {p['ipopt']: p for p in res['problems'].values()}
     ref_of = {name: p['ipopt'] for p in res['problems'].values() for name in p['solvers']}
     for name, solver in res['solvers'].items():

@@ -158,7 +158,7 @@ def test_lockstep_closed_loop_matches_the_core_loop(rclpy_context):
 
 
 def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
-    """Issue 7's closed loop: from the paper's start to its target, the feature always in view."""
+    """Robust mode, processes in lock-step: the paper's start to its target, always in view."""
     steps, robust = 120, {'mode': 'robust'}
     loop = Loop(rclpy_context, lockstep_timeout=10.0, controller=robust)
     try:

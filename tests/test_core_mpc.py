@@ -103,7 +103,7 @@ def test_set_config_takes_effect_at_the_next_solve() -> None:
 
 
 def test_box_n20_reaches_the_target_like_the_exact_optimum() -> None:
-    """Issue 3 'must show': within 1 deg and 5 px, every applied |u| <= 1."""
+    """The box solver at N = 20: within 1 deg and 5 px, every applied |u| <= 1."""
     c = ControllerConfig()
     state, results = closed_loop(c, 200)
     e = state - np.array(c.target)

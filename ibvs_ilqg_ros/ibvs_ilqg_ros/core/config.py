@@ -68,7 +68,7 @@ class ControllerConfig:
         True  # iLQG with the model's second derivatives (docs/spec.md §4); False: iLQR
     )
     warm_start: bool = True  # start from the previous solution shifted by one step
-    # Issue 4 (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
+    # Robust mode (docs/robust_mode.md): 'robust' keeps the feature in the image (pixel bounds as
     # state constraints, augmented Lagrangian) and retries from a second initial guess.
     mode: str = 'paper'  # 'paper' | 'robust'; ControllerConfig.for_mode gives each preset
     # The camera and pixel bounds; defaults: the paper's camera, one source (ImageBounds).
