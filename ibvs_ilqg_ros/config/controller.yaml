@@ -1,6 +1,6 @@
-# Defaults of controller_node, the only place they are written (ibvs_ilqg_ros/controller_node.py
+# Defaults of controller_node, the only place they are written (ibvs_ilqg_ros/ibvs_ilqg_ros/nodes/controller_node.py
 # declares each with a description and a range). Core parameters carry the names of
-# ControllerConfig's fields (ibvs_ilqg_ros/config.py) and the paper's values (Wu et al. 2020,
+# ControllerConfig's fields (ibvs_ilqg_ros/ibvs_ilqg_ros/core/config.py) and the paper's values (Wu et al. 2020,
 # section 4; docs/spec.md §6), with T = 0.15 s, the choice of docs/spec.md §6.
 controller_node:
   ros__parameters:

@@ -1,5 +1,5 @@
 # Defaults of perception_node (the only place they are written); descriptions and ranges are
-# declared in ibvs_ilqg_ros/perception_node.py, the perception section of msg_conventions.md
+# declared in ibvs_ilqg_ros/ibvs_ilqg_ros/nodes/perception_node.py, the perception section of msg_conventions.md
 # explains them.
 perception_node:
   ros__parameters:

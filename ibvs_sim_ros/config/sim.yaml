@@ -1,5 +1,5 @@
 # sim_node defaults: the paper's scenario (docs/spec.md §6). The only place these defaults are written;
-# ranges and descriptions are in ibvs_sim_ros/sim_node.py, documented in msg_conventions.md.
+# ranges and descriptions are in ibvs_sim_ros/ibvs_sim_ros/nodes/sim_node.py, documented in msg_conventions.md.
 sim_node:
   ros__parameters:
     # stepping
