@@ -122,7 +122,7 @@ class Bench:
         msg.width, msg.height = 640, 480
         msg.k = [float(v) for v in PAPER_K.ravel()]
         self.info_pub.publish(msg)
-        if not self.spin_until(lambda: self.node._K is not None, 10.0):
+        if not self.spin_until(lambda: self.node._camera is not None, 10.0):
             raise RuntimeError('controller_node did not receive camera_info')
 
     def step(self, odom: tuple[float, float, float], px: float, py: float) -> tuple:

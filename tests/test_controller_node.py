@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcResult
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
@@ -74,7 +76,7 @@ class Rig:
         msg.width, msg.height = 640, 480
         msg.k = [float(v) for v in self.K.ravel()]
         self.info_pub.publish(msg)
-        assert self.spin_until(lambda: self.node._K is not None)
+        assert self.spin_until(lambda: self.node._camera is not None)
 
     def stamp(self):
         """The io node's clock: arrival ages are measured against it, stamps only ordered."""
@@ -198,15 +200,15 @@ def test_defaults_are_the_papers():
     assert cfg.target == pytest.approx(TARGET)
     # the pixel target of the config file is the normalised one through the paper's K
     pixel = build_config(
-        {**defaults, 'target_type': 'pixel'}, defaults, conventions.camera_matrix(*PAPER_K)
+        {**defaults, 'target_type': 'pixel'}, defaults, PinholeCamera(*PAPER_K, 640, 480)
     )
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
 
 
 def test_mode_presets_and_camera_info_reach_the_core_config():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    K = conventions.camera_matrix(600.0, 610.0, 330.0, 250.0)
-    robust = build_config({**defaults, 'mode': 'robust'}, defaults, K, (800, 600))
+    camera = PinholeCamera(600.0, 610.0, 330.0, 250.0, 800, 600)
+    robust = build_config({**defaults, 'mode': 'robust'}, defaults, camera)
     preset = ControllerConfig.for_mode('robust')
     assert robust.mode == 'robust' and robust.constraints == 'box'
     assert (robust.WN, robust.max_iterations) == (preset.WN, preset.max_iterations)
@@ -229,7 +231,11 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
     assert {k: getattr(tuned, k) for k in knobs} == knobs and tuned.mode == 'robust'
     assert build_config(defaults, defaults).second_guess is True
     with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
-        build_config({**defaults, 'mode': 'robust', 'margin': 300.0}, defaults, K, (400, 300))
+        build_config(
+            {**defaults, 'mode': 'robust', 'margin': 300.0},
+            defaults,
+            replace(camera, width=400, height=300),
+        )
 
 
 def test_startup_refuses_bad_parameters(rclpy_context):

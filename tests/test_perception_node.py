@@ -122,7 +122,7 @@ def rig(rclpy_context):
 @pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])
 def test_feature_and_normalized_carry_the_image_header_and_the_right_values(rig, K):
     rig.pub_info.publish(info_msg(K))
-    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     targets = [(101.3, 77.8, 11, 5), (320.6, 240.2, 12, 250_000_000), (555.1, 400.9, 13, 999)]
     for px, py, sec, ns in targets:
         assert rig.send(image_msg(feature_image(px, py, K), 'mono8', sec, ns))
@@ -169,7 +169,7 @@ def test_without_camera_info_only_pixels_are_published(rig):
 
 def test_feature_lost_warns_and_recovers(rig):
     rig.pub_info.publish(info_msg(PAPER_K))
-    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     assert rig.send(image_msg(feature_image(320.0, 240.0, PAPER_K), 'mono8', 1, 0))
     rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
     n_feature = len(rig.got['feature'])
@@ -277,7 +277,7 @@ def test_camera_info_for_another_image_size_gives_pixels_only(rig):
     info = info_msg(REAL_K)
     info.width, info.height = 320, 240
     rig.pub_info.publish(info)
-    assert rig.spin_until(lambda: rig.node.K is not None, 3.0)
+    assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
     rig.wait_status(DiagnosticStatus.WARN, 'CameraInfo is for 320 x 240, the image is 640 x 480')
     assert rig.got['feature'] and rig.got['normalized'] == []

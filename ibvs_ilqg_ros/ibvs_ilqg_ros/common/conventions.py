@@ -84,20 +84,6 @@ def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
-def camera_matrix_from_k(k: object) -> np.ndarray:
-    """K from CameraInfo.k (9 numbers, row-major), or ValueError saying why it is unusable.
-
-    Eq (1) needs finite entries and fx, fy != 0; a negative focal length is fine (docs/spec.md §1).
-    """
-    k = np.array(k, dtype=np.float64)  # a copy: K outlives the message
-    if k.size != 9 or not np.all(np.isfinite(k)):
-        raise ValueError(f'CameraInfo.k must hold 9 finite numbers, got {list(k)}')
-    K = k.reshape(3, 3)
-    if K[0, 0] == 0.0 or K[1, 1] == 0.0:
-        raise ValueError(f'CameraInfo.k has a zero focal length (fx {K[0, 0]}, fy {K[1, 1]})')
-    return K
-
-
 def pixel_to_normalized(px: float, py: float, K: np.ndarray) -> tuple[float, float]:
     """Eq (1) inverted: x = (px - p0x) / fx, y = (py - p0y) / fy."""
     return (px - K[0, 2]) / K[0, 0], (py - K[1, 2]) / K[1, 1]

@@ -30,6 +30,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
@@ -156,14 +157,14 @@ def _plain(v: Any) -> Any:
 def build_config(
     values: dict[str, Any],
     defaults: dict[str, Any],
-    K: np.ndarray | None = None,
-    size: tuple[int, int] | None = None,
+    camera: PinholeCamera | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. K and the
-    image size (CameraInfo) give the intrinsics; a pixel target needs K, and before CameraInfo
-    arrives the normalised target stands in (the node does not solve without K anyway).
+    The mode's preset applies to its fields still at their config-file ``defaults``. The
+    camera (from CameraInfo) gives the intrinsics and image size; a pixel target needs it, and
+    before CameraInfo arrives the normalised target stands in (the node does not solve without
+    a camera anyway).
     """
     mode = values['mode']
     preset = MODE_PRESETS.get(mode, {})
@@ -174,13 +175,13 @@ def build_config(
         and name != 'mode'
         and not (name in preset and _plain(v) == _plain(defaults.get(name)))
     }
-    if K is not None:
-        changes.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
-    if size is not None and size[0] > 0 and size[1] > 0:
-        changes.update(width=float(size[0]), height=float(size[1]))
+    if camera is not None:
+        changes.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy)
+        if camera.size is not None:
+            changes.update(width=float(camera.width), height=float(camera.height))
     x, y = values['target_x'], values['target_y']
-    if values['target_type'] == 'pixel' and K is not None:
-        x, y = conventions.pixel_to_normalized(values['target_px'], values['target_py'], K)
+    if values['target_type'] == 'pixel' and camera is not None:
+        x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
         return ControllerConfig.for_mode(mode, **changes)
@@ -247,8 +248,7 @@ class ControllerNode(Node):
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
-        self._K: np.ndarray | None = None
-        self._size: tuple[int, int] | None = None  # image (width, height) from CameraInfo
+        self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -328,14 +328,13 @@ class ControllerNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            K = conventions.camera_matrix_from_k(msg.k)
-        except ValueError:
-            self._warn(f'ignoring camera_info with unusable K {list(msg.k)}')
+            camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
+        except ValueError as exc:
+            self._warn(f'ignoring camera_info: {exc}')
             return
-        size = (int(msg.width), int(msg.height))
         with self._lock:
-            if self._K is None or not np.array_equal(K, self._K) or size != self._size:
-                self._K, self._size = K, size
+            if camera != self._camera:
+                self._camera = camera
                 self._config_dirty = True
             self._lock.notify_all()
 
@@ -352,10 +351,10 @@ class ControllerNode(Node):
     def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
         """Validate a change as a whole (ranges, then the core config); reject with the reason."""
         with self._lock:
-            values, K, size = dict(self._values), self._K, self._size
+            values, camera = dict(self._values), self._camera
         try:
             values.update(checked_changes(_SPECS, params))
-            feature_filter(values, build_config(values, self._defaults, K, size))
+            feature_filter(values, build_config(values, self._defaults, camera))
             goal_tolerance(values)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -384,18 +383,18 @@ class ControllerNode(Node):
         if solve:
             self._await_step_inputs()
         with self._lock:
-            feature, odom, K, size = self._feature, self._odom, self._K, self._size
+            feature, odom, camera = self._feature, self._odom, self._camera
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
         if dirty:
-            self._apply_config(values, K, size)
+            self._apply_config(values, camera)
         now = self._now()
         # an arrival at time 0 came before the first /clock (use_sim_time): it is fresh now
         problem = self._config_error or input_problem(
             now,
             None if feature is None else feature.arrival or now,
             None if odom is None else odom.arrival or now,
-            K is not None,
+            camera is not None,
             values['feature_timeout'],
             values['odom_timeout'],
         )
@@ -412,13 +411,11 @@ class ControllerNode(Node):
             self._fallback.clear()
             self._reset_filter()
             self.get_logger().info('input fresh again, controlling')
-        self._control(feature, odom, K, values, now)
+        self._control(feature, odom, camera, values, now)
 
-    def _apply_config(
-        self, values: dict[str, Any], K: np.ndarray | None, size: tuple[int, int] | None
-    ) -> None:
+    def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
-            config = build_config(values, self._defaults, K, size)
+            config = build_config(values, self._defaults, camera)
             self._mpc.set_config(config)
             self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
             self._filtered_stamp = None
@@ -438,7 +435,7 @@ class ControllerNode(Node):
             feature = self._feature
             while feature is not None and not self._stopped.is_set():
                 odom = self._odom
-                if self._K is not None and odom is not None and odom.stamp >= feature.stamp:
+                if self._camera is not None and odom is not None and odom.stamp >= feature.stamp:
                     return
                 left = deadline - time.monotonic()
                 if left <= 0.0:
@@ -457,12 +454,12 @@ class ControllerNode(Node):
         self._diagnose(DiagnosticStatus.WARN, f'holding: {reason}', {'mode': self._mode()})
 
     def _control(
-        self, f: _Feature, odom: _Odom, K: np.ndarray, values: dict[str, Any], now: float
+        self, f: _Feature, odom: _Odom, camera: PinholeCamera, values: dict[str, Any], now: float
     ) -> None:
         cfg = self._mpc.config
         u_min, u_max = np.array(cfg.u_min), np.array(cfg.u_max)
         if values['input'] == 'pixels':
-            x, y = conventions.pixel_to_normalized(f.a, f.b, K)
+            x, y = camera.normalize(f.a, f.b)
         else:
             x, y = f.a, f.b
         target = np.array(cfg.target)
@@ -478,7 +475,7 @@ class ControllerNode(Node):
             return
         state = self._filtered(state, f.stamp)
         e = state - target
-        e_px = np.array([K[0, 0] * e[0], K[1, 1] * e[1]])  # eq (1) is affine: dpx = fx dx
+        e_px = np.array(camera.pixel_offset(e[0], e[1]))
         err_px, err_deg = float(np.hypot(*e_px)), math.degrees(abs(e[2]))
         info = {
             'error': f'({e[0]:.6f}, {e[1]:.6f}, {e[2]:.6f})',

@@ -24,6 +24,7 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.perception.feature import (
@@ -77,8 +78,7 @@ class PerceptionNode(Node):
             raise
         self.tracker = FeatureTracker(config)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.K: np.ndarray | None = None
-        self.info_size: tuple[int, int] = (0, 0)  # (height, width) CameraInfo is for, 0 = any
+        self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
         self.warned: dict[str, float] = {}
         self.size: tuple[int, int] | None = None
@@ -130,11 +130,10 @@ class PerceptionNode(Node):
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            self.K = conventions.camera_matrix_from_k(msg.k)
-            self.info_size = (int(msg.height), int(msg.width))
+            self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
         except ValueError as exc:
-            self.K = None
+            self.camera = None
             self.info_problem = f'unusable CameraInfo: {exc}'
             self._warn('camera_info', self.info_problem)
 
@@ -172,14 +171,17 @@ class PerceptionNode(Node):
         out.point.x, out.point.y, out.point.z = blob.u, blob.v, blob.area
         self.pub_feature.publish(out)
         problem = self.info_problem
-        if not problem and 0 not in self.info_size and self.info_size != (msg.height, msg.width):
-            h, w = self.info_size
-            problem = f'CameraInfo is for {w} x {h}, the image is {msg.width} x {msg.height}'
-        if self.K is None or problem:
+        cam = self.camera
+        size = None if cam is None else cam.size
+        if not problem and size is not None and size != (msg.width, msg.height):
+            problem = (
+                f'CameraInfo is for {size[0]} x {size[1]}, the image is {msg.width} x {msg.height}'
+            )
+        if cam is None or problem:
             self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
-        x, y = conventions.pixel_to_normalized(blob.u, blob.v, self.K)
+        x, y = cam.normalize(blob.u, blob.v)
         if not (math.isfinite(x) and math.isfinite(y)):
             self._set_status(WARN, 'normalised coordinates not finite: pixel coordinates only')
             return
@@ -223,7 +225,7 @@ class PerceptionNode(Node):
         values = {
             'frames': str(self.frames),
             'detections': str(self.detections),
-            'camera_info': 'ok' if self.K is not None else self.info_problem,
+            'camera_info': 'ok' if self.camera is not None else self.info_problem,
             'u_px': f'{blob.u:.3f}' if blob else '',
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',

@@ -20,6 +20,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 
 
 def absolute(topic: str, namespace: str = '') -> str:
@@ -140,8 +141,11 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
             elif k == 'clock':
                 rows[k].append((t, seconds(m.clock)))
             elif k == 'info' and K is None:
-                K = np.asarray(m.k, dtype=float).reshape(3, 3)
-                size = (int(m.width), int(m.height))
+                try:
+                    camera = PinholeCamera.from_camera_info(m.k, m.width, m.height)
+                except ValueError:
+                    continue  # unusable intrinsics: the nodes ignored it too; try the next one
+                K, size = camera.K, (camera.width, camera.height)
     run = Run(
         path=path,
         storage=storage_of(path),
