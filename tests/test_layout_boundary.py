@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import importlib.metadata
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -171,3 +172,60 @@ def test_install_requires_covers_the_runtime_imports():
     assert need <= requirement_names('ibvs_ilqg_ros')
     assert {'numpy', 'opencv-python-headless', 'pyyaml'} <= requirement_names('ibvs_ilqg_ros')
     assert {'ibvs-ilqg-ros', 'numpy', 'opencv-python-headless'} <= requirement_names('ibvs_sim_ros')
+
+
+def tracked_text_files() -> list[Path]:
+    out = subprocess.run(
+        ['git', 'ls-files', '*.py', '*.md', '*.yaml', '*.xml', '*.cfg', '*.toml', '.ci/*'],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split()
+    return [REPO / p for p in out if (REPO / p).is_file()]
+
+
+def spec_sections() -> set[int]:
+    text = (REPO / 'docs' / 'spec.md').read_text()
+    return {int(m) for m in re.findall(r'^## (\d+)\. ', text, flags=re.M)}
+
+
+def cited_sections(text: str) -> list[int]:
+    """Section numbers of every "spec.md §n" citation: "§2-5", "§1 and §7", "§1, 7" too."""
+    out = []
+    for m in re.finditer(r'spec\.md (§\d+(?:\s*(?:-|,|and)\s*§?\d+)*)', text):
+        nums = [int(n) for n in re.findall(r'\d+', m.group(1))]
+        if '-' in m.group(1) and len(nums) == 2:
+            nums = list(range(nums[0], nums[1] + 1))
+        out += nums
+    return out
+
+
+def test_spec_keeps_the_cited_section_numbers():
+    sections = spec_sections()
+    assert set(range(1, 13)) <= sections, sorted(sections)
+    bad = []
+    for p in tracked_text_files():
+        for n in cited_sections(p.read_text(errors='replace')):
+            if n not in sections:
+                bad.append(f'{p.relative_to(REPO)} cites docs/spec.md §{n}')
+    assert bad == []
+    assert cited_sections('docs/spec.md §2-5 and docs/spec.md §1 and §7') == [2, 3, 4, 5, 1, 7]
+
+
+PATH_RE = re.compile(
+    r'(?<![\w/.])((?:ibvs_ilqg_ros|ibvs_sim_ros|scripts|tests|docs)/[\w/.-]*\w\.(?:py|md|yaml|json|png))'
+)
+
+
+def test_every_cited_repository_path_exists():
+    """Every repository path named in code, docs, yaml or xml (a module, a document) exists."""
+    bad = []
+    for p in tracked_text_files():
+        for m in PATH_RE.finditer(p.read_text(errors='replace')):
+            path = m.group(1)
+            if '*' in path or '<' in path:
+                continue
+            if not (REPO / path).exists():
+                bad.append(f'{p.relative_to(REPO)}: {path}')
+    assert bad == []
