@@ -1,13 +1,23 @@
-"""Box-constrained iLQG / iLQR for the 3-state, 2-input IBVS model (docs/spec.md §4, paper eqs
-16-23).
+"""Box-constrained iLQG / iLQR for n states and m inputs (docs/spec.md §4, paper eqs 16-23).
 
 Textbook structure (Tassa, Erez, Todorov IROS 2012; Tassa, Mansard, Todorov ICRA 2014): a
 backward pass computing gains from the value function's expansion, a forward pass applying them
 with a line-search step ``alpha``, Levenberg-Marquardt regularisation of ``Q_uu``, stopping
 tolerances. What is not sequential (model Jacobians, cost derivatives) is evaluated over the
-whole horizon at once by the model and cost objects; the sequential passes are unrolled into
-plain-float arithmetic, because numpy calls on 3x3 arrays cost more than the arithmetic itself.
-The 2-D box QP on ``Q_uu`` is solved exactly by enumerating its active sets.
+whole horizon at once by the model and cost objects.
+
+Two implementations of the sequential passes share one contract: a general one with small numpy
+operations for any ``n`` and ``m`` (the box QP on ``Q_uu`` by projected Newton, Tassa 2014's
+``boxQP``, exact enumeration of the active sets for ``m = 2``), and the IBVS model's case
+``n = 3``, ``m = 2`` unrolled into plain-float arithmetic, because numpy calls on 3x3 arrays cost
+more than the arithmetic itself (about 2x per iteration; ``tests/test_core_ilqg.py`` checks that
+both give the same gains).
+
+Contract for a model (``ErrorModel``): ``step(e (..., n), u (..., m))``, ``valid(e)``,
+``jacobians(e (N, n), u (N, m)) -> (N, n, n), (N, n, m)``, ``hessians -> (N, n, n, n),
+(N, n, m, n)`` (index [k, i, a, b]); optional ``step_scalar`` (plain floats, n = 3, m = 2 only).
+For a cost (``cost.Cost``): ``stage`` with shapes (N,), (N, n), (N, m), (N, n, n), (N, m, m),
+(N, m, n) and ``terminal`` with (), (n,), (n, n).
 
 The solver knows the model and the cost only through their interfaces (``ErrorModel``,
 ``cost.Cost``), so extra cost terms or constraint penalties join without changing the passes.
@@ -20,6 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel
@@ -45,15 +56,17 @@ class IlqgSettings:
 
 @dataclass
 class BackwardResult:
-    """Gains and expected reduction of one backward pass (plain lists, for the forward pass).
+    """Gains and expected reduction of one backward pass.
 
-    ``k[j] = (k0, k1)``, ``K[j] = (K00, K01, K02, K10, K11, K12)``; ``dV = (sum k'Q_u,
-    sum k'Q_uu k / 2)`` gives the expected reduction ``-(alpha dV[0] + alpha^2 dV[1])``.
-    ``Vx``, ``Vxx`` are the value function's gradient and Hessian at the first step.
+    The unrolled pass (n = 3, m = 2) gives plain lists for its forward pass: ``k[j] = (k0, k1)``,
+    ``K[j] = (K00, K01, K02, K10, K11, K12)``; the general pass gives arrays ``k`` (N, m) and
+    ``K`` (N, m, n). ``dV = (sum k'Q_u, sum k'Q_uu k / 2)`` gives the expected reduction
+    ``-(alpha dV[0] + alpha^2 dV[1])``. ``Vx``, ``Vxx`` are the value function's gradient and
+    Hessian at the first step.
     """
 
-    k: list[tuple[float, float]]
-    K: list[tuple[float, ...]]
+    k: list[tuple[float, ...]] | np.ndarray
+    K: list[tuple[float, ...]] | np.ndarray
     dV: tuple[float, float]
     Vx: np.ndarray
     Vxx: np.ndarray
@@ -61,16 +74,17 @@ class BackwardResult:
     step_norm: float  # max over steps of |k| / (1 + |u|) (u = 0 if not given): Tassa's test
 
     def gains(self) -> tuple[np.ndarray, np.ndarray]:
-        """Feed-forward ``k`` (N, 2) and feedback ``K`` (N, 2, 3) as arrays."""
-        return np.array(self.k), np.array(self.K).reshape(-1, 2, 3)
+        """Feed-forward ``k`` (N, m) and feedback ``K`` (N, m, n) as arrays."""
+        k = np.array(self.k, dtype=float)
+        return k, np.array(self.K, dtype=float).reshape(k.shape[0], k.shape[1], len(self.Vx))
 
 
 @dataclass
 class IlqgResult:
     """Outcome of :func:`solve`: the optimised trajectory and what happened on the way."""
 
-    states: np.ndarray  # (N+1, 3) errors e
-    inputs: np.ndarray  # (N, 2)
+    states: np.ndarray  # (N+1, n) errors e
+    inputs: np.ndarray  # (N, m)
     cost: float
     iterations: int  # iterations run (a pass redone after a non-PD Q_uu is not counted)
     accepted: int  # accepted iterations
@@ -94,15 +108,27 @@ class NotPositiveDefinite:
     min_eig: float
 
 
+def _fast(model: ErrorModel, n: int, m: int) -> bool:
+    """The unrolled plain-float passes apply: 3 states, 2 inputs and a scalar step."""
+    return n == 3 and m == 2 and hasattr(model, 'step_scalar')
+
+
 def rollout(model: ErrorModel, e0: np.ndarray, us: np.ndarray) -> np.ndarray:
-    """States (N+1, 3) of eq (9) from ``e0`` under inputs ``us`` (N, 2)."""
+    """States (N+1, n) of the model (eq (9) for the IBVS model) from ``e0`` under ``us`` (N, m)."""
+    e0 = np.asarray(e0, dtype=float)
+    if not _fast(model, e0.shape[0], us.shape[1]):
+        out = np.empty((us.shape[0] + 1, e0.shape[0]))
+        out[0] = e0
+        for j, u in enumerate(us):
+            out[j + 1] = model.step(out[j], u)
+        return out
     step = model.step_scalar
     x0, x1, x2 = (float(v) for v in e0)
-    out = [(x0, x1, x2)]
+    res = [(x0, x1, x2)]
     for v, w in us.tolist():
         x0, x1, x2 = step(x0, x1, x2, v, w)
-        out.append((x0, x1, x2))
-    return np.array(out)
+        res.append((x0, x1, x2))
+    return np.array(res)
 
 
 def _box_qp(
@@ -146,6 +172,179 @@ def _box_qp(
     return b0, b1, f0, f1
 
 
+def box_qp(
+    H: np.ndarray,
+    g: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    x0: np.ndarray | None = None,
+    max_iterations: int = 100,
+    tol_grad: float = 1e-10,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Minimiser of ``x'Hx/2 + g'x`` over ``lo <= x <= hi`` for any size (projected Newton).
+
+    Tassa, Mansard, Todorov ICRA 2014 (``boxQP``; crocoddyl's box-DDP): Newton steps on the free
+    coordinates, the clamped ones being on a bound with the gradient pushing outwards, an Armijo
+    search along the projected arc. ``H`` need be positive definite on the free coordinates only.
+    Returns ``(x, free, Hff_inv)``; ``Hff_inv`` (the inverse on the free coordinates, for the
+    feedback gains) is None when ``H`` is not positive definite there. For two coordinates and
+    a positive definite ``H`` the exact enumeration ``_box_qp`` is used.
+    """
+    m = g.shape[0]
+    if m == 2:
+        h00, h01, h11 = float(H[0, 0]), float(H[0, 1]), float(H[1, 1])
+        det = h00 * h11 - h01 * h01
+        if h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det):
+            g0, g1 = float(g[0]), float(g[1])
+            lo0, lo1, hi0, hi1 = float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+            d0, d1, f0, f1 = _box_qp(h00, h01, h11, g0, g1, lo0, hi0, lo1, hi1)
+            if f0 and f1:
+                inv = np.array([[h11 / det, -h01 / det], [-h01 / det, h00 / det]])
+            elif f0:
+                inv = np.array([[1.0 / h00]])
+            elif f1:
+                inv = np.array([[1.0 / h11]])
+            else:
+                inv = np.zeros((0, 0))
+            return np.array([d0, d1]), np.array([f0, f1]), inv
+    x = np.clip(np.zeros(m) if x0 is None else x0, lo, hi)
+    value = x @ g + 0.5 * x @ H @ x
+    free = np.ones(m, dtype=bool)
+    inv: np.ndarray | None = None
+    for it in range(max_iterations):
+        grad = g + H @ x
+        clamped = ((x <= lo) & (grad > 0.0)) | ((x >= hi) & (grad < 0.0))
+        new_free = ~clamped
+        if not new_free.any():
+            return x, new_free, np.zeros((0, 0))
+        if it == 0 or not np.array_equal(new_free, free):
+            free = new_free
+            inv = _free_inverse(H, free)
+            if inv is None:
+                return x, free, None
+        if np.linalg.norm(grad[free]) < tol_grad:
+            break
+        # Newton step on the free coordinates, the clamped ones held where they are
+        grad_c = g + H[:, clamped] @ x[clamped]
+        search = np.zeros(m)
+        search[free] = -inv @ grad_c[free] - x[free]
+        sdotg = float(search @ grad)
+        if sdotg >= 0.0:
+            break
+        step = 1.0
+        while True:
+            xc = np.clip(x + step * search, lo, hi)
+            vc = xc @ g + 0.5 * xc @ H @ xc
+            if (vc - value) / (step * sdotg) >= 0.1:
+                break
+            step *= 0.6
+            if step < 1e-20:
+                return x, free, inv
+        converged = abs(value - vc) <= 1e-14 * max(abs(value), 1e-300)
+        x, value = xc, vc
+        if converged:
+            break
+    grad = g + H @ x
+    free = ~(((x <= lo) & (grad > 0.0)) | ((x >= hi) & (grad < 0.0)))
+    free &= (x > lo) & (x < hi)
+    return x, free, _free_inverse(H, free)
+
+
+def _free_inverse(H: np.ndarray, free: np.ndarray) -> np.ndarray | None:
+    """``H[free, free]^-1`` by Cholesky; None when that block is not positive definite."""
+    Hf = H if free.all() else H[np.ix_(free, free)]
+    if Hf.size == 0:
+        return Hf
+    try:
+        L = np.linalg.cholesky(Hf)
+    except np.linalg.LinAlgError:
+        return None
+    Li = np.linalg.inv(L)
+    return Li.T @ Li
+
+
+def _backward_general(
+    fe: np.ndarray,
+    fu: np.ndarray,
+    stage: StageDerivatives,
+    terminal: TerminalDerivatives,
+    mu: float,
+    us: np.ndarray | None,
+    u_min: np.ndarray | None,
+    u_max: np.ndarray | None,
+    fee: np.ndarray | None,
+    fue: np.ndarray | None,
+) -> BackwardResult | NotPositiveDefinite:
+    """:func:`backward_pass` for any ``n``, ``m`` with small numpy operations per step.
+
+    The expansion is written on the joint variable ``z = (e, u)``:
+    ``Q = L + AB' V_ee AB (+ V_e . f_zz)``, ``q = l + AB' V_e`` with ``AB = [f_e f_u]``; the
+    value update is ``V = G' Q G``, ``v = G'(q + Q g)`` with ``G = [I; K]``, ``g = [0; k]``.
+    """
+    N, n, m = fu.shape
+    nz = n + m
+    AB = np.concatenate((fe, fu), axis=2)
+    L = np.empty((N, nz, nz))
+    L[:, :n, :n] = stage.lee
+    L[:, n:, n:] = stage.luu
+    L[:, n:, :n] = stage.lue
+    L[:, :n, n:] = np.swapaxes(stage.lue, 1, 2)
+    lz = np.concatenate((stage.le, stage.lu), axis=1)
+    second = fee is not None and fue is not None
+    if second:
+        F = np.zeros((N, n, nz, nz))
+        F[:, :, :n, :n] = fee
+        F[:, :, n:, :n] = fue
+        F[:, :, :n, n:] = np.swapaxes(fue, 2, 3)
+        F = F.reshape(N, n, nz * nz)
+    boxed = us is not None and u_min is not None and u_max is not None
+    u_arr = np.zeros((N, m)) if us is None else np.asarray(us, dtype=float)
+    Vx = np.asarray(terminal.le, dtype=float).copy()
+    Vxx = np.asarray(terminal.lee, dtype=float).copy()
+    ks = np.zeros((N, m))
+    Ks = np.zeros((N, m, n))
+    eye = mu * np.eye(m)
+    dV1 = dV2 = gmax = 0.0
+    n_clamped = 0
+    G = np.zeros((nz, n))
+    G[:n] = np.eye(n)
+    for j in range(N - 1, -1, -1):
+        A = AB[j]
+        q = lz[j] + Vx @ A
+        Q = L[j] + A.T @ (Vxx @ A)
+        if second:
+            Q += (Vx @ F[j]).reshape(nz, nz)
+        Qu, Quu, Qux = q[n:], Q[n:, n:], Q[n:, :n]
+        H = Quu + eye
+        if boxed:
+            k, free, inv = box_qp(H, Qu, u_min - u_arr[j], u_max - u_arr[j], ks[j])
+        else:
+            free = np.ones(m, dtype=bool)
+            inv = _free_inverse(H, free)
+            k = -inv @ Qu if inv is not None else None
+        if inv is None:
+            return NotPositiveDefinite(j, float(np.linalg.eigvalsh(0.5 * (Quu + Quu.T))[0]))
+        K = np.zeros((m, n))
+        if free.all():
+            K = -inv @ Qux
+        else:
+            n_clamped += 1
+            if free.any():
+                K[free] = -inv @ Qux[free]
+        g = float(np.max(np.abs(k) / (1.0 + np.abs(u_arr[j]))))
+        gmax = max(gmax, g)
+        ks[j], Ks[j] = k, K
+        t = Quu @ k
+        dV1 += float(k @ Qu)
+        dV2 += 0.5 * float(k @ t)
+        G[n:] = K
+        QG = Q @ G
+        Vxx = G.T @ QG
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        Vx = G.T @ q + QG[n:].T @ k
+    return BackwardResult(ks, Ks, (dV1, dV2), Vx, Vxx, n_clamped, gmax)
+
+
 def backward_pass(
     fe: np.ndarray,
     fu: np.ndarray,
@@ -153,10 +352,11 @@ def backward_pass(
     terminal: TerminalDerivatives,
     mu: float,
     us: np.ndarray | None = None,
-    u_min: tuple[float, float] | None = None,
-    u_max: tuple[float, float] | None = None,
+    u_min: ArrayLike | None = None,
+    u_max: ArrayLike | None = None,
     fee: np.ndarray | None = None,
     fue: np.ndarray | None = None,
+    general: bool = False,
 ) -> BackwardResult | NotPositiveDefinite:
     """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
 
@@ -167,7 +367,13 @@ def backward_pass(
     update uses the form valid for any gains,
     ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
     ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
+    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, m); the plain-float pass runs for n = 3, m = 2
+    unless ``general``.
     """
+    if general or fu.shape[1:] != (3, 2):
+        lo = None if u_min is None else np.asarray(u_min, dtype=float)
+        hi = None if u_max is None else np.asarray(u_max, dtype=float)
+        return _backward_general(fe, fu, stage, terminal, mu, us, lo, hi, fee, fue)
     n = fe.shape[0]
     A_l = fe.reshape(n, 9).tolist()
     B_l = fu.reshape(n, 6).tolist()
@@ -340,14 +546,19 @@ def backward_pass(
 def forward_pass(
     model: ErrorModel,
     e0: np.ndarray,
-    es: list[list[float]],
-    us: list[list[float]],
+    es: list[list[float]] | np.ndarray,
+    us: list[list[float]] | np.ndarray,
     bp: BackwardResult,
     alpha: float,
-    u_min: tuple[float, float] | None = None,
-    u_max: tuple[float, float] | None = None,
+    u_min: ArrayLike | None = None,
+    u_max: ArrayLike | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq (23): ``u_k <- u_k + alpha k_k + K_k (e_new_k - e_k)``, clamped when bounded."""
+    """Eq (23): ``u_k <- u_k + alpha k_k + K_k (e_new_k - e_k)``, clamped when bounded.
+
+    Plain floats for the unrolled pass's gains (lists), numpy for the general pass's (arrays).
+    """
+    if isinstance(bp.k, np.ndarray) or not hasattr(model, 'step_scalar'):
+        return _forward_general(model, e0, es, us, bp, alpha, u_min, u_max)
     step = model.step_scalar
     x0, x1, x2 = (float(v) for v in e0)
     xs = [(x0, x1, x2)]
@@ -369,6 +580,38 @@ def forward_pass(
         x0, x1, x2 = step(x0, x1, x2, a, b)
         xs.append((x0, x1, x2))
     return np.array(xs), np.array(uo)
+
+
+def _forward_general(
+    model: ErrorModel,
+    e0: np.ndarray,
+    es: list[list[float]] | np.ndarray,
+    us: list[list[float]] | np.ndarray,
+    bp: BackwardResult,
+    alpha: float,
+    u_min: ArrayLike | None,
+    u_max: ArrayLike | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`forward_pass` for any ``n``, ``m`` (the model's vectorised ``step``)."""
+    es = np.asarray(es, dtype=float)
+    us = np.asarray(us, dtype=float)
+    k, K = bp.gains()
+    ak = alpha * k
+    bounded = u_min is not None and u_max is not None
+    lo = np.asarray(u_min, dtype=float) if bounded else None
+    hi = np.asarray(u_max, dtype=float) if bounded else None
+    xs = np.empty_like(es)
+    uo = np.empty_like(us)
+    x = np.asarray(e0, dtype=float)
+    xs[0] = x
+    for j in range(us.shape[0]):
+        u = us[j] + ak[j] + K[j] @ (x - es[j])
+        if bounded:
+            u = np.minimum(np.maximum(u, lo), hi)
+        uo[j] = u
+        x = model.step(x, u)
+        xs[j + 1] = x
+    return xs, uo
 
 
 class _Regularization:
@@ -398,11 +641,11 @@ def solve(
     settings: IlqgSettings,
     mu: float = 0.0,
     delta: float = 1.0,
-    u_min: tuple[float, float] | None = None,
-    u_max: tuple[float, float] | None = None,
+    u_min: ArrayLike | None = None,
+    u_max: ArrayLike | None = None,
 ) -> IlqgResult:
     """Minimise ``J = sum l_k + l_N`` (docs/spec.md §3) over inputs from the initial guess ``us``
-    (N, 2).
+    (N, m).
 
     With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
     Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative
@@ -421,8 +664,8 @@ def _solve(
     settings: IlqgSettings,
     mu: float,
     delta: float,
-    u_min: tuple[float, float] | None,
-    u_max: tuple[float, float] | None,
+    u_min: ArrayLike | None,
+    u_max: ArrayLike | None,
 ) -> IlqgResult:
     s = settings
     bounded = u_min is not None and u_max is not None
@@ -463,7 +706,8 @@ def _solve(
             fee = fue = None
             if s.second_order:
                 fee, fue = model.hessians(ex, us)
-            es_l, us_l = es.tolist(), us.tolist()
+            fast = _fast(model, es.shape[1], us.shape[1])
+            es_l, us_l = (es.tolist(), us.tolist()) if fast else (es, us)
             fresh = False
         iterations += 1
         bp = backward_pass(fe, fu, st, tm, reg.mu, us, u_min, u_max, fee, fue)
