@@ -11,8 +11,6 @@ import math
 
 import numpy as np
 
-from ibvs_ilqg_ros.common.text import plain
-
 # Topics (relative names, so a namespace or remapping moves them all).
 CMD_VEL = 'cmd_vel'
 IMAGE = 'camera/image_raw'
@@ -84,21 +82,6 @@ def quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:
 def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """3x3 camera matrix K; focal lengths may be negative (the paper's are, docs/spec.md §1)."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
-def camera_matrix_from_k(k: object) -> np.ndarray:
-    """K from CameraInfo.k (9 numbers, row-major), or ValueError saying why it is unusable.
-
-    Eq (1) needs finite entries and fx, fy != 0; a negative focal length is fine (docs/spec.md §1).
-    """
-    k = np.array(k, dtype=np.float64)  # a copy: K outlives the message
-    if k.size != 9 or not np.all(np.isfinite(k)):
-        raise ValueError(f'CameraInfo.k must hold 9 finite numbers, got {plain(k)}')
-    K = k.reshape(3, 3)
-    if K[0, 0] == 0.0 or K[1, 1] == 0.0:
-        fx, fy = plain(K[0, 0]), plain(K[1, 1])
-        raise ValueError(f'CameraInfo.k has a zero focal length (fx {fx}, fy {fy})')
-    return K
 
 
 def pixel_to_normalized(px: float, py: float, K: np.ndarray) -> tuple[float, float]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from typing import Any
 
 
@@ -28,3 +29,12 @@ def plain(value: Any, digits: int = 6) -> str:
     except TypeError:
         return str(value)
     return '[' + ', '.join(plain(v, digits) for v in items) + ']'
+
+
+def plain_text(text: str) -> str:
+    """A message written by another module with its numbers in numpy reprs, made plain:
+    ``np.float64(0.3)`` -> ``0.3``."""
+    return _NUMPY_REPR.sub(r'\1', text)
+
+
+_NUMPY_REPR = re.compile(r'np\.(?:float|int|uint)\d*\(([^()]*)\)')

@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from ibvs_ilqg_ros.common.text import plain
+from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.text import plain, plain_text
 
 # A horizontal or vertical field of view outside this range (deg) is not a camera: with
 # 640 px it bounds |f| to 2.8 .. 367,000 px; |f| = 1e12 px or 1e-3 px is refused.
@@ -34,23 +35,18 @@ def _num(v: float) -> str:
 def camera_info_problem(k: Sequence[float], width: int, height: int) -> str | None:
     """Why a CameraInfo (K row-major, image size) is not a plausible camera, or None.
 
-    Finite K of the form [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (a negative focal length is a
-    sign convention, docs/spec.md §1), a positive image size, fields of view in
-    [FOV_MIN_DEG, FOV_MAX_DEG], the principal point inside the image.
+    What common/camera.PinholeCamera accepts (finite K of the form [[fx, 0, cx], [0, fy, cy],
+    [0, 0, 1]], fx, fy != 0 of either sign, docs/spec.md §1), and: a positive image size,
+    fields of view in [FOV_MIN_DEG, FOV_MAX_DEG], the principal point inside the image.
     """
-    if len(k) != 9 or not all(math.isfinite(float(v)) for v in k):
-        return f'CameraInfo.k must hold 9 finite numbers, got [{", ".join(_num(v) for v in k)}]'
-    fx, fy, cx, cy = float(k[0]), float(k[4]), float(k[2]), float(k[5])
+    try:  # the structure: 9 finite numbers, a pinhole matrix, non-zero focal lengths
+        camera = PinholeCamera.from_camera_info([float(v) for v in k], width, height)
+    except (ValueError, TypeError) as exc:
+        return plain_text(str(exc))
+    fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
     if width <= 0 or height <= 0:
         return f'CameraInfo image size {width} x {height}: must be positive'
-    if (float(k[1]), float(k[3]), float(k[6]), float(k[7]), float(k[8])) != (0, 0, 0, 0, 1):
-        return (
-            'CameraInfo.k is not a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: '
-            f'[{", ".join(_num(v) for v in k)}]'
-        )
     for name, f, size in (('fx', fx, width), ('fy', fy, height)):
-        if f == 0.0:
-            return f'CameraInfo {name} = 0: no camera has a zero focal length'
         fov = math.degrees(2.0 * math.atan(size / (2.0 * abs(f))))
         if not FOV_MIN_DEG <= fov <= FOV_MAX_DEG:
             return (

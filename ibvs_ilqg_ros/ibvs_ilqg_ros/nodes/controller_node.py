@@ -32,6 +32,7 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
@@ -208,14 +209,14 @@ def _plain(v: Any) -> Any:
 def build_config(
     values: dict[str, Any],
     defaults: dict[str, Any],
-    K: np.ndarray | None = None,
-    size: tuple[int, int] | None = None,
+    camera: PinholeCamera | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. K and the
-    image size (CameraInfo) give the intrinsics; a pixel target needs K, and before CameraInfo
-    arrives the normalised target stands in (the node does not solve without K anyway).
+    The mode's preset applies to its fields still at their config-file ``defaults``. The
+    camera (from CameraInfo) gives the intrinsics and image size; a pixel target needs it, and
+    before CameraInfo arrives the normalised target stands in (the node does not solve without
+    a camera anyway).
     """
     mode = values['mode']
     preset = MODE_PRESETS.get(mode, {})
@@ -226,13 +227,13 @@ def build_config(
         and name != 'mode'
         and not (name in preset and _plain(v) == _plain(defaults.get(name)))
     }
-    if K is not None:
-        changes.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
-    if size is not None and size[0] > 0 and size[1] > 0:
-        changes.update(width=float(size[0]), height=float(size[1]))
+    if camera is not None:
+        changes.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy)
+        if camera.size is not None:
+            changes.update(width=float(camera.width), height=float(camera.height))
     x, y = values['target_x'], values['target_y']
-    if values['target_type'] == 'pixel' and K is not None:
-        x, y = conventions.pixel_to_normalized(values['target_px'], values['target_py'], K)
+    if values['target_type'] == 'pixel' and camera is not None:
+        x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
         return ControllerConfig.for_mode(mode, **changes)
@@ -312,8 +313,7 @@ class ControllerNode(Node):
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
-        self._K: np.ndarray | None = None
-        self._size: tuple[int, int] | None = None  # image (width, height) from CameraInfo
+        self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -423,17 +423,16 @@ class ControllerNode(Node):
             self._lock.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        size = (int(msg.width), int(msg.height))
-        problem = camera_info_problem(list(msg.k), size[0], size[1])
+        problem = camera_info_problem(list(msg.k), int(msg.width), int(msg.height))
         with self._lock:
             self._set_fault('camera_info', problem)
-            if problem is not None:  # K stays the last plausible one; the node holds meanwhile
+            if problem is not None:  # the last plausible camera stays; the node holds meanwhile
                 self._lock.notify_all()
                 return
-        K = conventions.camera_matrix_from_k(msg.k)
+        camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
         with self._lock:
-            if self._K is None or not np.array_equal(K, self._K) or size != self._size:
-                self._K, self._size = K, size
+            if camera != self._camera:
+                self._camera = camera
                 self._config_dirty = True
             self._lock.notify_all()
 
@@ -444,15 +443,15 @@ class ControllerNode(Node):
         problem = stamp_problem(
             'feature', f.stamp.nanoseconds * 1e-9, f.arrival, self._values['stamp_tolerance']
         )
-        if problem is not None or self._K is None or self._size is None:
+        camera = self._camera
+        if problem is not None or camera is None or camera.size is None:
             return problem  # before camera_info the node holds anyway (no camera_info yet)
-        K = self._K
         if self._values['input'] == 'pixels':
             px, py = f.a, f.b
-        else:  # normalised input: back to pixels through K to compare with the image
-            px, py = K[0, 0] * f.a + K[0, 2], K[1, 1] * f.b + K[1, 2]
+        else:  # normalised input: back to pixels through the camera to compare with the image
+            px, py = camera.project(f.a, f.b)
         return feature_problem(
-            float(px), float(py), *self._size, self._values['feature_tolerance_px']
+            float(px), float(py), *camera.size, self._values['feature_tolerance_px']
         )
 
     def _set_fault(self, kind: str, problem: str | None) -> None:
@@ -489,11 +488,11 @@ class ControllerNode(Node):
     def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
         """Validate a change as a whole (ranges, then the core config); reject with the reason."""
         with self._lock:
-            values, K, size = dict(self._values), self._K, self._size
+            values, camera = dict(self._values), self._camera
         try:
             values.update(checked_changes(_SPECS, params))
             check_input_bounds(values)
-            feature_filter(values, build_config(values, self._defaults, K, size))
+            feature_filter(values, build_config(values, self._defaults, camera))
             goal_tolerance(values)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -522,14 +521,14 @@ class ControllerNode(Node):
         if solve:
             self._await_step_inputs()
         with self._lock:
-            feature, odom, K, size = self._feature, self._odom, self._K, self._size
+            feature, odom, camera = self._feature, self._odom, self._camera
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
             fault = self._fault()
         if dirty:
-            self._apply_config(values, K, size)
+            self._apply_config(values, camera)
         try:
-            self._decide(solve, feature, odom, K, values, fault)
+            self._decide(solve, feature, odom, camera, values, fault)
         finally:
             if solve:  # answered (a command or a hold's zero): wall timeouts count from here
                 self._answer_wall = time.monotonic()
@@ -539,7 +538,7 @@ class ControllerNode(Node):
         solve: bool,
         feature: _Feature | None,
         odom: _Odom | None,
-        K: np.ndarray | None,
+        camera: PinholeCamera | None,
         values: dict[str, Any],
         fault: tuple[str, str] | None,
     ) -> None:
@@ -558,7 +557,7 @@ class ControllerNode(Node):
             now,
             None if feature is None else feature.arrival or now,
             None if odom is None else odom.arrival or now,
-            K is not None,
+            camera is not None,
             values['feature_timeout'],
             values['odom_timeout'],
         )
@@ -588,13 +587,11 @@ class ControllerNode(Node):
             self._fallback.clear()
             self._reset_filter()
             self.get_logger().info('input fresh again, controlling')
-        self._control(feature, odom, K, values, now)
+        self._control(feature, odom, camera, values, now)
 
-    def _apply_config(
-        self, values: dict[str, Any], K: np.ndarray | None, size: tuple[int, int] | None
-    ) -> None:
+    def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
-            config = build_config(values, self._defaults, K, size)
+            config = build_config(values, self._defaults, camera)
             self._mpc.set_config(config)
             self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
             self._filtered_stamp = None
@@ -614,7 +611,7 @@ class ControllerNode(Node):
             feature = self._feature
             while feature is not None and not self._stopped.is_set():
                 odom = self._odom
-                if self._K is not None and odom is not None and odom.stamp >= feature.stamp:
+                if self._camera is not None and odom is not None and odom.stamp >= feature.stamp:
                     return
                 left = deadline - time.monotonic()
                 if left <= 0.0:
@@ -646,12 +643,12 @@ class ControllerNode(Node):
         self._diagnose(level, message or f'holding: {reason}', info)
 
     def _control(
-        self, f: _Feature, odom: _Odom, K: np.ndarray, values: dict[str, Any], now: float
+        self, f: _Feature, odom: _Odom, camera: PinholeCamera, values: dict[str, Any], now: float
     ) -> None:
         cfg = self._mpc.config
         u_min, u_max = np.array(cfg.u_min), np.array(cfg.u_max)
         if values['input'] == 'pixels':
-            x, y = conventions.pixel_to_normalized(f.a, f.b, K)
+            x, y = camera.normalize(f.a, f.b)
         else:
             x, y = f.a, f.b
         target = np.array(cfg.target)
@@ -670,7 +667,7 @@ class ControllerNode(Node):
             return
         state = self._filtered(state, f.stamp)
         e = state - target
-        e_px = np.array([K[0, 0] * e[0], K[1, 1] * e[1]])  # eq (1) is affine: dpx = fx dx
+        e_px = np.array(camera.pixel_offset(e[0], e[1]))
         err_px, err_deg = float(np.hypot(*e_px)), math.degrees(abs(e[2]))
         info = {
             'error': f'({e[0]:.6f}, {e[1]:.6f}, {e[2]:.6f})',
@@ -725,13 +722,13 @@ class ControllerNode(Node):
         )
         # a plan that leaves the image is applied (it is the best there is) but never
         # silently: WARN with its excess, and a count for the run's statistics
-        violation = result.visibility_violation
-        if math.isfinite(violation):
-            info['visibility_violation_px'] = f'{violation:.3f}'
+        excess = result.pixel_bound_excess
+        if math.isfinite(excess):
+            info['pixel_bound_excess_px'] = f'{excess:.3f}'
         if not result.feasible:
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
-            self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
+            self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif overrun:
             self._warn(overrun)
