@@ -95,7 +95,8 @@ class Rig:
         return self.spin_until(lambda: self.node.frames > before, 0.5)
 
     def statuses(self) -> list[DiagnosticStatus]:
-        name, node = f'{self.node.get_name()}: feature', self.node.get_fully_qualified_name()
+        node = self.node.get_fully_qualified_name()
+        name = f'{node}: feature'
         statuses = (s for a in self.got['diag'] for s in a.status)
         return [s for s in statuses if s.name == name and s.hardware_id == node]
 

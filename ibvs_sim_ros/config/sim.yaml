@@ -7,7 +7,7 @@ sim_node:
     rate: 6.666666666666667   # Hz, 1/T with the controller's T = 0.15 s: one sim period per control step
     speed: 0.0                # simtime: multiple of real time (0 = as fast as possible)
     lockstep_timeout: 2.0     # lockstep: wall s to wait for the answer to an image, then use the last command
-    cmd_timeout: 0.5          # s (node clock; sim time in simtime/lockstep): no command for longer stops the robot
+    cmd_timeout: 0.5          # s (stepping clock and wall time): no command for longer stops the robot
     # initial state
     initial_state_source: paper   # paper: initial_state (x, y, theta) | pose: initial_pose (X, Z, theta)
     initial_state: [0.5, 0.1, 0.0]

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from types import FrameType, TracebackType
 
 import rclpy
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
@@ -72,24 +73,43 @@ def spin_until_stopped(node: Node, stop: StopSignals, poll_s: float = POLL_S) ->
         executor.shutdown()
 
 
-def diagnostic_array(
+def diagnostic_status(
     node: Node,
-    level: bytes,
+    level: bytes | int,
     concern: str,
     message: str,
-    values: dict[str, str],
-    hardware_id: str = '',
-) -> DiagnosticArray:
-    """One status named ``<node name>: <concern>``, stamped with the node's clock now."""
-    status = DiagnosticStatus(
-        level=level,
-        name=f'{node.get_name()}: {concern}',
+    values: dict[str, str] | None = None,
+    hardware_id: str | None = None,
+) -> DiagnosticStatus:
+    """One status named ``<fully qualified node name>: <concern>`` (namespace included, so
+    that the robots of one graph are told apart); ``hardware_id`` defaults to the same name."""
+    fqn = node.get_fully_qualified_name()
+    return DiagnosticStatus(
+        level=level if isinstance(level, bytes) else bytes([level]),
+        name=f'{fqn}: {concern}',
         message=message,
-        hardware_id=hardware_id,
-        values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        hardware_id=hardware_id or fqn,
+        values=[KeyValue(key=k, value=v) for k, v in (values or {}).items()],
     )
-    array = DiagnosticArray(status=[status])
-    array.header.stamp = node.get_clock().now().to_msg()
+
+
+def diagnostic_array(
+    node: Node,
+    level: bytes | int,
+    concern: str,
+    message: str,
+    values: dict[str, str] | None = None,
+    hardware_id: str | None = None,
+    *,
+    more: Sequence[DiagnosticStatus] = (),
+    stamp: Time | None = None,
+) -> DiagnosticArray:
+    """The ``/diagnostics`` message of a node: one status (:func:`diagnostic_status`) and
+    ``more`` of them, stamped with ``stamp`` or the node's clock now."""
+    array = DiagnosticArray(
+        status=[diagnostic_status(node, level, concern, message, values, hardware_id), *more]
+    )
+    array.header.stamp = stamp if stamp is not None else node.get_clock().now().to_msg()
     return array
 
 

@@ -230,11 +230,7 @@ class PerceptionNode(Node):
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',
         }
-        self.pub_diag.publish(
-            diagnostic_array(
-                self, level, 'feature', message, values, self.get_fully_qualified_name()
-            )
-        )
+        self.pub_diag.publish(diagnostic_array(self, level, 'feature', message, values))
 
 
 def main(args: list[str] | None = None) -> int:

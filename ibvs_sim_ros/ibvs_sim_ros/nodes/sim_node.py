@@ -21,7 +21,7 @@ from typing import Any
 
 import rclpy
 from builtin_interfaces.msg import Time
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
@@ -34,7 +34,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
-from ibvs_ilqg_ros.node_support.node_main import run
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run
 from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
@@ -46,6 +46,9 @@ SIM_START_NS = 1_000_000_000
 WARN_PERIOD_S = 1.0
 DIAG_PERIOD_S = 1.0
 CONNECT_POLL_S = 0.05
+# /diagnostics hardware_id of the simulated base and camera (status names carry the node's
+# fully qualified name, so simulated robots in namespaces are told apart)
+HARDWARE_ID = 'ibvs_sim'
 
 PARAMS = [
     Param(
@@ -64,7 +67,8 @@ PARAMS = [
     ),
     Param(
         'cmd_timeout',
-        'seconds without a command after which the robot stops (sim time in simtime/lockstep)',
+        'seconds without a command after which the robot stops (on the stepping clock and on '
+        'wall time: a controller that died stops the robot in every mode)',
         0.001,
         3600.0,
     ),
@@ -151,6 +155,7 @@ class SimNode(Node):
         self.dt = self.period_ns * 1e-9
         self.t_ns = SIM_START_NS
         self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
+        self.cmd_wall: float | None = None  # time.monotonic() of the last valid command
         self.started = False
         self.counts = {
             'steps': 0,
@@ -278,19 +283,28 @@ class SimNode(Node):
         self.timeout_timer.reset()
 
     def advance(self) -> None:
-        """Integrate one period with the filtered command (zero after cmd_timeout)."""
+        """Integrate one period with the filtered command (zero after cmd_timeout).
+
+        The timeout runs on the stepping clock and on wall time: in simtime and lock-step a
+        controller that died sends nothing while simulated time still advances (lock-step
+        timeouts), and the robot must not keep driving on the last command.
+        """
         now_s = self.now_ns() * 1e-9
-        if self.filter.timed_out(now_s):
+        wall_stale = (
+            self.cmd_wall is not None and time.monotonic() - self.cmd_wall > self.filter.timeout
+        )
+        if self.filter.timed_out(now_s) or wall_stale:
+            clock = 'wall' if wall_stale else 'simulated'
             self.event(
                 'command',
                 DiagnosticStatus.WARN,
-                f'no cmd_vel for more than {self.filter.timeout} s: stopped',
+                f'no cmd_vel for more than {self.filter.timeout:g} s ({clock} time): stopped',
             )
             self.get_logger().warning(
-                f'no cmd_vel for more than {self.filter.timeout} s: robot stopped',
+                f'no cmd_vel for more than {self.filter.timeout:g} s ({clock} time): robot stopped',
                 throttle_duration_sec=WARN_PERIOD_S,
             )
-        v, w = self.filter.command(now_s)
+        v, w = (0.0, 0.0) if wall_stale else self.filter.command(now_s)
         self.sim.step(v, w, self.dt)
         self.counts['steps'] += 1
         if self.mode != 'realtime':
@@ -300,6 +314,8 @@ class SimNode(Node):
         """Take a command; in lock-step it answers the current image and triggers a step."""
         v, w = conventions.u_from_twist(msg.linear.x, msg.angular.z)
         verdict = self.filter.receive(v, w, self.now_ns() * 1e-9)
+        if verdict is not Verdict.REJECTED:
+            self.cmd_wall = time.monotonic()
         lim = self.filter.limits
         if verdict is Verdict.REJECTED:
             self.counts['rejected'] += 1
@@ -418,27 +434,21 @@ class SimNode(Node):
             return
         self.last_diag, self.last_diag_key = wall, key
         self.reported_timeouts = timeouts
-        arr = DiagnosticArray()
-        arr.header.stamp = to_time_msg(self.now_ns())
-        for concern, (level, message) in sorted(self.events.items()):
-            arr.status.append(
-                DiagnosticStatus(
-                    level=level,
-                    name=f'{NODE_NAME}: {concern}',
-                    message=message,
-                    hardware_id='ibvs_sim',
-                )
-            )
-        values = [KeyValue(key=k, value=str(v)) for k, v in self.counts.items()]
-        values.append(KeyValue(key='sim_time_s', value=f'{self.now_ns() * 1e-9:.6f}'))
-        arr.status.append(
-            DiagnosticStatus(
-                level=stepping,
-                name=f'{NODE_NAME}: stepping',
-                hardware_id='ibvs_sim',
-                message=f'{self.mode}, step {self.counts["steps"]}',
-                values=values,
-            )
+        values = {k: str(v) for k, v in self.counts.items()}
+        values['sim_time_s'] = f'{self.now_ns() * 1e-9:.6f}'
+        concerns = [
+            diagnostic_status(self, level, f'{concern}', message, hardware_id=HARDWARE_ID)
+            for concern, (level, message) in sorted(self.events.items())
+        ]
+        arr = diagnostic_array(
+            self,
+            stepping,
+            'stepping',
+            f'{self.mode}, step {self.counts["steps"]}',
+            values,
+            HARDWARE_ID,
+            more=concerns,
+            stamp=to_time_msg(self.now_ns()),
         )
         self.pub_diag.publish(arr)
 
