@@ -274,14 +274,22 @@ def test_bad_parameters_are_refused_naming_them(rclpy_context):
         node.destroy_node()
 
 
-def test_camera_info_for_another_image_size_gives_pixels_only(rig):
+def test_camera_info_for_another_image_size_is_refused(rig):
     info = info_msg(REAL_K)
     info.width, info.height = 320, 240
     rig.pub_info.publish(info)
     assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
-    rig.wait_status(DiagnosticStatus.WARN, 'CameraInfo is for 320 x 240, the image is 640 x 480')
-    assert rig.got['feature'] and rig.got['normalized'] == []
+    rig.wait_status(
+        DiagnosticStatus.ERROR, 'refused camera_info: it is for 320 x 240, the image is 640 x 480'
+    )
+    rig.spin_until(lambda: False, 0.2)
+    assert rig.got['feature'] == [] and rig.got['normalized'] == []  # nothing to drive on
+    rig.pub_info.publish(info_msg(REAL_K))  # the right size: features again
+    assert rig.spin_until(lambda: rig.node.camera.size == (640, 480), 3.0)
+    assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 4, 0))
+    assert rig.spin_until(lambda: rig.got['normalized'], 2.0)
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
 
 
 def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):

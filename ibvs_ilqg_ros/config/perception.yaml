@@ -18,3 +18,7 @@ perception_node:
     warn_period_s: 2.0         # s, throttle of repeated warnings
     diagnostic_period_s: 1.0   # s, period of the /diagnostics status (also sent on change)
     image_timeout_s: 2.0       # s without an image before the status says so
+    image_reliability: auto    # QoS of the image subscription (msg_conventions.md): auto
+                               # (reliable when every image publisher is) | reliable |
+                               # best_effort (a lost UDP fragment drops a whole large frame)
+    image_depth: 1             # keep-last depth: 1 = always the newest frame, no backlog

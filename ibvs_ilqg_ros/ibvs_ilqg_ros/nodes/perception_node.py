@@ -12,15 +12,18 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
@@ -59,7 +62,24 @@ NODE_PARAMS = [
         'diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0, read_only=True
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
+    Param(
+        'image_reliability',
+        'QoS reliability of the image subscription: auto (reliable when every image publisher '
+        'is, else best_effort), reliable (large images arrive whole) or best_effort (a lost '
+        'fragment drops the whole frame)',
+        choices=('auto', 'reliable', 'best_effort'),
+        read_only=True,
+    ),
+    Param(
+        'image_depth',
+        'QoS keep-last depth of the image subscription (1: always the newest frame)',
+        1,
+        1000,
+        read_only=True,
+    ),
 ]
+RATE_WINDOW_S = 5.0  # s of wall time over which the received image rate is measured
+QOS_POLL_S = 0.5  # s of wall time between checks of the image publishers' QoS (auto)
 _SPECS = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -96,12 +116,76 @@ class PerceptionNode(Node):
             Image, conventions.FEATURE_DEBUG_IMAGE, qos_profile_sensor_data
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
-        self.create_subscription(Image, conventions.IMAGE, self._on_image, qos_profile_sensor_data)
+        self.lost_frames = 0  # the middleware's count of images lost before this node
+        self._lost_reported = 0
+        self._arrivals: deque[float] = deque()  # time.monotonic() of recent images
+        self._image_sub = None
+        self._image_reliable = False
+        self._subscribe_images()
+        if self._param('image_reliability') == 'auto':  # follow the publishers' QoS
+            self.create_timer(
+                QOS_POLL_S, self._subscribe_images, clock=Clock(clock_type=ClockType.STEADY_TIME)
+            )
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
         )
         self.create_timer(self._param('diagnostic_period_s'), self._on_timer)
         self._publish_status()
+
+    def image_qos(self, reliable: bool) -> QoSProfile:
+        """The image subscription's QoS: keep-last ``image_depth``, reliable or best-effort."""
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=int(self._param('image_depth')),
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        )
+
+    def _want_reliable(self) -> bool:
+        """image_reliability; auto: reliable when every image publisher offers it.
+
+        A best-effort reader drops a whole frame when one of its UDP fragments is lost, which
+        for 1080p and larger images is most frames; a reliable reader does not match a
+        best-effort publisher (camera drivers with the sensor-data QoS), so auto follows them.
+        """
+        choice = self._param('image_reliability')
+        if choice != 'auto':
+            return choice == 'reliable'
+        infos = self.get_publishers_info_by_topic(self.resolve_topic_name(conventions.IMAGE))
+        if not infos:  # nobody yet: best-effort matches any publisher that comes
+            return False
+        return all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+
+    def _subscribe_images(self) -> None:
+        """(Re)create the image subscription when the wanted reliability changed."""
+        reliable = self._want_reliable()
+        if self._image_sub is not None:
+            if reliable == self._image_reliable:
+                return
+            self.destroy_subscription(self._image_sub)
+        self._image_reliable = reliable
+        qos = self.image_qos(reliable)
+        try:
+            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
+            self._image_sub = self.create_subscription(
+                Image, conventions.IMAGE, self._on_image, qos, event_callbacks=events
+            )
+        except Exception:  # noqa: BLE001 - an rmw without the message-lost event
+            self._image_sub = self.create_subscription(
+                Image, conventions.IMAGE, self._on_image, qos
+            )
+
+    def _on_message_lost(self, info) -> None:
+        self.lost_frames += int(info.total_count_change)
+
+    def received_rate(self) -> float:
+        """Images per second received over the last RATE_WINDOW_S of wall time (0: none)."""
+        now = time.monotonic()
+        while self._arrivals and now - self._arrivals[0] > RATE_WINDOW_S:
+            self._arrivals.popleft()
+        if len(self._arrivals) < 2:
+            return 0.0
+        span = max(now - self._arrivals[0], self._arrivals[-1] - self._arrivals[0])
+        return (len(self._arrivals) - 1) / span if span > 0 else 0.0
 
     def _param(self, name: str):
         return self.get_parameter(name).value
@@ -139,6 +223,7 @@ class PerceptionNode(Node):
 
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
+        self._arrivals.append(time.monotonic())
         self.last_image_ns = self.get_clock().now().nanoseconds
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
@@ -167,16 +252,22 @@ class PerceptionNode(Node):
         if not all(math.isfinite(c) for c in (blob.u, blob.v, blob.area)):
             self._bad_input('non-finite centroid, nothing published')
             return
+        cam = self.camera
+        size = None if cam is None else cam.size
+        if size is not None and size != (msg.width, msg.height):
+            # the camera_info describes another camera: its pixels and K would place the
+            # feature wrongly for the controller (which checks features against that size)
+            problem = (
+                f'refused camera_info: it is for {size[0]} x {size[1]}, the image is '
+                f'{msg.width} x {msg.height}; no feature published'
+            )
+            self._warn('camera_info_size', problem)
+            self._set_status(ERROR, problem)
+            return
         out = PointStamped(header=msg.header)
         out.point.x, out.point.y, out.point.z = blob.u, blob.v, blob.area
         self.pub_feature.publish(out)
         problem = self.info_problem
-        cam = self.camera
-        size = None if cam is None else cam.size
-        if not problem and size is not None and size != (msg.width, msg.height):
-            problem = (
-                f'CameraInfo is for {size[0]} x {size[1]}, the image is {msg.width} x {msg.height}'
-            )
         if cam is None or problem:
             self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
@@ -213,14 +304,21 @@ class PerceptionNode(Node):
             self._publish_status()
 
     def _on_timer(self) -> None:
-        now = self.get_clock().now().nanoseconds
         timeout = self._param('image_timeout_s')
-        if self.last_image_ns is not None and (now - self.last_image_ns) * 1e-9 > timeout:
+        last = self._arrivals[-1] if self._arrivals else None
+        if self.frames and (last is None or time.monotonic() - last > timeout):
+            # wall time: with use_sim_time a frozen /clock must not hide (or fake) a gap
             self._set_status(WARN, f'no image on {conventions.IMAGE} for more than {timeout:g} s')
         self._publish_status()
 
     def _publish_status(self) -> None:
         level, message = self.status
+        lost = self.lost_frames - self._lost_reported
+        self._lost_reported = self.lost_frames
+        rate = self.received_rate()
+        if lost > 0:  # frames dropped before this node: say so, with the rate that arrives
+            level = max(level, WARN)
+            message = f'{message}; {lost} frames dropped, receiving {rate:.1f} Hz'
         blob = self.last_blob
         values = {
             'frames': str(self.frames),
@@ -229,6 +327,8 @@ class PerceptionNode(Node):
             'u_px': f'{blob.u:.3f}' if blob else '',
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',
+            'received_hz': f'{rate:.2f}',
+            'frames_lost': str(self.lost_frames),
         }
         self.pub_diag.publish(diagnostic_array(self, level, 'feature', message, values))
 
