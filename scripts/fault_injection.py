@@ -518,6 +518,56 @@ def _bag_hashes(bag: Path) -> dict[str, list[bytes]]:
     return out
 
 
+def recorder_losses(
+    reference: dict[str, list[tuple[float, bytes]]],
+    bag: dict[str, list[bytes]],
+    t0: float,
+    t_kill: float,
+) -> dict[str, Any]:
+    """What the bag lacks of the messages the reference received in [t0, t_kill).
+
+    A kill loses a suffix of what the recorder received (everything after its last flush):
+    per topic, a missing message after the last one the bag holds is a crash loss
+    (``crash_old``: received more than 1 s before the kill, the promise says none;
+    ``crash_recent``: in the last second). A missing message with a later one in the bag was
+    never delivered to the recorder (``gaps``: a reliable keep-last publisher overwrote it
+    before the recorder, slower than the reference, took it; a clean stop loses it too).
+    """
+    out: dict[str, Any] = {
+        'published_old': 0,
+        'published_recent': 0,
+        'crash_old': 0,
+        'crash_recent': 0,
+        'gaps': 0,
+        'per_topic': {},
+    }
+    for topic, msgs in reference.items():
+        have: dict[bytes, int] = {}
+        for h in bag.get(topic, []):
+            have[h] = have.get(h, 0) + 1
+        rows = []  # (t, present) in reception order
+        for t, data in msgs:
+            if t0 <= t < t_kill:
+                h = _hash(data)
+                present = have.get(h, 0) > 0
+                if present:
+                    have[h] -= 1
+                rows.append((t, present))
+        last = max((i for i, (_, p) in enumerate(rows) if p), default=-1)
+        topic_counts = {'published': len(rows), 'crash_old': 0, 'crash_recent': 0, 'gaps': 0}
+        for i, (t, present) in enumerate(rows):
+            old = t < t_kill - 1.0
+            out['published_old' if old else 'published_recent'] += 1
+            if present:
+                continue
+            key = 'gaps' if i < last else ('crash_old' if old else 'crash_recent')
+            topic_counts[key] += 1
+            out[key] += 1
+        if rows:
+            out['per_topic'][topic] = topic_counts
+    return out
+
+
 def _mcap_opens(bag: Path) -> bool:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -559,6 +609,18 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
         if not _running(probe, 3):
             row.reason = 'the loop never ran'
             return row
+
+        def announced() -> set[str]:
+            return {
+                line.split()[1]
+                for line in recorder.log().splitlines()
+                if line.startswith('recording /')
+            }
+
+        # count from when the recorder subscribed every topic that has messages (+1 s for
+        # matching): what was published before it subscribed is not its to lose
+        probe.spin_until(lambda: {t for t, m in probe.raw.items() if m} <= announced(), 30.0)
+        probe.spin_for(1.0)
         t0 = time.monotonic()
         probe.spin_for(run_s)
         t_kill = time.monotonic()
@@ -576,39 +638,22 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
     )
     row.extra['recover'] = rec.stderr.strip().splitlines()[-1:] if rec.stderr else []
     got = _bag_hashes(bag)
-    lost_old = lost_recent = published_old = published = 0
-    per_topic = {}
-    for topic, msgs in probe.raw.items():
-        have: dict[bytes, int] = {}
-        for h in got.get(topic, []):
-            have[h] = have.get(h, 0) + 1
-        old = recent = 0
-        for t, data in msgs:
-            if t >= t_kill:
-                continue
-            h = _hash(data)
-            missing = have.get(h, 0) == 0
-            if not missing:
-                have[h] -= 1
-            if t < t_kill - 1.0:
-                published_old += 1
-                old += missing
-            else:
-                recent += missing
-            published += 1
-        lost_old += old
-        lost_recent += recent
-        if msgs:
-            per_topic[topic] = {'published': len(msgs), 'lost_older_than_1s': old}
+    counts = recorder_losses(probe.raw, got, t0, t_kill)
     row.messages_lost = (
-        f'{lost_old} of {published_old} older than 1 s; {lost_recent} of '
-        f'{published - published_old} in the last second'
+        f'crash: {counts["crash_old"]} of {counts["published_old"]} older than 1 s, '
+        f'{counts["crash_recent"]} of {counts["published_recent"]} in the last second; '
+        f'never delivered to the recorder: {counts["gaps"]}'
     )
     readers = {'rosbags': bool(got)}
     if storage == 'mcap':
         readers['mcap'] = _mcap_opens(bag)
-    row.extra.update(readers=readers, per_topic=per_topic, run_s=round(t_kill - t0, 2))
-    row.ok = rec.returncode == 0 and all(readers.values()) and lost_old == 0 and published_old > 0
+    row.extra.update(readers=readers, run_s=round(t_kill - t0, 2), **counts)
+    row.ok = (
+        rec.returncode == 0
+        and all(readers.values())
+        and counts['crash_old'] == 0
+        and counts['published_old'] > 0
+    )
     return row
 
 

@@ -50,7 +50,7 @@ STORAGES = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 BAG_VERSIONS = (8, 9)
 # s of wall time between two flushes to the file: what a SIGKILL can lose at most, plus the
 # callback latency.
-FLUSH_PERIOD_S = 0.5
+FLUSH_PERIOD_S = 0.25
 # Deep enough that a burst (images, lock-step bursts) is not dropped while the writer is busy.
 SUBSCRIPTION_DEPTH = 500
 
