@@ -676,18 +676,25 @@ def case_large_images(context, out: Path, width: int, height: int, reliability: 
     row = Row(f'images_{width}x{height}_{reliability}', f'{width} x {height} images, {reliability}')
     try:
 
-        def frames() -> int:
+        def latest(suffix: str, key: str) -> int:
             vals = [
-                int({kv.key: kv.value for kv in s.values}.get('frames', 0))
+                int({kv.key: kv.value for kv in s.values}.get(key, 0))
                 for _, s in probe.diags
-                if s.name.endswith('perception_node: feature')
+                if s.name.endswith(suffix)
             ]
             return max(vals, default=0)
 
-        probe.spin_until(lambda: frames() > 0, 60.0)
-        f0, n0 = frames(), len(probe.odoms)
-        probe.spin_for(10.0)
-        f1, n1 = frames(), len(probe.odoms)
+        def frames() -> int:
+            return latest('perception_node: feature', 'frames')
+
+        def steps() -> int:
+            return latest('sim_node: stepping', 'steps')
+
+        # both counts come from /diagnostics (at most 1 s old each): over 15 s that is <= 7 %
+        probe.spin_until(lambda: frames() > 0 and steps() > 0, 60.0)
+        f0, n0 = frames(), steps()
+        probe.spin_for(15.0)
+        f1, n1 = frames(), steps()
         sent = n1 - n0
         got = f1 - f0
         row.extra.update(published=sent, received=got)

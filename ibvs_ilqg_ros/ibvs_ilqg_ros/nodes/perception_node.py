@@ -119,6 +119,9 @@ class PerceptionNode(Node):
         self.lost_frames = 0  # the middleware's count of images lost before this node
         self._lost_reported = 0
         self._arrivals: deque[float] = deque()  # time.monotonic() of recent images
+        self._last_stamp: float | None = None
+        self._gaps: deque[float] = deque(maxlen=21)  # s between recent image stamps
+        self._info_stamps: deque[float] = deque(maxlen=256)  # stamps of recent CameraInfo
         self._image_sub = None
         self._image_reliable = False
         self._subscribe_images()
@@ -177,6 +180,30 @@ class PerceptionNode(Node):
     def _on_message_lost(self, info) -> None:
         self.lost_frames += int(info.total_count_change)
 
+    def _count_skipped(self, msg: Image) -> None:
+        """Frames that never reached this node, from the gaps between image stamps.
+
+        A keep-last reader replaces a frame it has not taken yet by the newer one (this node
+        slower than the camera, or starved of CPU) without a message-lost event. A camera
+        publishes a CameraInfo with each frame's stamp, small enough to arrive: every such
+        stamp between two frames received is a frame dropped. Without CameraInfo stamps,
+        a stamp gap of k camera periods means k - 1 dropped (the period: the 10th percentile
+        of the last 21 gaps).
+        """
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        last, self._last_stamp = self._last_stamp, stamp
+        if last is None or stamp <= last:
+            return
+        between = sum(1 for s in self._info_stamps if last < s < stamp)
+        if between or any(s >= stamp for s in self._info_stamps):
+            self.lost_frames += between
+            return
+        gap = stamp - last
+        period = float(np.percentile(self._gaps, 10)) if len(self._gaps) >= 5 else None
+        self._gaps.append(gap)
+        if period and gap > 1.5 * period:
+            self.lost_frames += round(gap / period) - 1
+
     def received_rate(self) -> float:
         """Images per second received over the last RATE_WINDOW_S of wall time (0: none)."""
         now = time.monotonic()
@@ -213,6 +240,7 @@ class PerceptionNode(Node):
             self.get_logger().warning(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
@@ -224,6 +252,7 @@ class PerceptionNode(Node):
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
         self._arrivals.append(time.monotonic())
+        self._count_skipped(msg)
         self.last_image_ns = self.get_clock().now().nanoseconds
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
