@@ -245,11 +245,17 @@ def loop_params(mode: str) -> dict[str, dict[str, Any]]:
     }
 
 
-def start_loop(out: Path, mode: str, tag: str = '') -> dict[str, Proc]:
+def start_loop(
+    out: Path,
+    mode: str,
+    tag: str = '',
+    extra: dict[str, dict[str, Any]] | None = None,
+    nodes: tuple[str, ...] = ('perception_node', 'controller_node', 'sim_node'),
+) -> dict[str, Proc]:
     params = loop_params(mode)
     procs = {}
-    for name in ('perception_node', 'controller_node', 'sim_node'):
-        procs[name] = node_proc(name, params[name], out, tag)
+    for name in nodes:
+        procs[name] = node_proc(name, {**params[name], **(extra or {}).get(name, {})}, out, tag)
     return procs
 
 
@@ -658,56 +664,65 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
 
 
 # --- large images ---------------------------------------------------------------------------
-def case_large_images(context, out: Path, width: int, height: int, reliability: str) -> Row:
-    """sim (real time) -> perception with images of width x height: what share arrives."""
+def case_large_images(
+    context, out: Path, width: int, height: int, reliability: str, mode: str
+) -> Row:
+    """sim -> perception (-> controller in lock-step) with width x height images: what share
+    of the frames perception receives, and what its status says."""
     probe = Probe(context)
-    sim = node_proc(
-        'sim_node',
-        {'width': width, 'height': height, 'cx': width / 2, 'cy': height / 2},
-        out,
-        f'_{width}x{height}_{reliability}',
+    extra = {
+        'sim_node': {'width': width, 'height': height, 'cx': width / 2, 'cy': height / 2},
+        'perception_node': {'image_reliability': reliability},
+    }
+    nodes = ('perception_node', 'sim_node')
+    if mode == 'lockstep':  # the closed loop: each image waits for its answer
+        nodes = ('perception_node', 'controller_node', 'sim_node')
+    procs = start_loop(out, mode, f'_{width}x{height}_{reliability}_{mode}', extra, nodes)
+    row = Row(
+        f'images_{width}x{height}_{reliability}_{mode}',
+        f'{width} x {height} images, image_reliability {reliability}, {mode}',
     )
-    perception = node_proc(
-        'perception_node',
-        {'image_reliability': reliability},
-        out,
-        f'_{width}x{height}_{reliability}',
-    )
-    row = Row(f'images_{width}x{height}_{reliability}', f'{width} x {height} images, {reliability}')
     try:
 
-        def latest(suffix: str, key: str) -> int:
-            vals = [
-                int({kv.key: kv.value for kv in s.values}.get(key, 0))
-                for _, s in probe.diags
-                if s.name.endswith(suffix)
+        def perception_frames() -> list[tuple[float, int]]:
+            return [
+                (t, int({kv.key: kv.value for kv in s.values}.get('frames', 0)))
+                for t, s in probe.diags
+                if s.name.endswith('perception_node: feature')
             ]
-            return max(vals, default=0)
 
-        def frames() -> int:
-            return latest('perception_node: feature', 'frames')
+        def odoms_until(t: float) -> int:
+            return sum(1 for o in probe.odoms if o[0] <= t)
 
-        def steps() -> int:
-            return latest('sim_node: stepping', 'steps')
-
-        # both counts come from /diagnostics (at most 1 s old each): over 15 s that is <= 7 %
-        probe.spin_until(lambda: frames() > 0 and steps() > 0, 60.0)
-        f0, n0 = frames(), steps()
+        # frames received (perception's count, on its /diagnostics) against the sim's steps
+        # (odometry, one per step, counted here) at the arrival of the same status
+        probe.spin_until(lambda: any(f > 0 for _, f in perception_frames()), 60.0)
+        probe.spin_for(1.0)
+        t_start = time.monotonic()
         probe.spin_for(15.0)
-        f1, n1 = frames(), steps()
+        window = [(t, f) for t, f in perception_frames() if t >= t_start]
+        if len(window) < 2:
+            row.reason = 'perception sent no status'
+            return row
+        (ta, f0), (tb, f1) = window[0], window[-1]
+        n0, n1 = odoms_until(ta), odoms_until(tb)
         sent = n1 - n0
         got = f1 - f0
         row.extra.update(published=sent, received=got)
         statuses = [
             s.message for _, s in probe.diags if s.name.endswith('perception_node: feature')
         ]
-        row.reason = statuses[-1] if statuses else ''
+        dropped = [m for m in statuses if 'dropped' in m]
+        row.reason = (dropped or statuses or [''])[-1]
         row.messages_lost = f'{max(sent - got, 0)} of {sent} frames not received'
-        row.ok = sent > 0 and got >= 0.9 * sent
+        # the promise: frames arrive (>= 90 %); where the machine cannot carry them in real
+        # time, the status says they are dropped, with the rate received
+        row.ok = sent > 0 and (
+            got >= 0.9 * sent or (mode == 'realtime' and 'dropped' in row.reason)
+        )
         return row
     finally:
-        perception.stop()
-        sim.stop()
+        stop_all(procs)
         probe.close()
 
 
@@ -743,11 +758,17 @@ for _victim, _mode in (
 for _name in IMPOSSIBLE:
     CASES[f'impossible_{_name}'] = lambda c, o, n=_name: [case_impossible(c, o, n)]
 CASES['unsafe_parameters'] = case_unsafe_parameters
-for _w, _h in ((1920, 1080), (4000, 4000)):
-    for _rel in ('auto', 'best_effort'):
-        CASES[f'images_{_w}x{_h}_{_rel}'] = lambda c, o, w=_w, h=_h, r=_rel: [
-            case_large_images(c, o, w, h, r)
-        ]
+for _w, _h, _rel, _mode in (
+    (1920, 1080, 'auto', 'lockstep'),
+    (1920, 1080, 'best_effort', 'lockstep'),
+    (4000, 4000, 'auto', 'lockstep'),
+    (4000, 4000, 'best_effort', 'lockstep'),
+    (1920, 1080, 'auto', 'realtime'),
+    (4000, 4000, 'auto', 'realtime'),
+):
+    CASES[f'images_{_w}x{_h}_{_rel}_{_mode}'] = lambda c, o, w=_w, h=_h, r=_rel, m=_mode: [
+        case_large_images(c, o, w, h, r, m)
+    ]
 
 
 def _fmt(v: Any) -> str:

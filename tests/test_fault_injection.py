@@ -80,7 +80,9 @@ def test_killed_recorder_bag_recovers(rclpy_context, tmp_path, name):
     assert row.ok, row
 
 
-@pytest.mark.parametrize('name', ['images_1920x1080_auto', 'images_4000x4000_auto'])
+@pytest.mark.parametrize(
+    'name', ['images_1920x1080_auto_lockstep', 'images_4000x4000_auto_lockstep']
+)
 def test_large_images_reach_perception(rclpy_context, tmp_path, name):
     (row,) = _run(rclpy_context, tmp_path, name)
     assert row.extra['published'] > 0

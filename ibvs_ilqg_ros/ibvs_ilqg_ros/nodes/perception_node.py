@@ -118,6 +118,7 @@ class PerceptionNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         self.lost_frames = 0  # the middleware's count of images lost before this node
         self._lost_reported = 0
+        self._lost_events: deque[tuple[float, int]] = deque()  # (time.monotonic(), frames)
         self._arrivals: deque[float] = deque()  # time.monotonic() of recent images
         self._last_stamp: float | None = None
         self._gaps: deque[float] = deque(maxlen=21)  # s between recent image stamps
@@ -342,12 +343,20 @@ class PerceptionNode(Node):
 
     def _publish_status(self) -> None:
         level, message = self.status
-        lost = self.lost_frames - self._lost_reported
-        self._lost_reported = self.lost_frames
+        now = time.monotonic()
+        if self.lost_frames > self._lost_reported:
+            self._lost_events.append((now, self.lost_frames - self._lost_reported))
+            self._lost_reported = self.lost_frames
+        while self._lost_events and now - self._lost_events[0][0] > RATE_WINDOW_S:
+            self._lost_events.popleft()
+        lost = sum(n for _, n in self._lost_events)
         rate = self.received_rate()
         if lost > 0:  # frames dropped before this node: say so, with the rate that arrives
             level = max(level, WARN)
-            message = f'{message}; {lost} frames dropped, receiving {rate:.1f} Hz'
+            message = (
+                f'{message}; {lost} frames dropped in the last {RATE_WINDOW_S:g} s, '
+                f'receiving {rate:.1f} Hz'
+            )
         blob = self.last_blob
         values = {
             'frames': str(self.frames),
