@@ -6,7 +6,7 @@
 
 Runs ``sim_node``, ``perception_node`` and ``controller_node`` (parameters from their
 ``config/*.yaml``, started as ``scripts/run_demo.py`` does, through ``orchestration``) once with
-one process per node and once in this process on one executor (``run_demo.InProcess``), and a
+one process per node and once in this process on one executor (``orchestration.InProcess``), and a
 probe node (its own executor thread) that timestamps what it hears:
 
 - *stream run*: the simulator on the wall clock (``mode: realtime``) at ``--rate`` Hz (30, a
@@ -37,26 +37,33 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-from bench_solver import DOC, finite_or_null, machine_info, section_head, write_section
 from geometry_msgs.msg import PointStamped, Twist
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
-from run_demo import InProcess
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.tools.bench_report import (
+    finite_or_null,
+    machine_info,
+    section_head,
+    write_section,
+)
 from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
     Console,
+    InProcess,
     NodeProcess,
     node_params,
     ros_args,
     write_params,
 )
 
+ROOT = Path(__file__).resolve().parent.parent
+DOC = ROOT / 'docs' / 'benchmarks.md'
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 WARMUP_FRAMES = 30  # frames after the first answer left out (start-up transients)
 APPROACH_S = 30.0  # the first seconds of the window, reported apart (the robot still moving)
@@ -477,7 +484,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f'--modes {args.modes!r}: a comma list of processes, in-process')
     console = Console(sys.stderr)
     res: dict = {
-        'machine': machine_info(),
+        'machine': machine_info(ROOT),
         'rate_hz': args.rate,
         'frames_requested': args.frames,
         'sim_seconds': args.sim_seconds,

@@ -28,21 +28,9 @@ from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core import visibility as vis
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
+from ibvs_ilqg_ros.tools.start_states import random_starts
 
 JITTER_STEPS = 100  # steps run after settling (noise runs) over which the jitter is measured
-
-
-def random_starts(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """``n`` starts: x in [-0.5, 0.5], y in [0.08, 0.4], theta in [-pi/3, pi/3], in view."""
-    rng = np.random.default_rng(seed)
-    out: list[np.ndarray] = []
-    while len(out) < n:
-        s = np.array(
-            [rng.uniform(-0.5, 0.5), rng.uniform(0.08, 0.4), rng.uniform(-math.pi / 3, math.pi / 3)]
-        )
-        if cl.in_view(s, bounds, bounds.margin):
-            out.append(s)
-    return np.array(out)
 
 
 def make_mode(name: str, args: argparse.Namespace) -> tuple[object, dict, tuple]:

@@ -22,17 +22,14 @@ import math
 import shutil
 import signal
 import sys
-import threading
 import time
 import traceback
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from ibvs_ilqg_ros.tools.bag_io import load_run
@@ -43,10 +40,9 @@ from ibvs_ilqg_ros.tools.orchestration import (
     START_ORDER,
     STOP_ORDER,
     Console,
+    InProcess,
     Monitor,
     NodeProcess,
-    NodeSpec,
-    create_in_process,
     node_params,
     parse_sets,
     ros_args,
@@ -173,73 +169,6 @@ def _json_safe(x):
     if isinstance(x, (list, tuple)):
         return [_json_safe(v) for v in x]
     return x
-
-
-class InProcess:
-    """The nodes in this process on the monitor's executor; an exception names its node."""
-
-    def __init__(self, executor: SingleThreadedExecutor, console: Console) -> None:
-        self.executor = executor
-        self.console = console
-        self.nodes: dict[str, Node] = {}
-        self.failed: dict[str, int] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, name='executor', daemon=True)
-
-    def add(self, spec: NodeSpec, args: list[str], context: Context) -> None:
-        try:
-            node = create_in_process(spec, args, context)
-        except (Exception, SystemExit) as e:
-            self.console.line(f'[{spec.name}] failed to start: {e}')
-            self.failed[spec.name] = 2
-            return
-        self.nodes[spec.name] = node
-        self.executor.add_node(node)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _culprit(self, tb: TracebackType | None) -> str:
-        name = 'run_demo'
-        while tb is not None:
-            owner = tb.tb_frame.f_locals.get('self')
-            for n, node in self.nodes.items():
-                if owner is node:
-                    name = n
-            tb = tb.tb_next
-        return name
-
-    def _spin(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception as e:
-                name = self._culprit(e.__traceback__)
-                self.console.line(f'[{name}] crashed: {e!r}\n{traceback.format_exc()}')
-                self.failed.setdefault(name, 1)
-
-    def crashed(self) -> list[str]:
-        return sorted(self.failed)
-
-    def stop(self) -> dict[str, int]:
-        """Destroy the nodes; exit code 0, or 1 for a node that raised (2: did not start)."""
-        codes = {}
-        for name, node in self.nodes.items():
-            self.executor.remove_node(node)
-            try:
-                node.destroy_node()
-            except Exception as e:
-                self.console.line(f'[{name}] destroy_node raised {e!r}')
-                self.failed.setdefault(name, 1)
-            codes[name] = self.failed.get(name, 0)
-        for name, code in self.failed.items():
-            codes.setdefault(name, code)
-        return codes
-
-    def join(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -441,7 +370,7 @@ def run(args: argparse.Namespace) -> int:
     (out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
     if not args.no_plots:
         try:
-            from plot_bag import make_plots  # scripts/ is on sys.path when run as a script
+            from ibvs_ilqg_ros.tools.bag_plots import make_plots  # needs matplotlib (extra)
 
             make_plots(run_data, out / 'plots')
         except ImportError as e:

@@ -72,11 +72,9 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
 
 def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> None:
     """IPOPT's objective is OUR cost of its plan; with pixel bounds its plan stays in view."""
-    sys.path.insert(0, str(ROOT / 'scripts'))
-    try:
-        from ipopt_reference import IpoptReference, plan_cost
-    finally:
-        sys.path.pop(0)
+    pytest.importorskip('casadi', reason='the IPOPT reference needs CasADi (benchmark extra)')
+    from ibvs_ilqg_ros.tools.ipopt_reference import IpoptReference, plan_cost
+
     cfg = ControllerConfig(N=10)
     start = np.array([0.5, 0.1, 0.0])
     sol = IpoptReference(cfg).solve(start)

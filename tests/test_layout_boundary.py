@@ -4,6 +4,8 @@
   Python where ``rclpy`` cannot be imported.
 - ``ibvs_sim_ros`` uses of ``ibvs_ilqg_ros`` only the shared surface (``common``) and the node
   plumbing (``node_support``).
+- Scripts are programs, not a library: no script imports another script, no test imports one;
+  what they share lives in ``ibvs_ilqg_ros.tools``.
 - ``install_requires`` names every third-party module the ROS-free subpackages import.
 """
 
@@ -23,6 +25,8 @@ from conftest import REPO
 ROS_FREE = ('core', 'perception', 'common')
 PKG_SRC = REPO / 'ibvs_ilqg_ros' / 'ibvs_ilqg_ros'
 SIM_SRC = REPO / 'ibvs_sim_ros' / 'ibvs_sim_ros'
+SCRIPTS = REPO / 'scripts'
+TESTS = REPO / 'tests'
 
 # Runs in a fresh interpreter: a finder placed first on sys.meta_path refuses rclpy (and its
 # submodules) before anything is imported, then every module of the ROS-free subpackages is
@@ -130,6 +134,44 @@ def test_sim_uses_only_the_shared_surface_of_the_controller_package():
         for p in modules_of(SIM_SRC)
         for _, name in imported_names(p)
     )
+
+
+def script_imports(path: Path) -> list[str]:
+    """Imports of a script's module name, and ``sys.path`` edits that put scripts/ on it."""
+    scripts = {p.stem for p in SCRIPTS.glob('*.py')}
+    bad = sorted(
+        {
+            f'{path.relative_to(REPO)}:{line} imports script {name.split(".")[0]}'
+            for line, name in imported_names(path)
+            if name.split('.')[0] in scripts
+        }
+    )
+    if re.search(r"sys\.path\.(?:insert|append)\([^)]*['\"]scripts['\"]", path.read_text()):
+        bad.append(f'{path.relative_to(REPO)} puts scripts/ on sys.path')
+    return bad
+
+
+def test_no_script_imports_another_script():
+    bad = [b for p in sorted(SCRIPTS.glob('*.py')) for b in script_imports(p)]
+    assert bad == []
+
+
+def test_no_test_imports_a_script():
+    bad = [b for p in sorted(TESTS.glob('*.py')) for b in script_imports(p)]
+    assert bad == []
+
+
+def test_the_script_import_check_can_fail(tmp_path):
+    fake = tmp_path / 'uses_a_script.py'
+    fake.write_text(
+        "import sys\nsys.path.insert(0, str(ROOT / 'scr" + "ipts'))\nfrom run_demo import x\n"
+    )
+    orig = REPO
+    try:
+        globals()['REPO'] = tmp_path  # relative_to needs a common root
+        assert len(script_imports(fake)) == 2
+    finally:
+        globals()['REPO'] = orig
 
 
 def requirement_names(dist: str) -> set[str]:

@@ -10,8 +10,9 @@ exactly, the stage sum over ``k = 0..N-1`` plus the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
 eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of ``mpc.make_cost``), and
-every IPOPT solution is scored with it too. CasADi is a benchmark-only extra: nothing in the
-packages imports this file.
+every IPOPT solution is scored with it too. CasADi is a benchmark-only extra: only the
+benchmark scripts (``scripts/bench_solver.py``) and their tests import this module; nothing the
+nodes run does.
 """
 
 from __future__ import annotations
