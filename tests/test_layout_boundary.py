@@ -268,6 +268,9 @@ def test_every_cited_repository_path_exists():
             path = m.group(1)
             if '*' in path or '<' in path:
                 continue
-            if not (REPO / path).exists():
+            pkg = path.split('/')[0]
+            # a path inside the Python package may leave out the outer package folder
+            in_pkg = REPO / pkg / path if pkg in ('ibvs_ilqg_ros', 'ibvs_sim_ros') else None
+            if not (REPO / path).exists() and not (in_pkg and in_pkg.exists()):
                 bad.append(f'{p.relative_to(REPO)}: {path}')
     assert bad == []
