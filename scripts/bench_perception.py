@@ -154,7 +154,7 @@ def bench_node(n: int) -> dict:
     msg_info = CameraInfo(width=640, height=480)
     msg_info.k = [float(v) for v in K.ravel()]
     info.publish(msg_info)
-    spin_until(lambda: node.K is not None, 5.0)
+    spin_until(lambda: node.camera is not None, 5.0)
 
     def message(img, i):
         m = Image(height=480, width=640, encoding='mono8', step=640)

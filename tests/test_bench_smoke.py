@@ -20,7 +20,9 @@ from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow
 def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
+    pytest.importorskip('casadi', reason='bench_solver.py compares with IPOPT via CasADi (extra)')
     out, md = tmp_path / 'bench.json', tmp_path / 'bench.md'
     proc = subprocess.run(
         [

@@ -13,16 +13,17 @@ Only the first steps are compared: the paper's cost later drives the feature out
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
+import pytest
 import rclpy
+import ros_harness
 from geometry_msgs.msg import PointStamped, Twist
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.supervisor import GoalLatch
@@ -35,6 +36,8 @@ from ibvs_ilqg_ros.nodes.controller_node import (
 )
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
+
+pytestmark = pytest.mark.slow  # long closed loops of the three nodes
 
 START = (0.5, 0.1, 0.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -51,8 +54,8 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
-    K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config(values, defaults, K, (640, 480))  # as the node
+    camera = PinholeCamera(FX, FX, 320.0, 240.0, 640, 480)
+    cfg = build_config(values, defaults, camera)  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
     filt = feature_filter(values, cfg)
@@ -73,7 +76,7 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     return np.array(states)
 
 
-class Loop:
+class Loop(ros_harness.Rig):
     """The three nodes and a recorder in one SingleThreadedExecutor."""
 
     def __init__(
@@ -107,27 +110,10 @@ class Loop:
         self.io.create_subscription(Twist, conventions.CMD_VEL, self.cmds.append, 100)
         self.io.create_subscription(PointStamped, conventions.GROUND_TRUTH, self.truth.append, 100)
         self.io.create_subscription(PointStamped, conventions.FEATURE, self.features.append, 100)
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.nodes = (self.sim, self.perception, self.controller, self.io)
-        for n in self.nodes:
-            self.executor.add_node(n)
+        super().__init__(ctx, self.sim, self.perception, self.controller, self.io)
 
     def spin_until(self, done, timeout: float = 60.0) -> bool:
-        end = time.monotonic() + timeout
-        while not done() and time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.01)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
-
-    def close(self) -> None:
-        for n in self.nodes:
-            self.executor.remove_node(n)
-            n.destroy_node()
-        self.executor.shutdown()
+        return super().spin_until(done, timeout, period=0.01)
 
 
 def assert_bounded(cmds: list[Twist]) -> None:

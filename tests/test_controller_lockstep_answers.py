@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
+import ros_harness
 from geometry_msgs.msg import PointStamped, Twist
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from test_controller_node import START, Rig
@@ -58,20 +57,13 @@ def test_every_feature_is_answered_at_the_goal_while_regulating(rclpy_context):
         100,
     )
     io.create_subscription(Twist, conventions.CMD_VEL, cmds.append, 100)
-    nodes = [sim, perception, controller, io]
-    ex = SingleThreadedExecutor(context=rclpy_context)
-    for n in nodes:
-        ex.add_node(n)
-    end = time.monotonic() + 30.0
+    rig = ros_harness.Rig(rclpy_context, sim, perception, controller, io)
     try:
-        while sim.counts['steps'] < STEPS and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
+        rig.spin_until(lambda: sim.counts['steps'] >= STEPS, 30.0, period=0.01)
         counts = dict(sim.counts)
         status = controller._diag_last[1]
     finally:
-        ex.shutdown()
-        for n in nodes:
-            n.destroy_node()
+        rig.close()
     assert counts['steps'] >= STEPS, f'only {counts["steps"]} steps in 30 s'
     assert counts['lockstep_timeouts'] == 0, 'a feature went unanswered'
     # one feature per step, each answered, and it regulated rather than held

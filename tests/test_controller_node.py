@@ -9,11 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import rclpy
+import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
@@ -30,7 +30,7 @@ TARGET = (0.0, 0.35, math.pi / 4)
 START = (0.5, 0.1, 0.0)
 
 
-class Rig:
+class Rig(ros_harness.Rig):
     """The node under test plus a test node that plays camera, perception and robot base."""
 
     def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
@@ -55,21 +55,8 @@ class Rig:
         self.io.create_subscription(
             DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100
         )
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.io)
+        super().__init__(ctx, self.node, self.io)
         self.stamp_ns = 1_000_000_000
-
-    def spin_until(self, done, timeout: float = 5.0) -> bool:
-        end = time.monotonic() + timeout
-        while not done() and time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
 
     def camera_info(self) -> None:
         msg = CameraInfo()
@@ -116,13 +103,6 @@ class Rig:
 
     def last_status(self):
         return self.diags[-1].status[0]
-
-    def close(self) -> None:
-        self.executor.remove_node(self.node)
-        self.executor.remove_node(self.io)
-        self.node.destroy_node()
-        self.io.destroy_node()
-        self.executor.shutdown()
 
 
 @pytest.fixture
@@ -293,7 +273,9 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
     ],
 )
 def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state):
-    rig = Rig(rclpy_context)
+    # a robust solve at these states took > 0.5 s on a loaded 2-core machine, so the watchdog
+    # held with an extra zero before the answer: the timeouts are not under test here
+    rig = Rig(rclpy_context, {'feature_timeout': 5.0, 'odom_timeout': 5.0})
     try:
         rig.camera_info()
         for _ in range(2):

@@ -28,6 +28,7 @@ def _program(ignore: str) -> list[str]:
     return [sys.executable, '-c', code]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(('ignore', 'rc'), [('', -2), ('SIGINT', -15), ('SIGINT SIGTERM', -9)])
 def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(ignore))
@@ -42,6 +43,7 @@ def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     assert not p.crashed()  # asked to stop: not a crash
 
 
+@pytest.mark.slow
 def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
     monkeypatch.setattr(
         orchestration,
@@ -55,6 +57,7 @@ def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
     assert 'bye' in p.log_path.read_text()
 
 
+@pytest.mark.slow
 def test_paused_process_still_stops(monkeypatch, tmp_path):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(''))
     p = NodeProcess(SPEC, [], tmp_path, Console())

@@ -8,21 +8,21 @@ from __future__ import annotations
 
 import json
 import os
-import queue
-import re
 import signal
 import subprocess
 import sys
-import threading
-import time
 
 import numpy as np
+import pytest
 from conftest import REPO
+from ros_harness import LineReader
 from rosbags.rosbag2 import Reader
 
 from ibvs_ilqg_ros.tools.bag_io import load_run
 
 SCRIPT = REPO / 'scripts' / 'run_demo.py'
+pytestmark = pytest.mark.slow  # processes and demos
+
 LOOP_TOPICS = {
     '/camera/image_raw',
     '/camera/camera_info',
@@ -53,33 +53,7 @@ def _start(out, *extra, lockstep_timeout: float = 0.5):
         text=True,
         cwd=REPO,
     )
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
-    return proc, lines
-
-
-def _wait_line(proc, lines, pattern, timeout=60.0) -> tuple[re.Match, list[str]]:
-    seen = []
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            line = lines.get(timeout=0.1)
-        except queue.Empty:
-            assert proc.poll() is None or not lines.empty(), ''.join(seen)
-            continue
-        seen.append(line)
-        if m := re.search(pattern, line):
-            return m, seen
-    raise AssertionError(f'no line matching {pattern!r}:\n' + ''.join(seen))
-
-
-def _finish(proc, lines, timeout=60.0) -> str:
-    proc.wait(timeout=timeout)
-    time.sleep(0.1)
-    out = []
-    while not lines.empty():
-        out.append(lines.get())
-    return ''.join(out)
+    return proc, LineReader(proc)
 
 
 def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
@@ -88,12 +62,12 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
         out, '--duration', '60', '--timeout', '120', '--no-plots', '--no-stop-at-goal'
     )
     try:
-        m, seen = _wait_line(proc, lines, r'started controller_node \(pid (\d+)\)')
+        m = lines.wait_for(r'started controller_node \(pid (\d+)\)')
         pid = int(m.group(1))
-        _wait_line(proc, lines, r'all nodes up')
-        _wait_line(proc, lines, r'steps [1-9]')  # the loop runs (a fixed wait flaked under load)
+        lines.wait_for(r'all nodes up')
+        lines.wait_for(r'steps [1-9]')  # the loop runs (a fixed wait flaked under load)
         os.kill(pid, signal.SIGKILL)
-        text = ''.join(seen) + _finish(proc, lines)
+        text = lines.finish()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -128,7 +102,7 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
             lockstep_timeout=3.0,
         )
         try:
-            text = _finish(proc, lines, timeout=120)
+            text = lines.finish(timeout=120)
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -178,12 +152,12 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     out = tmp_path / 'run'
     proc, lines = _start(out, '--duration', '60', '--timeout', '120', '--no-stop-at-goal')
     try:
-        _, seen = _wait_line(proc, lines, r'all nodes up')
+        lines.wait_for(r'all nodes up')
         # interrupt once the loop runs (a fixed delay may still be before the first step
         # on a loaded machine)
-        _, running = _wait_line(proc, lines, r'steps [1-9]')
+        lines.wait_for(r'steps [1-9]')
         proc.send_signal(signal.SIGINT)
-        text = ''.join(seen + running) + _finish(proc, lines)
+        text = lines.finish()
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -212,7 +186,7 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     assert sorted(p.name for p in again.glob('*.png')) == pngs
 
 
-def test_default_run_converges_as_the_issue_requires(tmp_path):
+def test_default_run_converges_to_the_goal(tmp_path):
     """The README's first command (only --out differs): the paper's scenario to the goal."""
     out = tmp_path / 'demo'
     proc = subprocess.run(

@@ -274,3 +274,32 @@ def test_every_cited_repository_path_exists():
             if not (REPO / path).exists() and not (in_pkg and in_pkg.exists()):
                 bad.append(f'{p.relative_to(REPO)}: {path}')
     assert bad == []
+
+
+# A reference names a file of the repository or an equation of the paper, never a tracker's
+# numbered tickets or its wording, nor a path outside the repository. The patterns are built
+# from pieces so that this file does not match itself.
+TRACKER = re.compile(
+    '|'.join(
+        (
+            r'(?<![a-z])issues?[ _#]*\d+',
+            r'(?<![a-z])the[ _]' + 'issue',
+            r'(?<![a-z])must[ _]' + 'show',
+            r'\bSPEC \d',
+            r'\.\./' + 'shared',
+            '/work/' + 'shared',
+        )
+    ),
+    re.I,
+)
+
+
+def test_no_tracker_vocabulary_nor_outside_paths():
+    bad = [
+        f'{p.relative_to(REPO)}:{i}: {line.strip()[:80]}'
+        for p in tracked_text_files()
+        for i, line in enumerate(p.read_text(errors='replace').splitlines(), 1)
+        if TRACKER.search(line)
+    ]
+    assert bad == []
+    assert TRACKER.search('as_the_' + 'issue_requires') and TRACKER.search('Issue ' + '4 says')

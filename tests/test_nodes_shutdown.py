@@ -16,13 +16,15 @@ from pathlib import Path
 
 import pytest
 import rclpy
+import ros_harness
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import CameraInfo
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
+
+pytestmark = pytest.mark.slow  # processes: the executables under signals
 
 BIN = Path(sys.prefix) / 'bin'
 
@@ -49,13 +51,12 @@ def assert_clean(proc: subprocess.Popen, out: str, name: str) -> None:
     assert 'Traceback' not in out and 'Error' not in out, out
 
 
-class Io:
+class Io(ros_harness.Rig):
     """A test node spinning in this process, counting what it hears."""
 
     def __init__(self, ctx) -> None:
         self.node = rclpy.create_node('shutdown_test_io', context=ctx)
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(self.node)
+        super().__init__(ctx, self.node)
         self.heard: dict[str, int] = {}
 
     def count(self, msg_type, topic: str) -> None:
@@ -65,24 +66,6 @@ class Io:
             self.heard[topic] += 1
 
         self.node.create_subscription(msg_type, topic, on_msg, 10)
-
-    def spin_for(self, seconds: float, each=None) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            if each is not None:
-                each()
-            self.executor.spin_once(timeout_sec=0.005)
-
-    def spin_until(self, done, timeout: float, each=None) -> bool:
-        end = time.monotonic() + timeout
-        while not done() and time.monotonic() < end:
-            self.spin_for(0.01, each)
-        return done()
-
-    def close(self) -> None:
-        self.executor.remove_node(self.node)
-        self.node.destroy_node()
-        self.executor.shutdown()
 
 
 @pytest.fixture
@@ -124,10 +107,10 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
             f.point.x, f.point.y = 500.0, 200.0  # paper start: far from the goal
             feature.publish(f)
 
-        assert io.spin_until(lambda: io.heard[conventions.CMD_VEL] >= 1, 20.0, publish), (
+        assert io.spin_until(lambda: io.heard[conventions.CMD_VEL] >= 1, 20.0, each=publish), (
             'no cmd_vel'
         )
-        io.spin_for(0.3, publish)  # the next solve is under way
+        io.spin_for(0.3, each=publish)  # the next solve is under way
         out = stop(proc, sig)
     finally:
         kill(proc)

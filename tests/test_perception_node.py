@@ -9,14 +9,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import rclpy
+import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
@@ -53,7 +52,7 @@ def feature_image(px: float, py: float, K: np.ndarray, **kw) -> np.ndarray:
     return render(np.array([2.0 * x, 2.0 * y, 2.0]), K, **kw)
 
 
-class Rig:
+class Rig(ros_harness.Rig):
     """The node under test, a publisher node and everything received, on one executor."""
 
     def __init__(self, context, image_qos=qos_profile_sensor_data, overrides=()):
@@ -61,9 +60,7 @@ class Rig:
             context=context, namespace=NS, parameter_overrides=list(overrides)
         )
         self.peer = rclpy.create_node('perception_test_peer', context=context, namespace=NS)
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.peer)
+        super().__init__(context, self.node, self.peer)
         self.pub_image = self.peer.create_publisher(Image, conventions.IMAGE, image_qos)
         self.pub_info = self.peer.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
         self.got: dict[str, list] = {'feature': [], 'normalized': [], 'debug': [], 'diag': []}
@@ -76,14 +73,6 @@ class Rig:
             self.peer.create_subscription(typ, topic, lambda m, k=kind: self.got[k].append(m), qos)
         self.spin_until(lambda: self.pub_image.get_subscription_count() > 0, 5.0)
         self.spin_until(lambda: self.node.count_publishers(conventions.IMAGE) > 0, 5.0)
-
-    def spin_until(self, done, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return done()
 
     def send(self, msg: Image, kind: str = 'feature', timeout: float = 3.0) -> bool:
         """Publish until the node has processed the image (the first may precede discovery)."""
@@ -105,11 +94,6 @@ class Rig:
 
         assert self.spin_until(found, timeout), [(s.level, s.message) for s in self.statuses()]
         return next(s for s in self.statuses() if s.level == level and text in s.message)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.peer.destroy_node()
 
 
 @pytest.fixture
@@ -155,7 +139,7 @@ def test_image_publishers_of_either_reliability_are_heard(rclpy_context, reliabi
 def test_without_camera_info_only_pixels_are_published(rig):
     assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
     assert rig.spin_until(lambda: rig.got['feature'], 2.0)
-    rig.spin_until(lambda: False, 0.3)
+    rig.spin_for(0.3)
     assert rig.got['normalized'] == []
     rig.wait_status(DiagnosticStatus.WARN, 'no CameraInfo')
     bad = info_msg(REAL_K)
@@ -301,6 +285,7 @@ def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
     assert len(logged) == 2 and logged[1].startswith('bad image: data length')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ('arg', 'text'),
     [

@@ -8,13 +8,12 @@ of the same image share its stamp, so they are paired by stamp (docs/spec.md §6
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from ros_harness import Rig
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
@@ -42,16 +41,12 @@ def test_feature_from_simulated_images_matches_ground_truth(rclpy_context):
         peer.create_subscription(
             PointStamped, topic, lambda m, s=store: s.__setitem__(stamp(m), m), 10
         )
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    for node in (sim, perception, peer):
-        executor.add_node(node)
+    rig = Rig(rclpy_context, sim, perception, peer)
     try:
-        end = time.monotonic() + 10.0
-        while time.monotonic() < end and len(set(truth) & set(normalized)) < 15:
-            executor.spin_once(timeout_sec=0.02)
+        rig.spin_until(lambda: len(set(truth) & set(normalized)) >= 15, 10.0, period=0.02)
         common = sorted(set(truth) & set(normalized))
         assert len(common) >= 15, (len(truth), len(normalized))
-        K = perception.K
+        K = perception.camera.K
         for key in common:
             t, n, p = truth[key], normalized[key], pixels[key]
             assert n.header.frame_id == t.header.frame_id == conventions.CAMERA_FRAME
@@ -63,6 +58,4 @@ def test_feature_from_simulated_images_matches_ground_truth(rclpy_context):
             px, py = conventions.normalized_to_pixel(t.point.x, t.point.y, K)
             assert np.hypot(p.point.x - px, p.point.y - py) < 0.5
     finally:
-        executor.shutdown()
-        for node in (sim, perception, peer):
-            node.destroy_node()
+        rig.close()

@@ -12,12 +12,12 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import time
 
 import pytest
 import yaml
 from conftest import REPO
 from rclpy.executors import SingleThreadedExecutor
+from ros_harness import spin_until
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import Float64MultiArray, String
@@ -29,12 +29,7 @@ N = 30
 
 
 def _spin_until(executor, cond, timeout=10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return cond()
+    return spin_until(executor, cond, timeout, period=0.02)
 
 
 def _values(bag) -> dict[str, list]:
@@ -128,6 +123,7 @@ def test_flushed_messages_survive_and_recover(rclpy_context, tmp_path, storage):
     assert again.already_complete and _values(snapshot)['/rec/seq'] == got['/rec/seq']
 
 
+@pytest.mark.slow
 def test_recover_command_line(tmp_path):
     """``record.py --recover`` on a folder without a storage file exits 2 with the reason."""
     (tmp_path / 'empty').mkdir()

@@ -6,14 +6,13 @@ which uses only the message definitions stored in the file (what ``ros2 bag`` an
 
 from __future__ import annotations
 
-import time
-
 import pytest
 import yaml
 from geometry_msgs.msg import PointStamped, Twist
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from ros_harness import spin_until
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import Image
@@ -46,12 +45,7 @@ def _messages() -> dict[str, list]:
 
 
 def _spin_until(executor, cond, timeout=10.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return cond()
+    return spin_until(executor, cond, timeout, period=0.02)
 
 
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])

@@ -14,9 +14,12 @@ import time
 import pytest
 from conftest import REPO
 from rclpy.executors import SingleThreadedExecutor
+from ros_harness import spin_until
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import Float64MultiArray
+
+pytestmark = pytest.mark.slow  # processes: record.py under signals
 
 TOPIC = '/sig/seq'
 BEFORE = 40  # messages published at least 0.5 s before the signal
@@ -55,11 +58,14 @@ def test_signal_mid_run_leaves_readable_bag(rclpy_context, tmp_path, signum, sto
     executor.add_node(node)
     pub = node.create_publisher(Float64MultiArray, TOPIC, 1000)
     try:
-        deadline = time.monotonic() + 20.0
-        while pub.get_subscription_count() == 0:
-            assert proc.poll() is None, proc.communicate()[0]
-            assert time.monotonic() < deadline, 'record.py never subscribed'
-            executor.spin_once(timeout_sec=0.05)
+        subscribed = spin_until(
+            executor,
+            lambda: pub.get_subscription_count() > 0 or proc.poll() is not None,
+            20.0,
+            period=0.05,
+        )
+        assert proc.poll() is None, proc.communicate()[0]
+        assert subscribed, 'record.py never subscribed'
         i = 0
         signal_at = sent_at = None
         while True:

@@ -3,13 +3,11 @@ it, without advancing simulated time, so a pipeline that connects late misses no
 
 from __future__ import annotations
 
-import time
-
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from ros_harness import Rig
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
@@ -59,22 +57,14 @@ def run(ctx, deaf: int, steps: int = 6):
         ],
     )
     pipe = LatePipeline(ctx, deaf)
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(sim)
-    ex.add_node(pipe.node)
-    end = time.monotonic() + 10.0
+    rig = Rig(ctx, sim, pipe.node)
     try:
-        while sim.counts['steps'] < steps and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
+        rig.spin_until(lambda: sim.counts['steps'] >= steps, 10.0, period=0.01)
         counts = dict(sim.counts)
         pipe.deaf = 10**6  # no more answers: what is in flight arrives, nothing moves on
-        drain = time.monotonic() + 0.1
-        while time.monotonic() < drain:
-            ex.spin_once(timeout_sec=0.01)
+        rig.spin_for(0.1, period=0.01)
     finally:
-        ex.shutdown()
-        sim.destroy_node()
-        pipe.node.destroy_node()
+        rig.close()
     return pipe, counts
 
 
@@ -126,17 +116,11 @@ def test_after_the_start_a_timeout_still_steps_with_the_last_command(rclpy_conte
             pub.publish(Twist())
 
     node.create_subscription(Image, conventions.IMAGE, on_image, 10)
-    ex = SingleThreadedExecutor(context=rclpy_context)
-    ex.add_node(sim)
-    ex.add_node(node)
-    end = time.monotonic() + 10.0
+    rig = Rig(rclpy_context, sim, node)
     try:
-        while len(images) < 4 and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.01)
+        rig.spin_until(lambda: len(images) >= 4, 10.0, period=0.01)
         counts = dict(sim.counts)
     finally:
-        ex.shutdown()
-        sim.destroy_node()
-        node.destroy_node()
+        rig.close()
     assert images[:4] == [SIM_START_NS + k * PERIOD_NS for k in range(4)]
     assert counts['start_repeats'] == 0 and counts['lockstep_timeouts'] >= 2

@@ -4,7 +4,6 @@ command timeout, invalid parameters at start-up and at run time."""
 import math
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -14,6 +13,7 @@ from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from ros_harness import spin_until as harness_spin_until
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -58,13 +58,12 @@ def twist(v: float, w: float) -> Twist:
 
 
 def spin_until(ctx, nodes, done, timeout=10.0) -> None:
+    """Spin ``nodes`` on an executor of their own until ``done()``; the caller destroys them."""
     ex = SingleThreadedExecutor(context=ctx)
     for n in nodes:
         ex.add_node(n)
-    end = time.monotonic() + timeout
     try:
-        while not done() and time.monotonic() < end:
-            ex.spin_once(timeout_sec=0.02)
+        harness_spin_until(ex, done, timeout, period=0.02)
     finally:
         ex.shutdown()
 
@@ -316,6 +315,7 @@ def test_invalid_parameter_refused_at_startup(rclpy_context, name, value):
         SimNode(context=rclpy_context, parameter_overrides=params(**{name: value}))
 
 
+@pytest.mark.slow
 def test_invalid_parameter_exits_with_message():
     proc = subprocess.run(
         [

@@ -54,6 +54,7 @@ def test_visibility_term_derivatives_in_error_coordinates():
     assert t.value == pytest.approx(term.terminal_value(e[-1]))
 
 
+@pytest.mark.slow
 def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it():
     """The same cost without the bounds drives the feature out of the image from this start."""
     robust = ControllerConfig.for_mode('robust')

@@ -87,6 +87,7 @@ def test_ament_index_finds_the_venv_install(pkg):
     check_install_tree(Path(get_package_prefix(pkg)), pkg)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(('pkg', 'exe'), ALL_EXES)
 def test_executable_starts_and_stops_cleanly_on_sigint(pkg, exe, tmp_path):
     """``<prefix>/lib/<pkg>/<exe>`` (what ros2 run starts) runs and exits 0 on SIGINT."""
@@ -109,6 +110,7 @@ def test_executable_starts_and_stops_cleanly_on_sigint(pkg, exe, tmp_path):
     assert 'Traceback' not in log.read_text(), log.read_text()
 
 
+@pytest.mark.slow
 def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
     """A non-editable pip install (no colcon) also gives ros2 run its lib/<pkg>/<exe>."""
     prefix = tmp_path / 'prefix'
@@ -139,6 +141,7 @@ def test_plain_pip_install_puts_executables_in_lib_pkg(tmp_path):
             assert f'-m {pkg}.nodes.{exe}' in text
 
 
+@pytest.mark.slow
 def test_colcon_build_install_tree(tmp_path):
     """``colcon build`` (colcon-core, colcon-ros from PyPI) builds both packages for ros2 run."""
     for pkg in PACKAGES:
