@@ -330,8 +330,8 @@ def test_invalid_parameter_exits_with_message():
         text=True,
         timeout=30,
     )
-    assert proc.returncode == 1
-    assert 'camera_height' in proc.stderr + proc.stdout
+    assert proc.returncode == 2
+    assert 'camera_height' in proc.stderr and 'Traceback' not in proc.stderr
 
 
 def test_runtime_parameter_changes_validated(rclpy_context):

@@ -6,7 +6,10 @@ RuntimeError) and the process exits with a traceback, or with -2 when the Keyboa
 lands in the clean-up. Here a signal only sets a flag; the spin loop sees it within ``POLL_S``,
 the node is destroyed (its own threads stopped first) and only then is the context shut down.
 The project's scripts (run_demo, record) stop the same way. Also here: the one-status
-``/diagnostics`` message both nodes publish (:func:`diagnostic_array`).
+``/diagnostics`` message both nodes publish (:func:`diagnostic_array`), and the one start-up
+convention of every executable (:func:`run_executable`): a bad parameter is logged with the
+node's logger at fatal level (stderr) naming the parameter and its range, and the process exits
+with :data:`EXIT_BAD_PARAMETER`.
 """
 
 from __future__ import annotations
@@ -18,11 +21,15 @@ from types import FrameType, TracebackType
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 POLL_S = 0.1  # s, longest wait for a signal to be seen while no callback runs
+EXIT_BAD_PARAMETER = 2  # exit code of every executable refusing its start-up parameters
+# What a node's constructor raises for a bad parameter (its own checks, rclpy's declare).
+START_UP_ERRORS = (ValueError, KeyError, ParameterException)
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -106,3 +113,32 @@ def run(make_node: Callable[[], Node], args: list[str] | None = None) -> None:
             if node is not None:
                 node.destroy_node()
             rclpy.try_shutdown()
+
+
+class StartUpError(Exception):
+    """The node refused its start-up parameters; the message says which and why."""
+
+
+def run_executable(
+    make_node: Callable[[], Node], node_name: str, args: list[str] | None = None
+) -> int:
+    """The ``main()`` of every node executable: :func:`run`, and the exit code.
+
+    0 after SIGINT/SIGTERM. A bad start-up parameter (what ``make_node`` raises of
+    :data:`START_UP_ERRORS`) is logged once, fatal, by the node's logger (stderr), and gives
+    :data:`EXIT_BAD_PARAMETER`. An error while spinning is not a start-up error: it propagates
+    (a traceback, exit 1), as any crash should.
+    """
+
+    def make() -> Node:
+        try:
+            return make_node()
+        except START_UP_ERRORS as exc:
+            raise StartUpError(str(exc)) from None
+
+    try:
+        run(make, args)
+    except StartUpError as exc:
+        rclpy.logging.get_logger(node_name).fatal(f'bad start-up parameter: {exc}')
+        return EXIT_BAD_PARAMETER
+    return 0

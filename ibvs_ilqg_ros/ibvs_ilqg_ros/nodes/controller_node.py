@@ -11,6 +11,7 @@ by :mod:`ibvs_ilqg_ros.core.supervisor`; the node only moves data between ROS an
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields
@@ -22,7 +23,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -44,7 +44,7 @@ from ibvs_ilqg_ros.core.supervisor import (
     input_problem,
     safe_command,
 )
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'controller_node'
@@ -659,14 +659,10 @@ class ControllerNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
-    try:
-        run(ControllerNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:
-        print(f'{NODE_NAME}: {exc}', flush=True)
-        raise SystemExit(2) from None
+def main(args: list[str] | None = None) -> int:
+    """Run controller_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(ControllerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

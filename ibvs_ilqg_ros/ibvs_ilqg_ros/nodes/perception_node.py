@@ -18,14 +18,13 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
@@ -238,13 +237,8 @@ class PerceptionNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run perception_node until SIGINT or SIGTERM (exit 0); 2 on a bad parameter, named."""
-    try:
-        run(PerceptionNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:  # bad parameters: say which, stop
-        print(f'{NODE_NAME}: {exc}', file=sys.stderr)
-        return 2
-    return 0
+    """Run perception_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(PerceptionNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

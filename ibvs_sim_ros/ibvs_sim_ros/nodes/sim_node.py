@@ -19,14 +19,12 @@ import sys
 import time
 from typing import Any
 
-import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -34,7 +32,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
-from ibvs_ilqg_ros.node_support.node_main import run
+from ibvs_ilqg_ros.node_support.node_main import run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
@@ -478,14 +476,10 @@ class SimNode(Node):
             self.make_timeout_timer()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run sim_node until SIGINT/SIGTERM (exit 0); exit 1 on an invalid parameter at start-up."""
-    try:
-        run(SimNode, args)
-    except (ValueError, ParameterException) as e:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'invalid parameter: {e}')
-        sys.exit(1)
+def main(args: list[str] | None = None) -> int:
+    """Run sim_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(SimNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
