@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.supervisor import GoalLatch
@@ -51,8 +52,8 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
-    K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config(values, defaults, K, (640, 480))  # as the node
+    camera = PinholeCamera(FX, FX, 320.0, 240.0, 640, 480)
+    cfg = build_config(values, defaults, camera)  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
     filt = feature_filter(values, cfg)

@@ -51,7 +51,7 @@ def test_feature_from_simulated_images_matches_ground_truth(rclpy_context):
             executor.spin_once(timeout_sec=0.02)
         common = sorted(set(truth) & set(normalized))
         assert len(common) >= 15, (len(truth), len(normalized))
-        K = perception.K
+        K = perception.camera.K
         for key in common:
             t, n, p = truth[key], normalized[key], pixels[key]
             assert n.header.frame_id == t.header.frame_id == conventions.CAMERA_FRAME
