@@ -101,9 +101,9 @@ def kill(*procs: subprocess.Popen) -> None:
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_controller_stops_cleanly_mid_solve(io, sig):
-    """Long solves (N = 300) on a stream of features: the signal lands while the worker solves;
-    the node stops the worker, publishes nothing after, exits 0."""
-    proc = start('controller_node', '-p', 'N:=300', '-p', 'max_iterations:=50')
+    """Long solves (N = 100, the largest) on a stream of features: the signal lands while the
+    worker solves; the node stops the worker, publishes nothing after, exits 0."""
+    proc = start('controller_node', '-p', 'N:=100', '-p', 'max_iterations:=50')
     try:
         io.count(Twist, conventions.CMD_VEL)
         info = io.node.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)

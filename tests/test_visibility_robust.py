@@ -34,26 +34,6 @@ def test_presets_and_mode_validation():
     assert (b.fx, b.fy, b.cx, b.cy, b.margin) == (500.0, 510.0, 300.0, 200.0, 12.0)
 
 
-def test_visibility_term_derivatives_in_error_coordinates():
-    """The cost term over errors e = X - X*: FD gradient, row 0 (current state) is free."""
-    target = np.array(cl.PAPER_TARGET)
-    term = vis.VisibilityTerm(vis.ImageBounds(), target, N=4, mu=0.3)
-    rng = np.random.default_rng(5)
-    e = rng.uniform(-0.8, 0.8, (4, 3))
-    term.lam[:] = rng.uniform(0.0, 1.0, term.lam.shape)
-    d = term.stage(e, np.zeros((4, 2)))
-    assert d.value[0] == 0.0 and not np.any(d.le[0])
-    for k in range(1, 4):
-        for i in range(3):
-            dp, dm = e.copy(), e.copy()
-            dp[k, i] += 1e-6
-            dm[k, i] -= 1e-6
-            num = (term.stage_value(dp, None)[k] - term.stage_value(dm, None)[k]) / 2e-6
-            assert num == pytest.approx(d.le[k, i], rel=1e-5, abs=1e-5)
-    t = term.terminal(e[-1])
-    assert t.value == pytest.approx(term.terminal_value(e[-1]))
-
-
 def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it():
     """The same cost without the bounds drives the feature out of the image from this start."""
     robust = ControllerConfig.for_mode('robust')

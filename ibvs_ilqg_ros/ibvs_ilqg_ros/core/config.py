@@ -15,6 +15,8 @@ from dataclasses import dataclass, fields, replace
 from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 COSTS = ('lorentzian', 'quadratic')
+# Longest horizon: a robust step at N = 100 still fits T = 0.15 s on 2 cores (docs/benchmarks.md).
+N_MAX = 100
 CONSTRAINTS = ('box', 'dual')
 MODES = ('paper', 'robust')
 # The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
@@ -26,6 +28,8 @@ MODE_PRESETS: dict[str, dict[str, object]] = {
         'WN': 2000.0,
         'max_iterations': 30,
         'second_guess': True,
+        'al_iterations': 20,
+        'step_iterations': 300,
     },
 }
 
@@ -83,15 +87,18 @@ class ControllerConfig:
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
     al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
-    al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
+    al_tol_px: float = 0.5  # robust: excess (px) below which the exact projection takes over
     al_inner_iterations: int = 10  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
     stall_px: float = 5.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
     step_iterations: int = 0  # robust: cap on all iLQG iterations of one control step (0: none)
+    step_time_budget: float = 0.0  # robust: wall-time budget of one control step (s, 0: none)
+    feasibility_tol_px: float = 1e-6  # robust: a plan beyond the pixel bounds by more is infeasible
+    stall_progress: float = 0.5  # robust: a stalled plan removes less than this pixel-error share
 
     def __post_init__(self) -> None:
-        _check_int(self, 'N', 1, 10_000)
+        _check_int(self, 'N', 1, N_MAX)
         _check_float(self, 'T', 0.0, math.inf, open_low=True)
         _check_float(self, 'h', 0.0, math.inf, open_low=True)
         _check_choice(self, 'cost', COSTS)
@@ -248,6 +255,9 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_int(cfg, 'guess_iterations', 1, 100_000)
     _check_int(cfg, 'al_inner_iterations', 1, 100_000)
     _check_int(cfg, 'step_iterations', 0, 100_000)
+    _check_float(cfg, 'step_time_budget', 0.0, 10.0)
+    _check_float(cfg, 'feasibility_tol_px', 1e-12, 10.0)
+    _check_float(cfg, 'stall_progress', 0.0, 1.0)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(
             'constraints',

@@ -27,6 +27,7 @@ No rclpy import.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -643,6 +644,7 @@ def solve(
     delta: float = 1.0,
     u_min: ArrayLike | None = None,
     u_max: ArrayLike | None = None,
+    deadline: float | None = None,
 ) -> IlqgResult:
     """Minimise ``J = sum l_k + l_N`` (docs/spec.md §3) over inputs from the initial guess ``us``
     (N, m).
@@ -650,10 +652,11 @@ def solve(
     With ``u_min``/``u_max`` it is box-constrained iLQG (the guess is clipped into the box).
     Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative
     cost reduction below ``tol_cost``, step below ``tol_grad`` or no expected reduction left.
-    An accepted iteration never increases the cost.
+    An accepted iteration never increases the cost. ``deadline`` (``time.perf_counter()``
+    seconds): no iteration starts after it (message 'time budget exhausted').
     """
     with np.errstate(over='ignore', invalid='ignore'):  # a diverging trial is just rejected
-        return _solve(model, cost, e0, us, settings, mu, delta, u_min, u_max)
+        return _solve(model, cost, e0, us, settings, mu, delta, u_min, u_max, deadline)
 
 
 def _solve(
@@ -666,6 +669,7 @@ def _solve(
     delta: float,
     u_min: ArrayLike | None,
     u_max: ArrayLike | None,
+    deadline: float | None = None,
 ) -> IlqgResult:
     s = settings
     bounded = u_min is not None and u_max is not None
@@ -698,6 +702,9 @@ def _solve(
     message = 'maximum iterations'
     fresh = True
     while iterations < s.max_iterations:
+        if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
+            message = 'time budget exhausted'
+            break
         if fresh:
             ex = es[:-1]
             fe, fu = model.jacobians(ex, us)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -20,6 +20,12 @@ from numpy.typing import ArrayLike
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsConfig
 from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.constrained import (
+    ConstrainedResult,
+    ConstrainedSettings,
+    ConstrainedWarm,
+    solve_constrained,
+)
 from ibvs_ilqg_ros.core.cost import (
     Cost,
     InputDualTerm,
@@ -30,12 +36,7 @@ from ibvs_ilqg_ros.core.cost import (
 )
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.visibility import (
-    VisibilityTerm,
-    max_violation,
-    pixel_distance,
-    solve_visible,
-)
+from ibvs_ilqg_ros.core.visibility import max_violation, pixel_constraints, pixel_distance
 
 
 @dataclass
@@ -55,9 +56,18 @@ class MpcResult:
     solve_time_s: float
     message: str
     # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
-    # and whether it satisfies the bounds within al_tol_px (robust mode; paper: reported only)
+    # and whether it satisfies the bounds within feasibility_tol_px (robust mode; paper:
+    # reported only)
     visibility_violation: float = math.nan
     feasible: bool = True
+    # real-time budget (robust mode): the step stopped on its budget (step_iterations or
+    # step_time_budget) and used the best feasible plan so far; the step took longer than
+    # the period T; how many steps in a row did, and how many since the start
+    budget_exhausted: bool = False
+    overrun: bool = False
+    overruns_in_a_row: int = 0
+    overruns: int = 0
+    second_guess: bool = False  # the second guess ran at this step (robust mode)
 
 
 def make_cost(config: ControllerConfig) -> Cost:
@@ -80,6 +90,22 @@ def make_settings(config: ControllerConfig, max_iterations: int | None = None) -
         line_search_steps=config.line_search_steps,
         accept_ratio=config.accept_ratio,
         second_order=config.second_order,
+    )
+
+
+def make_constrained_settings(config: ControllerConfig) -> ConstrainedSettings:
+    """Robust mode's constrained solver (constrained.py) from the configuration."""
+    c = config
+    return ConstrainedSettings(
+        inner=make_settings(c),
+        later=make_settings(c, c.al_inner_iterations),
+        outer_iterations=c.al_iterations,
+        rho_init=c.al_mu,
+        phi=c.al_phi,
+        project_tol=c.al_tol_px,
+        feasibility_tol=c.feasibility_tol_px,
+        max_iterations=c.step_iterations or None,
+        max_time_s=c.step_time_budget or None,
     )
 
 
@@ -119,8 +145,7 @@ class MpcController:
         self._eta = np.zeros((N, 2))
         self._mu = self._config.mu_init
         self._delta = 1.0
-        if self._vis is not None:
-            self._vis.reset()
+        self._cwarm: ConstrainedWarm | None = None
 
     def _build(self) -> None:
         c = self._config
@@ -128,22 +153,23 @@ class MpcController:
         self._cost = make_cost(c)
         self._target = np.asarray(c.target, dtype=float)
         self._bounds = c.image_bounds()
-        self._vis = (
-            VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu)
-            if c.mode == 'robust'
-            else None
-        )
+        self._cons = pixel_constraints(self._bounds, self._target) if c.mode == 'robust' else None
+        self._csettings = make_constrained_settings(c)
+        self._overruns = self._overruns_in_a_row = 0
         self.reset()
 
     def _apply_pending(self) -> None:
         if self._pending is None:
             return
         old_us, old_N = self._us, self._config.N
-        old_lam, old_eta = self._lam, self._eta
+        old_lam, old_eta, old_cwarm = self._lam, self._eta, self._cwarm
+        overruns = self._overruns, self._overruns_in_a_row
         self._config, self._pending = self._pending, None
         self._build()
+        self._overruns, self._overruns_in_a_row = overruns
         if old_N == self._config.N and self._config.warm_start:
             self._us, self._lam, self._eta = old_us, old_lam, old_eta
+            self._cwarm = old_cwarm
 
     def error(self, state: ArrayLike) -> np.ndarray:
         """``e = X - X*`` with the heading error wrapped to [-pi, pi)."""
@@ -162,6 +188,7 @@ class MpcController:
         c = self._config
         e0 = self.error(state)
         solve_step = self._solve_box if c.constraints == 'box' else self._solve_dual
+        self._step_info = {'budget_exhausted': False, 'second_guess': False}
         res, iterations = solve_step(e0)
         if not res.success:
             # a cold start from zero inputs is always a valid rollout (e stays put)
@@ -180,13 +207,17 @@ class MpcController:
                 self._lam = np.vstack((self._lam[1:], self._lam[-1:]))
                 self._eta = np.vstack((self._eta[1:], self._eta[-1:]))
             self._mu, self._delta = res.mu, res.delta
-            if self._vis is not None and c.warm_start:
-                self._vis.shift()
+            if self._cwarm is not None:
+                self._cwarm = self._cwarm.shifted() if c.warm_start else None
         else:
             u = np.zeros(2)
             self.reset()
         states = res.states + self._target
         vis_excess = max_violation(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        elapsed = time.perf_counter() - t0
+        overrun = elapsed > c.T
+        self._overruns += int(overrun)
+        self._overruns_in_a_row = self._overruns_in_a_row + 1 if overrun else 0
         return MpcResult(
             u=u,
             u_unclamped=u_plan,
@@ -198,38 +229,40 @@ class MpcController:
             max_violation=violation(res.inputs, c.u_min, c.u_max),
             converged=bool(res.converged),
             success=bool(res.success and np.all(np.isfinite(u_plan))),
-            solve_time_s=time.perf_counter() - t0,
+            solve_time_s=elapsed,
             message=res.message,
             visibility_violation=vis_excess,
-            feasible=bool(vis_excess <= c.al_tol_px),
+            feasible=bool(vis_excess <= c.feasibility_tol_px),
+            budget_exhausted=bool(self._step_info['budget_exhausted']),
+            overrun=overrun,
+            overruns_in_a_row=self._overruns_in_a_row,
+            overruns=self._overruns,
+            second_guess=bool(self._step_info['second_guess']),
         )
 
-    def _solve_box(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
-        """Box-constrained iLQG; in robust mode with the pixel bounds (visibility.py)."""
+    def _solve_box(self, e0: np.ndarray) -> tuple[IlqgResult | ConstrainedResult, int]:
+        """Box-constrained iLQG; in robust mode with the pixel bounds (constrained.py)."""
         c = self._config
-        if self._vis is not None:
-            budget = c.step_iterations or None
-            res, it = solve_visible(
+        if self._cons is not None:
+            t0 = time.perf_counter()
+            res = solve_constrained(
                 self._model,
                 self._cost,
-                self._vis,
                 e0,
                 self._us,
-                make_settings(c),
-                self._mu,
-                self._delta,
+                self._csettings,
                 c.u_min,
                 c.u_max,
-                c.al_iterations,
-                c.al_mu,
-                c.al_phi,
-                c.al_tol_px,
-                make_settings(c, c.al_inner_iterations),
-                budget,
+                self._cons,
+                self._cwarm,
+                self._mu,
+                self._delta,
             )
-            left = None if budget is None else budget - it
-            if c.second_guess and res.success and (left is None or left >= 1):
-                res, it = self._second_guess(e0, res, it, left)
+            it = res.iterations
+            self._step_info['budget_exhausted'] = res.budget_exhausted
+            if c.second_guess and res.success and self._stalled(e0, res):
+                res, it = self._second_guess(e0, res, it, time.perf_counter() - t0)
+            self._cwarm = res.warm
             return res, it
         res = solve(
             self._model,
@@ -244,20 +277,32 @@ class MpcController:
         )
         return res, res.iterations
 
+    def _stalled(self, e0: np.ndarray, res: ConstrainedResult) -> bool:
+        """A plan has stalled when it ends ``stall_px`` or more from the target and removes
+        less than the fraction ``stall_progress`` of the current pixel error: a long approach
+        that makes progress is no stall (docs/robust_mode.md)."""
+        c = self._config
+        now = pixel_distance(e0 + self._target, self._target, self._bounds)
+        end = pixel_distance(res.states[-1] + self._target, self._target, self._bounds)
+        return end >= c.stall_px and end > (1.0 - c.stall_progress) * now
+
     def _second_guess(
-        self, e0: np.ndarray, res: IlqgResult, it: int, budget: int | None = None
-    ) -> tuple[IlqgResult, int]:
-        """Robust mode: when the warm-started plan ends ``stall_px`` or more from the target,
-        solve again from the classic IBVS law rolled out on the model and keep the plan of
-        lower base cost that satisfies the pixel bounds (docs/robust_mode.md: this is what
-        turns the stalls of a single local solve into successes).
+        self, e0: np.ndarray, res: ConstrainedResult, it: int, spent_s: float
+    ) -> tuple[ConstrainedResult, int]:
+        """Robust mode, on a stall: solve again from the classic IBVS law rolled out on the
+        model and keep the plan of lower base cost that satisfies the pixel bounds
+        (docs/robust_mode.md: this is what turns the stalls of a single local solve into
+        successes). It shares the step's budget.
         """
         c = self._config
         if not all(lo <= 0.0 <= hi for lo, hi in zip(c.u_min, c.u_max, strict=True)):
             return res, it  # the IBVS law saturates towards zero: it needs 0 within the bounds
-        end = res.states[-1] + self._target
-        if pixel_distance(end, self._target, self._bounds) < c.stall_px:
+        s = self._csettings
+        if s.max_iterations is not None and s.max_iterations - it < 1:
             return res, it
+        if s.max_time_s is not None and s.max_time_s - spent_s <= 0.0:
+            return res, it
+        self._step_info['second_guess'] = True
         law = ClassicIbvs(
             ClassicIbvsConfig(
                 h=c.h, target=c.target, u_min=c.u_min, u_max=c.u_max, interaction='current'
@@ -270,31 +315,28 @@ class MpcController:
                 break
             guess[k] = law.solve(e + self._target).u
             e = self._model.step(e, guess[k])
-        lam = self._vis.lam.copy()
-        self._vis.reset()
         settings = make_settings(c, c.guess_iterations)  # first and later inner solves alike
-        alt, more = solve_visible(
+        budget_it = None if s.max_iterations is None else s.max_iterations - it
+        budget_t = None if s.max_time_s is None else s.max_time_s - spent_s
+        alt = solve_constrained(
             self._model,
             self._cost,
-            self._vis,
             e0,
             guess,
-            settings,
-            c.mu_init,
-            1.0,
+            replace(
+                s, inner=settings, later=settings, max_iterations=budget_it, max_time_s=budget_t
+            ),
             c.u_min,
             c.u_max,
-            c.al_iterations,
-            c.al_mu,
-            c.al_phi,
-            c.al_tol_px,
-            settings,
-            budget,
+            self._cons,
+            None,
+            c.mu_init,
+            1.0,
         )
-        it += more
-        if alt.success and self._vis.violation(alt.states) <= c.al_tol_px and alt.cost < res.cost:
+        it += alt.iterations
+        self._step_info['budget_exhausted'] |= alt.budget_exhausted
+        if alt.success and alt.feasible and (not res.feasible or alt.cost < res.cost):
             return alt, it
-        self._vis.lam = lam
         return res, it
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:

@@ -12,8 +12,9 @@ length they allow ``y <= 0``. The constraints
 are linear in the state ``(x, y, theta)``, so the Jacobian is constant and the Gauss-Newton
 Hessians below are exact. Everything is vectorised over the horizon: states ``(M, 3)``.
 
-Two ways to hand them to iLQG are provided, both as a cost term with gradient and Hessian that
-the backward pass adds to ``l_e`` / ``l_ee``:
+The controller solves with them through ``constrained.py`` (:func:`pixel_constraints` gives the
+rows ``C e <= d``). Two penalty forms are kept here with their derivatives, as measured in
+docs/robust_mode.md:
 
 - augmented Lagrangian as in ALTRO (Howell, Jackson, Manchester, IROS 2019):
   ``lam' c + 1/2 c' I_mu c`` with ``I_mu = mu`` on active rows (``c > 0`` or ``lam > 0``),
@@ -30,8 +31,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.common.conventions import camera_matrix, normalized_to_pixel
+from ibvs_ilqg_ros.core.constrained import LinearStateConstraints
 
 N_CONSTRAINTS = 5
 
@@ -112,6 +115,24 @@ def jacobian(bounds: ImageBounds) -> np.ndarray:
     return np.array(
         [[-fx, 0.0, 0.0], [fx, 0.0, 0.0], [0.0, -fy, 0.0], [0.0, fy, 0.0], [0.0, -abs(fy), 0.0]]
     )
+
+
+def pixel_constraints(
+    bounds: ImageBounds, target: ArrayLike, n: int = 3, first: int = 1
+) -> LinearStateConstraints:
+    """The pixel and depth bounds as rows ``C e <= d`` on the error ``e = X - X*`` (px).
+
+    ``n > 3``: a model whose state starts with ``(x, y, theta)`` and carries more rows (the last
+    applied input, ...); those columns of ``C`` are zero.
+    """
+    if n < 3:
+        raise ValueError(f'pixel_constraints: the state must start with (x, y, theta), n = {n}')
+    C3 = jacobian(bounds)
+    tgt = np.asarray(target, dtype=float)
+    c0 = constraints(np.zeros(3), bounds)  # c(X) = C X + c0
+    C = np.zeros((N_CONSTRAINTS, n))
+    C[:, :3] = C3
+    return LinearStateConstraints(C, -(c0 + C3 @ tgt), first)
 
 
 def max_violation(states: np.ndarray, bounds: ImageBounds) -> float:
@@ -198,148 +219,3 @@ def barrier_penalty(
     grad = -weight * db @ C
     hess = weight * np.einsum('mi,ij,ik->mjk', ddb, C, C)
     return value, grad, hess
-
-
-# --- the cost term the iLQG adds (cost.SumCost) ---------------------------------------------
-
-
-class VisibilityTerm:
-    """The pixel bounds as a cost term of iLQG (``cost.Cost`` protocol) over errors ``e``.
-
-    ``X = e + X*``; rows 1..N-1 of the stage states and the terminal state are constrained
-    (row 0 is the current state: no input can change it). ``kind`` 'al': the augmented
-    Lagrangian with multipliers ``lam`` (N+1, 5) and penalty ``mu``, updated by the caller
-    between solves (:meth:`update_multipliers`); 'barrier': the relaxed log barrier.
-    """
-
-    def __init__(
-        self,
-        bounds: ImageBounds,
-        target: np.ndarray,
-        N: int,
-        kind: str = 'al',
-        mu: float = 1.0,
-        weight: float = 1e-3,
-        delta: float = 5.0,
-    ) -> None:
-        if kind not in ('al', 'barrier'):
-            raise ValueError(f"visibility kind must be 'al' or 'barrier', got {kind!r}")
-        self.bounds, self.kind = bounds, kind
-        self.target = np.asarray(target, dtype=float)
-        self.lam = np.zeros((N + 1, N_CONSTRAINTS))
-        self.mu, self.weight, self.delta = float(mu), float(weight), float(delta)
-        self._mask = np.ones(N)
-        self._mask[0] = 0.0
-
-    def _terms(self, X: np.ndarray, rows: slice) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        if self.kind == 'al':
-            return al_penalty(X, self.lam[rows], self.mu, self.bounds)
-        return barrier_penalty(X, self.weight, self.delta, self.bounds)
-
-    def _values(self, X: np.ndarray, rows: slice) -> np.ndarray:
-        if self.kind == 'al':
-            return al_value(X, self.lam[rows], self.mu, self.bounds)
-        return barrier_penalty(X, self.weight, self.delta, self.bounds)[0]
-
-    def stage_value(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return self._values(e + self.target, slice(0, len(e))) * self._mask[: len(e)]
-
-    def terminal_value(self, e: np.ndarray) -> float:
-        return float(self._values((e + self.target)[None, :], slice(-1, None))[0])
-
-    def stage(self, e: np.ndarray, u: np.ndarray):  # -> cost.StageDerivatives
-        from ibvs_ilqg_ros.core.cost import StageDerivatives
-
-        n = len(e)
-        val, grad, hess = self._terms(e + self.target, slice(0, n))
-        m = self._mask[:n]
-        return StageDerivatives(
-            val * m,
-            grad * m[:, None],
-            np.zeros((n, 2)),
-            hess * m[:, None, None],
-            np.zeros((n, 2, 2)),
-            np.zeros((n, 2, 3)),
-        )
-
-    def terminal(self, e: np.ndarray):  # -> cost.TerminalDerivatives
-        from ibvs_ilqg_ros.core.cost import TerminalDerivatives
-
-        val, grad, hess = self._terms((e + self.target)[None, :], slice(-1, None))
-        return TerminalDerivatives(float(val[0]), grad[0], hess[0])
-
-    def reset(self) -> None:
-        """Forget the multipliers (with the controller's warm start)."""
-        self.lam[:] = 0.0
-
-    def update_multipliers(self, states_e: np.ndarray) -> None:
-        """ALTRO's dual ascent on the plan's states ``(N+1, 3)`` (row 0 stays zero)."""
-        self.lam = al_update(states_e + self.target, self.lam, self.mu, self.bounds)
-        self.lam[0] = 0.0
-
-    def shift(self) -> None:
-        """Warm start for the next control step: multipliers shifted by one step."""
-        self.lam = np.vstack((self.lam[1:], self.lam[-1:]))
-
-    def violation(self, states_e: np.ndarray) -> float:
-        """Largest pixel-bound excess (px) of the plan's predicted states 1..N."""
-        return max_violation(states_e[1:] + self.target, self.bounds)
-
-
-def solve_visible(
-    model,
-    base_cost,
-    vis: VisibilityTerm,
-    e0: np.ndarray,
-    us: np.ndarray,
-    settings,
-    mu: float,
-    delta: float,
-    u_min,
-    u_max,
-    outer: int,
-    mu0: float,
-    phi: float,
-    tol_px: float,
-    later_settings=None,
-    budget: int | None = None,
-):  # -> (IlqgResult, int)
-    """Box-constrained iLQG with the pixel bounds by augmented Lagrangian (ALTRO's outer loop).
-
-    Up to ``outer`` inner solves; after each one whose plan exceeds the bounds by more than
-    ``tol_px`` the multipliers take a dual-ascent step and the penalty grows by ``phi``. The
-    multipliers persist between control steps (the caller shifts them); the penalty restarts
-    at ``mu0``. ``later_settings`` (default ``settings``) apply to the inner solves after the
-    first, which start from a converged plan; ``budget`` caps the iLQG iterations of all
-    inner solves together (a real-time bound on the step). Returns the last successful inner
-    result, its cost being the base cost, and the number of iLQG iterations.
-    """
-    from dataclasses import replace
-
-    from ibvs_ilqg_ros.core.cost import SumCost, trajectory_cost
-    from ibvs_ilqg_ros.core.ilqg import solve
-
-    cost = SumCost(base_cost, vis)
-    vis.mu = mu0
-    best = None
-    iterations = 0
-    for j in range(outer):
-        s = settings if j == 0 or later_settings is None else later_settings
-        if budget is not None:
-            if budget - iterations < 1:
-                break
-            s = replace(s, max_iterations=min(s.max_iterations, budget - iterations))
-        res = solve(model, cost, e0, us, s, mu, delta, u_min, u_max)
-        iterations += res.iterations
-        if not res.success:
-            break
-        best = res
-        us, mu, delta = res.inputs, res.mu, res.delta
-        if vis.violation(res.states) <= tol_px:
-            break
-        vis.update_multipliers(res.states)
-        vis.mu *= phi
-    if best is None:
-        return res, iterations
-    best.cost = trajectory_cost(base_cost, best.states, best.inputs)
-    return best, iterations

@@ -60,7 +60,9 @@ CORE_PARAMS = [
         '(fields a mode presets follow it unless set to another value than their default)',
         choices=MODES,
     ),
-    Param('N', 'prediction steps', 1, 1000),
+    Param(
+        'N', 'prediction steps (up to 100: a step fits T on 2 cores, docs/benchmarks.md)', 1, 100
+    ),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
     Param('cost', 'stage and terminal cost (docs/spec.md §3)', choices=COSTS),
@@ -94,7 +96,7 @@ CORE_PARAMS = [
     Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration', 1e-12, BIG),
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
     Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
-    Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
+    Param('al_tol_px', 'robust: excess (px) below which the exact projection takes over', 0.0, BIG),
     Param(
         'al_inner_iterations',
         'robust: iLQG iterations of each outer iteration after the first',
@@ -115,7 +117,22 @@ CORE_PARAMS = [
         0,
         100_000,
     ),
+    Param('step_time_budget', 'robust: wall-time budget of a control step (s, 0: none)', 0.0, 10.0),
+    Param(
+        'feasibility_tol_px',
+        'robust: a plan beyond the pixel bounds by more is infeasible (px)',
+        1e-12,
+        10.0,
+    ),
+    Param(
+        'stall_progress',
+        'robust: a stalled plan removes less than this pixel-error share',
+        0.0,
+        1.0,
+    ),
 ]
+# this many control steps in a row longer than the period T make /diagnostics an ERROR
+OVERRUNS_ERROR = 3
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
@@ -533,10 +550,23 @@ class ControllerNode(Node):
         violation = result.visibility_violation
         if math.isfinite(violation):
             info['visibility_violation_px'] = f'{violation:.3f}'
+        # the real-time budget: a step longer than the period is a WARN, several in a row an
+        # ERROR (the robot acts on stale commands); a budget cut is reported with the count
+        info.update(
+            overruns=str(result.overruns),
+            overruns_in_a_row=str(result.overruns_in_a_row),
+            budget_exhausted=str(result.budget_exhausted),
+        )
         if not result.feasible:
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
+        if result.overruns_in_a_row >= OVERRUNS_ERROR:
+            self._warn(f'{result.overruns_in_a_row} control steps in a row overran T = {cfg.T} s')
+            self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
+        elif result.overrun:
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
+        elif not result.feasible:
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)

@@ -1,0 +1,232 @@
+"""The constrained solver (core/constrained.py): linear state constraints on any state rows and
+input bounds, satisfied to solver tolerance at a KKT point; determinism and budget of the
+robust controller that uses it."""
+
+import math
+
+import numpy as np
+import pytest
+
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.constrained import (
+    ConstrainedSettings,
+    LinearStateConstraints,
+    sensitivities,
+    solve_constrained,
+)
+from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
+from ibvs_ilqg_ros.core.ilqg import rollout
+from ibvs_ilqg_ros.core.model import ErrorModel
+from ibvs_ilqg_ros.core.mpc import MpcController, make_constrained_settings, make_cost
+from ibvs_ilqg_ros.core.visibility import max_violation, pixel_constraints
+
+ROBUST = ControllerConfig.for_mode('robust')
+
+
+class LinearModel:
+    def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
+        self.A, self.B = A, B
+
+    def step(self, e, u):
+        return e @ self.A.T + u @ self.B.T
+
+    def valid(self, e):
+        return bool(np.all(np.isfinite(e)))
+
+    def jacobians(self, e, u):
+        N = e.shape[0]
+        return (
+            np.broadcast_to(self.A, (N, *self.A.shape)).copy(),
+            np.broadcast_to(self.B, (N, *self.B.shape)).copy(),
+        )
+
+    def hessians(self, e, u):
+        n, m = self.B.shape
+        return np.zeros((e.shape[0], n, n, n)), np.zeros((e.shape[0], n, m, n))
+
+
+class Quadratic:
+    """Tracking cost ``|x - r|^2_Q + |u|^2_R`` (convex), terminal ``|x - r|^2_P``."""
+
+    def __init__(self, Q, R, P, r):
+        self.Q, self.R, self.P, self.r = Q, R, P, r
+
+    def stage_value(self, e, u):
+        d = e - self.r
+        return np.einsum('ki,ij,kj->k', d, self.Q, d) + np.einsum('ki,ij,kj->k', u, self.R, u)
+
+    def terminal_value(self, e):
+        d = e - self.r
+        return float(d @ self.P @ d)
+
+    def stage(self, e, u):
+        N, n = e.shape
+        m = u.shape[1]
+        return StageDerivatives(
+            self.stage_value(e, u),
+            2 * (e - self.r) @ self.Q,
+            2 * u @ self.R,
+            np.broadcast_to(2 * self.Q, (N, n, n)).copy(),
+            np.broadcast_to(2 * self.R, (N, m, m)).copy(),
+            np.zeros((N, m, n)),
+        )
+
+    def terminal(self, e):
+        return TerminalDerivatives(self.terminal_value(e), 2 * (e - self.r) @ self.P, 2 * self.P)
+
+
+def settings(config: ControllerConfig = ROBUST, **changes) -> ConstrainedSettings:
+    from dataclasses import replace
+
+    return replace(make_constrained_settings(config.replace(al_iterations=30)), **changes)
+
+
+def kkt_residual(model, cost, cons, e0, us, lo, hi, h=1e-6) -> tuple[float, float]:
+    """Stationarity residual of the plan (relative to the gradient's size) and the most negative
+    multiplier, with multipliers fitted by least squares on the active rows and bounds.
+
+    The gradient of J(U) by central differences, the constraint Jacobian from the linearised
+    model (``sensitivities``).
+    """
+    N, m = us.shape
+    U = us.reshape(-1)
+
+    def J(Uv):
+        u = Uv.reshape(N, m)
+        return trajectory_cost(cost, rollout(model, e0, u), u)
+
+    g = np.array([(J(U + h * ei) - J(U - h * ei)) / (2 * h) for ei in np.eye(N * m)])
+    es = rollout(model, e0, us)
+    c = cons.residual(es)
+    S = sensitivities(*model.jacobians(es[:-1], us))
+    Ck = cons.matrices(N)
+    ks, rs = np.nonzero(np.isfinite(c) & (c > -1e-6))
+    rows = [np.einsum('i,ij->j', Ck[k, r], S[k]) for k, r in zip(ks, rs, strict=True)]
+    # active input bounds: u <= hi as +e_j, u >= lo as -e_j
+    lo_f, hi_f = np.broadcast_to(lo, (N, m)).reshape(-1), np.broadcast_to(hi, (N, m)).reshape(-1)
+    for j in range(N * m):
+        if U[j] >= hi_f[j] - 1e-12:
+            rows.append(np.eye(N * m)[j])
+        elif U[j] <= lo_f[j] + 1e-12:
+            rows.append(-np.eye(N * m)[j])
+    if not rows:
+        return float(np.linalg.norm(g) / max(1.0, np.linalg.norm(g))), 0.0
+    Jc = np.array(rows)
+    lam, *_ = np.linalg.lstsq(Jc.T, -g, rcond=None)
+    res = g + Jc.T @ lam
+    scale = max(1.0, float(np.max(np.abs(g))))
+    return float(np.max(np.abs(res)) / scale), float(np.min(lam) / scale)
+
+
+def test_linear_state_constraints_validate_stack_and_measure() -> None:
+    with pytest.raises(ValueError, match='C must be'):
+        LinearStateConstraints(np.zeros(3), np.zeros(1))
+    a = LinearStateConstraints(np.array([[1.0, 0.0]]), np.array([2.0]))
+    b = LinearStateConstraints(np.array([[0.0, -1.0], [0.0, 1.0]]), np.array([1.0, 1.0]))
+    ab = LinearStateConstraints.stack(a, b)
+    X = np.array([[5.0, 5.0], [3.0, 0.5], [1.0, -2.0]])
+    c = ab.residual(X)
+    assert np.all(np.isneginf(c[0]))  # step 0 is the current state
+    np.testing.assert_allclose(c[1:], [[1.0, -1.5, -0.5], [-1.0, 1.0, -3.0]])
+    assert ab.max_violation(X) == pytest.approx(1.0)
+
+
+def test_pixel_constraints_are_the_visibility_rows_for_any_state_size() -> None:
+    bounds, target = ROBUST.image_bounds(), np.array(ROBUST.target)
+    rng = np.random.default_rng(0)
+    X = np.column_stack((rng.uniform(-1, 1, 9), rng.uniform(0.01, 1, 9), rng.uniform(-2, 2, 9)))
+    for n in (3, 5):
+        cons = pixel_constraints(bounds, target, n=n)
+        e = np.zeros((9, n))
+        e[:, :3] = X - target
+        e[:, 3:] = rng.normal(size=(9, n - 3))
+        assert cons.max_violation(e) == pytest.approx(max_violation(X[1:], bounds), abs=1e-9)
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_linear_problem_with_state_constraints_reaches_its_kkt_point(seed: int) -> None:
+    """A convex problem, n = 4, m = 2, rows on states 0 and 3 and a rate-like input box: the
+    plan satisfies every row to 1e-7 and the KKT conditions (so it is the global optimum)."""
+    rng = np.random.default_rng(seed)
+    T = 0.2
+    A = np.eye(4)
+    A[0, 1] = A[2, 3] = T
+    B = np.zeros((4, 2))
+    B[1, 0] = B[3, 1] = T
+    model = LinearModel(A, B)
+    cost = Quadratic(np.diag([1.0, 0.1, 1.0, 0.1]), 0.05 * np.eye(2), 10 * np.eye(4), np.zeros(4))
+    cons = LinearStateConstraints(
+        np.array([[-1.0, 0, 0, 0], [0, 0, 0, 1.0], [0, 0, 0, -1.0]]),
+        np.array([0.2, 0.6, 0.6]),  # x0 >= -0.2 (overshoot), |x3| <= 0.6
+    )
+    e0 = np.array([1.5 + rng.uniform(0, 0.5), 0.0, -1.0 - rng.uniform(0, 0.5), 0.0])
+    lo, hi = np.array([-2.0, -1.5]), np.array([2.0, 1.5])
+    res = solve_constrained(model, cost, e0, np.zeros((25, 2)), settings(), lo, hi, cons)
+    assert res.success and res.feasible and res.converged and res.projected
+    assert res.max_violation <= 1e-7
+    assert np.all(res.inputs >= lo) and np.all(res.inputs <= hi)
+    assert np.max(cons.residual(res.states)[1:]) > -1e-6  # the rows matter here
+    stat, lam_min = kkt_residual(model, cost, cons, e0, res.inputs, lo, hi)
+    assert stat < 1e-4 and lam_min > -1e-4
+
+
+STARTS = [
+    (-0.242198, 0.276881, -0.325766),
+    (0.5, 0.1, 0.0),
+    (0.45, 0.12, 1.2),
+    (-0.5, 0.2, -0.4),
+    (0.3, 0.3, 1.8),
+]
+
+
+@pytest.mark.parametrize('start', STARTS)
+def test_robust_plans_satisfy_the_pixel_bounds_exactly_at_a_kkt_point(start) -> None:
+    cfg = ROBUST
+    model = ErrorModel(cfg.T, cfg.h, cfg.target)
+    cost = make_cost(cfg)
+    cons = pixel_constraints(cfg.image_bounds(), cfg.target)
+    e0 = np.asarray(start) - np.asarray(cfg.target)
+    e0[2] = math.remainder(e0[2], 2 * math.pi)
+    res = solve_constrained(
+        model, cost, e0, np.zeros((cfg.N, 2)), settings(), cfg.u_min, cfg.u_max, cons
+    )
+    assert res.success and res.feasible and res.converged
+    px = max_violation(res.states[1:] + np.asarray(cfg.target), cfg.image_bounds())
+    assert px <= 1e-6
+    stat, lam_min = kkt_residual(model, cost, cons, e0, res.inputs, cfg.u_min, cfg.u_max)
+    assert stat < 1e-3 and lam_min > -1e-3
+
+
+@pytest.mark.parametrize('start', STARTS)
+def test_the_same_measurement_gives_the_same_command_whatever_was_solved_before(start) -> None:
+    """A warm re-solve of a converged plan returns the same first input (1e-6), and so does a
+    fresh controller and one that solved other states before."""
+    fresh = MpcController(ROBUST).solve(start)
+    assert fresh.converged and fresh.feasible
+    ctl = MpcController(ROBUST)
+    first = ctl.solve(start)
+    for _ in range(3):  # timer ticks: the same measurement again, warm from the shifted plan
+        again = ctl.solve(start)
+        np.testing.assert_allclose(again.u, first.u, atol=1e-6)
+    np.testing.assert_allclose(first.u, fresh.u, atol=1e-6)
+    other = MpcController(ROBUST)
+    for s in STARTS:
+        if s != start:
+            other.solve(s)
+    other.reset()
+    np.testing.assert_allclose(other.solve(start).u, fresh.u, atol=1e-6)
+
+
+def test_budget_exhaustion_and_overruns_are_reported() -> None:
+    start = STARTS[0]
+    capped = MpcController(ROBUST.replace(step_iterations=3)).solve(start)
+    assert capped.budget_exhausted and capped.iterations <= 3
+    assert np.all(np.isfinite(capped.u)) and np.all(np.abs(capped.u) <= 1.0)
+    assert not MpcController(ROBUST).solve(start).budget_exhausted
+    # a period and a time budget no solve can meet: one iteration, then the best plan so far;
+    # every step overruns, counted in a row
+    ctl = MpcController(ROBUST.replace(T=1e-7, step_time_budget=1e-7))
+    results = [ctl.solve(start) for _ in range(3)]
+    assert [r.overruns_in_a_row for r in results] == [1, 2, 3]
+    assert all(r.overrun and r.iterations <= 2 for r in results)
+    assert all(np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 1.0) for r in results)
