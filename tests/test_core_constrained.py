@@ -18,7 +18,7 @@ from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, traje
 from ibvs_ilqg_ros.core.ilqg import rollout
 from ibvs_ilqg_ros.core.model import ErrorModel
 from ibvs_ilqg_ros.core.mpc import MpcController, make_constrained_settings, make_cost
-from ibvs_ilqg_ros.core.visibility import max_violation, pixel_constraints
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
 ROBUST = ControllerConfig.for_mode('robust')
 
@@ -128,7 +128,7 @@ def test_linear_state_constraints_validate_stack_and_measure() -> None:
     c = ab.residual(X)
     assert np.all(np.isneginf(c[0]))  # step 0 is the current state
     np.testing.assert_allclose(c[1:], [[1.0, -1.5, -0.5], [-1.0, 1.0, -3.0]])
-    assert ab.max_violation(X) == pytest.approx(1.0)
+    assert ab.max_excess(X) == pytest.approx(1.0)
 
 
 def test_pixel_constraints_are_the_visibility_rows_for_any_state_size() -> None:
@@ -140,7 +140,7 @@ def test_pixel_constraints_are_the_visibility_rows_for_any_state_size() -> None:
         e = np.zeros((9, n))
         e[:, :3] = X - target
         e[:, 3:] = rng.normal(size=(9, n - 3))
-        assert cons.max_violation(e) == pytest.approx(max_violation(X[1:], bounds), abs=1e-9)
+        assert cons.max_excess(e) == pytest.approx(pixel_bound_excess(X[1:], bounds), abs=1e-9)
 
 
 @pytest.mark.parametrize('seed', [0, 1, 2])
@@ -163,7 +163,7 @@ def test_linear_problem_with_state_constraints_reaches_its_kkt_point(seed: int) 
     lo, hi = np.array([-2.0, -1.5]), np.array([2.0, 1.5])
     res = solve_constrained(model, cost, e0, np.zeros((25, 2)), settings(), lo, hi, cons)
     assert res.success and res.feasible and res.converged and res.projected
-    assert res.max_violation <= 1e-7
+    assert res.max_excess <= 1e-7
     assert np.all(res.inputs >= lo) and np.all(res.inputs <= hi)
     assert np.max(cons.residual(res.states)[1:]) > -1e-6  # the rows matter here
     stat, lam_min = kkt_residual(model, cost, cons, e0, res.inputs, lo, hi)
@@ -191,7 +191,7 @@ def test_robust_plans_satisfy_the_pixel_bounds_exactly_at_a_kkt_point(start) -> 
         model, cost, e0, np.zeros((cfg.N, 2)), settings(), cfg.u_min, cfg.u_max, cons
     )
     assert res.success and res.feasible and res.converged
-    px = max_violation(res.states[1:] + np.asarray(cfg.target), cfg.image_bounds())
+    px = pixel_bound_excess(res.states[1:] + np.asarray(cfg.target), cfg.image_bounds())
     assert px <= 1e-6
     stat, lam_min = kkt_residual(model, cost, cons, e0, res.inputs, cfg.u_min, cfg.u_max)
     assert stat < 1e-3 and lam_min > -1e-3

@@ -83,7 +83,7 @@ class LinearStateConstraints:
             return self.C
         return np.broadcast_to(self.C, (N + 1, *self.C.shape))
 
-    def max_violation(self, states: np.ndarray) -> float:
+    def max_excess(self, states: np.ndarray) -> float:
         """Largest excess ``max(C x - d)`` over the constrained steps (<= 0 when feasible)."""
         c = self.residual(np.asarray(states, dtype=float))[self.first :]
         return float(np.max(c)) if c.size else -math.inf
@@ -141,8 +141,8 @@ class ConstrainedResult:
     states: np.ndarray
     inputs: np.ndarray
     cost: float
-    max_violation: float  # largest row excess of the plan (row units; <= 0 inside)
-    feasible: bool  # max_violation <= feasibility_tol (after the projection)
+    max_excess: float  # largest row excess of the plan (row units; <= 0 inside)
+    feasible: bool  # max_excess <= feasibility_tol (after the projection)
     converged: bool  # the last inner solve converged and the plan is feasible
     success: bool  # a finite plan (possibly infeasible)
     iterations: int  # iLQG iterations (projection steps not counted)
@@ -613,12 +613,12 @@ def solve_constrained(
         projected = ok
         nu = dual(cons.residual(plan[0]))
     es, us_out = plan
-    excess = cons.max_violation(es)
+    excess = cons.max_excess(es)
     feasible = excess <= s.feasibility_tol
     base = trajectory_cost(cost, es, us_out)
     if best is not None and (not feasible or (not converged and best[0] < base)):
         base, es, us_out = best
-        excess, feasible = cons.max_violation(es), True
+        excess, feasible = cons.max_excess(es), True
     lam_next = np.maximum(nu, 0.0)
     lam_next[: cons.first] = 0.0
     return ConstrainedResult(

@@ -36,7 +36,7 @@ from ibvs_ilqg_ros.core.cost import (
 )
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.visibility import max_violation, pixel_constraints, pixel_distance
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints, pixel_distance
 
 
 @dataclass
@@ -50,7 +50,7 @@ class MpcResult:
     cost: float
     iterations: int
     regularization: float
-    max_violation: float  # largest bound excess of the plan before clamping
+    input_bound_excess: float  # largest input-bound excess of the plan before clamping
     converged: bool
     success: bool  # False on a failed solve: then u is a safe stop, not the plan
     solve_time_s: float
@@ -58,7 +58,7 @@ class MpcResult:
     # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
     # and whether it satisfies the bounds within feasibility_tol_px (robust mode; paper:
     # reported only)
-    visibility_violation: float = math.nan
+    pixel_bound_excess: float = math.nan
     feasible: bool = True
     # real-time budget (robust mode): the step stopped on its budget (step_iterations or
     # step_time_budget) and used the best feasible plan so far; the step took longer than
@@ -109,7 +109,7 @@ def make_constrained_settings(config: ControllerConfig) -> ConstrainedSettings:
     )
 
 
-def violation(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
+def input_bound_excess(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
     """Largest excess of any planned input over its bounds (0 when all are inside)."""
     lo = np.asarray(u_min, dtype=float)
     hi = np.asarray(u_max, dtype=float)
@@ -213,7 +213,7 @@ class MpcController:
             u = np.zeros(2)
             self.reset()
         states = res.states + self._target
-        vis_excess = max_violation(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        vis_excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         elapsed = time.perf_counter() - t0
         overrun = elapsed > c.T
         self._overruns += int(overrun)
@@ -226,12 +226,12 @@ class MpcController:
             cost=float(res.cost),
             iterations=int(iterations),
             regularization=float(res.mu),
-            max_violation=violation(res.inputs, c.u_min, c.u_max),
+            input_bound_excess=input_bound_excess(res.inputs, c.u_min, c.u_max),
             converged=bool(res.converged),
             success=bool(res.success and np.all(np.isfinite(u_plan))),
             solve_time_s=elapsed,
             message=res.message,
-            visibility_violation=vis_excess,
+            pixel_bound_excess=vis_excess,
             feasible=bool(vis_excess <= c.feasibility_tol_px),
             budget_exhausted=bool(self._step_info['budget_exhausted']),
             overrun=overrun,

@@ -135,7 +135,7 @@ def pixel_constraints(
     return LinearStateConstraints(C, -(c0 + C3 @ tgt), first)
 
 
-def max_violation(states: np.ndarray, bounds: ImageBounds) -> float:
+def pixel_bound_excess(states: np.ndarray, bounds: ImageBounds) -> float:
     """Largest pixel-bound excess (px) over the states; <= 0 when all are inside the margin."""
     return float(np.max(constraints(np.atleast_2d(states), bounds)))
 
