@@ -56,10 +56,12 @@ from ibvs_ilqg_ros.core.supervisor import (
     safe_command,
     wall_input_problem,
 )
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'controller_node'
+WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
 # "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
 # took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
@@ -331,6 +333,7 @@ class ControllerNode(Node):
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
         self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
+        self._warnings = WarnThrottle(lambda: self.get_logger(), WARN_PERIOD_S)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -810,8 +813,9 @@ class ControllerNode(Node):
         cfg = self._mpc.config
         return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=2.0)
+    def _warn(self, text: str, kind: object = None) -> None:
+        """A warning throttled to one per WARN_PERIOD_S for each call site (or ``kind``)."""
+        self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
         cfg = self._mpc.config

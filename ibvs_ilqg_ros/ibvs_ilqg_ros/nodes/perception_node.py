@@ -27,6 +27,7 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.perception.feature import (
@@ -99,7 +100,9 @@ class PerceptionNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
-        self.warned: dict[str, float] = {}
+        self._warnings = WarnThrottle(
+            lambda: self.get_logger(), lambda: self._param('warn_period_s')
+        )
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -206,10 +209,7 @@ class PerceptionNode(Node):
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
-        now = time.monotonic()
-        if now - self.warned.get(kind, -math.inf) >= self._param('warn_period_s'):
-            self.warned[kind] = now
-            self.get_logger().warning(text)
+        self._warnings.warn(text, kind)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
