@@ -161,6 +161,7 @@ ROBUST_ONLY = {
     'stall_px',
     'guess_iterations',
     'step_iterations',
+    'step_time_budget',
 }
 
 
@@ -189,7 +190,10 @@ def test_defaults_are_the_papers():
     cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
-    assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
+    # read by robust only
+    assert cfg == ControllerConfig.for_mode(
+        'paper', second_guess=True, step_iterations=150, step_time_budget=0.1
+    )
     # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
@@ -539,7 +543,8 @@ def test_goal_reached_holds_and_reports(rig):
     assert (rig.step(near).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
     far = (TARGET[0] + 10.0 / 542.5, TARGET[1], TARGET[2])  # 10 px: resumes
     assert rig.step(far).angular.z != 0.0
-    assert rig.last_status().message == 'controlling'
+    # 'controlling' (or, on a loaded machine, 'controlling, step overran the period')
+    assert rig.last_status().message.startswith('controlling')
 
 
 @pytest.mark.parametrize('rig', [{'stop_at_goal': False}], indirect=True)

@@ -20,7 +20,8 @@ from ibvs_ilqg_ros.core.model import ErrorModel
 from ibvs_ilqg_ros.core.mpc import MpcController, make_constrained_settings, make_cost
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
-ROBUST = ControllerConfig.for_mode('robust')
+# no wall-time budget: on a loaded machine it would cut solves (budgets: the last test)
+ROBUST = ControllerConfig.for_mode('robust', step_time_budget=0.0, step_iterations=0)
 
 
 class LinearModel:

@@ -76,8 +76,10 @@ def test_infeasible_bounds_are_reported():
 def test_second_guess_beats_a_stalled_local_solve():
     """A start whose plan from rest stalls 300 px from the target: the IBVS rollout guess wins."""
     start = np.array([-0.2, 0.215, -0.988])  # start 6 of evaluate_controller.py's seed 0
-    single = MpcController(ControllerConfig.for_mode('robust', second_guess=False)).solve(start)
-    double = MpcController(ControllerConfig.for_mode('robust')).solve(start)
+    # no wall-time budget (it would cut the second guess on a loaded machine)
+    cfg = ControllerConfig.for_mode('robust', step_time_budget=0.0)
+    single = MpcController(cfg.replace(second_guess=False)).solve(start)
+    double = MpcController(cfg).solve(start)
     assert single.success and double.success and single.feasible and double.feasible
     assert double.cost < 0.8 * single.cost
     assert np.all(np.abs(double.inputs) <= 1.0 + 1e-12)

@@ -10,7 +10,7 @@ controller_node:
                                # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
                                # follows the preset while it keeps the value written here, so
                                # robust actually runs with constraints: box, WN: 2000,
-                               # max_iterations: 30, al_iterations: 20, step_iterations: 300
+                               # max_iterations: 30
                                # (and second_guess: true, as written below); paper with
                                # constraints: dual and the values written
                                # here. Another value overrides the preset in either mode.
@@ -50,17 +50,17 @@ controller_node:
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
-    al_iterations: 5           # robust: outer (multiplier) iterations per control step
+    al_iterations: 20          # robust: outer (multiplier) iterations per control step
     al_tol_px: 0.5             # robust: excess (px) below which the exact projection takes over
     # robust only (paper mode never reads them), so written with the values robust uses:
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: true         # robust: on a stall also solve from the classic IBVS rollout
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
-    step_iterations: 0         # robust: cap on a control step's iLQG iterations (0: none;
-                               # a cap costs visibility, docs/robust_mode.md)
-    step_time_budget: 0.0      # robust: wall-time budget of a step (s, 0: none; on a robot
-                               # e.g. 0.1: the best feasible plan so far is used)
+    step_iterations: 150       # robust: cap on a control step's iLQG iterations (0: none;
+                               # the best feasible plan so far is used when it runs out)
+    step_time_budget: 0.1      # robust: wall-time budget of a step (s, 0: none; the best
+                               # feasible plan so far is used when it runs out)
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: 0.5        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---

@@ -28,8 +28,8 @@ MODE_PRESETS: dict[str, dict[str, object]] = {
         'WN': 2000.0,
         'max_iterations': 30,
         'second_guess': True,
-        'al_iterations': 20,
-        'step_iterations': 300,
+        'step_iterations': 150,
+        'step_time_budget': 0.1,
     },
 }
 
@@ -86,7 +86,7 @@ class ControllerConfig:
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
-    al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
+    al_iterations: int = 20  # robust: outer (multiplier) iterations per control step
     al_tol_px: float = 0.5  # robust: excess (px) below which the exact projection takes over
     al_inner_iterations: int = 10  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
