@@ -49,6 +49,12 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
             assert math.isfinite(entry['solve_ms'][key]) and entry['solve_ms'][key] > 0.0, name
         assert entry['solve_ms']['median'] <= entry['solve_ms']['p95'] <= entry['solve_ms']['max']
         assert math.isfinite(entry['ratio_to_ipopt']) and entry['ratio_to_ipopt'] > 0.0
+        # warm (trajectory) and cold (random) states: one each in quick mode
+        assert (entry['n_warm'], entry['n_cold']) == (1, 1)
+        assert entry['solve_ms_cold']['median'] > 0.0
+        assert math.isfinite(entry['ratio_to_ipopt_cold']) and entry['ratio_to_ipopt_cold'] > 0.0
+        assert entry['converged_rate'] in (0.0, 1.0)
+        assert entry['max_visibility_violation_px'] is None  # no pixel bounds in `paper`
         assert 0.0 <= entry['local_gap_ok_rate'] <= 1.0
         if name != 'ipopt':  # both polishes of our plans: at the plan and from IPOPT's start
             assert 0.0 <= entry['default_polish_gap_ok_rate'] <= 1.0
@@ -68,6 +74,31 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
     assert res['solvers']['ilqg_box']['N']['20']['max_input_excess_before_clamp'] <= 1e-9
     text = md.read_text()
     assert '<!-- solver:begin -->' in text and '| 20 | ilqg_box |' in text
+
+
+def test_bench_closed_loop_quick_json(tmp_path: Path) -> None:
+    out = tmp_path / 'cl.json'
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / 'scripts' / 'bench_closed_loop.py'),
+            '--quick',
+            '--no-robust',
+            '--json',
+            str(out),
+            '--markdown',
+            '-',
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert set(res['controllers']) == {'classic_ibvs', 'nmpc_quadratic', 'nmpc_lorentzian'}
+    for c in res['controllers'].values():
+        assert c['summary']['n'] == 2 and len(c['runs']) == 2  # the paper's start + 1
 
 
 def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> None:

@@ -3,7 +3,8 @@
 The figures of ``docs/benchmarks.md`` mean nothing without the machine and commit they were
 measured on (:func:`machine_info`, :func:`section_head`); each script owns one section of that
 file between markers and replaces only it (:func:`write_section`); JSON has no NaN
-(:func:`finite_or_null`). Shared by ``scripts/bench_solver.py`` and ``scripts/bench_pipeline.py``.
+(:func:`finite_or_null`). Shared by ``scripts/bench_solver.py``, ``scripts/bench_closed_loop.py`` and
+``scripts/bench_pipeline.py``; :func:`stats` is the median / p95 / max they all report.
 """
 
 from __future__ import annotations
@@ -111,3 +112,16 @@ def finite_or_null(o: object) -> object:
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return o
+
+
+def stats(values: list[float] | np.ndarray) -> dict:
+    """``median``, ``p95``, ``max`` of the finite values (all nan when there are none)."""
+    a = np.asarray(values, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return {'median': math.nan, 'p95': math.nan, 'max': math.nan}
+    return {
+        'median': float(np.median(a)),
+        'p95': float(np.percentile(a, 95)),
+        'max': float(np.max(a)),
+    }
