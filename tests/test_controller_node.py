@@ -9,11 +9,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import rclpy
+import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
@@ -30,7 +30,7 @@ TARGET = (0.0, 0.35, math.pi / 4)
 START = (0.5, 0.1, 0.0)
 
 
-class Rig:
+class Rig(ros_harness.Rig):
     """The node under test plus a test node that plays camera, perception and robot base."""
 
     def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
@@ -55,21 +55,8 @@ class Rig:
         self.io.create_subscription(
             DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100
         )
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.io)
+        super().__init__(ctx, self.node, self.io)
         self.stamp_ns = 1_000_000_000
-
-    def spin_until(self, done, timeout: float = 5.0) -> bool:
-        end = time.monotonic() + timeout
-        while not done() and time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
 
     def camera_info(self) -> None:
         msg = CameraInfo()
@@ -117,13 +104,6 @@ class Rig:
     def last_status(self):
         return self.diags[-1].status[0]
 
-    def close(self) -> None:
-        self.executor.remove_node(self.node)
-        self.executor.remove_node(self.io)
-        self.node.destroy_node()
-        self.io.destroy_node()
-        self.executor.shutdown()
-
 
 @pytest.fixture
 def rig(rclpy_context, request):
@@ -161,6 +141,7 @@ ROBUST_ONLY = {
     'stall_px',
     'guess_iterations',
     'step_iterations',
+    'step_time_budget',
 }
 
 
@@ -189,7 +170,10 @@ def test_defaults_are_the_papers():
     cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
-    assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
+    # read by robust only
+    assert cfg == ControllerConfig.for_mode(
+        'paper', second_guess=True, step_iterations=150, step_time_budget=0.1
+    )
     # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
@@ -293,7 +277,9 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
     ],
 )
 def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state):
-    rig = Rig(rclpy_context)
+    # a robust solve at these states took > 0.5 s on a loaded 2-core machine, so the watchdog
+    # held with an extra zero before the answer: the timeouts are not under test here
+    rig = Rig(rclpy_context, {'feature_timeout': 5.0, 'odom_timeout': 5.0})
     try:
         rig.camera_info()
         for _ in range(2):
@@ -540,7 +526,8 @@ def test_goal_reached_holds_and_reports(rig):
     assert (rig.step(near).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
     far = (TARGET[0] + 10.0 / 542.5, TARGET[1], TARGET[2])  # 10 px: resumes
     assert rig.step(far).angular.z != 0.0
-    assert rig.last_status().message == 'controlling'
+    # 'controlling' (or, on a loaded machine, 'controlling, step overran the period')
+    assert rig.last_status().message.startswith('controlling')
 
 
 @pytest.mark.parametrize('rig', [{'stop_at_goal': False}], indirect=True)

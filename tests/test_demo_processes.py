@@ -10,7 +10,6 @@ import sys
 import time
 
 import pytest
-from conftest import REPO
 
 from ibvs_ilqg_ros.tools import orchestration
 from ibvs_ilqg_ros.tools.orchestration import Console, NodeProcess, NodeSpec
@@ -29,6 +28,7 @@ def _program(ignore: str) -> list[str]:
     return [sys.executable, '-c', code]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(('ignore', 'rc'), [('', -2), ('SIGINT', -15), ('SIGINT SIGTERM', -9)])
 def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(ignore))
@@ -43,6 +43,7 @@ def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     assert not p.crashed()  # asked to stop: not a crash
 
 
+@pytest.mark.slow
 def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
     monkeypatch.setattr(
         orchestration,
@@ -56,6 +57,7 @@ def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
     assert 'bye' in p.log_path.read_text()
 
 
+@pytest.mark.slow
 def test_paused_process_still_stops(monkeypatch, tmp_path):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(''))
     p = NodeProcess(SPEC, [], tmp_path, Console())
@@ -68,11 +70,7 @@ def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    sys.path.insert(0, str(REPO / 'scripts'))
-    try:
-        from run_demo import InProcess
-    finally:
-        sys.path.remove(str(REPO / 'scripts'))
+    from ibvs_ilqg_ros.tools.orchestration import InProcess
 
     class Faulty(Node):
         def __init__(self, **kwargs):
@@ -85,7 +83,7 @@ def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
     executor = SingleThreadedExecutor(context=rclpy_context)
     inproc = InProcess(executor, Console())
     monkeypatch.setattr(
-        'run_demo.create_in_process', lambda spec, args, context: Faulty(context=context)
+        orchestration, 'create_in_process', lambda spec, args, context: Faulty(context=context)
     )
     try:
         inproc.add(SPEC, [], rclpy_context)

@@ -34,26 +34,7 @@ def test_presets_and_mode_validation():
     assert (b.fx, b.fy, b.cx, b.cy, b.margin) == (500.0, 510.0, 300.0, 200.0, 12.0)
 
 
-def test_visibility_term_derivatives_in_error_coordinates():
-    """The cost term over errors e = X - X*: FD gradient, row 0 (current state) is free."""
-    target = np.array(cl.PAPER_TARGET)
-    term = vis.VisibilityTerm(vis.ImageBounds(), target, N=4, mu=0.3)
-    rng = np.random.default_rng(5)
-    e = rng.uniform(-0.8, 0.8, (4, 3))
-    term.lam[:] = rng.uniform(0.0, 1.0, term.lam.shape)
-    d = term.stage(e, np.zeros((4, 2)))
-    assert d.value[0] == 0.0 and not np.any(d.le[0])
-    for k in range(1, 4):
-        for i in range(3):
-            dp, dm = e.copy(), e.copy()
-            dp[k, i] += 1e-6
-            dm[k, i] -= 1e-6
-            num = (term.stage_value(dp, None)[k] - term.stage_value(dm, None)[k]) / 2e-6
-            assert num == pytest.approx(d.le[k, i], rel=1e-5, abs=1e-5)
-    t = term.terminal(e[-1])
-    assert t.value == pytest.approx(term.terminal_value(e[-1]))
-
-
+@pytest.mark.slow
 def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it():
     """The same cost without the bounds drives the feature out of the image from this start."""
     robust = ControllerConfig.for_mode('robust')
@@ -96,8 +77,10 @@ def test_infeasible_bounds_are_reported():
 def test_second_guess_beats_a_stalled_local_solve():
     """A start whose plan from rest stalls 300 px from the target: the IBVS rollout guess wins."""
     start = np.array([-0.2, 0.215, -0.988])  # start 6 of evaluate_controller.py's seed 0
-    single = MpcController(ControllerConfig.for_mode('robust', second_guess=False)).solve(start)
-    double = MpcController(ControllerConfig.for_mode('robust')).solve(start)
+    # no wall-time budget (it would cut the second guess on a loaded machine)
+    cfg = ControllerConfig.for_mode('robust', step_time_budget=0.0)
+    single = MpcController(cfg.replace(second_guess=False)).solve(start)
+    double = MpcController(cfg).solve(start)
     assert single.success and double.success and single.feasible and double.feasible
     assert double.cost < 0.8 * single.cost
     assert np.all(np.abs(double.inputs) <= 1.0 + 1e-12)

@@ -11,6 +11,7 @@ by :mod:`ibvs_ilqg_ros.core.supervisor`; the node only moves data between ROS an
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -24,7 +25,6 @@ from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -56,10 +56,12 @@ from ibvs_ilqg_ros.core.supervisor import (
     safe_command,
     wall_input_problem,
 )
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 
 NODE_NAME = 'controller_node'
+WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
 # "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
 # took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
@@ -77,7 +79,9 @@ CORE_PARAMS = [
         '(fields a mode presets follow it unless set to another value than their default)',
         choices=MODES,
     ),
-    Param('N', 'prediction steps', 1, 1000),
+    Param(
+        'N', 'prediction steps (up to 100: a step fits T on 2 cores, docs/benchmarks.md)', 1, 100
+    ),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
     Param('cost', 'stage and terminal cost (docs/spec.md §3)', choices=COSTS),
@@ -121,7 +125,7 @@ CORE_PARAMS = [
     Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration', 1e-12, BIG),
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
     Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
-    Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
+    Param('al_tol_px', 'robust: excess (px) below which the exact projection takes over', 0.0, BIG),
     Param(
         'al_inner_iterations',
         'robust: iLQG iterations of each outer iteration after the first',
@@ -142,7 +146,22 @@ CORE_PARAMS = [
         0,
         100_000,
     ),
+    Param('step_time_budget', 'robust: wall-time budget of a control step (s, 0: none)', 0.0, 10.0),
+    Param(
+        'feasibility_tol_px',
+        'robust: a plan beyond the pixel bounds by more is infeasible (px)',
+        1e-12,
+        10.0,
+    ),
+    Param(
+        'stall_progress',
+        'robust: a stalled plan removes less than this pixel-error share',
+        0.0,
+        1.0,
+    ),
 ]
+# this many control steps in a row longer than the period T make /diagnostics an ERROR
+OVERRUNS_ERROR = 3
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
@@ -314,6 +333,7 @@ class ControllerNode(Node):
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
         self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
+        self._warnings = WarnThrottle(lambda: self.get_logger(), WARN_PERIOD_S)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -725,10 +745,23 @@ class ControllerNode(Node):
         excess = result.pixel_bound_excess
         if math.isfinite(excess):
             info['pixel_bound_excess_px'] = f'{excess:.3f}'
+        # the real-time budget: a step longer than the period is a WARN, several in a row an
+        # ERROR (the robot acts on stale commands); a budget cut is reported with the count
+        info.update(
+            overruns=str(result.overruns),
+            overruns_in_a_row=str(result.overruns_in_a_row),
+            budget_exhausted=str(result.budget_exhausted),
+        )
         if not result.feasible:
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
+        if result.overruns_in_a_row >= OVERRUNS_ERROR:
+            self._warn(f'{result.overruns_in_a_row} control steps in a row overran T = {cfg.T} s')
+            self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
+        elif result.overrun:
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
+        elif not result.feasible:
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif overrun:
             self._warn(overrun)
@@ -780,8 +813,9 @@ class ControllerNode(Node):
         cfg = self._mpc.config
         return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=2.0)
+    def _warn(self, text: str, kind: object = None) -> None:
+        """A warning throttled to one per WARN_PERIOD_S for each call site (or ``kind``)."""
+        self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
         cfg = self._mpc.config
@@ -872,14 +906,10 @@ class ControllerNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
-    try:
-        run(ControllerNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:
-        print(f'{NODE_NAME}: {exc}', flush=True)
-        raise SystemExit(2) from None
+def main(args: list[str] | None = None) -> int:
+    """Run controller_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(ControllerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -21,14 +21,14 @@ from geometry_msgs.msg import PointStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
@@ -100,7 +100,9 @@ class PerceptionNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
-        self.warned: dict[str, float] = {}
+        self._warnings = WarnThrottle(
+            lambda: self.get_logger(), lambda: self._param('warn_period_s')
+        )
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -235,10 +237,7 @@ class PerceptionNode(Node):
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
-        now = time.monotonic()
-        if now - self.warned.get(kind, -math.inf) >= self._param('warn_period_s'):
-            self.warned[kind] = now
-            self.get_logger().warning(text)
+        self._warnings.warn(text, kind)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
@@ -372,13 +371,8 @@ class PerceptionNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run perception_node until SIGINT or SIGTERM (exit 0); 2 on a bad parameter, named."""
-    try:
-        run(PerceptionNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:  # bad parameters: say which, stop
-        print(f'{NODE_NAME}: {exc}', file=sys.stderr)
-        return 2
-    return 0
+    """Run perception_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(PerceptionNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
