@@ -22,7 +22,7 @@ from test_controller_node import START, Rig, assert_safe
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core import input_checks
-from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core import mpc as mpc_module
 
 
 @pytest.fixture
@@ -198,19 +198,22 @@ def test_unsafe_bounds_stop_the_start_up(rclpy_context):
 
 
 def test_solves_overrunning_the_period_are_an_error(rig, monkeypatch):
-    solve = MpcController.solve
+    """Each solve timed at 0.2 s > T = 0.15 s (core/mpc.py's clock): ERROR after 3 in a row."""
 
-    def slow(self, state):
-        time.sleep(1.2 * self.config.T)
-        return solve(self, state)
+    class SlowClock:
+        t = 0.0
 
-    monkeypatch.setattr(MpcController, 'solve', slow)
+        def perf_counter(self) -> float:
+            self.t += 0.2
+            return self.t
+
+    monkeypatch.setattr(mpc_module, 'time', SlowClock())
     for _ in range(4):
         assert_safe(rig.step(START))
     status = rig.last_status()
     assert status.level == DiagnosticStatus.ERROR
     assert 'overrun' in status.message
-    assert 'longer than the period' in {kv.key: kv.value for kv in status.values}['overrun']
+    assert int({kv.key: kv.value for kv in status.values}['overruns_in_a_row']) >= 3
 
 
 def test_stopped_sim_clock_is_a_lost_input(rclpy_context):

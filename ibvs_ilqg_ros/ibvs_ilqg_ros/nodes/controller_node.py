@@ -14,7 +14,6 @@ import math
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -63,10 +62,6 @@ from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declar
 NODE_NAME = 'controller_node'
 WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
-# "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
-# took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
-OVERRUN_WINDOW = 5
-OVERRUN_COUNT = 3
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
 # field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
@@ -352,7 +347,6 @@ class ControllerNode(Node):
         self._fault_warned: dict[str, float] = {}
         self._answer_wall = -math.inf  # time.monotonic() of the last answer to a feature
         self._hold_key_sent: str | None = None  # the hold whose zero was sent last
-        self._overruns: deque[bool] = deque(maxlen=OVERRUN_WINDOW)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = (
@@ -727,9 +721,6 @@ class ControllerNode(Node):
             return
         self._fallback.store(result.inputs, now, cfg.T)
         self._publish_cmd(u)
-        overrun = self._overrun(solve_ms, cfg.T)
-        if overrun:
-            info['overrun'] = overrun
         self._publish_path(f.stamp, odom, result.inputs, cfg.T)
         cost = result.cost if math.isfinite(result.cost) else -1.0
         self._publish_error(f.stamp, e, e_px, solve_ms, cost, result.iterations)
@@ -763,25 +754,10 @@ class ControllerNode(Node):
             self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
         elif not result.feasible:
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
-        elif overrun:
-            self._warn(overrun)
-            self._diagnose(DiagnosticStatus.ERROR, 'controlling, solves overrun the period', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
-
-    def _overrun(self, solve_ms: float, T: float) -> str | None:
-        """The reason for ERROR when OVERRUN_COUNT of the last OVERRUN_WINDOW solves took
-        longer than the sampling period T (wall time), else None."""
-        self._overruns.append(solve_ms > 1e3 * T)
-        n = sum(self._overruns)
-        if n < OVERRUN_COUNT:
-            return None
-        return (
-            f'{n} of the last {len(self._overruns)} solves took longer than the period '
-            f'T = {plain(T)} s (last {solve_ms:.1f} ms)'
-        )
 
     def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
         """The feature filter's estimate (noise x WN = 2000 would be jitter).
