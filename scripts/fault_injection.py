@@ -34,6 +34,40 @@ def _fmt(v: Any) -> str:
     return str(v).replace('|', '/')
 
 
+NOTES = """
+How to read it:
+
+- **Killed node** (`kill_<node>_<mode>`): SIGKILL of one process of the running loop (sim,
+  perception, controller as separate processes; `lockstep`: the sim steps once per answer and
+  the others run on its `/clock`). Time to safe: to the first zero `cmd_vel`; for the
+  controller, to the first odometry with zero twist (the simulated base stopping on its
+  `cmd_timeout`, 0.5 s, or in lock-step at its next step, after `lockstep_timeout`, 2 s, of
+  wall time). The promise: zero within `feature_timeout` + 0.5 s (1 s; controller in
+  lock-step: 2.5 s), and control again after a restart of the node (recovery: from the
+  restart to the first non-zero command, including the new process's start-up).
+- **Impossible input** (`impossible_*`): a controller process fed at 10 Hz with the paper's
+  camera, odometry and the feature of the paper's start; the input is corrupted for 1.5 s,
+  then good again. The promise: zero within 0.5 s and no moving command while it lasts, an
+  ERROR `holding: refused <input>` on `/diagnostics`, a warning naming the input (quoted),
+  control again once the input is good (recovery from the first good message).
+- **Unsafe parameters** (`param_*`): `ros2 param set`-like SetParameters calls on the running
+  controller; the promise: refused, with the reason quoted.
+- **Killed recorder** (`kill_recorder_<mode>_<storage>`): `scripts/record.py` SIGKILLed 10 s
+  into a run, then `scripts/record.py --recover BAG`; a reference subscription in the probe
+  counts what was published. A kill loses a suffix of what the recorder had received ("crash");
+  a missing message with a later message of its topic in the bag was never delivered to the
+  recorder ("never delivered": a reliable keep-last publisher, camera_info with depth 1,
+  replaced it before the slower recorder took it; a clean stop loses it too). The promise:
+  both readers (rosbags; for MCAP also the `mcap` / `mcap-ros2-support` reader) open the
+  recovered bag with its metadata.yaml, and no crash loss older than 1 s.
+- **Large images** (`images_<w>x<h>_<reliability>_<mode>`): the sim's images at that size into
+  perception (lock-step: the closed loop with the controller). Messages lost: frames the sim
+  published that perception never received (its `frames` count). The promise: >= 90 % arrive;
+  in real time, where this machine cannot carry them, the status says frames are dropped, with
+  the rate received (the last such status is quoted).
+"""
+
+
 def write_report(rows: list[Row], md: Path, command: str) -> None:
     lines = [
         '# Reliability: faults injected, figures measured',
@@ -74,7 +108,7 @@ def write_report(rows: list[Row], md: Path, command: str) -> None:
             + ' |'
         )
     held = sum(r.ok for r in rows)
-    lines += ['', f'{held} of {len(rows)} cases held their promise.', '']
+    lines += ['', f'{held} of {len(rows)} cases held their promise.', NOTES]
     md.write_text('\n'.join(lines))
 
 
@@ -83,7 +117,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--cases', nargs='+', choices=sorted(CASES), default=list(CASES))
     ap.add_argument('--out', default='out/fault_injection', help='logs, params and bags')
     ap.add_argument('--report', default=str(REPO / 'docs' / 'reliability.md'))
+    ap.add_argument(
+        '--from-json',
+        metavar='JSON',
+        help='write the report from the rows of an earlier run (no case is run)',
+    )
+    ap.add_argument('--command', help='the command to quote (with --from-json)')
     args = ap.parse_args(argv)
+    if args.from_json:
+        rows = [Row(**r) for r in json.loads(Path(args.from_json).read_text())]
+        write_report(rows, Path(args.report), args.command or 'see the JSON')
+        return 0
     fi.RECORD_SCRIPT = REPO / 'scripts' / 'record.py'
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -111,3 +111,19 @@ def test_plan_path_signs():
     assert np.all(np.diff(poses[:, 2]) < 0.0)
     assert np.all(poses[1:, 1] < 0.0)
     assert poses.shape == (5, 3)
+
+
+def test_wall_timeouts_count_from_the_later_of_arrival_and_answer():
+    from ibvs_ilqg_ros.core.supervisor import (
+        WALL_STALE_FEATURE,
+        WALL_STALE_ODOM,
+        wall_input_problem,
+    )
+
+    # fresh: both arrived 0.1 s ago
+    assert wall_input_problem(10.0, 9.9, 9.9, 9.95, 0.5, 0.5) is None
+    # a slow solve (answered just now, feature 2 s old): in lock-step nothing could come since
+    assert wall_input_problem(10.0, 8.0, 8.0, 9.9, 0.5, 0.5) is None
+    # nothing since the answer for longer than the timeout: a stopped /clock is a lost input
+    assert wall_input_problem(10.0, 9.0, 9.0, 9.4, 0.5, 0.5) == WALL_STALE_FEATURE
+    assert wall_input_problem(10.0, 9.9, 9.0, 9.4, 0.5, 0.5) == WALL_STALE_ODOM

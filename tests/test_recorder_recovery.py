@@ -135,3 +135,41 @@ def test_recover_command_line(tmp_path):
     )
     assert proc.returncode == 2
     assert 'expected one .mcap or .db3 file' in proc.stderr
+
+
+def test_a_torn_last_record_loses_only_that_chunk(rclpy_context, tmp_path):
+    """A kill in the middle of writing a chunk: the chunks before it are recovered."""
+    import rclpy
+
+    pub_node = rclpy.create_node('torn_publisher', context=rclpy_context)
+    rec_node = rclpy.create_node('torn_recorder', context=rclpy_context)
+    executor = SingleThreadedExecutor(context=rclpy_context)
+    executor.add_node(pub_node)
+    executor.add_node(rec_node)
+    pub = pub_node.create_publisher(Float64MultiArray, '/torn/seq', 100)
+    bag = tmp_path / 'bag'
+    try:
+        rec = BagRecorder(rec_node, bag, topics=['/torn/seq'], discovery_period_s=0.05)
+        assert _spin_until(executor, lambda: rec.caught_up() and pub.get_subscription_count())
+        for i in range(2 * N):
+            pub.publish(Float64MultiArray(data=[float(i)]))
+            if i == N - 1:  # two chunks: the first N, then the rest
+                assert _spin_until(executor, lambda: rec.counts['/torn/seq'] == N)
+                rec.flush()
+        assert _spin_until(executor, lambda: rec.counts['/torn/seq'] == 2 * N)
+        rec.flush()
+        shutil.copytree(bag, tmp_path / 'torn')
+        rec.close()
+    finally:
+        executor.shutdown()
+        pub_node.destroy_node()
+        rec_node.destroy_node()
+    (file,) = (tmp_path / 'torn').glob('*.mcap')
+    data = file.read_bytes()
+    # cut inside the second chunk (N records of ~70 bytes, then ~500 bytes of its index)
+    file.write_bytes(data[:-1000])
+    report = recover(tmp_path / 'torn')
+    values = _values(tmp_path / 'torn')['/torn/seq']
+    assert values == [float(i) for i in range(N)]
+    assert report.truncated
+    assert mcap_topics(tmp_path / 'torn') == {'/torn/seq': N}

@@ -112,8 +112,8 @@ def stamp_problem(what: str, stamp_s: float, now_s: float, tolerance_s: float) -
     skew = stamp_s - now_s
     if not abs(skew) <= tolerance_s:
         return (
-            f'{what} stamp {_num(stamp_s)} s is {_num(skew)} s from the node clock '
-            f'{_num(now_s)} s (tolerance {_num(tolerance_s)} s)'
+            f'{what} stamp {stamp_s:.3f} s is {skew:+.3f} s from the node clock '
+            f'{now_s:.3f} s (tolerance {_num(tolerance_s)} s)'
         )
     return None
 

@@ -135,7 +135,12 @@ class PerceptionNode(Node):
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
         )
-        self.create_timer(self._param('diagnostic_period_s'), self._on_timer)
+        # steady clock: with use_sim_time a /clock that stops must not silence the status
+        self.create_timer(
+            self._param('diagnostic_period_s'),
+            self._on_timer,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self._publish_status()
 
     def image_qos(self, reliable: bool) -> QoSProfile:

@@ -336,15 +336,14 @@ class Feeder:
         if now < self._next:
             return
         self._next = now + 0.1
-        stamp = self.probe.node.get_clock().now().to_msg()
+        ns = self.probe.node.get_clock().now().nanoseconds
         info = CameraInfo(width=640, height=480)
-        info.header.stamp = stamp
         info.k = list(PAPER_K)
         odom = Odometry()
-        odom.header.stamp = stamp
         odom.pose.pose.orientation.w = 1.0
         feature = PointStamped()
-        feature.header.stamp = stamp
+        for m in (info, odom, feature):  # one stamp, one object each (a corruption stays put)
+            m.header.stamp.sec, m.header.stamp.nanosec = ns // 10**9, ns % 10**9
         feature.point.x, feature.point.y = START_PX
         for kind, msg in (('camera_info', info), ('odometry', odom), ('feature', feature)):
             if kind in self.bad:
@@ -378,7 +377,7 @@ def _set_q(q: tuple[float, float, float, float]) -> Callable[[Odometry], None]:
 
 def _set_point(px: float, py: float) -> Callable[[PointStamped], None]:
     def f(m: PointStamped) -> None:
-        m.point.x, m.point.y = px, py
+        m.point.x, m.point.y = float(px), float(py)
 
     return f
 
@@ -670,8 +669,17 @@ def case_large_images(
     of the frames perception receives, and what its status says."""
     probe = Probe(context)
     extra = {
-        'sim_node': {'width': width, 'height': height, 'cx': width / 2, 'cy': height / 2},
+        'sim_node': {
+            'width': width,
+            'height': height,
+            'cx': width / 2,
+            'cy': height / 2,
+            'lockstep_timeout': 5.0,
+        },
         'perception_node': {'image_reliability': reliability},
+        # a step of 16 MB images takes longer than the default 0.5 s on this machine: the
+        # wall-time input timeouts would answer it with a hold's zero, which steps the sim
+        'controller_node': {'feature_timeout': 3.0, 'odom_timeout': 3.0},
     }
     nodes = ('perception_node', 'sim_node')
     if mode == 'lockstep':  # the closed loop: each image waits for its answer
@@ -695,7 +703,7 @@ def case_large_images(
 
         # frames received (perception's count, on its /diagnostics) against the sim's steps
         # (odometry, one per step, counted here) at the arrival of the same status
-        probe.spin_until(lambda: any(f > 0 for _, f in perception_frames()), 60.0)
+        probe.spin_until(lambda: any(f > 0 for _, f in perception_frames()), 30.0)
         probe.spin_for(1.0)
         t_start = time.monotonic()
         probe.spin_for(15.0)
