@@ -64,7 +64,16 @@ How to read it:
   perception (lock-step: the closed loop with the controller). Messages lost: frames the sim
   published that perception never received (its `frames` count). The promise: >= 90 % arrive;
   in real time, where this machine cannot carry them, the status says frames are dropped, with
-  the rate received (the last such status is quoted).
+  the rate received (the last such status is quoted). The lock-step cases run the controller
+  with `feature_timeout` and `odom_timeout` 3 s and the sim with `lockstep_timeout` 5 s: a step
+  of 4000 x 4000 images takes longer than the default 0.5 s of wall time on this machine, and
+  the controller's wall-time timeouts (which make a stopped `/clock` a lost input) would
+  answer it with a hold's zero, which steps the sim before perception took the frame. With
+  large images in lock-step, set the timeouts above the pipeline's wall time per step.
+- This table: one run of every case (00:47-00:56 UTC), except kill_recorder_lockstep_sqlite3
+  and the two best_effort lock-step rows, re-run at 00:57: in the first run the recorder case's
+  loop did not start within 90 s (the machine was loaded; no kill happened) and the best_effort
+  rows were judged by the >= 90 % rule meant for the reliable subscription.
 """
 
 

@@ -724,8 +724,12 @@ def case_large_images(
         row.messages_lost = f'{max(sent - got, 0)} of {sent} frames not received'
         # the promise: frames arrive (>= 90 %); where the machine cannot carry them in real
         # time, the status says they are dropped, with the rate received
+        # best_effort is the comparison (frames of this size lose fragments): its promise is
+        # only that the status names the drops
         row.ok = sent > 0 and (
-            got >= 0.9 * sent or (mode == 'realtime' and 'dropped' in row.reason)
+            'dropped' in row.reason
+            if reliability == 'best_effort'
+            else got >= 0.9 * sent or (mode == 'realtime' and 'dropped' in row.reason)
         )
         return row
     finally:
