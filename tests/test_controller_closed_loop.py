@@ -32,6 +32,7 @@ from ibvs_ilqg_ros.nodes.controller_node import (
     build_config,
     feature_filter,
     goal_tolerance,
+    parameter_values,
 )
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
@@ -50,9 +51,9 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     inside the goal tolerance, resume beyond the resume tolerance).
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    values = {**defaults, **overrides}
+    values = parameter_values(defaults, overrides)
     K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config(values, defaults, K, (640, 480))  # as the node
+    cfg = build_config(values, K, (640, 480))  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
     filt = feature_filter(values, cfg)

@@ -18,10 +18,15 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
-from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.config import MODE_PRESETS, PRESET_FIELDS, ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcResult
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
+from ibvs_ilqg_ros.nodes.controller_node import (
+    PARAMS,
+    ControllerNode,
+    build_config,
+    parameter_values,
+)
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)
@@ -164,7 +169,10 @@ ROBUST_ONLY = {
 
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
+    preset = set(PRESET_FIELDS)
+    assert {p.name for p in PARAMS} == set(defaults) | preset, 'config file and declarations'
+    assert not preset & set(defaults), 'the mode presets its fields: the file leaves them out'
+    assert all(set(p) == {'mode', *PRESET_FIELDS} for p in MODE_PRESETS.values())
     assert defaults['mode'] == 'robust', 'robust is the node default'
     core = ControllerConfig.for_mode('paper')
     robust_core = ControllerConfig.for_mode('robust')
@@ -174,7 +182,8 @@ def test_defaults_are_the_papers():
             value = tuple(value) if isinstance(value, list) else value
             assert value == getattr(ref, name), f'{name}: {value!r} != {getattr(ref, name)!r}'
     # the default mode runs the robust preset over those values
-    robust = build_config(defaults, defaults)
+    robust = build_config(parameter_values(defaults))
+    assert robust == ControllerConfig.for_mode('robust', target=robust.target)
     assert (robust.mode, robust.constraints, robust.WN, robust.max_iterations) == (
         'robust',
         'box',
@@ -184,10 +193,9 @@ def test_defaults_are_the_papers():
     assert robust.second_guess is True
     assert (robust.N, robust.T, robust.W1, robust.Rw) == (20, 0.15, (1.0, 3.0, 0.5), (0.05, 0.05))
     # paper mode, one parameter away, is exactly the paper's
-    cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
+    cfg = build_config(parameter_values(defaults, {'mode': 'paper'}))
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
-    assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
-    assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
+    assert cfg == ControllerConfig.for_mode('paper', target=cfg.target)
     # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
@@ -198,7 +206,7 @@ def test_defaults_are_the_papers():
     assert cfg.target == pytest.approx(TARGET)
     # the pixel target of the config file is the normalised one through the paper's K
     pixel = build_config(
-        {**defaults, 'target_type': 'pixel'}, defaults, conventions.camera_matrix(*PAPER_K)
+        parameter_values(defaults, {'target_type': 'pixel'}), conventions.camera_matrix(*PAPER_K)
     )
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
 
@@ -206,18 +214,18 @@ def test_defaults_are_the_papers():
 def test_mode_presets_and_camera_info_reach_the_core_config():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     K = conventions.camera_matrix(600.0, 610.0, 330.0, 250.0)
-    robust = build_config({**defaults, 'mode': 'robust'}, defaults, K, (800, 600))
+    robust = build_config(parameter_values(defaults, {'mode': 'robust'}), K, (800, 600))
     preset = ControllerConfig.for_mode('robust')
     assert robust.mode == 'robust' and robust.constraints == 'box'
     assert (robust.WN, robust.max_iterations) == (preset.WN, preset.max_iterations)
     assert (robust.fx, robust.fy, robust.cx, robust.cy) == (600.0, 610.0, 330.0, 250.0)
     assert (robust.width, robust.height) == (800.0, 600.0)
-    # a preset field set to another value than its default overrides the preset
-    own = build_config({**defaults, 'mode': 'robust', 'WN': 50.0}, defaults)
-    assert own.WN == 50.0
-    paper_box = build_config({**defaults, 'mode': 'paper', 'constraints': 'box'}, defaults)
+    # an explicit value overrides the preset, whatever it is (the paper's 2.0 included)
+    for wn in (50.0, 2.0):
+        assert build_config(parameter_values(defaults, {'WN': wn})).WN == wn
+    paper_box = build_config(parameter_values(defaults, {'mode': 'paper', 'constraints': 'box'}))
     assert (paper_box.mode, paper_box.constraints, paper_box.WN) == ('paper', 'box', 2.0)
-    # the robust knobs reach the core, both ways (second_guess is robust's own value in the file)
+    # the robust knobs reach the core, both ways
     knobs = {
         'second_guess': False,
         'stall_px': 12.0,
@@ -225,11 +233,10 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
         'al_inner_iterations': 4,
         'step_iterations': 60,
     }
-    tuned = build_config({**defaults, **knobs}, defaults)
+    tuned = build_config(parameter_values(defaults, knobs))
     assert {k: getattr(tuned, k) for k in knobs} == knobs and tuned.mode == 'robust'
-    assert build_config(defaults, defaults).second_guess is True
     with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
-        build_config({**defaults, 'mode': 'robust', 'margin': 300.0}, defaults, K, (400, 300))
+        build_config(parameter_values(defaults, {'margin': 300.0}), K, (400, 300))
 
 
 def test_startup_refuses_bad_parameters(rclpy_context):

@@ -306,7 +306,7 @@ def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
     [
         ('threshold:=300', 'threshold out of range'),
         ('polarity:=grey', "'polarity'"),
-        ('min_area:=30', "'min_area'"),
+        ('min_area:=big', "'min_area'"),  # a word for a number (30 would be 30.0)
     ],
 )
 def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text):

@@ -6,13 +6,10 @@ controller_node:
   ros__parameters:
     # --- the iLQG-NMPC core (docs/spec.md §2-6) ---
     mode: robust               # robust (the default: feature kept in view) | paper.
-                               # The values below are the paper's (docs/spec.md §6). A field that the
-                               # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
-                               # follows the preset while it keeps the value written here, so
-                               # robust actually runs with constraints: box, WN: 2000,
-                               # max_iterations: 30 (and second_guess: true, as written
-                               # below); paper with constraints: dual and the values written
-                               # here. Another value overrides the preset in either mode.
+                               # mode writes its preset (core/config.py MODE_PRESETS) into
+                               # constraints, WN, max_iterations and second_guess, which are
+                               # therefore not written here; ros2 param get shows them. An
+                               # explicit value (params file, -p, a set after mode) wins.
     N: 20                      # prediction steps
     T: 0.15                    # sampling period (s), docs/spec.md §6 choice
     h: 1.0                     # camera height above the feature plane (m)
@@ -21,19 +18,13 @@ controller_node:
     Rw: [0.05, 0.05]           # diagonal of Rw
     W2: 0.01                   # weight of the stage log term
     r: 0.001                   # offset inside the log
-    WN: 2.0                    # weight of the terminal log term (robust: 2000)
     Qw: [2.0, 2.0, 2.0]        # quadratic cost, diagonal of Qw
     Pw: [1.0, 1.0, 1.0]        # quadratic cost, diagonal of Pw
-    constraints: dual          # dual (the paper's eqs 11-15) | box (projected Newton;
-                               # robust: box, the only method it allows)
     L1: 2                      # dual: iLQG iterations per dual update
     L2: 5                      # dual: dual updates per control step
     dual_rate: 0.1             # 'a' of the dual update (docs/spec.md §5 choice)
     u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
     u_max: [1.0, 1.0]          # upper bounds of (v, w)
-    max_iterations: 100        # box: most iLQG iterations per control step; it stops at
-                               # convergence first (warm: 1-2, cold: ~16; robust: 30 in its
-                               # first inner solve). Dual: L1 * L2 instead
     tol_cost: 1.0e-9           # stop on a relative cost reduction below this
     tol_grad: 1.0e-6           # stop on a feedforward step below this
     mu_init: 0.0               # Levenberg-Marquardt regularisation at a cold start
@@ -51,9 +42,8 @@ controller_node:
     al_phi: 10.0               # robust: penalty growth per outer iteration
     al_iterations: 5           # robust: outer (multiplier) iterations per control step
     al_tol_px: 0.5             # robust: a plan beyond the bounds by more is infeasible (px)
-    # robust only (paper mode never reads them), so written with the values robust uses:
+    # robust only (paper mode never reads them):
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
-    second_guess: true         # robust: on a stall also solve from the classic IBVS rollout
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
     step_iterations: 0         # robust: cap on a control step's iLQG iterations (0: none;

@@ -17,17 +17,6 @@ from ibvs_ilqg_ros.core.visibility import ImageBounds
 COSTS = ('lorentzian', 'quadratic')
 CONSTRAINTS = ('box', 'dual')
 MODES = ('paper', 'robust')
-# The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
-MODE_PRESETS: dict[str, dict[str, object]] = {
-    'paper': {'mode': 'paper', 'constraints': 'dual'},
-    'robust': {
-        'mode': 'robust',
-        'constraints': 'box',
-        'WN': 2000.0,
-        'max_iterations': 30,
-        'second_guess': True,
-    },
-}
 
 
 @dataclass(frozen=True)
@@ -162,6 +151,28 @@ class ControllerConfig:
         if unknown:
             raise ValueError(f'unknown ControllerConfig field(s): {", ".join(unknown)}')
         return replace(self, **changes)
+
+
+# The mode presets (measurements: docs/robust_mode.md). Each preset writes the same fields, so a
+# mode switch leaves nothing of the other mode behind: paper's are the paper's values (the
+# field defaults above) with its dual scheme; robust's are box inputs, a heavy terminal weight
+# and the second guess. controller_node declares these fields with the preset of its ``mode``.
+_DEFAULTS = {f.name: f.default for f in fields(ControllerConfig)}
+PRESET_FIELDS = ('constraints', 'WN', 'max_iterations', 'second_guess')
+MODE_PRESETS: dict[str, dict[str, object]] = {
+    'paper': {
+        'mode': 'paper',
+        **{name: _DEFAULTS[name] for name in PRESET_FIELDS},
+        'constraints': 'dual',
+    },
+    'robust': {
+        'mode': 'robust',
+        'constraints': 'box',
+        'WN': 2000.0,
+        'max_iterations': 30,
+        'second_guess': True,
+    },
+}
 
 
 def _value_error(name: str, value: object, allowed: str) -> ValueError:

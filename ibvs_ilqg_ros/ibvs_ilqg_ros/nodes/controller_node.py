@@ -30,7 +30,14 @@ from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros.common import conventions
-from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.core.config import (
+    CONSTRAINTS,
+    COSTS,
+    MODE_PRESETS,
+    MODES,
+    PRESET_FIELDS,
+    ControllerConfig,
+)
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
 from ibvs_ilqg_ros.core.plan_path import plan_poses
@@ -44,20 +51,26 @@ from ibvs_ilqg_ros.core.supervisor import (
     safe_command,
 )
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    Switch,
+    checked_changes,
+    declare,
+    load_defaults,
+)
 
 NODE_NAME = 'controller_node'
 BIG = 1e6
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
-# field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
-# preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
-# the preset, one set to another value overrides it.
+# field needs one line here and one in config/controller.yaml). ``mode`` is a switch: the fields
+# of its preset (core/config.py MODE_PRESETS) are declared with the preset's values, and setting
+# ``mode`` at run time writes the new preset into them; what the server shows is what runs.
 CORE_PARAMS = [
     Param(
         'mode',
-        "paper: the paper's cost and dual scheme; robust: feature kept in view "
-        '(fields a mode presets follow it unless set to another value than their default)',
+        "paper: the paper's cost and dual scheme; robust: feature kept in view. Setting it "
+        'writes its preset into ' + ', '.join(PRESET_FIELDS) + ' (set them after it to differ)',
         choices=MODES,
     ),
     Param('N', 'prediction steps', 1, 1000),
@@ -147,6 +160,11 @@ NODE_PARAMS = [
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
 _CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
+# the mode switch: each mode's preset, less the mode itself, as parameter values
+MODE_SWITCH = Switch(
+    'mode',
+    {m: {k: v for k, v in p.items() if k != 'mode'} for m, p in MODE_PRESETS.items()},
+)
 
 
 def _plain(v: Any) -> Any:
@@ -155,25 +173,16 @@ def _plain(v: Any) -> Any:
 
 def build_config(
     values: dict[str, Any],
-    defaults: dict[str, Any],
     K: np.ndarray | None = None,
     size: tuple[int, int] | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. K and the
-    image size (CameraInfo) give the intrinsics; a pixel target needs K, and before CameraInfo
-    arrives the normalised target stands in (the node does not solve without K anyway).
+    The values are used as they are (the mode's preset is already in them: MODE_SWITCH). K and
+    the image size (CameraInfo) give the intrinsics; a pixel target needs K, and before
+    CameraInfo arrives the normalised target stands in (the node does not solve without K).
     """
-    mode = values['mode']
-    preset = MODE_PRESETS.get(mode, {})
-    changes = {
-        name: _plain(v)
-        for name, v in values.items()
-        if name in _CORE_FIELDS
-        and name != 'mode'
-        and not (name in preset and _plain(v) == _plain(defaults.get(name)))
-    }
+    changes = {name: _plain(v) for name, v in values.items() if name in _CORE_FIELDS}
     if K is not None:
         changes.update(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2])
     if size is not None and size[0] > 0 and size[1] > 0:
@@ -183,13 +192,23 @@ def build_config(
         x, y = conventions.pixel_to_normalized(values['target_px'], values['target_py'], K)
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig.for_mode(mode, **changes)
+        return ControllerConfig(**changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
                 f'target pixel ({values["target_px"]}, {values["target_py"]}) gives {exc}'
             ) from None
         raise
+
+
+def parameter_values(
+    defaults: dict[str, Any], overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The values the node declares: the config file's, the preset of the mode in effect, then
+    ``overrides`` (as ``-p`` or a params file give them)."""
+    overrides = overrides or {}
+    mode = overrides.get('mode', defaults['mode'])
+    return {**defaults, **MODE_SWITCH.presets[mode], **overrides}
 
 
 def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureFilter:
@@ -233,10 +252,10 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
-        declare(self, PARAMS, self._defaults)
+        defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
+        declare(self, PARAMS, defaults, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
-        config = build_config(self._values, self._defaults)
+        config = build_config(self._values)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
         self._filter = feature_filter(self._values, config)
@@ -287,8 +306,8 @@ class ControllerNode(Node):
         self._worker.start()
         self.get_logger().info(
             f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
-            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}, '
-            f'constraints {config.constraints}'
+            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}'
+            + ''.join(f', {k} {getattr(config, k)}' for k in PRESET_FIELDS)
         )
 
     # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
@@ -354,8 +373,8 @@ class ControllerNode(Node):
         with self._lock:
             values, K, size = dict(self._values), self._K, self._size
         try:
-            values.update(checked_changes(_SPECS, params))
-            feature_filter(values, build_config(values, self._defaults, K, size))
+            values.update(checked_changes(_SPECS, params, values))
+            feature_filter(values, build_config(values, K, size))
             goal_tolerance(values)
         except ValueError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
@@ -418,7 +437,7 @@ class ControllerNode(Node):
         self, values: dict[str, Any], K: np.ndarray | None, size: tuple[int, int] | None
     ) -> None:
         try:
-            config = build_config(values, self._defaults, K, size)
+            config = build_config(values, K, size)
             self._mpc.set_config(config)
             self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
             self._filtered_stamp = None

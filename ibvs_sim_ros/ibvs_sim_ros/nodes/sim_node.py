@@ -453,9 +453,9 @@ class SimNode(Node):
                 )
             if p is None:
                 continue  # other rclpy parameters
-            if p.read_only:
+            if p.read_only and prm.value != self.get_parameter(p.name).value:
                 return SetParametersResult(
-                    successful=False, reason=f'parameter {p.name!r} is read-only at run time'
+                    successful=False, reason=f'parameter {p.name!r} is fixed at start-up'
                 )
             try:
                 check(p, prm.value)
