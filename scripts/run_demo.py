@@ -10,8 +10,11 @@ as launch would) with parameters from each package's ``config/*.yaml``, ``--para
 ``--set node.param=value``; waits until every node is up; records every topic to ``<out>/bag``;
 runs until the goal is reached and held, or ``--duration`` simulated seconds; stops the nodes
 (SIGINT, then SIGTERM, then SIGKILL); writes ``<out>/summary.json`` and the plots in
-``<out>/plots`` from the bag. Exits 1 naming the node when one crashed (the bag is closed
-and the summary written all the same), 0 otherwise.
+``<out>/plots`` from the bag (the bag is closed and the summary written whatever happened).
+
+Exit codes: 0 the goal was reached and held (``converged: true``); 1 a node crashed or did
+not start, or run_demo failed; 2 bad arguments or parameters; 3 the run ended (duration,
+timeout, stall) without reaching the goal; 128 + N stopped by signal N (130: SIGINT).
 """
 
 from __future__ import annotations
@@ -22,11 +25,10 @@ import math
 import shutil
 import signal
 import sys
-import threading
 import time
 import traceback
+from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 
 import numpy as np
 import rclpy
@@ -35,6 +37,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from ibvs_ilqg_ros.node_support.node_main import StopSignals
 from ibvs_ilqg_ros.tools.bag_io import load_run
 from ibvs_ilqg_ros.tools.bag_recorder import STORAGES
 from ibvs_ilqg_ros.tools.orchestration import (
@@ -43,16 +46,22 @@ from ibvs_ilqg_ros.tools.orchestration import (
     START_ORDER,
     STOP_ORDER,
     Console,
+    InProcess,
     Monitor,
     NodeProcess,
-    NodeSpec,
-    create_in_process,
     node_params,
     parse_sets,
     ros_args,
     write_params,
 )
+from ibvs_ilqg_ros.tools.plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.run_summary import Goal, summarize
+
+# Exit codes (the module docstring and --help say the same).
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_NOT_REACHED = 3
 
 OUTPUTS = ('bag', 'logs', 'params', 'plots', 'summary.json')
 # What the demo changes from the packages' defaults (before --params and --set):
@@ -72,7 +81,12 @@ DRAIN_S = 0.5  # wall s for the messages in flight to reach the recorder at the 
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(
+        description=__doc__.split('\n')[0],
+        epilog='exit codes: 0 goal reached and held; 1 a node crashed or did not start; '
+        '2 bad arguments or parameters; 3 goal not reached (duration, timeout or stall); '
+        '128+N stopped by signal N',
+    )
     ap.add_argument('--out', default='out/demo', help='output folder (default: out/demo)')
     ap.add_argument(
         '--in-process', action='store_true', help='run the nodes in this process with one executor'
@@ -175,91 +189,52 @@ def _json_safe(x):
     return x
 
 
-class InProcess:
-    """The nodes in this process on the monitor's executor; an exception names its node."""
+@dataclass
+class Session:
+    """What the phases of a run share: output, parameters, the ROS side and the nodes."""
 
-    def __init__(self, executor: SingleThreadedExecutor, console: Console) -> None:
-        self.executor = executor
-        self.console = console
-        self.nodes: dict[str, Node] = {}
-        self.failed: dict[str, int] = {}
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._spin, name='executor', daemon=True)
-
-    def add(self, spec: NodeSpec, args: list[str], context: Context) -> None:
-        try:
-            node = create_in_process(spec, args, context)
-        except (Exception, SystemExit) as e:
-            self.console.line(f'[{spec.name}] failed to start: {e}')
-            self.failed[spec.name] = 2
-            return
-        self.nodes[spec.name] = node
-        self.executor.add_node(node)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _culprit(self, tb: TracebackType | None) -> str:
-        name = 'run_demo'
-        while tb is not None:
-            owner = tb.tb_frame.f_locals.get('self')
-            for n, node in self.nodes.items():
-                if owner is node:
-                    name = n
-            tb = tb.tb_next
-        return name
-
-    def _spin(self) -> None:
-        while not self._stop.is_set():
-            try:
-                self.executor.spin_once(timeout_sec=0.05)
-            except Exception as e:
-                name = self._culprit(e.__traceback__)
-                self.console.line(f'[{name}] crashed: {e!r}\n{traceback.format_exc()}')
-                self.failed.setdefault(name, 1)
+    args: argparse.Namespace
+    out: Path
+    goal: Goal
+    console: Console
+    sets: dict[str, dict]
+    params: dict[str, dict]
+    node_args: dict[str, list[str]]
+    stop: StopSignals
+    context: Context | None = None
+    monitor_node: Node | None = None
+    executor: SingleThreadedExecutor | None = None
+    monitor: Monitor | None = None
+    inproc: InProcess | None = None
+    procs: dict[str, NodeProcess] = field(default_factory=dict)
+    wall_start: float = field(default_factory=time.monotonic)
+    loop_start: float = math.nan
 
     def crashed(self) -> list[str]:
-        return sorted(self.failed)
+        procs = {n for n, p in self.procs.items() if p.crashed()}
+        return sorted(procs | set(self.inproc.crashed() if self.inproc else ()))
 
-    def stop(self) -> dict[str, int]:
-        """Destroy the nodes; exit code 0, or 1 for a node that raised (2: did not start)."""
-        codes = {}
-        for name, node in self.nodes.items():
-            self.executor.remove_node(node)
-            try:
-                node.destroy_node()
-            except Exception as e:
-                self.console.line(f'[{name}] destroy_node raised {e!r}')
-                self.failed.setdefault(name, 1)
-            codes[name] = self.failed.get(name, 0)
-        for name, code in self.failed.items():
-            codes.setdefault(name, code)
-        return codes
-
-    def join(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5.0)
+    def interrupted(self) -> str:
+        if self.crashed():
+            return 'crash'
+        if self.stop.received is not None:
+            return f'signal {signal.Signals(self.stop.received).name}'
+        return ''
 
 
-def run(args: argparse.Namespace) -> int:
-    console = Console()
-    out = Path(args.out)
-    goal = Goal(args.goal_px, args.goal_deg, args.hold)
+def prepare(args: argparse.Namespace, stop: StopSignals) -> Session:
+    """Parameters of every node merged and written to ``<out>/params``; ValueError/OSError on
+    a bad ``--set`` or ``--params``. Removes the outputs of an earlier run in ``--out``."""
     specs = DEMO_NODES
-    try:
-        sets = parse_sets(args.set, specs)
-        params = {
-            s.name: node_params(
-                s, [Path(p) for p in args.params], sets.get(s.name), base=RUN_DEFAULTS.get(s.name)
-            )
-            for s in specs
-        }
-    except (ValueError, OSError) as e:
-        print(f'run_demo: {e}', file=sys.stderr)
-        return 2
-    # Simulated time everywhere unless the simulator runs on the wall clock.
-    sim_time = params['sim_node'].get('mode') != 'realtime'
+    sets = parse_sets(args.set, specs)
+    params = {
+        s.name: node_params(
+            s, [Path(p) for p in args.params], sets.get(s.name), base=RUN_DEFAULTS.get(s.name)
+        )
+        for s in specs
+    }
+    sim_time = params['sim_node'].get('mode') != 'realtime'  # else simulated time everywhere
+    out = Path(args.out)
     for name in OUTPUTS:  # a fresh run: only what this script writes is removed
         p = out / name
         if p.is_dir():
@@ -276,151 +251,153 @@ def run(args: argparse.Namespace) -> int:
         )
         for s in specs
     }
+    goal = Goal(args.goal_px, args.goal_deg, args.hold)
+    return Session(args, out, goal, Console(), sets, params, node_args, stop)
 
-    stop = {'signal': None}
 
-    def on_signal(signum: int, _frame: object) -> None:
-        stop['signal'] = signum
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    context = Context()
-    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    monitor_node = rclpy.create_node('run_demo', context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(monitor_node)
-    monitor = Monitor(
-        monitor_node,
-        out / 'bag',
-        goal,
-        storage=args.storage,
-        namespace=args.namespace,
-        exclude=args.exclude,
+def open_ros(s: Session) -> None:
+    """This process's context, the monitor (recorder included) and the executor's thread."""
+    s.context = Context()
+    rclpy.init(context=s.context, signal_handler_options=SignalHandlerOptions.NO)
+    s.monitor_node = rclpy.create_node('run_demo', context=s.context)
+    s.executor = SingleThreadedExecutor(context=s.context)
+    s.executor.add_node(s.monitor_node)
+    s.monitor = Monitor(
+        s.monitor_node,
+        s.out / 'bag',
+        s.goal,
+        storage=s.args.storage,
+        namespace=s.args.namespace,
+        exclude=s.args.exclude,
+        cmd_stamped=bool(s.params['controller_node'].get('cmd_vel_stamped', False)),
     )
-    console.line(f'[run_demo] recording every topic to {out / "bag"} ({args.storage})')
+    s.console.line(f'[run_demo] recording every topic to {s.out / "bag"} ({s.args.storage})')
+    s.inproc = InProcess(s.executor, s.console)
+    s.inproc.start()  # the one executor (monitor, recorder, and the nodes with --in-process)
 
-    wall_start = time.monotonic()
-    procs: dict[str, NodeProcess] = {}
-    inproc = InProcess(executor, console)
-    inproc.start()  # the one executor (monitor, recorder, and the nodes with --in-process)
 
-    def crashed() -> list[str]:
-        return sorted({n for n, p in procs.items() if p.crashed()} | set(inproc.crashed()))
+def start_nodes(s: Session) -> str:
+    """Start the nodes one at a time, each up and matched by the recorder before the next.
 
-    def interrupted() -> str:
-        if crashed():
-            return 'crash'
-        if stop['signal'] is not None:
-            return f'signal {signal.Signals(stop["signal"]).name}'
-        return ''
-
-    # One node at a time, each up and its topics matched by the recorder before the next. A
-    # lock-step simulator starts as soon as it sees an image subscriber (the recorder is one)
-    # and a cmd_vel publisher (the controller), while DDS matching between other processes may
-    # still be under way: first messages would be lost, to the bag or to a node (seen: up to
-    # a second of them on a loaded machine). So the simulator is frozen (SIGSTOP) while the
-    # last node starts and is matched by everyone, then let go. In one process there is no
-    # such race.
-    reason = ''
-    run_failed = False
-    loop_start = math.nan
-    try:
-        held = None
-        order = sorted(specs, key=lambda s: START_ORDER.index(s.name))
-        for s in order:
-            if s is order[-1] and SOURCE in procs:
-                time.sleep(SETTLE_S)  # the other side of each match of the running nodes
-                held = procs[SOURCE]
-                held.pause()
-                console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {s.name} starts')
-            if args.in_process:
-                inproc.add(s, node_args[s.name], context)
-                where = 'in this process'
-            else:
-                procs[s.name] = NodeProcess(s, node_args[s.name], out / 'logs', console)
-                where = f'pid {procs[s.name].pid}'
-            console.line(f'[run_demo] started {s.name} ({where})')
-            deadline = time.monotonic() + args.startup_timeout
-            while not (reason := interrupted()):
-                if not monitor.nodes_up([s.name], args.namespace) and monitor.recorder.caught_up():
-                    break
-                if time.monotonic() > deadline:
-                    reason = f'start-up timeout: {s.name} not up after {args.startup_timeout} s'
-                    run_failed = True
-                    break
-                time.sleep(0.02)
-            if reason:
+    A lock-step simulator starts as soon as it sees an image subscriber (the recorder is one)
+    and a cmd_vel publisher (the controller), while DDS matching between other processes may
+    still be under way: first messages would be lost, to the bag or to a node (seen: up to a
+    second of them on a loaded machine). So the simulator is frozen (SIGSTOP) while the last
+    node starts and is matched by everyone, then let go. In one process there is no such
+    race. Returns why the run ends here ('' when every node is up).
+    """
+    args = s.args
+    held = None
+    order = sorted(DEMO_NODES, key=lambda n: START_ORDER.index(n.name))
+    for spec in order:
+        if spec is order[-1] and SOURCE in s.procs:
+            time.sleep(SETTLE_S)  # the other side of each match of the running nodes
+            held = s.procs[SOURCE]
+            held.pause()
+            s.console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {spec.name} starts')
+        if args.in_process:
+            s.inproc.add(spec, s.node_args[spec.name], s.context)
+            where = 'in this process'
+        else:
+            s.procs[spec.name] = NodeProcess(
+                spec, s.node_args[spec.name], s.out / 'logs', s.console
+            )
+            where = f'pid {s.procs[spec.name].pid}'
+        s.console.line(f'[run_demo] started {spec.name} ({where})')
+        deadline = time.monotonic() + args.startup_timeout
+        while not (reason := s.interrupted()):
+            missing = s.monitor.nodes_up([spec.name], args.namespace)
+            if not missing and s.monitor.recorder.caught_up():
                 break
-        if not reason:
-            if held is not None:
-                time.sleep(SETTLE_S)
-                held.resume()
-            console.line('[run_demo] all nodes up: ' + ', '.join(s.name for s in specs))
-            loop_start = time.monotonic()
-
-        last_status = 0.0
-        period = 0.25 if console.tty else 2.0
-        while not reason:
+            if time.monotonic() > deadline:
+                return f'start-up timeout: {spec.name} not up after {args.startup_timeout} s'
             time.sleep(0.02)
-            if reason := interrupted():
-                break
-            if monitor.held and not args.no_stop_at_goal:
-                reason = 'goal reached and held'
-            elif monitor.sim_elapsed >= args.duration:
-                reason = f'--duration {args.duration} s of simulated time'
-            elif time.monotonic() - wall_start > args.timeout:
-                reason = f'--timeout {args.timeout} s of wall time'
-            elif monitor.silent_s() > args.stall_timeout:
-                reason = (
-                    f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? '
-                    'see the logs)'
-                )
-            if time.monotonic() - last_status >= period:
-                last_status = time.monotonic()
-                console.status(monitor.progress())
-    except Exception:  # a bug here must not leave the nodes running or the bag open
-        console.line(traceback.format_exc())
-        reason = 'run_demo error (traceback above)'
-        run_failed = True
-    console.status(monitor.progress())
-    console.end_status()
-    console.line(f'[run_demo] stopping: {reason}')
-    dead = crashed()  # before the stop: a node that exits when asked has not crashed
-    loop_wall = time.monotonic() - loop_start  # all nodes up to the end of the run
+        if reason:
+            return reason
+    if held is not None:
+        time.sleep(SETTLE_S)
+        held.resume()
+    s.console.line('[run_demo] all nodes up: ' + ', '.join(n.name for n in DEMO_NODES))
+    s.loop_start = time.monotonic()
+    return ''
 
-    # Stop the loop before the nodes: the last node started (the controller) is frozen, so a
-    # lock-step simulator waits for its answer and what is in flight reaches the recorder while
-    # its publishers still live (a message not yet delivered when its publisher exits is lost:
-    # seen for the last /clock messages). Then the simulator first: once the data stops flowing
-    # the other nodes are idle and stop cleanly (a node signalled in a callback may not).
+
+def follow(s: Session) -> str:
+    """Until the goal is held, the duration or a timeout passes, or a signal or crash; why."""
+    args, monitor = s.args, s.monitor
+    last_status = 0.0
+    period = 0.25 if s.console.tty else 2.0
+    while True:
+        time.sleep(0.02)
+        if reason := s.interrupted():
+            return reason
+        if monitor.held and not args.no_stop_at_goal:
+            return 'goal reached and held'
+        if monitor.sim_elapsed >= args.duration:
+            return f'--duration {args.duration} s of simulated time'
+        if time.monotonic() - s.wall_start > args.timeout:
+            return f'--timeout {args.timeout} s of wall time'
+        if monitor.silent_s() > args.stall_timeout:
+            return (
+                f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? see the '
+                'logs)'
+            )
+        if time.monotonic() - last_status >= period:
+            last_status = time.monotonic()
+            s.console.status(monitor.progress())
+
+
+def stop_nodes(s: Session) -> dict[str, int]:
+    """Stop the loop, then the nodes, source first; close the bag and the context.
+
+    The last node started (the controller) is frozen first, so a lock-step simulator waits for
+    its answer and what is in flight reaches the recorder while its publishers still live (a
+    message not yet delivered when its publisher exits is lost: seen for the last /clock
+    messages). Then the simulator: once the data stops flowing the other nodes are idle and
+    stop cleanly (a node signalled in a callback may not). Returns each node's exit code.
+    """
     nodes_exit = {}
-    answering = procs.get(START_ORDER[-1])
+    answering = s.procs.get(START_ORDER[-1])
     if answering is not None and answering.poll() is None:
         answering.pause()
         time.sleep(DRAIN_S)
-    for name in sorted(procs, key=STOP_ORDER.index):
-        if procs[name] is answering:
+    for name in sorted(s.procs, key=STOP_ORDER.index):
+        if s.procs[name] is answering:
             answering.resume()
             time.sleep(0.3)  # its backlog, with nobody to answer
-        nodes_exit[name] = procs[name].wait_stopped(args.grace)
+        nodes_exit[name] = s.procs[name].wait_stopped(s.args.grace)
         time.sleep(0.2)
-    nodes_exit = {s.name: nodes_exit[s.name] for s in specs if s.name in nodes_exit}
-    inproc.join()
-    nodes_exit.update(inproc.stop())
-    wall = time.monotonic() - wall_start
-    monitor.recorder.close()
-    executor.shutdown()
-    monitor_node.destroy_node()
-    rclpy.try_shutdown(context=context)
+    nodes_exit = {n.name: nodes_exit[n.name] for n in DEMO_NODES if n.name in nodes_exit}
+    if s.inproc is not None:
+        s.inproc.join()
+        nodes_exit.update(s.inproc.stop())
+    if s.monitor is not None:
+        s.monitor.recorder.close()
+    if s.executor is not None:
+        s.executor.shutdown()
+    if s.monitor_node is not None:
+        s.monitor_node.destroy_node()
+    if s.context is not None:
+        rclpy.try_shutdown(context=s.context)
+    return nodes_exit
 
-    dead = sorted(set(dead) | set(inproc.crashed()))
+
+def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int]) -> dict:
+    """summary.json and the plots, from the bag; the one-line verdict on the console."""
+    args, out = s.args, s.out
+    wall = time.monotonic() - s.wall_start
     for name in dead:
-        console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
+        s.console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
     run_data = load_run(out / 'bag', args.namespace)
     summary = summarize(
-        run_data, goal, wall_time_s=wall, nodes_exit=nodes_exit, bag='bag', namespace=args.namespace
+        run_data,
+        s.goal,
+        wall_time_s=wall,
+        nodes_exit=nodes_exit,
+        bag='bag',
+        namespace=args.namespace,
     )
-    ctl = params['controller_node']
+    ctl = s.params['controller_node']
     lo, hi = np.asarray(ctl['u_min'], dtype=float), np.asarray(ctl['u_max'], dtype=float)
     cmd = run_data.cmd[:, 1:]
     summary.update(
@@ -428,11 +405,12 @@ def run(args: argparse.Namespace) -> int:
             'mode': 'in-process' if args.in_process else 'processes',
             'stop_reason': reason,
             'crashed': dead,
-            'loop_wall_time_s': loop_wall,
+            'loop_wall_time_s': time.monotonic() - s.loop_start,  # all nodes up to the end
             'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
             'u_bounds': [lo.tolist(), hi.tolist()],
             'overrides': {
-                s.name: {**RUN_DEFAULTS.get(s.name, {}), **sets.get(s.name, {})} for s in specs
+                n.name: {**RUN_DEFAULTS.get(n.name, {}), **s.sets.get(n.name, {})}
+                for n in DEMO_NODES
             },
             'params_files': list(args.params),
         }
@@ -440,25 +418,62 @@ def run(args: argparse.Namespace) -> int:
     (out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
     if not args.no_plots:
         try:
-            from plot_bag import make_plots  # scripts/ is on sys.path when run as a script
-
-            make_plots(run_data, out / 'plots')
+            make_plots(run_data, out / 'plots', plot_context(s.params, s.goal))
         except ImportError as e:
-            console.line(f'[run_demo] no plots ({e})')
+            s.console.line(f'[run_demo] no plots ({e})')
     epx, epy = summary['final_error_px']
-    console.line(
+    s.console.line(
         f'[run_demo] converged: {str(summary["converged"]).lower()}  '
         f'sim {summary["sim_time_s"]:.2f} s  wall {wall:.1f} s  steps {summary["steps"]}  '
         f'final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg  '
         f'-> {out / "summary.json"}'
     )
+    return summary
+
+
+def exit_code(s: Session, summary: dict, reason: str, failed: bool, dead: list[str]) -> int:
+    """The documented exit code (EXIT_* above), with the reason on the console."""
     if dead:
-        console.line(f'[run_demo] FAILED: crashed node(s): {", ".join(dead)}')
-        return 1
-    if run_failed:
-        console.line(f'[run_demo] FAILED: {reason}')
-        return 1
-    return 0
+        s.console.line(f'[run_demo] FAILED: crashed node(s): {", ".join(dead)}')
+        return EXIT_FAILED
+    if failed:
+        s.console.line(f'[run_demo] FAILED: {reason}')
+        return EXIT_FAILED
+    if s.stop.received is not None:
+        return 128 + s.stop.received
+    if not summary['converged']:
+        s.console.line(f'[run_demo] goal not reached ({reason})')
+        return EXIT_NOT_REACHED
+    return EXIT_OK
+
+
+def run(args: argparse.Namespace) -> int:
+    """One run in its phases: prepare, start the nodes, follow the loop, stop, report."""
+    with StopSignals() as stop:
+        try:
+            s = prepare(args, stop)
+        except (ValueError, OSError) as e:
+            print(f'run_demo: {e}', file=sys.stderr)
+            return EXIT_USAGE
+        failed = False
+        try:  # a bug here must not leave the nodes running or the bag open
+            open_ros(s)
+            reason = start_nodes(s)
+            failed = reason.startswith('start-up timeout')
+            if not reason:
+                reason = follow(s)
+        except Exception:
+            s.console.line(traceback.format_exc())
+            reason, failed = 'run_demo error (traceback above)', True
+        if s.monitor is not None:
+            s.console.status(s.monitor.progress())
+        s.console.end_status()
+        s.console.line(f'[run_demo] stopping: {reason}')
+        dead = s.crashed()  # before the stop: a node that exits when asked has not crashed
+        nodes_exit = stop_nodes(s)
+    dead = sorted(set(dead) | set(s.inproc.crashed() if s.inproc else ()))
+    summary = report(s, reason, dead, nodes_exit)
+    return exit_code(s, summary, reason, failed, dead)
 
 
 def main(argv: list[str] | None = None) -> int:

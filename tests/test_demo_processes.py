@@ -10,7 +10,6 @@ import sys
 import time
 
 import pytest
-from conftest import REPO
 
 from ibvs_ilqg_ros.tools import orchestration
 from ibvs_ilqg_ros.tools.orchestration import Console, NodeProcess, NodeSpec
@@ -68,11 +67,7 @@ def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    sys.path.insert(0, str(REPO / 'scripts'))
-    try:
-        from run_demo import InProcess
-    finally:
-        sys.path.remove(str(REPO / 'scripts'))
+    from ibvs_ilqg_ros.tools.orchestration import InProcess
 
     class Faulty(Node):
         def __init__(self, **kwargs):
@@ -85,7 +80,7 @@ def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
     executor = SingleThreadedExecutor(context=rclpy_context)
     inproc = InProcess(executor, Console())
     monkeypatch.setattr(
-        'run_demo.create_in_process', lambda spec, args, context: Faulty(context=context)
+        orchestration, 'create_in_process', lambda spec, args, context: Faulty(context=context)
     )
     try:
         inproc.add(SPEC, [], rclpy_context)

@@ -132,8 +132,10 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
         finally:
             if proc.poll() is None:
                 proc.kill()
-        assert proc.returncode == 0, text
         summary = json.loads((tmp_path / mode / 'summary.json').read_text())
+        # 1.5 s of the paper's 11 s scenario: an honest run that did not reach its goal
+        assert proc.returncode == 3 and summary['converged'] is False, text
+        assert '[run_demo] goal not reached (--duration 1.5 s of simulated time)' in text
         assert summary['mode'] == mode
         assert set(summary['nodes_exit'].values()) == {0}, summary['nodes_exit']
         runs[mode] = (summary, load_run(tmp_path / mode / 'bag'))
@@ -187,7 +189,7 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, text
+    assert proc.returncode == 128 + signal.SIGINT, text  # 130: stopped by the user
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['stop_reason'] == 'signal SIGINT'
     assert summary['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}

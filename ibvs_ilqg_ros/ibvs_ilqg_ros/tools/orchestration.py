@@ -20,13 +20,17 @@ import subprocess
 import sys
 import threading
 import time
+import traceback
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
+from types import TracebackType
 from typing import IO, Any
 
 import yaml
-from geometry_msgs.msg import Twist
+from geometry_msgs.msg import Twist, TwistStamped
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64MultiArray
@@ -110,13 +114,15 @@ def node_params(
 ) -> dict[str, Any]:
     """Defaults from the installed config, then ``base``, params files, ``--set``, in that order.
 
-    A name that is not in the node's config file is refused here: a node would silently
+    A name the node does not declare (its config file's, and the node module's ``PARAMS`` where
+    it has one, e.g. the controller's mode-preset fields) is refused here: a node would silently
     ignore an undeclared parameter.
     """
     defaults = _section(
         yaml.safe_load(config_path(spec.package, spec.config).read_text()), spec.name
     )
     params = dict(defaults)
+    known = set(defaults) | declared_names(spec)
     overrides: list[tuple[str, dict[str, Any]]] = [('defaults of the run', base or {})]
     overrides += [
         (str(f), _section(yaml.safe_load(Path(f).read_text()), spec.name)) for f in params_files
@@ -124,13 +130,22 @@ def node_params(
     overrides.append(('--set', sets or {}))
     for origin, values in overrides:
         for k, v in values.items():
-            if k not in defaults and k != 'use_sim_time':
+            if k not in known and k != 'use_sim_time':
                 raise ValueError(
                     f'{origin}: {spec.name} has no parameter {k!r} '
                     f'(see {spec.package}/config/{spec.config})'
                 )
             params[k] = v
     return params
+
+
+def declared_names(spec: NodeSpec) -> set[str]:
+    """Names in the node module's ``PARAMS`` list (empty when it has none)."""
+    try:
+        module = importlib.import_module(spec.module)
+    except ImportError:
+        return set()
+    return {p.name for p in getattr(module, 'PARAMS', ())}
 
 
 def write_params(path: Path, params: dict[str, Any]) -> Path:
@@ -308,8 +323,12 @@ class Monitor:
         storage: str = 'mcap',
         namespace: str = '',
         exclude: Iterable[str] = (),
+        cmd_stamped: bool = False,
     ) -> None:
         self.node = node
+        types = dict(LOOP_TOPICS)
+        if cmd_stamped:  # controller_node's cmd_vel_stamped
+            types[conventions.CMD_VEL] = 'geometry_msgs/msg/TwistStamped'
 
         def name(topic: str) -> str:
             return absolute(topic, namespace)
@@ -319,7 +338,7 @@ class Monitor:
             bag,
             storage=storage,
             exclude=[name(t) for t in exclude],
-            expected={name(t): m for t, m in LOOP_TOPICS.items()},
+            expected={name(t): m for t, m in types.items()},
             discovery_period_s=0.1,
         )
         self.watch = GoalWatch(goal)
@@ -331,7 +350,8 @@ class Monitor:
         self.errors = 0
         self.last_error_wall = math.nan
         node.create_subscription(Float64MultiArray, name(conventions.ERROR), self._on_error, 100)
-        node.create_subscription(Twist, name(conventions.CMD_VEL), self._on_cmd, 100)
+        cmd_type = TwistStamped if cmd_stamped else Twist
+        node.create_subscription(cmd_type, name(conventions.CMD_VEL), self._on_cmd, 100)
         node.create_subscription(Clock, conventions.CLOCK, self._on_clock, 100)
 
     def _on_error(self, msg: Float64MultiArray) -> None:
@@ -345,7 +365,8 @@ class Monitor:
             self.last_error_wall = time.monotonic()
             self.watch.update(row['stamp_s'], row['ex_px'], row['ey_px'], row['etheta'])
 
-    def _on_cmd(self, msg: Twist) -> None:
+    def _on_cmd(self, msg: Twist | TwistStamped) -> None:
+        msg = msg.twist if isinstance(msg, TwistStamped) else msg
         with self._lock:
             self.cmd = conventions.u_from_twist(msg.linear.x, msg.angular.z)
 
@@ -394,3 +415,70 @@ class Monitor:
         ns = '/' + namespace.strip('/')
         present = {(n, s) for n, s in self.node.get_node_names_and_namespaces()}
         return [n for n in names if (n, ns) not in present]
+
+
+class InProcess:
+    """Nodes in this process on one executor spun by a thread; an exception names its node."""
+
+    def __init__(self, executor: SingleThreadedExecutor, console: Console) -> None:
+        self.executor = executor
+        self.console = console
+        self.nodes: dict[str, Node] = {}
+        self.failed: dict[str, int] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name='executor', daemon=True)
+
+    def add(self, spec: NodeSpec, args: list[str], context: Context) -> None:
+        try:
+            node = create_in_process(spec, args, context)
+        except (Exception, SystemExit) as e:
+            self.console.line(f'[{spec.name}] failed to start: {e}')
+            self.failed[spec.name] = 2
+            return
+        self.nodes[spec.name] = node
+        self.executor.add_node(node)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _culprit(self, tb: TracebackType | None) -> str:
+        name = 'run_demo'
+        while tb is not None:
+            owner = tb.tb_frame.f_locals.get('self')
+            for n, node in self.nodes.items():
+                if owner is node:
+                    name = n
+            tb = tb.tb_next
+        return name
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception as e:
+                name = self._culprit(e.__traceback__)
+                self.console.line(f'[{name}] crashed: {e!r}\n{traceback.format_exc()}')
+                self.failed.setdefault(name, 1)
+
+    def crashed(self) -> list[str]:
+        return sorted(self.failed)
+
+    def stop(self) -> dict[str, int]:
+        """Destroy the nodes; exit code 0, or 1 for a node that raised (2: did not start)."""
+        codes = {}
+        for name, node in self.nodes.items():
+            self.executor.remove_node(node)
+            try:
+                node.destroy_node()
+            except Exception as e:
+                self.console.line(f'[{name}] destroy_node raised {e!r}')
+                self.failed.setdefault(name, 1)
+            codes[name] = self.failed.get(name, 0)
+        for name, code in self.failed.items():
+            codes.setdefault(name, code)
+        return codes
+
+    def join(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
