@@ -59,6 +59,8 @@ controller_node:
     # --- the node ---
     input: pixels              # pixels: subscribe feature | normalized: feature/normalized
     trigger: on_feature        # on_feature: one solve and one cmd_vel per feature | timer
+    cmd_vel_stamped: false     # true: cmd_vel is a TwistStamped stamped with the answered image
+                               # (Nav2, ros2_control); false: Twist. Fixed at start-up
     rate: 10.0                 # solve rate with trigger = timer (Hz)
     feature_timeout: 0.5       # s without a feature: the feature is lost, send zero and hold
     odom_timeout: 0.5          # s without odometry: send zero and hold

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, PoseStamped, Twist
+from geometry_msgs.msg import PointStamped, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterException
@@ -140,6 +140,12 @@ NODE_PARAMS = [
     Param('input', 'feature topic to use', choices=('pixels', 'normalized'), read_only=True),
     Param('trigger', 'when to solve', choices=('on_feature', 'timer'), read_only=True),
     Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
+    Param(
+        'cmd_vel_stamped',
+        'publish cmd_vel as TwistStamped (stamp: the answered image, frame base_link); '
+        'false: Twist',
+        read_only=True,
+    ),
     Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
     Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
     Param('sync_timeout', 'wait for the odometry and camera_info of a feature (s)', 0.0, 1.0),
@@ -292,7 +298,10 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
         self.create_subscription(CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, latest)
         self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self._cmd_pub = self.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self._stamped = bool(self._values['cmd_vel_stamped'])
+        self._answering: Time | None = None  # stamp of the feature the worker answers
+        cmd_type = TwistStamped if self._stamped else Twist
+        self._cmd_pub = self.create_publisher(cmd_type, conventions.CMD_VEL, 10)
         self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
@@ -404,6 +413,8 @@ class ControllerNode(Node):
             self._await_step_inputs()
         with self._lock:
             feature, odom, K, size = self._feature, self._odom, self._K, self._size
+            # a stamped cmd_vel of this cycle carries the stamp of the image it answers
+            self._answering = feature.stamp if solve and feature is not None else None
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
         if dirty:
@@ -601,8 +612,15 @@ class ControllerNode(Node):
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
         self._u_applied = u
-        msg = Twist()
-        msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
+        twist = Twist()
+        twist.linear.x, twist.angular.z = conventions.twist_from_u(u[0], u[1])
+        if not self._stamped:
+            self._send(self._cmd_pub, twist)
+            return
+        msg = TwistStamped(twist=twist)
+        stamp = self._answering or self.get_clock().now()  # the watchdog's zero: now
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = conventions.BASE_FRAME
         self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:

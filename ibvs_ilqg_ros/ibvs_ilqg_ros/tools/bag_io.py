@@ -123,7 +123,8 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
                 d += [math.nan] * (len(conventions.ERROR_FIELDS) - len(d))
                 rows[k].append((t, *d))
             elif k == 'cmd':
-                rows[k].append((t, *conventions.u_from_twist(m.linear.x, m.angular.z)))
+                tw = m.twist if conn.msgtype.endswith('TwistStamped') else m  # either type
+                rows[k].append((t, *conventions.u_from_twist(tw.linear.x, tw.angular.z)))
             elif k == 'odom':
                 q = m.pose.pose.orientation
                 rows[k].append(

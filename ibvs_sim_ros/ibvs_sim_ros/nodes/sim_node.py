@@ -22,7 +22,7 @@ from typing import Any
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped, Twist
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -46,6 +46,9 @@ SIM_START_NS = 1_000_000_000
 WARN_PERIOD_S = 1.0
 DIAG_PERIOD_S = 1.0
 CONNECT_POLL_S = 0.05
+CMD_VEL_TYPES = ('auto', 'twist', 'stamped')
+_CMD_MSG = {'twist': Twist, 'stamped': TwistStamped}
+_CMD_TYPE_NAME = {'geometry_msgs/msg/Twist': 'twist', 'geometry_msgs/msg/TwistStamped': 'stamped'}
 
 PARAMS = [
     Param(
@@ -55,6 +58,12 @@ PARAMS = [
         read_only=True,
     ),
     Param('rate', 'step rate 1/T (Hz) of simulated time', 0.01, 1000.0, read_only=True),
+    Param(
+        'cmd_vel_type',
+        'auto: subscribe with the type of the first cmd_vel publisher; twist | stamped',
+        choices=CMD_VEL_TYPES,
+        read_only=True,
+    ),
     Param('speed', 'simtime: multiple of real time, 0 = as fast as possible', 0.0, 1000.0),
     Param(
         'lockstep_timeout',
@@ -158,6 +167,7 @@ class SimNode(Node):
             'clamped': 0,
             'lockstep_timeouts': 0,
             'start_repeats': 0,
+            'late_answers': 0,  # stamped answers to an earlier image (lock-step)
         }
         self.events: dict[str, tuple[int, str]] = {}
         self.last_diag = -math.inf
@@ -181,7 +191,15 @@ class SimNode(Node):
             if self.mode != 'realtime'
             else None
         )
-        self.sub_cmd = self.create_subscription(Twist, conventions.CMD_VEL, self.on_cmd, reliable)
+        self.sub_cmd = None
+        self.cmd_type = self.cfg['cmd_vel_type']
+        if self.cmd_type != 'auto':
+            self.subscribe_cmd(self.cmd_type)
+        else:  # the graph tells the type: a topic has one type, a subscription of another
+            # would never match (nor could both share one process's DDS participant)
+            self.type_timer = self.create_timer(
+                CONNECT_POLL_S, self.poll_cmd_type, clock=self.steady
+            )
         self.info_msg = self.camera_info()
 
         self.step_timer = None
@@ -206,6 +224,27 @@ class SimNode(Node):
             f'{self.mode} at {self.cfg["rate"]:.4g} Hz, start pose (X, Z, theta) = '
             f'({x:.4f}, {z:.4f}, {th:.4f}), ground truth {self.sim.ground_truth()}'
         )
+
+    def subscribe_cmd(self, kind: str) -> None:
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.cmd_type = kind
+        self.sub_cmd = self.create_subscription(
+            _CMD_MSG[kind], conventions.CMD_VEL, self.on_cmd, reliable
+        )
+
+    def poll_cmd_type(self) -> None:
+        """cmd_vel_type auto: subscribe once a publisher shows the topic's type."""
+        topic = self.resolve_topic_name(conventions.CMD_VEL)
+        kinds = {_CMD_TYPE_NAME.get(i.topic_type) for i in self.get_publishers_info_by_topic(topic)}
+        kinds.discard(None)
+        if not kinds:
+            return
+        kind = 'stamped' if 'stamped' in kinds else 'twist'
+        if len(kinds) > 1:
+            self.get_logger().warning(f'cmd_vel published as both types: taking {kind}')
+        self.destroy_timer(self.type_timer)
+        self.subscribe_cmd(kind)
+        self.get_logger().info(f'cmd_vel: subscribed as {_CMD_MSG[kind].__name__}')
 
     # --- time ---------------------------------------------------------------------------
     def now_ns(self) -> int:
@@ -241,7 +280,12 @@ class SimNode(Node):
 
     def poll_connect(self) -> None:
         """Lock-step starts once the image has a subscriber and cmd_vel a publisher."""
-        if self.pub_image.get_subscription_count() and self.sub_cmd.get_publisher_count():
+        cmd = self.sub_cmd
+        if (
+            self.pub_image.get_subscription_count()
+            and cmd is not None
+            and cmd.get_publisher_count()
+        ):
             self.destroy_timer(self.connect_timer)
             self.connect_timer = None
             self.started = True
@@ -296,8 +340,21 @@ class SimNode(Node):
         if self.mode != 'realtime':
             self.t_ns += self.period_ns
 
-    def on_cmd(self, msg: Twist) -> None:
-        """Take a command; in lock-step it answers the current image and triggers a step."""
+    def on_cmd(self, cmd: Twist | TwistStamped) -> None:
+        """Take a command; in lock-step it answers the current image and triggers a step.
+
+        A TwistStamped answers the image of its stamp: in lock-step only the answer to the
+        current image steps (a late answer to an earlier one is applied, but does not step).
+        """
+        answers_now = True
+        if isinstance(cmd, TwistStamped):
+            stamp = cmd.header.stamp
+            answers_now = stamp.sec * 1_000_000_000 + stamp.nanosec == self.now_ns()
+            if not answers_now:
+                self.counts['late_answers'] += 1
+            msg = cmd.twist
+        else:
+            msg = cmd
         v, w = conventions.u_from_twist(msg.linear.x, msg.angular.z)
         verdict = self.filter.receive(v, w, self.now_ns() * 1e-9)
         lim = self.filter.limits
@@ -326,7 +383,7 @@ class SimNode(Node):
             )
         else:
             self.event('command', DiagnosticStatus.OK, 'ok')
-        if self.mode == 'lockstep' and self.started:
+        if self.mode == 'lockstep' and self.started and answers_now:
             self.lockstep_step()
 
     # --- publishing ---------------------------------------------------------------------
