@@ -306,7 +306,7 @@ def start_nodes(s: Session) -> str:
         s.console.line(f'[run_demo] started {spec.name} ({where})')
         deadline = time.monotonic() + args.startup_timeout
         while not (reason := s.interrupted()):
-            missing = s.monitor.nodes_up([spec.name], args.namespace)
+            missing = s.monitor.nodes_missing([spec.name], args.namespace)
             if not missing and s.monitor.recorder.caught_up():
                 break
             if time.monotonic() > deadline:

@@ -23,6 +23,7 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.supervisor import GoalLatch
@@ -52,8 +53,7 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = parameter_values(defaults, overrides)
-    K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config(values, K, (640, 480))  # as the node
+    cfg = build_config(values, PinholeCamera(FX, FX, 320.0, 240.0, 640, 480))  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
     filt = feature_filter(values, cfg)
@@ -159,7 +159,7 @@ def test_lockstep_closed_loop_matches_the_core_loop(rclpy_context):
 
 
 def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
-    """Issue 7's closed loop: from the paper's start to its target, the feature always in view."""
+    """Robust mode, processes in lock-step: the paper's start to its target, always in view."""
     steps, robust = 120, {'mode': 'robust'}
     loop = Loop(rclpy_context, lockstep_timeout=10.0, controller=robust)
     try:
