@@ -64,9 +64,9 @@ class ParamRig:
         """The configuration of the next solve (a change is applied before it)."""
         node = self.node
         with node._lock:
-            values, K, size, dirty = dict(node._values), node._K, node._size, node._config_dirty
+            values, camera, dirty = dict(node._values), node._camera, node._config_dirty
         if dirty:
-            node._apply_config(values, K, size)
+            node._apply_config(values, camera)
         return node._mpc.config
 
     def close(self) -> None:
