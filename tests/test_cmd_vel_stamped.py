@@ -52,7 +52,7 @@ def test_controller_stamps_cmd_vel_with_the_answered_image(rclpy_context):
         info = CameraInfo(width=640, height=480)
         info.k = [float(v) for v in PAPER_K.ravel()]
         info_pub.publish(info)
-        assert spin_until(ex, lambda: ctl._K is not None)
+        assert spin_until(ex, lambda: ctl._camera is not None)
         sent = []
         for k in range(3):
             stamp = io.get_clock().now().to_msg()
