@@ -314,3 +314,43 @@ def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert text in done.stderr and 'Traceback' not in done.stderr, done.stderr
+
+
+class _Log:
+    """Stands in for the node's logger: (level, text) of each line."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __call__(self):
+        return self
+
+    def warning(self, text):
+        self.lines.append(('warn', text))
+
+    def info(self, text):
+        self.lines.append(('info', text))
+
+
+@pytest.mark.parametrize(
+    ('grace', 'warned'), [(60.0, False), (0.0, True)], ids=['within-grace', 'late']
+)
+def test_camera_info_after_the_first_images(rclpy_context, monkeypatch, grace, warned):
+    """CameraInfo a moment after the first images is start-up: no warning within
+    camera_info_grace_s, only the status; past it a warning, and its arrival is logged."""
+    rig = Rig(rclpy_context, overrides=[Parameter('camera_info_grace_s', value=grace)])
+    log = _Log()
+    monkeypatch.setattr(rig.node, 'get_logger', log)
+    try:
+        for i in range(3):
+            assert rig.send(image_msg(feature_image(300.0, 200.0, PAPER_K), 'mono8', i, 0))
+        rig.wait_status(DiagnosticStatus.WARN, 'no CameraInfo received')
+        rig.pub_info.publish(info_msg(PAPER_K))
+        assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
+        assert rig.send(image_msg(feature_image(300.0, 200.0, PAPER_K), 'mono8', 5, 0))
+        assert rig.spin_until(lambda: rig.got['normalized'], 3.0), 'normalised once CameraInfo'
+        warnings = [t for lvl, t in log.lines if lvl == 'warn' and 'CameraInfo' in t]
+        recovered = [t for lvl, t in log.lines if lvl == 'info' and 'CameraInfo received' in t]
+        assert bool(warnings) is warned and bool(recovered) is warned, log.lines
+    finally:
+        rig.close()

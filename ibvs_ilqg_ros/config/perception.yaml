@@ -16,5 +16,6 @@ perception_node:
     reject_border: true        # a blob cut by the image edge is not a detection (biased centroid)
     publish_debug_image: false # annotated bgr8 image on feature/debug_image
     warn_period_s: 2.0         # s, throttle of repeated warnings
+    camera_info_grace_s: 2.0   # s after the first image: a CameraInfo still missing is warned
     diagnostic_period_s: 1.0   # s, period of the /diagnostics status (also sent on change)
     image_timeout_s: 2.0       # s without an image before the status says so

@@ -59,6 +59,12 @@ NODE_PARAMS = [
         'diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0, read_only=True
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
+    Param(
+        'camera_info_grace_s',
+        's after the first image in which a missing CameraInfo is start-up, not a warning',
+        0.0,
+        3600.0,
+    ),
 ]
 _SPECS = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
@@ -80,7 +86,8 @@ class PerceptionNode(Node):
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
-        self.warned: dict[str, float] = {}
+        self.warned: dict[str, float] = {}  # kind of problem -> when last logged
+        self.first_image_s: float | None = None  # monotonic time of the first image
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -128,10 +135,16 @@ class PerceptionNode(Node):
             self.warned[kind] = now
             self.get_logger().warning(text)
 
+    def _recovered(self, kind: str, text: str) -> None:
+        """Log that a problem warned about is gone (once per warning)."""
+        if self.warned.pop(kind, None) is not None:
+            self.get_logger().info(text)
+
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
+            self._recovered('camera_info', 'CameraInfo received: normalised coordinates published')
         except ValueError as exc:
             self.camera = None
             self.info_problem = f'unusable CameraInfo: {exc}'
@@ -140,6 +153,8 @@ class PerceptionNode(Node):
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
         self.last_image_ns = self.get_clock().now().nanoseconds
+        if self.first_image_s is None:
+            self.first_image_s = time.monotonic()
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
             if self.size != (msg.height, msg.width):
@@ -159,6 +174,7 @@ class PerceptionNode(Node):
             self._set_status(WARN, 'feature not found')
         else:
             self.detections += 1
+            self._recovered('not_found', 'feature found again')
             self._publish_feature(msg, blob)
         if self._param('publish_debug_image'):
             self._publish_debug(msg, gray, blob)
@@ -178,7 +194,11 @@ class PerceptionNode(Node):
                 f'CameraInfo is for {size[0]} x {size[1]}, the image is {msg.width} x {msg.height}'
             )
         if cam is None or problem:
-            self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
+            # CameraInfo may follow the first images by a moment (its publisher's first
+            # message, DDS matching): within the grace that is start-up, shown in the status
+            waited = time.monotonic() - (self.first_image_s or time.monotonic())
+            if cam is not None or waited >= self._param('camera_info_grace_s'):
+                self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
         x, y = cam.normalize(blob.u, blob.v)

@@ -368,7 +368,7 @@ class Monitor:
     def _on_cmd(self, msg: Twist | TwistStamped) -> None:
         msg = msg.twist if isinstance(msg, TwistStamped) else msg
         with self._lock:
-            self.cmd = conventions.u_from_twist(msg.linear.x, msg.angular.z)
+            self.cmd = (msg.linear.x, msg.angular.z)  # as sent: ROS signs, not the paper's
 
     def _on_clock(self, msg: Clock) -> None:
         with self._lock:
@@ -394,7 +394,8 @@ class Monitor:
             return self.watch.held
 
     def progress(self) -> str:
-        """One line: simulated time, error, command, solve time."""
+        """One line: simulated time, error, solve time and cmd_vel as sent (``linear.x``,
+        ``angular.z``: REP 103 signs, angular.z = -w of the paper)."""
         with self._lock:
             t = self.sim_time - self.sim_start
             parts = [f't={t:7.2f} s' if math.isfinite(t) else 't=   -   ']
@@ -406,7 +407,8 @@ class Monitor:
                 )
                 parts.append(f'solve {e["solve_ms"]:6.1f} ms')
             if self.cmd is not None:
-                parts.append(f'u=({self.cmd[0]:+.3f} m/s, {self.cmd[1]:+.3f} rad/s)')
+                v, wz = self.cmd
+                parts.append(f'cmd_vel linear.x {v:+.3f} m/s angular.z {wz:+.3f} rad/s')
             parts.append(f'steps {self.errors}')
         return '  '.join(parts)
 
