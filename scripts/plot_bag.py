@@ -4,7 +4,7 @@
     bash scripts/env.sh python scripts/plot_bag.py out/demo/bag --out out/demo/plots
 
 Writes ``image_plane.png``, ``world_path.png``, ``error.png`` and ``inputs.png``
-(ibvs_ilqg_ros/tools/plots.py says what each shows). The limits drawn (u_min/u_max,
+(ibvs_ilqg_ros/tools/bag_plots.py says what each shows). The limits drawn (u_min/u_max,
 acceleration limits, target, goal tolerance) come from the run's parameter files when the bag
 has them beside it (``<bag>/../params/<node>.yaml``, as run_demo writes), else ``--params``
 files, else the packages' defaults. A figure whose topic is absent is skipped with a note.
@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 from ibvs_ilqg_ros.tools.bag_io import load_run
+from ibvs_ilqg_ros.tools.bag_plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.orchestration import DEMO_NODES, node_params
-from ibvs_ilqg_ros.tools.plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.run_summary import Goal
 
 

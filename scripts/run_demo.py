@@ -39,6 +39,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
 from ibvs_ilqg_ros.tools.bag_io import load_run
+from ibvs_ilqg_ros.tools.bag_plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.bag_recorder import STORAGES
 from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
@@ -54,7 +55,6 @@ from ibvs_ilqg_ros.tools.orchestration import (
     ros_args,
     write_params,
 )
-from ibvs_ilqg_ros.tools.plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.run_summary import Goal, summarize
 
 # Exit codes (the module docstring and --help say the same).
