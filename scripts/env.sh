@@ -2,10 +2,13 @@
 # Set up (once) and enter the project's environment, then run the given command in it.
 #
 #   bash scripts/env.sh python scripts/run_demo.py     # the closed-loop demo
-#   bash scripts/env.sh python -m pytest               # the test suite
+#   bash scripts/env.sh python -m pytest               # the test suite (development tools too)
+#   bash scripts/env.sh --dev python scripts/bench_solver.py   # development tools, any command
 #
 # Creates .venv at the repository root, installs the pinned dependencies from constraints.txt
-# and both packages, and reinstalls only what changed since the last run.
+# (requirements.txt: what the demo needs; requirements-dev.txt in addition for pytest, ruff,
+# colcon, or with --dev / IBVS_DEV=1) and both packages, and reinstalls only what changed since
+# the last run. Each step prints a line, and pip a line per package it collects.
 # Every ROS process it starts stays on this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST)
 # and, unless ROS_DOMAIN_ID is already set, on a domain of its own.
 set -euo pipefail
@@ -17,9 +20,34 @@ if [ ! -x "$venv/bin/python" ]; then
   echo "[env] creating $venv" >&2
   "$python" -m venv "$venv"
 fi
-pip=("$venv/bin/python" -m pip --disable-pip-version-check -q)
-# pip, without the noise of this machine's local mirror warnings; keeps pip's exit status.
-pipq() { "${pip[@]}" "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; return "${PIPESTATUS[0]}"; }
+t0=$SECONDS
+
+# Development tools for the test command and the linters, or when asked.
+dev=${IBVS_DEV:-0}
+if [ "${1:-}" = "--dev" ]; then
+  dev=1
+  shift
+fi
+case "${1:-} ${2:-} ${3:-}" in
+  "python -m pytest"* | "pytest "* | "ruff "* | "python -m ruff"* | "colcon "*) dev=1 ;;
+esac
+
+pip=("$venv/bin/python" -m pip --disable-pip-version-check --progress-bar off)
+# pip, quiet: its full output goes to .venv/pip.log, a line per package collected and the
+# result are shown; on a failure the end of the log. Keeps pip's exit status.
+pipq() {
+  local rc=0
+  "${pip[@]}" "$@" > "$venv/pip.log" 2>&1 &
+  local pid=$!
+  tail -n +1 -f --pid="$pid" "$venv/pip.log" 2>/dev/null \
+    | grep --line-buffered -E "^(Collecting|Successfully installed|ERROR)" \
+    | sed -u -e 's/^Successfully installed/installed:/' -e 's/^/[env]   /' -e 's/ (from .*//' >&2 || true
+  wait "$pid" || rc=$?
+  if [ "$rc" -ne 0 ]; then
+    grep -v "^WARNING: Location" "$venv/pip.log" | tail -n 30 >&2
+  fi
+  return "$rc"
+}
 
 # A lock keeps concurrent invocations from installing at once.
 exec 9>"$venv/.install-lock"
@@ -29,9 +57,17 @@ flock 9
 deps_stamp="$venv/.deps-stamp"
 deps_hash=$(cat "$root/constraints.txt" "$root/requirements.txt" | sha256sum | cut -d' ' -f1)
 if [ "$(cat "$deps_stamp" 2>/dev/null)" != "$deps_hash" ]; then
-  echo "[env] installing dependencies (constraints.txt)" >&2
+  echo "[env] installing the run-time dependencies (requirements.txt, pinned by constraints.txt)" >&2
   pipq install -c "$root/constraints.txt" -r "$root/requirements.txt"
   echo "$deps_hash" > "$deps_stamp"
+fi
+dev_stamp="$venv/.dev-stamp"
+dev_hash=$(cat "$root/constraints.txt" "$root/requirements.txt" "$root/requirements-dev.txt" \
+  | sha256sum | cut -d' ' -f1)
+if [ "$dev" = 1 ] && [ "$(cat "$dev_stamp" 2>/dev/null)" != "$dev_hash" ]; then
+  echo "[env] installing the development tools (requirements-dev.txt: pytest, ruff, colcon, casadi)" >&2
+  pipq install -c "$root/constraints.txt" -r "$root/requirements-dev.txt"
+  echo "$dev_hash" > "$dev_stamp"
 fi
 
 # Our packages, installed as a user's pip install would (data files and executables in
@@ -51,6 +87,7 @@ if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
   pipq install --no-deps --force-reinstall "$wheels"/*.whl
   rm -rf "$wheels" "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info
   echo "$pkg_hash" > "$pkg_stamp"
+  echo "[env] ready after $((SECONDS - t0)) s" >&2
 fi
 flock -u 9
 exec 9>&-  # the command run below does not inherit the lock
