@@ -32,12 +32,14 @@ case "${1:-} ${2:-} ${3:-}" in
   "python -m pytest"* | "pytest "* | "ruff "* | "python -m ruff"* | "colcon "*) dev=1 ;;
 esac
 
-pip=("$venv/bin/python" -m pip --disable-pip-version-check --progress-bar off)
+pip=("$venv/bin/python" -m pip --disable-pip-version-check)
 # pip, quiet: its full output goes to .venv/pip.log, a line per package collected and the
 # result are shown; on a failure the end of the log. Keeps pip's exit status.
 pipq() {
   local rc=0
-  "${pip[@]}" "$@" > "$venv/pip.log" 2>&1 &
+  local cmd=$1
+  shift
+  "${pip[@]}" "$cmd" --progress-bar off "$@" > "$venv/pip.log" 2>&1 &
   local pid=$!
   tail -n +1 -f --pid="$pid" "$venv/pip.log" 2>/dev/null \
     | grep --line-buffered -E "^(Collecting|Successfully installed|ERROR)" \

@@ -422,10 +422,17 @@ def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int])
         except ImportError as e:
             s.console.line(f'[run_demo] no plots ({e})')
     epx, epy = summary['final_error_px']
+    held = summary['goal_held']
+    at_goal = (
+        f'goal held at step {held["step"]}: ({held["error_px"][0]:.7f}, '
+        f'{held["error_px"][1]:.7f}) px {held["error_deg"]:.7f} deg  '
+        if held
+        else ''
+    )
     s.console.line(
         f'[run_demo] converged: {str(summary["converged"]).lower()}  '
         f'sim {summary["sim_time_s"]:.2f} s  wall {wall:.1f} s  steps {summary["steps"]}  '
-        f'final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg  '
+        f'{at_goal}final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg  '
         f'-> {out / "summary.json"}'
     )
     return summary

@@ -62,6 +62,20 @@ def goal_held(run: Run, goal: Goal) -> bool:
     return watch.held
 
 
+def first_held(run: Run, goal: Goal) -> int | None:
+    """Row of ``run.error`` at which the goal was first held for ``goal.hold_s`` (None: never).
+
+    In lock-step it names the same step in every run, while how many steps follow it before
+    the run is stopped depends on the wall clock (msg_conventions.md, reproducibility).
+    """
+    watch = GoalWatch(goal)
+    fields = ('stamp_s', 'ex_px', 'ey_px', 'etheta')
+    for i, sample in enumerate(zip(*(run.column(f) for f in fields), strict=True)):
+        if watch.update(*sample):
+            return i
+    return None
+
+
 def summarize(
     run: Run,
     goal: Goal,
@@ -84,6 +98,16 @@ def summarize(
         solve = run.column('solve_ms')
     else:
         final, final_px, solve = [math.nan] * 3, [math.nan] * 2, np.zeros(0)
+    held = first_held(run, goal)
+    if held is not None:
+        at_goal = {
+            'stamp_s': float(run.column('stamp_s')[held]),
+            'step': held + 1,
+            'error_px': [float(run.column(f)[held]) for f in ('ex_px', 'ey_px')],
+            'error_deg': abs(math.degrees(float(run.column('etheta')[held]))),
+        }
+    else:
+        at_goal = None
     max_cmd = np.abs(run.cmd[:, 1:]).max(axis=0).tolist() if len(run.cmd) else [0.0, 0.0]
     lat = latencies_ms(run)
     return {
@@ -106,6 +130,8 @@ def summarize(
         'nodes_exit': dict(nodes_exit),
         # Fields beyond the schema.
         'goal': {'px_tol': goal.px_tol, 'deg_tol': goal.deg_tol, 'hold_s': goal.hold_s},
+        # the step at which the goal was first held: the same in every lock-step run
+        'goal_held': at_goal,
         'solve_ms': {
             'median': float(np.median(solve)) if len(solve) else math.nan,
             'max': float(np.max(solve)) if len(solve) else math.nan,
