@@ -88,3 +88,35 @@ def test_goal_watch_needs_the_whole_hold_inside():
     assert not w.update(3.2, math.nan, 0.0, 0.0)  # a NaN is never inside
     with pytest.raises(ValueError, match='hold_s'):
         Goal(hold_s=-1.0)
+
+
+def test_node_params_takes_the_mode_preset_fields():
+    """constraints, WN, ... are declared by the controller (its mode's preset), not in its
+    config file: --set accepts them."""
+    p = node_params(CONTROLLER, sets={'WN': 2.0, 'constraints': 'box'})
+    assert (p['WN'], p['constraints']) == (2.0, 'box')
+
+
+def test_goal_held_names_the_same_step_whatever_follows():
+    from pathlib import Path
+
+    import numpy as np
+
+    from ibvs_ilqg_ros.common import conventions
+    from ibvs_ilqg_ros.tools.bag_io import Run
+    from ibvs_ilqg_ros.tools.run_summary import first_held
+
+    def run(rows: int, settle: float) -> Run:
+        r = Run(path=Path('.'), storage='mcap', counts={}, types={})
+        e = np.zeros((rows, 1 + len(conventions.ERROR_FIELDS)))
+        e[:, 1] = 1.0 + 0.15 * np.arange(rows)  # stamp_s
+        col = 1 + conventions.ERROR_FIELDS.index('ex_px')
+        e[:, col] = np.r_[np.linspace(50.0, 0.5, 10), 0.5 - settle * np.arange(rows - 10)]
+        r.error = e
+        return r
+
+    goal = Goal(px_tol=1.0, deg_tol=0.5, hold_s=1.0)
+    short, long = run(25, 1e-6), run(30, 1e-6)  # the same run, stopped 5 steps apart
+    assert first_held(short, goal) == first_held(long, goal) == 9 + 7  # 7 steps >= 1.0 s
+    assert short.column('ex_px')[-1] != long.column('ex_px')[-1]
+    assert first_held(run(12, 0.0), goal) is None
