@@ -42,8 +42,10 @@ pipq() {
   "${pip[@]}" "$cmd" --progress-bar off "$@" > "$venv/pip.log" 2>&1 &
   local pid=$!
   tail -n +1 -f --pid="$pid" "$venv/pip.log" 2>/dev/null \
-    | grep --line-buffered -E "^(Collecting|Successfully installed|ERROR)" \
-    | sed -u -e 's/^Successfully installed/installed:/' -e 's/^/[env]   /' -e 's/ (from .*//' >&2 || true
+    | awk '/^(Collecting|Successfully installed|ERROR)/ {
+        if ($1 == "Successfully") print "[env]   installed " NF - 2 " packages";
+        else { sub(/ \(from .*/, ""); print "[env]   " $0 }
+        fflush() }' >&2 || true
   wait "$pid" || rc=$?
   if [ "$rc" -ne 0 ]; then
     grep -v "^WARNING: Location" "$venv/pip.log" | tail -n 30 >&2
