@@ -7,10 +7,11 @@ controller_node:
     # --- the iLQG-NMPC core (docs/spec.md §2-6) ---
     mode: robust               # robust (the default: feature kept in view) | paper.
                                # mode writes its preset (core/config.py MODE_PRESETS) into
-                               # constraints, WN, max_iterations and second_guess, which are
-                               # therefore not written here; ros2 param get shows them. An
-                               # explicit value (params file, -p, a set after mode) wins.
-    N: 20                      # prediction steps
+                               # constraints, WN, max_iterations, second_guess, al_iterations
+                               # and step_iterations, which are therefore not written here;
+                               # ros2 param get shows them. An explicit value (params file, -p,
+                               # a set after mode) wins.
+    N: 20                      # prediction steps (1..100)
     T: 0.15                    # sampling period (s), docs/spec.md §6 choice
     h: 1.0                     # camera height above the feature plane (m)
     cost: lorentzian           # lorentzian | quadratic (eq 10)
@@ -40,14 +41,15 @@ controller_node:
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
-    al_iterations: 5           # robust: outer (multiplier) iterations per control step
-    al_tol_px: 0.5             # robust: a plan beyond the bounds by more is infeasible (px)
+    al_tol_px: 0.5             # robust: excess (px) below which the exact projection takes over
     # robust only (paper mode never reads them):
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
-    step_iterations: 0         # robust: cap on a control step's iLQG iterations (0: none;
-                               # a cap costs visibility, docs/robust_mode.md)
+    step_time_budget: 0.0      # robust: wall-time budget of a step (s, 0: none; on a robot
+                               # e.g. 0.1: the best feasible plan so far is used)
+    feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
+    stall_progress: 0.5        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0
@@ -72,6 +74,13 @@ controller_node:
     resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
     resume_tolerance_deg: 1.0  # ... or this heading error (deg)
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
+    # --- safety (docs/reliability.md) ---
+    v_limit: 1.0               # the base's hardware limit |v| (m/s, docs/spec.md §5); read-only:
+    w_limit: 1.0               # ... and |w| (rad/s); u_min, u_max must stay within, around 0
+    feature_tolerance_px: 10.0 # px a feature may lie outside the camera_info image; farther:
+                               # refused (zero cmd_vel, ERROR on /diagnostics)
+    stamp_tolerance: 5.0       # s between a feature's or odometry's stamp and the node clock;
+                               # farther: refused
     # --- the feature filter (feature_filter.py; docs/robust_mode.md) ---
     filter_gain: [0.1, 0.1, 0.1]   # (x, y, theta) gains in (0, 1]: 0.1 averages 0.5 px noise
                                    # that WN = 2000 would turn into ~20 px of jitter; [1, 1, 1]

@@ -33,6 +33,8 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from ibvs_ilqg_ros.common.text import plain
+
 
 @dataclass(frozen=True)
 class Param:
@@ -199,14 +201,18 @@ def check(p: Param, value: Any) -> None:
     values = value if isinstance(value, (list, tuple)) else [value]
     for v in values:
         if p.choices is not None and v not in p.choices:
-            raise ValueError(f'parameter {p.name!r} = {value!r}: must be one of {p.choices}')
+            raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be one of {p.choices}')
         if isinstance(v, (int, float)) and not isinstance(v, bool):
             if v != v or v in (float('inf'), float('-inf')):
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be finite')
+                raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be finite')
             if p.min is not None and v < p.min:
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be >= {p.min}')
+                raise ValueError(
+                    f'parameter {p.name!r} = {plain(value)}: must be >= {plain(p.min)}'
+                )
             if p.max is not None and v > p.max:
-                raise ValueError(f'parameter {p.name!r} = {value!r}: must be <= {p.max}')
+                raise ValueError(
+                    f'parameter {p.name!r} = {plain(value)}: must be <= {plain(p.max)}'
+                )
 
 
 def checked_changes(
