@@ -22,7 +22,7 @@ from rclpy.parameter import (
 from rclpy.parameter_client import AsyncParameterClient
 
 from ibvs_ilqg_ros.core.config import MODE_PRESETS, PRESET_FIELDS, ControllerConfig
-from ibvs_ilqg_ros.nodes.controller_node import NODE_NAME, PARAMS, ControllerNode
+from ibvs_ilqg_ros.nodes.controller_node import NODE_NAME, PARAMS, ControllerNode, build_config
 
 CORE = [p.name for p in PARAMS if hasattr(ControllerConfig, p.name)]
 
@@ -61,13 +61,20 @@ class ParamRig:
         return list(self.call(self.client.set_parameters(params)).results)
 
     def live_config(self) -> ControllerConfig:
-        """The configuration of the next solve (a change is applied before it)."""
+        """The configuration of the next solve, once the node has applied the last change (its
+        worker applies a change before solving; here it is applied if still pending)."""
         node = self.node
-        with node._lock:
-            values, camera, dirty = dict(node._values), node._camera, node._config_dirty
-        if dirty:
-            node._apply_config(values, camera)
-        return node._mpc.config
+        end = time.monotonic() + 5.0
+        while True:
+            with node._lock:
+                values, camera, dirty = dict(node._values), node._camera, node._config_dirty
+                node._config_dirty = False
+            if dirty:
+                node._apply_config(values, camera)
+            cfg = node._mpc.config
+            if cfg == build_config(values, camera) or time.monotonic() > end:
+                return cfg  # (the worker may be applying it this moment: wait for it)
+            time.sleep(0.01)
 
     def close(self) -> None:
         for n in (self.node, self.cli_node):
