@@ -37,12 +37,14 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
+from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
 from ibvs_ilqg_ros.tools.bag_io import load_run
 from ibvs_ilqg_ros.tools.bag_plots import make_plots, plot_context
 from ibvs_ilqg_ros.tools.bag_recorder import STORAGES
 from ibvs_ilqg_ros.tools.orchestration import (
     DEMO_NODES,
+    ROBOT_CLOCK,
     SOURCE,
     START_ORDER,
     STOP_ORDER,
@@ -107,6 +109,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument('--namespace', default='', help='namespace of every node')
     ap.add_argument(
+        '--robots',
+        type=int,
+        default=1,
+        metavar='K',
+        help='K > 1: a fleet, robot i in namespace ri (own sim, perception, controller, clock '
+        '/ri/clock, frames ri/odom ...); one bag, a summary per robot and one for the fleet',
+    )
+    ap.add_argument(
         '--remap',
         action='append',
         default=[],
@@ -167,6 +177,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument('--no-plots', action='store_true', help='skip the plots')
     args = ap.parse_args(argv)
+    if not 1 <= args.robots <= 64:
+        ap.error(f'--robots = {args.robots}: must be in [1, 64]')
     for name in ('duration', 'timeout', 'startup_timeout', 'stall_timeout', 'grace'):
         v = getattr(args, name)
         if not (math.isfinite(v) and v > 0):
@@ -190,28 +202,44 @@ def _json_safe(x):
 
 
 @dataclass
+class Robot:
+    """One robot's nodes: a namespace ('' for the single robot), parameters, processes."""
+
+    ns: str
+    params: dict[str, dict]
+    node_args: dict[str, list[str]]
+    own_clock: bool  # a fleet's robot: its clock in its namespace (orchestration.ROBOT_CLOCK)
+    monitor: Monitor | None = None
+    procs: dict[str, NodeProcess] = field(default_factory=dict)
+
+    def key(self, name: str) -> str:
+        return f'{self.ns}/{name}' if self.ns else name
+
+
+@dataclass
 class Session:
-    """What the phases of a run share: output, parameters, the ROS side and the nodes."""
+    """What the phases of a run share: output, the robots, the ROS side."""
 
     args: argparse.Namespace
     out: Path
     goal: Goal
     console: Console
     sets: dict[str, dict]
-    params: dict[str, dict]
-    node_args: dict[str, list[str]]
+    robots: list[Robot]
     stop: StopSignals
     context: Context | None = None
     monitor_node: Node | None = None
     executor: SingleThreadedExecutor | None = None
-    monitor: Monitor | None = None
     inproc: InProcess | None = None
-    procs: dict[str, NodeProcess] = field(default_factory=dict)
     wall_start: float = field(default_factory=time.monotonic)
     loop_start: float = math.nan
 
+    @property
+    def recorder(self):
+        return self.robots[0].monitor.recorder
+
     def crashed(self) -> list[str]:
-        procs = {n for n, p in self.procs.items() if p.crashed()}
+        procs = {r.key(n) for r in self.robots for n, p in r.procs.items() if p.crashed()}
         return sorted(procs | set(self.inproc.crashed() if self.inproc else ()))
 
     def interrupted(self) -> str:
@@ -223,17 +251,14 @@ class Session:
 
 
 def prepare(args: argparse.Namespace, stop: StopSignals) -> Session:
-    """Parameters of every node merged and written to ``<out>/params``; ValueError/OSError on
-    a bad ``--set`` or ``--params``. Removes the outputs of an earlier run in ``--out``."""
+    """Parameters of every node of every robot merged and written to ``<out>/params``;
+    ValueError/OSError on a bad ``--set`` or ``--params``. Removes the outputs of an earlier
+    run in ``--out``."""
     specs = DEMO_NODES
     sets = parse_sets(args.set, specs)
-    params = {
-        s.name: node_params(
-            s, [Path(p) for p in args.params], sets.get(s.name), base=RUN_DEFAULTS.get(s.name)
-        )
-        for s in specs
-    }
-    sim_time = params['sim_node'].get('mode') != 'realtime'  # else simulated time everywhere
+    if args.robots > 1 and args.in_process:
+        raise ValueError('--robots > 1 runs each node as its own process (no --in-process)')
+    fleet = args.robots > 1
     out = Path(args.out)
     for name in OUTPUTS:  # a fresh run: only what this script writes is removed
         p = out / name
@@ -242,42 +267,62 @@ def prepare(args: argparse.Namespace, stop: StopSignals) -> Session:
         elif p.exists():
             p.unlink()
     out.mkdir(parents=True, exist_ok=True)
-    node_args = {
-        s.name: ros_args(
-            write_params(out / 'params' / f'{s.name}.yaml', params[s.name]),
-            use_sim_time=sim_time,
-            namespace=args.namespace,
-            remaps=args.remap,
-        )
-        for s in specs
-    }
+    robots = []
+    for i in range(1, args.robots + 1):
+        ns = '/'.join(x for x in (args.namespace.strip('/'), f'r{i}' if fleet else '') if x)
+        params = {}
+        for spec in specs:
+            base = dict(RUN_DEFAULTS.get(spec.name, {}))
+            if fleet and spec.name == SOURCE:
+                base['frame_prefix'] = f'{ns}/'  # r1/odom, r1/base_link, ...
+            params[spec.name] = node_params(
+                spec, [Path(p) for p in args.params], sets.get(spec.name), base=base
+            )
+        sim_time = params[SOURCE].get('mode') != 'realtime'  # else simulated time everywhere
+        folder = out / 'params' / (f'r{i}' if fleet else '')
+        node_args = {
+            spec.name: ros_args(
+                write_params(folder / f'{spec.name}.yaml', params[spec.name]),
+                use_sim_time=sim_time,
+                namespace=ns,
+                remaps=args.remap,
+                own_clock=fleet,
+            )
+            for spec in specs
+        }
+        robots.append(Robot(ns, params, node_args, own_clock=fleet))
     goal = Goal(args.goal_px, args.goal_deg, args.hold)
-    return Session(args, out, goal, Console(), sets, params, node_args, stop)
+    return Session(args, out, goal, Console(), sets, robots, stop)
 
 
 def open_ros(s: Session) -> None:
-    """This process's context, the monitor (recorder included) and the executor's thread."""
+    """This process's context, a monitor per robot (the first records the bag for all) and
+    the executor's thread."""
     s.context = Context()
     rclpy.init(context=s.context, signal_handler_options=SignalHandlerOptions.NO)
     s.monitor_node = rclpy.create_node('run_demo', context=s.context)
     s.executor = SingleThreadedExecutor(context=s.context)
     s.executor.add_node(s.monitor_node)
-    s.monitor = Monitor(
-        s.monitor_node,
-        s.out / 'bag',
-        s.goal,
-        storage=s.args.storage,
-        namespace=s.args.namespace,
-        exclude=s.args.exclude,
-        cmd_stamped=bool(s.params['controller_node'].get('cmd_vel_stamped', False)),
-    )
+    for i, robot in enumerate(s.robots):
+        robot.monitor = Monitor(
+            s.monitor_node,
+            s.out / 'bag' if i == 0 else None,
+            s.goal,
+            storage=s.args.storage,
+            namespace=robot.ns,
+            exclude=s.args.exclude,
+            cmd_stamped=bool(robot.params['controller_node'].get('cmd_vel_stamped', False)),
+            clock_topic=ROBOT_CLOCK if robot.own_clock else conventions.CLOCK,
+            record=[r.ns for r in s.robots],
+        )
     s.console.line(f'[run_demo] recording every topic to {s.out / "bag"} ({s.args.storage})')
     s.inproc = InProcess(s.executor, s.console)
     s.inproc.start()  # the one executor (monitor, recorder, and the nodes with --in-process)
 
 
 def start_nodes(s: Session) -> str:
-    """Start the nodes one at a time, each up and matched by the recorder before the next.
+    """Start the nodes one at a time, robot after robot, each up and matched by the recorder
+    before the next.
 
     A lock-step simulator starts as soon as it sees an image subscriber (the recorder is one)
     and a cmd_vel publisher (the controller), while DDS matching between other processes may
@@ -287,68 +332,85 @@ def start_nodes(s: Session) -> str:
     race. Returns why the run ends here ('' when every node is up).
     """
     args = s.args
-    held = None
     order = sorted(DEMO_NODES, key=lambda n: START_ORDER.index(n.name))
-    for spec in order:
-        if spec is order[-1] and SOURCE in s.procs:
-            time.sleep(SETTLE_S)  # the other side of each match of the running nodes
-            held = s.procs[SOURCE]
-            held.pause()
-            s.console.line(f'[run_demo] holding {SOURCE} (SIGSTOP) while {spec.name} starts')
-        if args.in_process:
-            s.inproc.add(spec, s.node_args[spec.name], s.context)
-            where = 'in this process'
-        else:
-            s.procs[spec.name] = NodeProcess(
-                spec, s.node_args[spec.name], s.out / 'logs', s.console
-            )
-            where = f'pid {s.procs[spec.name].pid}'
-        s.console.line(f'[run_demo] started {spec.name} ({where})')
-        deadline = time.monotonic() + args.startup_timeout
-        while not (reason := s.interrupted()):
-            missing = s.monitor.nodes_missing([spec.name], args.namespace)
-            if not missing and s.monitor.recorder.caught_up():
-                break
-            if time.monotonic() > deadline:
-                return f'start-up timeout: {spec.name} not up after {args.startup_timeout} s'
-            time.sleep(0.02)
-        if reason:
-            return reason
-    if held is not None:
-        time.sleep(SETTLE_S)
-        held.resume()
-    s.console.line('[run_demo] all nodes up: ' + ', '.join(n.name for n in DEMO_NODES))
+    for robot in s.robots:
+        held = None
+        for spec in order:
+            name = robot.key(spec.name)
+            if spec is order[-1] and SOURCE in robot.procs:
+                time.sleep(SETTLE_S)  # the other side of each match of the running nodes
+                held = robot.procs[SOURCE]
+                held.pause()
+                s.console.line(
+                    f'[run_demo] holding {robot.key(SOURCE)} (SIGSTOP) while {name} starts'
+                )
+            if args.in_process:
+                s.inproc.add(spec, robot.node_args[spec.name], s.context)
+                where = 'in this process'
+            else:
+                logs = s.out / 'logs' / robot.ns if robot.own_clock else s.out / 'logs'
+                robot.procs[spec.name] = NodeProcess(
+                    spec, robot.node_args[spec.name], logs, s.console
+                )
+                where = f'pid {robot.procs[spec.name].pid}'
+            s.console.line(f'[run_demo] started {name} ({where})')
+            deadline = time.monotonic() + args.startup_timeout
+            while not (reason := s.interrupted()):
+                missing = robot.monitor.nodes_missing([spec.name], robot.ns)
+                if not missing and s.recorder.caught_up():
+                    break
+                if time.monotonic() > deadline:
+                    return f'start-up timeout: {name} not up after {args.startup_timeout} s'
+                time.sleep(0.02)
+            if reason:
+                return reason
+        if held is not None:
+            time.sleep(SETTLE_S)
+            held.resume()
+    names = ', '.join(r.key(n.name) for r in s.robots for n in DEMO_NODES)
+    s.console.line(f'[run_demo] all nodes up: {names}')
     s.loop_start = time.monotonic()
     return ''
 
 
 def follow(s: Session) -> str:
-    """Until the goal is held, the duration or a timeout passes, or a signal or crash; why."""
-    args, monitor = s.args, s.monitor
+    """Until every robot holds its goal, the duration or a timeout passes, or a signal or a
+    crash; returns why."""
+    args = s.args
+    monitors = [r.monitor for r in s.robots]
     last_status = 0.0
     period = 0.25 if s.console.tty else 2.0
     while True:
         time.sleep(0.02)
         if reason := s.interrupted():
             return reason
-        if monitor.held and not args.no_stop_at_goal:
-            return 'goal reached and held'
-        if monitor.sim_elapsed >= args.duration:
+        if all(m.held for m in monitors) and not args.no_stop_at_goal:
+            return 'goal reached and held' + (' by every robot' if len(monitors) > 1 else '')
+        if min(m.sim_elapsed for m in monitors) >= args.duration:
             return f'--duration {args.duration} s of simulated time'
         if time.monotonic() - s.wall_start > args.timeout:
             return f'--timeout {args.timeout} s of wall time'
-        if monitor.silent_s() > args.stall_timeout:
+        silent = [
+            m.namespace or 'the controller' for m in monitors if m.silent_s() > args.stall_timeout
+        ]
+        if silent:
             return (
-                f'no ibvs/error for {args.stall_timeout} s of wall time (feature lost? see the '
-                'logs)'
+                f'no ibvs/error for {args.stall_timeout} s of wall time from '
+                f'{", ".join(silent)} (feature lost? see the logs)'
             )
         if time.monotonic() - last_status >= period:
             last_status = time.monotonic()
-            s.console.status(monitor.progress())
+            s.console.status(progress(s))
+
+
+def progress(s: Session) -> str:
+    if len(s.robots) == 1:
+        return s.robots[0].monitor.progress()
+    return '  '.join(r.monitor.brief() for r in s.robots)
 
 
 def stop_nodes(s: Session) -> dict[str, int]:
-    """Stop the loop, then the nodes, source first; close the bag and the context.
+    """Stop the loops, then the nodes, source first; close the bag and the context.
 
     The last node started (the controller) is frozen first, so a lock-step simulator waits for
     its answer and what is in flight reaches the recorder while its publishers still live (a
@@ -357,22 +419,27 @@ def stop_nodes(s: Session) -> dict[str, int]:
     stop cleanly (a node signalled in a callback may not). Returns each node's exit code.
     """
     nodes_exit = {}
-    answering = s.procs.get(START_ORDER[-1])
-    if answering is not None and answering.poll() is None:
-        answering.pause()
+    answering = [r.procs.get(START_ORDER[-1]) for r in s.robots]
+    paused = [p for p in answering if p is not None and p.poll() is None]
+    for p in paused:
+        p.pause()
+    if paused:
         time.sleep(DRAIN_S)
-    for name in sorted(s.procs, key=STOP_ORDER.index):
-        if s.procs[name] is answering:
-            answering.resume()
-            time.sleep(0.3)  # its backlog, with nobody to answer
-        nodes_exit[name] = s.procs[name].wait_stopped(s.args.grace)
-        time.sleep(0.2)
-    nodes_exit = {n.name: nodes_exit[n.name] for n in DEMO_NODES if n.name in nodes_exit}
+    for robot in s.robots:
+        for name in sorted(robot.procs, key=STOP_ORDER.index):
+            proc = robot.procs[name]
+            if proc in paused:
+                proc.resume()
+                time.sleep(0.3)  # its backlog, with nobody to answer
+            nodes_exit[robot.key(name)] = proc.wait_stopped(s.args.grace)
+            time.sleep(0.2)
+    order = [r.key(n.name) for r in s.robots for n in DEMO_NODES]
+    nodes_exit = {k: nodes_exit[k] for k in order if k in nodes_exit}
     if s.inproc is not None:
         s.inproc.join()
         nodes_exit.update(s.inproc.stop())
-    if s.monitor is not None:
-        s.monitor.recorder.close()
+    if s.robots[0].monitor is not None and s.recorder is not None:
+        s.recorder.close()
     if s.executor is not None:
         s.executor.shutdown()
     if s.monitor_node is not None:
@@ -382,29 +449,28 @@ def stop_nodes(s: Session) -> dict[str, int]:
     return nodes_exit
 
 
-def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int]) -> dict:
-    """summary.json and the plots, from the bag; the one-line verdict on the console."""
+def robot_summary(
+    s: Session, robot: Robot, reason: str, dead: list[str], nodes_exit: dict[str, int]
+) -> dict:
+    """One robot's summary.json (msg_conventions.md) and plots, from the bag."""
     args, out = s.args, s.out
     wall = time.monotonic() - s.wall_start
-    for name in dead:
-        s.console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
-    run_data = load_run(out / 'bag', args.namespace)
+    clock = ROBOT_CLOCK if robot.own_clock else conventions.CLOCK
+    run_data = load_run(out / 'bag', robot.ns, clock)
+    own_exit = {
+        n.name: nodes_exit[robot.key(n.name)] for n in DEMO_NODES if robot.key(n.name) in nodes_exit
+    }
     summary = summarize(
-        run_data,
-        s.goal,
-        wall_time_s=wall,
-        nodes_exit=nodes_exit,
-        bag='bag',
-        namespace=args.namespace,
+        run_data, s.goal, wall_time_s=wall, nodes_exit=own_exit, bag='bag', namespace=robot.ns
     )
-    ctl = s.params['controller_node']
+    ctl = robot.params['controller_node']
     lo, hi = np.asarray(ctl['u_min'], dtype=float), np.asarray(ctl['u_max'], dtype=float)
     cmd = run_data.cmd[:, 1:]
     summary.update(
         {
             'mode': 'in-process' if args.in_process else 'processes',
             'stop_reason': reason,
-            'crashed': dead,
+            'crashed': [d for d in dead if d in {robot.key(n.name) for n in DEMO_NODES}],
             'loop_wall_time_s': time.monotonic() - s.loop_start,  # all nodes up to the end
             'cmd_within_bounds': bool(np.all((cmd >= lo - 1e-9) & (cmd <= hi + 1e-9))),
             'u_bounds': [lo.tolist(), hi.tolist()],
@@ -415,12 +481,19 @@ def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int])
             'params_files': list(args.params),
         }
     )
-    (out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
+    if robot.own_clock:
+        summary['namespace'] = robot.ns
+        summary['frame_prefix'] = robot.params[SOURCE].get('frame_prefix', '')
     if not args.no_plots:
+        plots = out / 'plots' / (robot.ns if robot.own_clock else '')
         try:
-            make_plots(run_data, out / 'plots', plot_context(s.params, s.goal))
+            make_plots(run_data, plots, plot_context(robot.params, s.goal))
         except ImportError as e:
             s.console.line(f'[run_demo] no plots ({e})')
+    return summary
+
+
+def verdict_line(summary: dict, label: str = '') -> str:
     epx, epy = summary['final_error_px']
     held = summary['goal_held']
     at_goal = (
@@ -429,12 +502,53 @@ def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int])
         if held
         else ''
     )
-    s.console.line(
-        f'[run_demo] converged: {str(summary["converged"]).lower()}  '
-        f'sim {summary["sim_time_s"]:.2f} s  wall {wall:.1f} s  steps {summary["steps"]}  '
-        f'{at_goal}final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg  '
-        f'-> {out / "summary.json"}'
+    return (
+        f'[run_demo] {label}converged: {str(summary["converged"]).lower()}  '
+        f'sim {summary["sim_time_s"]:.2f} s  steps {summary["steps"]}  '
+        f'{at_goal}final error ({epx:.3f}, {epy:.3f}) px {summary["final_error_deg"]:.3f} deg'
     )
+
+
+def report(s: Session, reason: str, dead: list[str], nodes_exit: dict[str, int]) -> dict:
+    """summary.json (for a fleet: one per robot and one for the fleet) and the plots, from
+    the bag; the verdict on the console. Returns {'converged': every robot's}."""
+    for name in dead:
+        s.console.line(f'[run_demo] {name} crashed (exit code {nodes_exit.get(name)})')
+    summaries = {r.ns: robot_summary(s, r, reason, dead, nodes_exit) for r in s.robots}
+    wall = time.monotonic() - s.wall_start
+    if len(s.robots) == 1:
+        (summary,) = summaries.values()
+        s.console.line(verdict_line(summary) + f'  wall {wall:.1f} s -> {s.out / "summary.json"}')
+    else:
+        for ns, one in summaries.items():
+            s.console.line(verdict_line(one, f'{ns} '))
+        px = [float(np.hypot(*x['final_error_px'])) for x in summaries.values()]
+        summary = {
+            'fleet': {
+                'robots': len(s.robots),
+                'converged': all(x['converged'] for x in summaries.values()),
+                'robots_converged': sum(x['converged'] for x in summaries.values()),
+                'worst_final_error_px': max(px),
+                'worst_final_error_deg': max(x['final_error_deg'] for x in summaries.values()),
+                'latency_ms_median_worst': max(
+                    x['latency_ms']['median'] for x in summaries.values()
+                ),
+                'wall_time_s': wall,
+                'loop_wall_time_s': time.monotonic() - s.loop_start,
+                'stop_reason': reason,
+                'crashed': dead,
+                'nodes_exit': nodes_exit,
+            },
+            'robots': summaries,
+        }
+        f = summary['fleet']
+        s.console.line(
+            f'[run_demo] fleet: {f["robots_converged"]}/{f["robots"]} converged, worst final '
+            f'error {f["worst_final_error_px"]:.3f} px {f["worst_final_error_deg"]:.3f} deg, '
+            f'wall {wall:.1f} s -> {s.out / "summary.json"}'
+        )
+        summary['converged'] = f['converged']
+    (s.out / 'summary.json').write_text(json.dumps(_json_safe(summary), indent=2) + '\n')
     return summary
 
 
@@ -472,8 +586,8 @@ def run(args: argparse.Namespace) -> int:
         except Exception:
             s.console.line(traceback.format_exc())
             reason, failed = 'run_demo error (traceback above)', True
-        if s.monitor is not None:
-            s.console.status(s.monitor.progress())
+        if s.robots[0].monitor is not None:
+            s.console.status(progress(s))
         s.console.end_status()
         s.console.line(f'[run_demo] stopping: {reason}')
         dead = s.crashed()  # before the stop: a node that exits when asked has not crashed

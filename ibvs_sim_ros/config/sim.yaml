@@ -5,6 +5,7 @@ sim_node:
     # stepping
     mode: realtime            # realtime | simtime | lockstep
     rate: 6.666666666666667   # Hz, 1/T with the controller's T = 0.15 s: one sim period per control step
+    frame_prefix: ''          # prefix of every frame id: 'r1/' gives r1/odom, r1/base_link, ...
     cmd_vel_type: auto        # auto (the type of the first cmd_vel publisher) | twist | stamped
     speed: 0.0                # simtime: multiple of real time (0 = as fast as possible)
     lockstep_timeout: 2.0     # lockstep: wall s to wait for the answer to an image, then use the last command

@@ -84,8 +84,9 @@ def storage_of(path: Path) -> str:
     return meta['rosbag2_bagfile_information']['storage_identifier']
 
 
-def load_run(path: str | Path, namespace: str = '') -> Run:
-    """Read the topics of the closed loop (under ``namespace``) from a bag."""
+def load_run(path: str | Path, namespace: str = '', clock_topic: str = conventions.CLOCK) -> Run:
+    """Read the topics of the closed loop (under ``namespace``) from a bag; ``clock_topic``:
+    ``'clock'`` for a robot of a fleet (its clock in its namespace)."""
     path = Path(path)
     ts = get_typestore(Stores.ROS2_JAZZY)
     name = {
@@ -98,7 +99,7 @@ def load_run(path: str | Path, namespace: str = '') -> Run:
             'truth': conventions.GROUND_TRUTH,
             'image': conventions.IMAGE,
             'info': conventions.CAMERA_INFO,
-            'clock': conventions.CLOCK,
+            'clock': clock_topic,
         }.items()
     }
     rows: dict[str, list] = {k: [] for k in name}

@@ -155,15 +155,27 @@ def write_params(path: Path, params: dict[str, Any]) -> Path:
     return path
 
 
+# A robot of a fleet keeps its simulated clock in its namespace (``/r1/clock``): the clock of
+# one robot's lock-step simulator must not step another's nodes.
+ROBOT_CLOCK = 'clock'
+
+
 def ros_args(
-    params_file: Path, *, use_sim_time: bool, namespace: str = '', remaps: Iterable[str] = ()
+    params_file: Path,
+    *,
+    use_sim_time: bool,
+    namespace: str = '',
+    remaps: Iterable[str] = (),
+    own_clock: bool = False,
 ) -> list[str]:
-    """The ``--ros-args`` of one node."""
+    """The ``--ros-args`` of one node; ``own_clock``: ``/clock`` remapped into its namespace."""
     args = ['--ros-args', '--params-file', str(params_file)]
     if use_sim_time:
         args += ['-p', 'use_sim_time:=true']
     if namespace:
         args += ['-r', f'__ns:=/{namespace.strip("/")}']
+    if own_clock:
+        args += ['-r', f'{conventions.CLOCK}:={ROBOT_CLOCK}']
     for r in remaps:
         if ':=' not in r:
             raise ValueError(f'remap {r!r}: expected from:=to')
@@ -317,29 +329,41 @@ class Monitor:
     def __init__(
         self,
         node: Node,
-        bag: Path,
+        bag: Path | None,
         goal: Goal,
         *,
         storage: str = 'mcap',
         namespace: str = '',
         exclude: Iterable[str] = (),
         cmd_stamped: bool = False,
+        clock_topic: str = conventions.CLOCK,
+        record: Iterable[str] | None = None,
     ) -> None:
+        """``bag`` None: no recorder (another robot's monitor records the fleet); ``record``:
+        the namespaces whose loop topics the recorder expects (default: ``namespace``)."""
         self.node = node
         types = dict(LOOP_TOPICS)
+        types.pop(conventions.CLOCK)
+        types[clock_topic] = LOOP_TOPICS[conventions.CLOCK]
         if cmd_stamped:  # controller_node's cmd_vel_stamped
             types[conventions.CMD_VEL] = 'geometry_msgs/msg/TwistStamped'
 
-        def name(topic: str) -> str:
-            return absolute(topic, namespace)
+        def name(topic: str, ns: str = namespace) -> str:
+            return absolute(topic, ns)
 
-        self.recorder = BagRecorder(
-            node,
-            bag,
-            storage=storage,
-            exclude=[name(t) for t in exclude],
-            expected={name(t): m for t, m in types.items()},
-            discovery_period_s=0.1,
+        self.namespace = namespace
+        spaces = [namespace] if record is None else list(record)
+        self.recorder = (
+            BagRecorder(
+                node,
+                bag,
+                storage=storage,
+                exclude=[name(t, ns) for t in exclude for ns in spaces],
+                expected={name(t, ns): m for t, m in types.items() for ns in spaces},
+                discovery_period_s=0.1,
+            )
+            if bag is not None
+            else None
         )
         self.watch = GoalWatch(goal)
         self._lock = threading.Lock()
@@ -352,7 +376,7 @@ class Monitor:
         node.create_subscription(Float64MultiArray, name(conventions.ERROR), self._on_error, 100)
         cmd_type = TwistStamped if cmd_stamped else Twist
         node.create_subscription(cmd_type, name(conventions.CMD_VEL), self._on_cmd, 100)
-        node.create_subscription(Clock, conventions.CLOCK, self._on_clock, 100)
+        node.create_subscription(Clock, name(clock_topic), self._on_clock, 100)
 
     def _on_error(self, msg: Float64MultiArray) -> None:
         d = list(msg.data)
@@ -411,6 +435,17 @@ class Monitor:
                 parts.append(f'cmd_vel linear.x {v:+.3f} m/s angular.z {wz:+.3f} rad/s')
             parts.append(f'steps {self.errors}')
         return '  '.join(parts)
+
+    def brief(self) -> str:
+        """A short progress of one robot of a fleet: time, pixel and heading error."""
+        with self._lock:
+            t = self.sim_time - self.sim_start
+            e = self.error
+        if e is None or not math.isfinite(t):
+            return f'{self.namespace}: -'
+        d = dict(zip(conventions.ERROR_FIELDS, e, strict=True))
+        px = math.hypot(d['ex_px'], d['ey_px'])
+        return f'{self.namespace}: t={t:5.1f} {px:7.2f} px {math.degrees(abs(d["etheta"])):5.2f} deg'
 
     def nodes_missing(self, names: Iterable[str], namespace: str = '') -> list[str]:
         """The names among ``names`` not yet in the ROS graph."""

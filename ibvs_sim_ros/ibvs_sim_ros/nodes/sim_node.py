@@ -62,6 +62,11 @@ PARAMS = [
     ),
     Param('rate', 'step rate 1/T (Hz) of simulated time', 0.01, 1000.0, read_only=True),
     Param(
+        'frame_prefix',
+        "prefix of every frame id (e.g. 'r1/' for a robot of a fleet: r1/odom, r1/base_link)",
+        read_only=True,
+    ),
+    Param(
         'cmd_vel_type',
         'auto: subscribe with the type of the first cmd_vel publisher; twist | stamped',
         choices=CMD_VEL_TYPES,
@@ -160,6 +165,12 @@ class SimNode(Node):
             self.destroy_node()  # a half-made node must not linger in the context
             raise
         self.mode: str = self.cfg['mode']
+        prefix = self.cfg['frame_prefix']
+        self.frames = {
+            'camera': prefix + conventions.CAMERA_FRAME,
+            'odom': prefix + conventions.ODOM_FRAME,
+            'base': prefix + conventions.BASE_FRAME,
+        }
         self.period_ns = round(1e9 / self.cfg['rate'])
         self.dt = self.period_ns * 1e-9
         self.t_ns = SIM_START_NS
@@ -419,7 +430,7 @@ class SimNode(Node):
         else:
             msg = PointStamped()
             msg.header.stamp = stamp
-            msg.header.frame_id = conventions.CAMERA_FRAME
+            msg.header.frame_id = self.frames['camera']
             msg.point.x, msg.point.y, msg.point.z = (float(c) for c in truth)
             self.pub_truth.publish(msg)
             if self.sim.feature_in_image():
@@ -433,7 +444,7 @@ class SimNode(Node):
         c = self.sim.camera
         K = c.K
         msg = CameraInfo()
-        msg.header.frame_id = conventions.CAMERA_FRAME
+        msg.header.frame_id = self.frames['camera']
         msg.width, msg.height = c.width, c.height
         msg.distortion_model = 'plumb_bob'
         msg.d = [0.0] * 5
@@ -448,7 +459,7 @@ class SimNode(Node):
         c = self.sim.camera
         msg = Image()
         msg.header.stamp = stamp
-        msg.header.frame_id = conventions.CAMERA_FRAME
+        msg.header.frame_id = self.frames['camera']
         msg.height, msg.width = c.height, c.width
         msg.encoding = c.encoding
         msg.is_bigendian = 0
@@ -461,8 +472,8 @@ class SimNode(Node):
         x, y, yaw = self.sim.odometry()
         msg = Odometry()
         msg.header.stamp = stamp
-        msg.header.frame_id = conventions.ODOM_FRAME
-        msg.child_frame_id = conventions.BASE_FRAME
+        msg.header.frame_id = self.frames['odom']
+        msg.child_frame_id = self.frames['base']
         msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
         q = conventions.quaternion_from_yaw(yaw)
         o = msg.pose.pose.orientation
