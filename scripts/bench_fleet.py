@@ -1,0 +1,132 @@
+#!/usr/bin/env python3
+"""How many robots one machine holds: ``run_demo.py --robots K`` in real time, K = 1, 2, 4, ...
+
+    bash scripts/env.sh python scripts/bench_fleet.py --robots 1 2 4 --seconds 30
+
+Each K runs the fleet with the simulators on the wall clock (``sim_node.mode: realtime``, 6.67
+Hz: one image per control period) for ``--seconds`` wall seconds after every node is up, then
+reads the bag: per robot the ``cmd_vel`` rate it kept (answers per second over its own run),
+the image-to-command latency (median, p99; tools/bag_io.latencies_ms) and the frames it lost.
+CPU: user + system seconds of run_demo and every node process (the recorder included), per
+robot and per wall second. Prints a table and writes JSON (``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ibvs_ilqg_ros.tools.bag_io import latencies_ms, load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+RATE_HZ = 1.0 / 0.15  # the controller's T
+
+
+def run_fleet(k: int, seconds: float, out: Path) -> dict:
+    """One fleet of k robots; the figures of each robot and the CPU of the whole run."""
+    cmd = [
+        sys.executable,
+        str(ROOT / 'scripts' / 'run_demo.py'),
+        '--robots',
+        str(k),
+        '--out',
+        str(out),
+        '--set',
+        'sim_node.mode=realtime',
+        '--no-stop-at-goal',
+        '--no-plots',
+        '--timeout',
+        str(seconds),
+        '--stall-timeout',
+        str(seconds),
+    ]
+    t0 = time.monotonic()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    text = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    wall = time.monotonic() - t0
+    summary = json.loads((out / 'summary.json').read_text())
+    robots = summary['robots'] if 'robots' in summary else {'': summary}
+    per = {}
+    for ns in robots:
+        run = load_run(out / 'bag', ns)
+        t = run.cmd[:, 0]
+        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else 0.0
+        img = run.image[:, 0]
+        img_rate = (len(img) - 1) / (img[-1] - img[0]) if len(img) > 1 else 0.0
+        lat = latencies_ms(run)
+        per[ns or 'r1'] = {
+            'cmd_hz': float(rate),
+            'image_hz': float(img_rate),
+            'answered': len(t) / max(len(img), 1),
+            'latency_ms_median': float(np.median(lat)) if len(lat) else None,
+            'latency_ms_p99': float(np.percentile(lat, 99)) if len(lat) else None,
+            'samples': int(len(lat)),
+        }
+    cpu = usage.ru_utime + usage.ru_stime
+    rates = [r['cmd_hz'] for r in per.values()]
+    p99 = [r['latency_ms_p99'] for r in per.values() if r['latency_ms_p99'] is not None]
+    return {
+        'robots': k,
+        'exit_code': proc.returncode,
+        'wall_s': wall,
+        'cpu_s': cpu,
+        'cpu_s_per_robot': cpu / k,
+        'cores_used': cpu / wall,
+        'cores_per_robot': cpu / wall / k,
+        'min_cmd_hz': min(rates),
+        'worst_latency_p99_ms': max(p99) if p99 else None,
+        'keeps_rate': bool(min(rates) >= 0.95 * RATE_HZ),
+        'per_robot': per,
+        'log_tail': text.splitlines()[-3:],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--robots', type=int, nargs='+', default=[1, 2, 4], metavar='K')
+    ap.add_argument('--seconds', type=float, default=30.0, help='wall seconds per fleet')
+    ap.add_argument('--out', default='out/bench_fleet', help='run folders')
+    ap.add_argument('--json', default=None, help='write the figures here')
+    args = ap.parse_args(argv)
+    rows = []
+    for k in args.robots:
+        row = run_fleet(k, args.seconds, Path(args.out) / f'k{k}')
+        rows.append(row)
+        print(
+            f'K={k:2d}  min cmd_vel {row["min_cmd_hz"]:5.2f} Hz (target {RATE_HZ:.2f})  '
+            f'worst p99 latency {row["worst_latency_p99_ms"] or float("nan"):7.1f} ms  '
+            f'CPU {row["cpu_s_per_robot"]:6.1f} s/robot = {row["cores_per_robot"]:.2f} '
+            f'cores/robot ({row["cores_used"]:.2f} cores in all)  '
+            f'{"keeps" if row["keeps_rate"] else "MISSES"} the rate',
+            flush=True,
+        )
+        for ns, r in row['per_robot'].items():
+            med = r['latency_ms_median']
+            print(
+                f'    {ns}: cmd_vel {r["cmd_hz"]:.2f} Hz, images {r["image_hz"]:.2f} Hz, '
+                f'answered {r["answered"]:.3f}, latency median '
+                f'{med if med is not None else float("nan"):.1f} ms p99 '
+                f'{r["latency_ms_p99"] or float("nan"):.1f} ms'
+            )
+    result = {
+        'machine': {'cpus': os.cpu_count(), 'python': platform.python_version()},
+        'seconds': args.seconds,
+        'fleets': rows,
+    }
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + '\n')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
