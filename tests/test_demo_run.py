@@ -234,3 +234,40 @@ def test_default_run_converges_as_the_issue_requires(tmp_path):
     assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
     assert s['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}
     assert _decode_with_mcap(out / 'bag') == {t: n for t, n in s['message_counts'].items() if n}
+
+
+def test_fleet_of_two_robots_converges_without_crosstalk(tmp_path):
+    """run_demo --robots 2: namespaces r1, r2, each its own clock and frames. Both robots run
+    the same scenario in lock-step, so without crosstalk their runs are the same to the bit."""
+    from rosbags.typesys import Stores, get_typestore
+
+    out = tmp_path / 'fleet'
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), '--out', str(out), '--robots', '2', '--no-plots'],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=400,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['fleet']['robots_converged'] == 2 and set(s['robots']) == {'r1', 'r2'}
+    held = [s['robots'][r]['goal_held'] for r in ('r1', 'r2')]
+    assert held[0]['step'] == held[1]['step'] and held[0]['error_px'] == held[1]['error_px']
+    for r, one in s['robots'].items():
+        assert one['converged'] and float(np.hypot(*one['final_error_px'])) < 1.0
+        assert one['final_error_deg'] < 0.5 and one['frame_prefix'] == f'{r}/'
+        counts = one['message_counts']
+        assert counts[f'/{r}/clock'] > 0 and counts[f'/{r}/cmd_vel'] > 0
+    assert '/clock' not in s['robots']['r1']['message_counts'], 'no shared clock'
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    frames = {}
+    with Reader(out / 'bag') as reader:
+        odom = [c for c in reader.connections if c.topic.endswith('/odom')]
+        for conn, _, raw in reader.messages(connections=odom):
+            m = ts.deserialize_cdr(raw, conn.msgtype)
+            frames[conn.topic] = (m.header.frame_id, m.child_frame_id)
+    assert frames == {
+        '/r1/odom': ('r1/odom', 'r1/base_link'),
+        '/r2/odom': ('r2/odom', 'r2/base_link'),
+    }
