@@ -5,7 +5,8 @@
 
 Each K runs the fleet with the simulators on the wall clock (``sim_node.mode: realtime``, 6.67
 Hz: one image per control period) for ``--seconds`` wall seconds after every node is up, then
-reads the bag: per robot the ``cmd_vel`` rate it kept (answers per second over its own run),
+reads the bag: per robot the ``cmd_vel`` and image rates over its steady window (from 2 s after
+its first command to its last), the share of images answered,
 the image-to-command latency (median, p99; tools/bag_io.latencies_ms) and the frames it lost.
 CPU: user + system seconds of run_demo and every node process (the recorder included), per
 robot and per wall second. Prints a table and writes JSON (``--json``).
@@ -59,15 +60,20 @@ def run_fleet(k: int, seconds: float, out: Path) -> dict:
     per = {}
     for ns in robots:
         run = load_run(out / 'bag', ns)
+        # the steady window: from 2 s after the robot's first command to its last (start-up,
+        # with its simulator frozen while the controller starts, left out)
         t = run.cmd[:, 0]
-        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else 0.0
+        lo, hi = (t[0] + 2.0, t[-1]) if len(t) > 1 else (0.0, 0.0)
+        span = max(hi - lo, 1e-9)
+        n_cmd = int(np.sum((t >= lo) & (t <= hi)))
         img = run.image[:, 0]
-        img_rate = (len(img) - 1) / (img[-1] - img[0]) if len(img) > 1 else 0.0
+        n_img = int(np.sum((img >= lo) & (img <= hi)))
+        rate, img_rate = n_cmd / span, n_img / span
         lat = latencies_ms(run)
         per[ns or 'r1'] = {
             'cmd_hz': float(rate),
             'image_hz': float(img_rate),
-            'answered': len(t) / max(len(img), 1),
+            'answered': n_cmd / max(n_img, 1),
             'latency_ms_median': float(np.median(lat)) if len(lat) else None,
             'latency_ms_p99': float(np.percentile(lat, 99)) if len(lat) else None,
             'samples': int(len(lat)),
