@@ -5,8 +5,9 @@
 
 Each K runs the fleet with the simulators on the wall clock (``sim_node.mode: realtime``, 6.67
 Hz: one image per control period) for ``--seconds`` wall seconds after every node is up, then
-reads the bag: per robot the ``cmd_vel`` and image rates over its steady window (from 2 s after
-its first command to its last), the share of images answered,
+reads the bag: per robot the ``cmd_vel`` and image rates over the window in which every robot
+runs (from 2 s after the last robot's first command to the first robot's last), the share of
+images answered,
 the image-to-command latency (median, p99; tools/bag_io.latencies_ms) and the frames it lost.
 CPU: user + system seconds of run_demo and every node process (the recorder included), per
 robot and per wall second. Prints a table and writes JSON (``--json``).
@@ -31,8 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RATE_HZ = 1.0 / 0.15  # the controller's T
 
 
-def run_fleet(k: int, seconds: float, out: Path) -> dict:
+def run_fleet(k: int, seconds: float, out: Path, startup_s: float) -> dict:
     """One fleet of k robots; the figures of each robot and the CPU of the whole run."""
+    timeout = seconds + startup_s * k  # the robots start one after the other
     cmd = [
         sys.executable,
         str(ROOT / 'scripts' / 'run_demo.py'),
@@ -45,9 +47,9 @@ def run_fleet(k: int, seconds: float, out: Path) -> dict:
         '--no-stop-at-goal',
         '--no-plots',
         '--timeout',
-        str(seconds),
+        str(timeout),
         '--stall-timeout',
-        str(seconds),
+        str(timeout),
     ]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -57,16 +59,16 @@ def run_fleet(k: int, seconds: float, out: Path) -> dict:
     wall = time.monotonic() - t0
     summary = json.loads((out / 'summary.json').read_text())
     robots = summary['robots'] if 'robots' in summary else {'': summary}
+    runs = {ns: load_run(out / 'bag', ns) for ns in robots}
+    # the common steady window: from 2 s after the last robot's first command to the first
+    # robot's last (start-up, each simulator frozen while its controller starts, left out)
+    lo = max(r.cmd[0, 0] for r in runs.values() if len(r.cmd)) + 2.0
+    hi = min(r.cmd[-1, 0] for r in runs.values() if len(r.cmd))
+    span = max(hi - lo, 1e-9)
     per = {}
-    for ns in robots:
-        run = load_run(out / 'bag', ns)
-        # the steady window: from 2 s after the robot's first command to its last (start-up,
-        # with its simulator frozen while the controller starts, left out)
-        t = run.cmd[:, 0]
-        lo, hi = (t[0] + 2.0, t[-1]) if len(t) > 1 else (0.0, 0.0)
-        span = max(hi - lo, 1e-9)
+    for ns, run in runs.items():
+        t, img = run.cmd[:, 0], run.image[:, 0]
         n_cmd = int(np.sum((t >= lo) & (t <= hi)))
-        img = run.image[:, 0]
         n_img = int(np.sum((img >= lo) & (img <= hi)))
         rate, img_rate = n_cmd / span, n_img / span
         lat = latencies_ms(run)
@@ -83,6 +85,7 @@ def run_fleet(k: int, seconds: float, out: Path) -> dict:
     p99 = [r['latency_ms_p99'] for r in per.values() if r['latency_ms_p99'] is not None]
     return {
         'robots': k,
+        'window_s': span,
         'exit_code': proc.returncode,
         'wall_s': wall,
         'cpu_s': cpu,
@@ -100,20 +103,26 @@ def run_fleet(k: int, seconds: float, out: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ap.add_argument('--robots', type=int, nargs='+', default=[1, 2, 4], metavar='K')
-    ap.add_argument('--seconds', type=float, default=30.0, help='wall seconds per fleet')
+    ap.add_argument(
+        '--seconds', type=float, default=30.0, help='wall seconds with every robot running'
+    )
+    ap.add_argument(
+        '--startup', type=float, default=12.0, help='wall seconds allowed per robot to start'
+    )
     ap.add_argument('--out', default='out/bench_fleet', help='run folders')
     ap.add_argument('--json', default=None, help='write the figures here')
     args = ap.parse_args(argv)
     rows = []
     for k in args.robots:
-        row = run_fleet(k, args.seconds, Path(args.out) / f'k{k}')
+        row = run_fleet(k, args.seconds, Path(args.out) / f'k{k}', args.startup)
         rows.append(row)
         print(
             f'K={k:2d}  min cmd_vel {row["min_cmd_hz"]:5.2f} Hz (target {RATE_HZ:.2f})  '
             f'worst p99 latency {row["worst_latency_p99_ms"] or float("nan"):7.1f} ms  '
             f'CPU {row["cpu_s_per_robot"]:6.1f} s/robot = {row["cores_per_robot"]:.2f} '
             f'cores/robot ({row["cores_used"]:.2f} cores in all)  '
-            f'{"keeps" if row["keeps_rate"] else "MISSES"} the rate',
+            f'{"keeps" if row["keeps_rate"] else "MISSES"} the rate '
+            f'(window {row["window_s"]:.0f} s)',
             flush=True,
         )
         for ns, r in row['per_robot'].items():
