@@ -445,7 +445,8 @@ class Monitor:
             return f'{self.namespace}: -'
         d = dict(zip(conventions.ERROR_FIELDS, e, strict=True))
         px = math.hypot(d['ex_px'], d['ey_px'])
-        return f'{self.namespace}: t={t:5.1f} {px:7.2f} px {math.degrees(abs(d["etheta"])):5.2f} deg'
+        deg = math.degrees(abs(d['etheta']))
+        return f'{self.namespace}: t={t:5.1f} {px:7.2f} px {deg:5.2f} deg'
 
     def nodes_missing(self, names: Iterable[str], namespace: str = '') -> list[str]:
         """The names among ``names`` not yet in the ROS graph."""
