@@ -28,15 +28,21 @@ def _program(ignore: str) -> list[str]:
     return [sys.executable, '-c', code]
 
 
+def wait_ready(p: NodeProcess, timeout: float = 10.0) -> None:
+    """Until the program printed ``ready`` (its signal dispositions are in place)."""
+    end = time.monotonic() + timeout
+    while '\nready\n' not in p.log_path.read_text() and time.monotonic() < end:
+        assert not p.crashed(), p.log_path.read_text()
+        time.sleep(0.02)  # polling a log file: no event to wait on
+    assert '\nready\n' in p.log_path.read_text(), p.log_path.read_text()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(('ignore', 'rc'), [('', -2), ('SIGINT', -15), ('SIGINT SIGTERM', -9)])
 def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(ignore))
     p = NodeProcess(SPEC, [], tmp_path, Console())
-    end = time.monotonic() + 10
-    while '\nready\n' not in p.log_path.read_text() and time.monotonic() < end:
-        time.sleep(0.02)
-    assert not p.crashed()
+    wait_ready(p)
     t0 = time.monotonic()
     assert p.wait_stopped(grace_s=0.3, term_s=0.3) == rc
     assert time.monotonic() - t0 < 5
@@ -61,7 +67,7 @@ def test_exit_without_being_asked_is_a_crash(monkeypatch, tmp_path):
 def test_paused_process_still_stops(monkeypatch, tmp_path):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(''))
     p = NodeProcess(SPEC, [], tmp_path, Console())
-    time.sleep(0.3)
+    wait_ready(p)  # its signal handlers are set: the SIGINT after SIGCONT is the one that stops it
     p.pause()
     assert p.wait_stopped(grace_s=2.0, term_s=1.0) == -2  # SIGCONT before the SIGINT
 

@@ -14,7 +14,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -89,20 +88,32 @@ def test_ament_index_finds_the_venv_install(pkg):
 
 @pytest.mark.slow
 @pytest.mark.parametrize(('pkg', 'exe'), ALL_EXES)
-def test_executable_starts_and_stops_cleanly_on_sigint(pkg, exe, tmp_path):
-    """``<prefix>/lib/<pkg>/<exe>`` (what ros2 run starts) runs and exits 0 on SIGINT."""
+def test_executable_starts_and_stops_cleanly_on_sigint(pkg, exe, tmp_path, rclpy_context):
+    """``<prefix>/lib/<pkg>/<exe>`` (what ros2 run starts) runs, joins the ROS graph and exits
+    0 on SIGINT."""
+    import rclpy
     from ament_index_python.packages import get_package_prefix
+    from ros_harness import Rig
 
     path = Path(get_package_prefix(pkg)) / 'lib' / pkg / exe
     log = tmp_path / 'out.log'
+    probe = Rig(rclpy_context, rclpy.create_node('packaging_probe', context=rclpy_context))
     with log.open('w') as out:
         proc = subprocess.Popen([str(path)], stdout=out, stderr=subprocess.STDOUT)
         try:
-            time.sleep(4.0)
-            assert proc.poll() is None, f'{exe} exited early:\n{log.read_text()}'
+            up = probe.spin_until(
+                lambda: (
+                    proc.poll() is not None
+                    or (exe, '/') in probe.nodes[0].get_node_names_and_namespaces()
+                ),
+                30.0,
+                period=0.05,
+            )
+            assert up and proc.poll() is None, f'{exe} exited early:\n{log.read_text()}'
             proc.send_signal(signal.SIGINT)
             rc = proc.wait(timeout=15)
         finally:
+            probe.close()
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
