@@ -24,7 +24,6 @@ from sensor_msgs.msg import CameraInfo
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
 
-pytestmark = pytest.mark.slow  # processes: the executables under signals
 
 BIN = Path(sys.prefix) / 'bin'
 
@@ -82,6 +81,7 @@ def kill(*procs: subprocess.Popen) -> None:
             p.communicate()
 
 
+@pytest.mark.slow  # processes: the executables under signals
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
 def test_controller_stops_cleanly_mid_solve(io, sig):
     """Long solves (N = 100, the largest) on a stream of features: the signal lands while the
@@ -117,6 +117,7 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
     assert_clean(proc, out, 'controller_node')
 
 
+@pytest.mark.slow  # processes: the executables under signals
 def test_perception_and_sim_stop_cleanly_under_a_flood_of_images(io):
     """Simulators as fast as they go (simtime, speed 0) feed perception; each node is stopped
     while images, /clock and features are in flight. The old race hit about one run in four
