@@ -24,7 +24,6 @@ from sensor_msgs.msg import CameraInfo
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import StopSignals
 
-
 BIN = Path(sys.prefix) / 'bin'
 
 
