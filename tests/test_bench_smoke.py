@@ -78,6 +78,7 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
     assert '<!-- solver:begin -->' in text and '| 20 | ilqg_box |' in text
 
 
+@pytest.mark.slow
 def test_bench_closed_loop_quick_json(tmp_path: Path) -> None:
     out = tmp_path / 'cl.json'
     proc = subprocess.run(

@@ -303,3 +303,41 @@ def test_no_tracker_vocabulary_nor_outside_paths():
     ]
     assert bad == []
     assert TRACKER.search('as_the_' + 'issue_requires') and TRACKER.search('Issue ' + '4 says')
+
+
+# One fast test starts a process on purpose: the rclpy-free import needs a fresh interpreter.
+FAST_PROCESS_TESTS = {('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy')}
+
+
+def _is_slow_mark(node: ast.expr) -> bool:
+    return 'mark.slow' in ast.unparse(node)
+
+
+def test_every_test_that_starts_a_process_is_in_the_slow_tier():
+    """A test naming ``subprocess``/``NodeProcess`` in its body carries ``@pytest.mark.slow``
+    (or its module's ``pytestmark`` does), so the fast tier stays in-process."""
+    bad, seen = [], 0
+    for path in sorted(TESTS.glob('test_*.py')):
+        tree = ast.parse(path.read_text())
+        module_slow = any(
+            isinstance(n, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == 'pytestmark' for t in n.targets)
+            and _is_slow_mark(n.value)
+            for n in tree.body
+        )
+        for fn in tree.body:
+            if not (isinstance(fn, ast.FunctionDef) and fn.name.startswith('test_')):
+                continue
+            names = {
+                n.id if isinstance(n, ast.Name) else n.attr
+                for n in ast.walk(fn)
+                if isinstance(n, ast.Name | ast.Attribute)
+            }
+            if not names & {'subprocess', 'Popen', 'NodeProcess'}:
+                continue
+            seen += 1
+            slow = module_slow or any(_is_slow_mark(d) for d in fn.decorator_list)
+            if not slow and (path.name, fn.name) not in FAST_PROCESS_TESTS:
+                bad.append(f'{path.name}::{fn.name}')
+    assert seen > 10  # the check sees the process tests (it can fail)
+    assert bad == []
