@@ -8,14 +8,21 @@ rejects an out-of-range runtime change with a reason.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import yaml
 from ament_index_python.packages import get_package_share_directory
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from ibvs_ilqg_ros.common.text import plain
 
@@ -103,3 +110,59 @@ def checked_changes(specs: dict[str, Param], params: list[Any]) -> dict[str, Any
             check(specs[p.name], p.value)
             changes[p.name] = p.value
     return changes
+
+
+Validate = Callable[[dict[str, Any], set[str]], None]
+Apply = Callable[[dict[str, Any], set[str]], None]
+
+
+def watch_parameters(
+    node: Node,
+    specs: Mapping[str, Param],
+    current: Callable[[], dict[str, Any]],
+    validate: Validate,
+    apply: Apply,
+) -> None:
+    """The one way the project's nodes take runtime parameter changes.
+
+    On set, before anything changes: each changed parameter of ``specs`` is checked on its own
+    (range, choices, not read-only: :func:`check`), then ``validate(values, changed)`` sees the
+    node's ``current()`` values with the whole change applied and raises ValueError to refuse it
+    (the reason goes back to the caller, e.g. ``ros2 param set``). Only after every on-set
+    callback accepted, ``apply(values, changed)`` takes the change over (rclpy's post-set
+    callback), so a change refused elsewhere is never half applied. ``changed`` holds the names
+    set; names outside ``specs`` that ``current()`` holds (e.g. ``use_sim_time``) are passed
+    through unchecked.
+    """
+
+    def merged(params: list[Parameter]) -> tuple[dict[str, Any], set[str]]:
+        values = current()
+        changed = set()
+        for p in params:
+            spec = specs.get(p.name)
+            if spec is not None:
+                if spec.read_only and p.value != values.get(p.name):
+                    raise ValueError(f'parameter {p.name!r} is read-only at run time')
+                check(spec, p.value)
+            elif p.name not in values:
+                continue
+            values[p.name] = p.value
+            changed.add(p.name)
+        return values, changed
+
+    def on_set(params: list[Parameter]) -> SetParametersResult:
+        try:
+            values, changed = merged(params)
+            if changed:
+                validate(values, changed)
+        except (ValueError, KeyError, TypeError) as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
+
+    def post_set(params: list[Parameter]) -> None:
+        values, changed = merged(params)
+        if changed:
+            apply(values, changed)
+
+    node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)

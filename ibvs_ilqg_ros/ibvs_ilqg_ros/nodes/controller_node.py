@@ -19,11 +19,9 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Twist
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -58,7 +56,7 @@ from ibvs_ilqg_ros.core.supervisor import (
 )
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 
 NODE_NAME = 'controller_node'
 WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
@@ -379,7 +377,7 @@ class ControllerNode(Node):
             self._on_watchdog,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(self, _SPECS, self._current_values, self._check_change, self._take_change)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -505,21 +503,24 @@ class ControllerNode(Node):
             self._want_check = True
             self._lock.notify_all()
 
-    def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
-        """Validate a change as a whole (ranges, then the core config); reject with the reason."""
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def _current_values(self) -> dict[str, Any]:
         with self._lock:
-            values, camera = dict(self._values), self._camera
-        try:
-            values.update(checked_changes(_SPECS, params))
-            check_input_bounds(values)
-            feature_filter(values, build_config(values, self._defaults, camera))
-            goal_tolerance(values)
-        except ValueError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return dict(self._values)
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """A change as a whole: the core config, the filter and the goal test it builds."""
+        with self._lock:
+            camera = self._camera
+        check_input_bounds(values)
+        feature_filter(values, build_config(values, self._defaults, camera))
+        goal_tolerance(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """The worker rebuilds the config before its next solve."""
         with self._lock:
             self._values = values
             self._config_dirty = True
-        return SetParametersResult(successful=True)
 
     # --- the worker: one cycle per wake-up, always on the latest input ---
     def _run(self) -> None:

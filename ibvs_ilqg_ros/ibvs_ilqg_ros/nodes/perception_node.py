@@ -13,12 +13,12 @@ import math
 import sys
 import time
 from collections import deque
+from typing import Any
 
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -29,7 +29,7 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -97,7 +97,13 @@ class PerceptionNode(Node):
             self.destroy_node()
             raise
         self.tracker = FeatureTracker(config)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(
+            self,
+            _SPECS,
+            lambda: self._values(DETECTOR_PARAMS + NODE_PARAMS),
+            self._check_change,
+            self._take_change,
+        )
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
         self._warnings = WarnThrottle(
@@ -195,17 +201,18 @@ class PerceptionNode(Node):
     def _values(self, params: list[Param]) -> dict:
         return {p.name: self._param(p.name) for p in params}
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Runtime changes: each value checked, then the detector settings as a whole."""
-        values = self._values(DETECTOR_PARAMS)
-        try:
-            values.update(checked_changes(_SPECS, params))
-            config = DetectorConfig.from_dict(values)
-        except (ValueError, KeyError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self.tracker.config = config
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    @staticmethod
+    def _detector_config(values: dict[str, Any]) -> DetectorConfig:
+        return DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked; here the detector settings as a whole."""
+        self._detector_config(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        self.tracker.config = self._detector_config(values)
         self.tracker.reset()
-        return SetParametersResult(successful=True)
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""

@@ -23,17 +23,15 @@ from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
 
@@ -202,8 +200,13 @@ class SimNode(Node):
             self.get_logger().info(
                 'lockstep: waiting for an image subscriber and a cmd_vel publisher'
             )
-        self.add_on_set_parameters_callback(self.on_set_parameters)
-        self.add_post_set_parameters_callback(self.after_set_parameters)
+        watch_parameters(
+            self,
+            BY_NAME,
+            lambda: {**self.cfg, 'use_sim_time': self.get_parameter('use_sim_time').value},
+            self.check_change,
+            self.take_change,
+        )
         x, z, th = self.sim.pose.X, self.sim.pose.Z, self.sim.pose.theta
         self.get_logger().info(
             f'{self.mode} at {self.cfg["rate"]:.4g} Hz, start pose (X, Z, theta) = '
@@ -451,38 +454,21 @@ class SimNode(Node):
         self.pub_diag.publish(arr)
 
     # --- parameters ---------------------------------------------------------------------
-    def on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """Refuse read-only, out-of-range or invalid runtime changes, with a reason."""
-        for prm in params:
-            p = BY_NAME.get(prm.name)
-            if prm.name == 'use_sim_time' and prm.value and self.mode == 'realtime':
-                return SetParametersResult(
-                    successful=False, reason="mode 'realtime' steps on the wall clock"
-                )
-            if p is None:
-                continue  # other rclpy parameters
-            if p.read_only:
-                return SetParametersResult(
-                    successful=False, reason=f'parameter {p.name!r} is read-only at run time'
-                )
-            try:
-                check(p, prm.value)
-            except ValueError as e:
-                return SetParametersResult(successful=False, reason=str(e))
-        return SetParametersResult(successful=True)
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked (range, read-only); here what only the node knows."""
+        if values['use_sim_time'] and self.mode == 'realtime':
+            raise ValueError("mode 'realtime' steps on the wall clock: use_sim_time must be false")
 
-    def after_set_parameters(self, params: list[Parameter]) -> None:
+    def take_change(self, values: dict[str, Any], changed: set[str]) -> None:
         """Apply accepted runtime changes."""
-        for prm in params:
-            if prm.name in BY_NAME:
-                self.cfg[prm.name] = prm.value
+        self.cfg.update({k: v for k, v in values.items() if k in BY_NAME})
         self.sim.limits = self.filter.limits = limits_from(self.cfg)
         self.filter.timeout = self.cfg['cmd_timeout']
         apply_camera_settings(self.sim.camera, self.cfg)
-        names = {prm.name for prm in params}
-        if 'speed' in names and self.mode == 'simtime':
+        if 'speed' in changed and self.mode == 'simtime':
             self.make_simtime_timer()
-        if 'lockstep_timeout' in names and self.mode == 'lockstep':
+        if 'lockstep_timeout' in changed and self.mode == 'lockstep':
             self.make_timeout_timer()
 
 
