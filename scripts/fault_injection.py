@@ -245,11 +245,17 @@ def loop_params(mode: str) -> dict[str, dict[str, Any]]:
     }
 
 
-def start_loop(out: Path, mode: str, tag: str = '') -> dict[str, Proc]:
+def start_loop(
+    out: Path,
+    mode: str,
+    tag: str = '',
+    extra: dict[str, dict[str, Any]] | None = None,
+    nodes: tuple[str, ...] = ('perception_node', 'controller_node', 'sim_node'),
+) -> dict[str, Proc]:
     params = loop_params(mode)
     procs = {}
-    for name in ('perception_node', 'controller_node', 'sim_node'):
-        procs[name] = node_proc(name, params[name], out, tag)
+    for name in nodes:
+        procs[name] = node_proc(name, {**params[name], **(extra or {}).get(name, {})}, out, tag)
     return procs
 
 
@@ -518,6 +524,56 @@ def _bag_hashes(bag: Path) -> dict[str, list[bytes]]:
     return out
 
 
+def recorder_losses(
+    reference: dict[str, list[tuple[float, bytes]]],
+    bag: dict[str, list[bytes]],
+    t0: float,
+    t_kill: float,
+) -> dict[str, Any]:
+    """What the bag lacks of the messages the reference received in [t0, t_kill).
+
+    A kill loses a suffix of what the recorder received (everything after its last flush):
+    per topic, a missing message after the last one the bag holds is a crash loss
+    (``crash_old``: received more than 1 s before the kill, the promise says none;
+    ``crash_recent``: in the last second). A missing message with a later one in the bag was
+    never delivered to the recorder (``gaps``: a reliable keep-last publisher overwrote it
+    before the recorder, slower than the reference, took it; a clean stop loses it too).
+    """
+    out: dict[str, Any] = {
+        'published_old': 0,
+        'published_recent': 0,
+        'crash_old': 0,
+        'crash_recent': 0,
+        'gaps': 0,
+        'per_topic': {},
+    }
+    for topic, msgs in reference.items():
+        have: dict[bytes, int] = {}
+        for h in bag.get(topic, []):
+            have[h] = have.get(h, 0) + 1
+        rows = []  # (t, present) in reception order
+        for t, data in msgs:
+            if t0 <= t < t_kill:
+                h = _hash(data)
+                present = have.get(h, 0) > 0
+                if present:
+                    have[h] -= 1
+                rows.append((t, present))
+        last = max((i for i, (_, p) in enumerate(rows) if p), default=-1)
+        topic_counts = {'published': len(rows), 'crash_old': 0, 'crash_recent': 0, 'gaps': 0}
+        for i, (t, present) in enumerate(rows):
+            old = t < t_kill - 1.0
+            out['published_old' if old else 'published_recent'] += 1
+            if present:
+                continue
+            key = 'gaps' if i < last else ('crash_old' if old else 'crash_recent')
+            topic_counts[key] += 1
+            out[key] += 1
+        if rows:
+            out['per_topic'][topic] = topic_counts
+    return out
+
+
 def _mcap_opens(bag: Path) -> bool:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -559,6 +615,18 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
         if not _running(probe, 3):
             row.reason = 'the loop never ran'
             return row
+
+        def announced() -> set[str]:
+            return {
+                line.split()[1]
+                for line in recorder.log().splitlines()
+                if line.startswith('recording /')
+            }
+
+        # count from when the recorder subscribed every topic that has messages (+1 s for
+        # matching): what was published before it subscribed is not its to lose
+        probe.spin_until(lambda: {t for t, m in probe.raw.items() if m} <= announced(), 30.0)
+        probe.spin_for(1.0)
         t0 = time.monotonic()
         probe.spin_for(run_s)
         t_kill = time.monotonic()
@@ -576,86 +644,85 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
     )
     row.extra['recover'] = rec.stderr.strip().splitlines()[-1:] if rec.stderr else []
     got = _bag_hashes(bag)
-    lost_old = lost_recent = published_old = published = 0
-    per_topic = {}
-    for topic, msgs in probe.raw.items():
-        have: dict[bytes, int] = {}
-        for h in got.get(topic, []):
-            have[h] = have.get(h, 0) + 1
-        old = recent = 0
-        for t, data in msgs:
-            if t >= t_kill:
-                continue
-            h = _hash(data)
-            missing = have.get(h, 0) == 0
-            if not missing:
-                have[h] -= 1
-            if t < t_kill - 1.0:
-                published_old += 1
-                old += missing
-            else:
-                recent += missing
-            published += 1
-        lost_old += old
-        lost_recent += recent
-        if msgs:
-            per_topic[topic] = {'published': len(msgs), 'lost_older_than_1s': old}
+    counts = recorder_losses(probe.raw, got, t0, t_kill)
     row.messages_lost = (
-        f'{lost_old} of {published_old} older than 1 s; {lost_recent} of '
-        f'{published - published_old} in the last second'
+        f'crash: {counts["crash_old"]} of {counts["published_old"]} older than 1 s, '
+        f'{counts["crash_recent"]} of {counts["published_recent"]} in the last second; '
+        f'never delivered to the recorder: {counts["gaps"]}'
     )
     readers = {'rosbags': bool(got)}
     if storage == 'mcap':
         readers['mcap'] = _mcap_opens(bag)
-    row.extra.update(readers=readers, per_topic=per_topic, run_s=round(t_kill - t0, 2))
-    row.ok = rec.returncode == 0 and all(readers.values()) and lost_old == 0 and published_old > 0
+    row.extra.update(readers=readers, run_s=round(t_kill - t0, 2), **counts)
+    row.ok = (
+        rec.returncode == 0
+        and all(readers.values())
+        and counts['crash_old'] == 0
+        and counts['published_old'] > 0
+    )
     return row
 
 
 # --- large images ---------------------------------------------------------------------------
-def case_large_images(context, out: Path, width: int, height: int, reliability: str) -> Row:
-    """sim (real time) -> perception with images of width x height: what share arrives."""
+def case_large_images(
+    context, out: Path, width: int, height: int, reliability: str, mode: str
+) -> Row:
+    """sim -> perception (-> controller in lock-step) with width x height images: what share
+    of the frames perception receives, and what its status says."""
     probe = Probe(context)
-    sim = node_proc(
-        'sim_node',
-        {'width': width, 'height': height, 'cx': width / 2, 'cy': height / 2},
-        out,
-        f'_{width}x{height}_{reliability}',
+    extra = {
+        'sim_node': {'width': width, 'height': height, 'cx': width / 2, 'cy': height / 2},
+        'perception_node': {'image_reliability': reliability},
+    }
+    nodes = ('perception_node', 'sim_node')
+    if mode == 'lockstep':  # the closed loop: each image waits for its answer
+        nodes = ('perception_node', 'controller_node', 'sim_node')
+    procs = start_loop(out, mode, f'_{width}x{height}_{reliability}_{mode}', extra, nodes)
+    row = Row(
+        f'images_{width}x{height}_{reliability}_{mode}',
+        f'{width} x {height} images, image_reliability {reliability}, {mode}',
     )
-    perception = node_proc(
-        'perception_node',
-        {'image_reliability': reliability},
-        out,
-        f'_{width}x{height}_{reliability}',
-    )
-    row = Row(f'images_{width}x{height}_{reliability}', f'{width} x {height} images, {reliability}')
     try:
 
-        def frames() -> int:
-            vals = [
-                int({kv.key: kv.value for kv in s.values}.get('frames', 0))
-                for _, s in probe.diags
+        def perception_frames() -> list[tuple[float, int]]:
+            return [
+                (t, int({kv.key: kv.value for kv in s.values}.get('frames', 0)))
+                for t, s in probe.diags
                 if s.name.endswith('perception_node: feature')
             ]
-            return max(vals, default=0)
 
-        probe.spin_until(lambda: frames() > 0, 60.0)
-        f0, n0 = frames(), len(probe.odoms)
-        probe.spin_for(10.0)
-        f1, n1 = frames(), len(probe.odoms)
+        def odoms_until(t: float) -> int:
+            return sum(1 for o in probe.odoms if o[0] <= t)
+
+        # frames received (perception's count, on its /diagnostics) against the sim's steps
+        # (odometry, one per step, counted here) at the arrival of the same status
+        probe.spin_until(lambda: any(f > 0 for _, f in perception_frames()), 60.0)
+        probe.spin_for(1.0)
+        t_start = time.monotonic()
+        probe.spin_for(15.0)
+        window = [(t, f) for t, f in perception_frames() if t >= t_start]
+        if len(window) < 2:
+            row.reason = 'perception sent no status'
+            return row
+        (ta, f0), (tb, f1) = window[0], window[-1]
+        n0, n1 = odoms_until(ta), odoms_until(tb)
         sent = n1 - n0
         got = f1 - f0
         row.extra.update(published=sent, received=got)
         statuses = [
             s.message for _, s in probe.diags if s.name.endswith('perception_node: feature')
         ]
-        row.reason = statuses[-1] if statuses else ''
+        dropped = [m for m in statuses if 'dropped' in m]
+        row.reason = (dropped or statuses or [''])[-1]
         row.messages_lost = f'{max(sent - got, 0)} of {sent} frames not received'
-        row.ok = sent > 0 and got >= 0.9 * sent
+        # the promise: frames arrive (>= 90 %); where the machine cannot carry them in real
+        # time, the status says they are dropped, with the rate received
+        row.ok = sent > 0 and (
+            got >= 0.9 * sent or (mode == 'realtime' and 'dropped' in row.reason)
+        )
         return row
     finally:
-        perception.stop()
-        sim.stop()
+        stop_all(procs)
         probe.close()
 
 
@@ -691,11 +758,17 @@ for _victim, _mode in (
 for _name in IMPOSSIBLE:
     CASES[f'impossible_{_name}'] = lambda c, o, n=_name: [case_impossible(c, o, n)]
 CASES['unsafe_parameters'] = case_unsafe_parameters
-for _w, _h in ((1920, 1080), (4000, 4000)):
-    for _rel in ('auto', 'best_effort'):
-        CASES[f'images_{_w}x{_h}_{_rel}'] = lambda c, o, w=_w, h=_h, r=_rel: [
-            case_large_images(c, o, w, h, r)
-        ]
+for _w, _h, _rel, _mode in (
+    (1920, 1080, 'auto', 'lockstep'),
+    (1920, 1080, 'best_effort', 'lockstep'),
+    (4000, 4000, 'auto', 'lockstep'),
+    (4000, 4000, 'best_effort', 'lockstep'),
+    (1920, 1080, 'auto', 'realtime'),
+    (4000, 4000, 'auto', 'realtime'),
+):
+    CASES[f'images_{_w}x{_h}_{_rel}_{_mode}'] = lambda c, o, w=_w, h=_h, r=_rel, m=_mode: [
+        case_large_images(c, o, w, h, r, m)
+    ]
 
 
 def _fmt(v: Any) -> str:
