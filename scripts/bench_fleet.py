@@ -57,6 +57,10 @@ def run_fleet(k: int, seconds: float, out: Path, startup_s: float) -> dict:
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.monotonic() - t0
+    if not (out / 'summary.json').is_file():
+        raise RuntimeError(
+            f'run_demo --robots {k} wrote no summary (exit {proc.returncode}):\n{text[-2000:]}'
+        )
     summary = json.loads((out / 'summary.json').read_text())
     robots = summary['robots'] if 'robots' in summary else {'': summary}
     runs = {ns: load_run(out / 'bag', ns) for ns in robots}

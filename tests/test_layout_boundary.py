@@ -274,3 +274,70 @@ def test_every_cited_repository_path_exists():
             if not (REPO / path).exists() and not (in_pkg and in_pkg.exists()):
                 bad.append(f'{p.relative_to(REPO)}: {path}')
     assert bad == []
+
+
+# A reference names a file of the repository or an equation of the paper, never a tracker's
+# numbered tickets or its wording, nor a path outside the repository. The patterns are built
+# from pieces so that this file does not match itself.
+TRACKER = re.compile(
+    '|'.join(
+        (
+            r'(?<![a-z])issues?[ _#]*\d+',
+            r'(?<![a-z])the[ _]' + 'issue',
+            r'(?<![a-z])must[ _]' + 'show',
+            r'\bSPEC \d',
+            r'\.\./' + 'shared',
+            '/work/' + 'shared',
+        )
+    ),
+    re.I,
+)
+
+
+def test_no_tracker_vocabulary_nor_outside_paths():
+    bad = [
+        f'{p.relative_to(REPO)}:{i}: {line.strip()[:80]}'
+        for p in tracked_text_files()
+        for i, line in enumerate(p.read_text(errors='replace').splitlines(), 1)
+        if TRACKER.search(line)
+    ]
+    assert bad == []
+    assert TRACKER.search('as_the_' + 'issue_requires') and TRACKER.search('Issue ' + '4 says')
+
+
+# One fast test starts a process on purpose: the rclpy-free import needs a fresh interpreter.
+FAST_PROCESS_TESTS = {('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy')}
+
+
+def _is_slow_mark(node: ast.expr) -> bool:
+    return 'mark.slow' in ast.unparse(node)
+
+
+def test_every_test_that_starts_a_process_is_in_the_slow_tier():
+    """A test naming ``subprocess``/``NodeProcess`` in its body carries ``@pytest.mark.slow``
+    (or its module's ``pytestmark`` does), so the fast tier stays in-process."""
+    bad, seen = [], 0
+    for path in sorted(TESTS.glob('test_*.py')):
+        tree = ast.parse(path.read_text())
+        module_slow = any(
+            isinstance(n, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == 'pytestmark' for t in n.targets)
+            and _is_slow_mark(n.value)
+            for n in tree.body
+        )
+        for fn in tree.body:
+            if not (isinstance(fn, ast.FunctionDef) and fn.name.startswith('test_')):
+                continue
+            names = {
+                n.id if isinstance(n, ast.Name) else n.attr
+                for n in ast.walk(fn)
+                if isinstance(n, ast.Name | ast.Attribute)
+            }
+            if not names & {'subprocess', 'Popen', 'NodeProcess'}:
+                continue
+            seen += 1
+            slow = module_slow or any(_is_slow_mark(d) for d in fn.decorator_list)
+            if not slow and (path.name, fn.name) not in FAST_PROCESS_TESTS:
+                bad.append(f'{path.name}::{fn.name}')
+    assert seen > 10  # the check sees the process tests (it can fail)
+    assert bad == []

@@ -7,8 +7,8 @@ controller_node:
     # --- the iLQG-NMPC core (docs/spec.md §2-6) ---
     mode: robust               # robust (the default: feature kept in view) | paper.
                                # mode writes its preset (core/config.py MODE_PRESETS) into
-                               # constraints, WN, max_iterations, second_guess, al_iterations
-                               # and step_iterations, which are therefore not written here;
+                               # constraints, WN, max_iterations, second_guess, step_iterations
+                               # and step_time_budget, which are therefore not written here;
                                # ros2 param get shows them. An explicit value (params file, -p,
                                # a set after mode) wins.
     N: 20                      # prediction steps (1..100)
@@ -41,13 +41,12 @@ controller_node:
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
+    al_iterations: 20          # robust: outer (multiplier) iterations per control step
     al_tol_px: 0.5             # robust: excess (px) below which the exact projection takes over
     # robust only (paper mode never reads them):
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
-    step_time_budget: 0.0      # robust: wall-time budget of a step (s, 0: none; on a robot
-                               # e.g. 0.1: the best feasible plan so far is used)
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: 0.5        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---

@@ -11,6 +11,7 @@ by :mod:`ibvs_ilqg_ros.core.supervisor`; the node only moves data between ROS an
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -18,13 +19,10 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -63,16 +61,18 @@ from ibvs_ilqg_ros.core.supervisor import (
     safe_command,
     wall_input_problem,
 )
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import (
     Param,
     Switch,
-    checked_changes,
     declare,
     load_defaults,
+    watch_parameters,
 )
 
 NODE_NAME = 'controller_node'
+WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
 # "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
 # took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
@@ -356,6 +356,7 @@ class ControllerNode(Node):
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
         self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
+        self._warnings = WarnThrottle(lambda: self.get_logger(), WARN_PERIOD_S)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -404,7 +405,7 @@ class ControllerNode(Node):
             self._on_watchdog,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(self, _SPECS, self._current_values, self._check_change, self._take_change)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -530,21 +531,24 @@ class ControllerNode(Node):
             self._want_check = True
             self._lock.notify_all()
 
-    def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
-        """Validate a change as a whole (ranges, then the core config); reject with the reason."""
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def _current_values(self) -> dict[str, Any]:
         with self._lock:
-            values, camera = dict(self._values), self._camera
-        try:
-            values.update(checked_changes(_SPECS, params, values))
-            check_input_bounds(values)
-            feature_filter(values, build_config(values, camera))
-            goal_tolerance(values)
-        except ValueError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return dict(self._values)
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """A change as a whole: the core config, the filter and the goal test it builds."""
+        with self._lock:
+            camera = self._camera
+        check_input_bounds(values)
+        feature_filter(values, build_config(values, camera))
+        goal_tolerance(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """The worker rebuilds the config before its next solve."""
         with self._lock:
             self._values = values
             self._config_dirty = True
-        return SetParametersResult(successful=True)
 
     # --- the worker: one cycle per wake-up, always on the latest input ---
     def _run(self) -> None:
@@ -840,8 +844,9 @@ class ControllerNode(Node):
         cfg = self._mpc.config
         return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=2.0)
+    def _warn(self, text: str, kind: object = None) -> None:
+        """A warning throttled to one per WARN_PERIOD_S for each call site (or ``kind``)."""
+        self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
         cfg = self._mpc.config
@@ -939,14 +944,10 @@ class ControllerNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
-    try:
-        run(ControllerNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:
-        print(f'{NODE_NAME}: {exc}', flush=True)
-        raise SystemExit(2) from None
+def main(args: list[str] | None = None) -> int:
+    """Run controller_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(ControllerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -13,23 +13,23 @@ import math
 import sys
 import time
 from collections import deque
+from typing import Any
 
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -103,10 +103,19 @@ class PerceptionNode(Node):
             self.destroy_node()
             raise
         self.tracker = FeatureTracker(config)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(
+            self,
+            _SPECS,
+            lambda: self._values(DETECTOR_PARAMS + NODE_PARAMS),
+            self._check_change,
+            self._take_change,
+        )
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
-        self.warned: dict[str, float] = {}  # kind of problem -> when last logged
+        self._warnings = WarnThrottle(
+            lambda: self.get_logger(), lambda: self._param('warn_period_s')
+        )
+        self._warned: set[str] = set()  # kinds warned about and not yet recovered
         self.first_image_s: float | None = None  # monotonic time of the first image
         self.size: tuple[int, int] | None = None
         self.frames = 0
@@ -125,7 +134,11 @@ class PerceptionNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         self.lost_frames = 0  # the middleware's count of images lost before this node
         self._lost_reported = 0
+        self._lost_events: deque[tuple[float, int]] = deque()  # (time.monotonic(), frames)
         self._arrivals: deque[float] = deque()  # time.monotonic() of recent images
+        self._last_stamp: float | None = None
+        self._gaps: deque[float] = deque(maxlen=21)  # s between recent image stamps
+        self._info_stamps: deque[float] = deque(maxlen=256)  # stamps of recent CameraInfo
         self._image_sub = None
         self._image_reliable = False
         self._subscribe_images()
@@ -184,6 +197,30 @@ class PerceptionNode(Node):
     def _on_message_lost(self, info) -> None:
         self.lost_frames += int(info.total_count_change)
 
+    def _count_skipped(self, msg: Image) -> None:
+        """Frames that never reached this node, from the gaps between image stamps.
+
+        A keep-last reader replaces a frame it has not taken yet by the newer one (this node
+        slower than the camera, or starved of CPU) without a message-lost event. A camera
+        publishes a CameraInfo with each frame's stamp, small enough to arrive: every such
+        stamp between two frames received is a frame dropped. Without CameraInfo stamps,
+        a stamp gap of k camera periods means k - 1 dropped (the period: the 10th percentile
+        of the last 21 gaps).
+        """
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        last, self._last_stamp = self._last_stamp, stamp
+        if last is None or stamp <= last:
+            return
+        between = sum(1 for s in self._info_stamps if last < s < stamp)
+        if between or any(s >= stamp for s in self._info_stamps):
+            self.lost_frames += between
+            return
+        gap = stamp - last
+        period = float(np.percentile(self._gaps, 10)) if len(self._gaps) >= 5 else None
+        self._gaps.append(gap)
+        if period and gap > 1.5 * period:
+            self.lost_frames += round(gap / period) - 1
+
     def received_rate(self) -> float:
         """Images per second received over the last RATE_WINDOW_S of wall time (0: none)."""
         now = time.monotonic()
@@ -200,31 +237,32 @@ class PerceptionNode(Node):
     def _values(self, params: list[Param]) -> dict:
         return {p.name: self._param(p.name) for p in params}
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Runtime changes: each value checked, then the detector settings as a whole."""
-        values = self._values(DETECTOR_PARAMS)
-        try:
-            values.update(checked_changes(_SPECS, params))
-            config = DetectorConfig.from_dict(values)
-        except (ValueError, KeyError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self.tracker.config = config
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    @staticmethod
+    def _detector_config(values: dict[str, Any]) -> DetectorConfig:
+        return DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked; here the detector settings as a whole."""
+        self._detector_config(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        self.tracker.config = self._detector_config(values)
         self.tracker.reset()
-        return SetParametersResult(successful=True)
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
-        now = time.monotonic()
-        if now - self.warned.get(kind, -math.inf) >= self._param('warn_period_s'):
-            self.warned[kind] = now
-            self.get_logger().warning(text)
+        self._warnings.warn(text, kind)
+        self._warned.add(kind)
 
     def _recovered(self, kind: str, text: str) -> None:
         """Log that a problem warned about is gone (once per warning)."""
-        if self.warned.pop(kind, None) is not None:
+        if kind in self._warned:
+            self._warned.discard(kind)
             self.get_logger().info(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
@@ -237,6 +275,7 @@ class PerceptionNode(Node):
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
         self._arrivals.append(time.monotonic())
+        self._count_skipped(msg)
         self.last_image_ns = self.get_clock().now().nanoseconds
         if self.first_image_s is None:
             self.first_image_s = time.monotonic()
@@ -333,12 +372,20 @@ class PerceptionNode(Node):
 
     def _publish_status(self) -> None:
         level, message = self.status
-        lost = self.lost_frames - self._lost_reported
-        self._lost_reported = self.lost_frames
+        now = time.monotonic()
+        if self.lost_frames > self._lost_reported:
+            self._lost_events.append((now, self.lost_frames - self._lost_reported))
+            self._lost_reported = self.lost_frames
+        while self._lost_events and now - self._lost_events[0][0] > RATE_WINDOW_S:
+            self._lost_events.popleft()
+        lost = sum(n for _, n in self._lost_events)
         rate = self.received_rate()
         if lost > 0:  # frames dropped before this node: say so, with the rate that arrives
             level = max(level, WARN)
-            message = f'{message}; {lost} frames dropped, receiving {rate:.1f} Hz'
+            message = (
+                f'{message}; {lost} frames dropped in the last {RATE_WINDOW_S:g} s, '
+                f'receiving {rate:.1f} Hz'
+            )
         blob = self.last_blob
         values = {
             'frames': str(self.frames),
@@ -354,13 +401,8 @@ class PerceptionNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run perception_node until SIGINT or SIGTERM (exit 0); 2 on a bad parameter, named."""
-    try:
-        run(PerceptionNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:  # bad parameters: say which, stop
-        print(f'{NODE_NAME}: {exc}', file=sys.stderr)
-        return 2
-    return 0
+    """Run perception_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(PerceptionNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
