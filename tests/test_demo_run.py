@@ -212,9 +212,9 @@ def test_default_run_converges_to_the_goal(tmp_path):
 
 def test_fleet_of_two_robots_converges_without_crosstalk(tmp_path):
     """run_demo --robots 2: namespaces r1, r2, each its own clock and frames; both converge.
-    Both run the same scenario in lock-step: reaching the goal at the same step, they reach it
-    with the same error to the bit (a lock-step timeout on a loaded machine shifts a robot's
-    run, msg_conventions.md, Reproducibility)."""
+    Both run the same scenario in lock-step: unless a lock-step timeout or a sync miss (a
+    loaded machine) changed a step (msg_conventions.md, Reproducibility), the same run to the
+    bit."""
     from rosbags.typesys import Stores, get_typestore
 
     out = tmp_path / 'fleet'
@@ -229,8 +229,8 @@ def test_fleet_of_two_robots_converges_without_crosstalk(tmp_path):
     s = json.loads((out / 'summary.json').read_text())
     assert s['fleet']['robots_converged'] == 2 and set(s['robots']) == {'r1', 'r2'}
     held = [s['robots'][r]['goal_held'] for r in ('r1', 'r2')]
-    if held[0]['step'] == held[1]['step']:  # unless a lock-step timeout shifted one (load)
-        assert held[0]['error_px'] == held[1]['error_px'], 'the same run, to the bit'
+    if not any(_step_breaks(out / 'bag').values()):  # no timeout, no sync miss in either
+        assert held[0] == held[1], 'the same run, to the bit'
     for r, one in s['robots'].items():
         assert one['converged'] and float(np.hypot(*one['final_error_px'])) < 1.0
         assert one['final_error_deg'] < 0.5 and one['frame_prefix'] == f'{r}/'
@@ -248,3 +248,20 @@ def test_fleet_of_two_robots_converges_without_crosstalk(tmp_path):
         '/r1/odom': ('r1/odom', 'r1/base_link'),
         '/r2/odom': ('r2/odom', 'r2/base_link'),
     }
+
+
+def _step_breaks(bag) -> dict[str, int]:
+    """Per node, lock-step timeouts and sync misses in its last /diagnostics status."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    last: dict[str, int] = {}
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == '/diagnostics']
+        for conn, _, raw in reader.messages(connections=conns):
+            for st in ts.deserialize_cdr(raw, conn.msgtype).status:
+                vals = {kv.key: kv.value for kv in st.values}
+                for key in ('lockstep_timeouts', 'sync_misses'):
+                    if key in vals:
+                        last[f'{st.name} {key}'] = int(vals[key])
+    return last
