@@ -5,12 +5,10 @@ Two robots in namespaces must be told apart on the one absolute /diagnostics top
 
 from __future__ import annotations
 
-import time
-
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
+from ros_harness import Rig
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
@@ -29,20 +27,13 @@ def test_status_names_carry_the_namespace(rclpy_context, cls, hardware):
     probe.create_subscription(
         DiagnosticArray, conventions.DIAGNOSTICS, lambda m: got.extend(m.status), 50
     )
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(node)
-    executor.add_node(probe)
+    rig = Rig(rclpy_context, node, probe)
     try:
         fqn = f'/robot7/{node.get_name()}'
         assert node.get_fully_qualified_name() == fqn
-        end = time.monotonic() + 10.0
-        while not got and time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
-        assert got, 'no /diagnostics'
+        assert rig.spin_until(lambda: got, 10.0, period=0.05), 'no /diagnostics'
         for status in got:
             assert status.name.startswith(f'{fqn}: '), status.name
             assert status.hardware_id == (hardware or fqn)
     finally:
-        executor.shutdown()
-        node.destroy_node()
-        probe.destroy_node()
+        rig.close()
