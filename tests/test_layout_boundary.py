@@ -341,3 +341,26 @@ def test_every_test_that_starts_a_process_is_in_the_slow_tier():
                 bad.append(f'{path.name}::{fn.name}')
     assert seen > 10  # the check sees the process tests (it can fail)
     assert bad == []
+
+
+def test_the_readme_layout_table_names_every_subpackage_and_module():
+    """README's Layout table follows the tree: each subpackage has a row naming its modules."""
+    text = (REPO / 'README.md').read_text()
+    table = text[text.index('## Layout') :]
+    rows = {
+        line.split('|')[1].strip().strip('`'): line
+        for line in table.splitlines()
+        if line.startswith('| `')
+    }
+    missing = []
+    for src in (PKG_SRC, SIM_SRC):
+        for sub in sorted(p for p in src.iterdir() if (p / '__init__.py').exists()):
+            rel = f'{src.relative_to(REPO)}/{sub.name}/'
+            row = rows.get(rel) or next((r for k, r in rows.items() if rel in k), None)
+            if row is None:
+                missing.append(f'no row for {rel}')
+                continue
+            for m in sorted(sub.glob('*.py')):
+                if m.stem != '__init__' and f'`{m.stem}`' not in row:
+                    missing.append(f'{rel}{m.name} not named in its row')
+    assert missing == []
