@@ -1,6 +1,7 @@
 """Fault injection against the nodes as processes (slow tier): the promises of docs/reliability.md.
 
-Runs the cases of scripts/fault_injection.py (the script that regenerates docs/reliability.md)
+Runs the cases of ibvs_ilqg_ros/tools/fault_injection.py (scripts/fault_injection.py regenerates
+docs/reliability.md from them)
 and asserts each one: a killed node gives a zero command in time (the lock-step sim killed:
 within feature_timeout + 0.5 s of wall time) and control returns after a restart; an impossible
 input gives zero, an ERROR status and a warning naming the input, then control again; an unsafe
@@ -12,13 +13,12 @@ beyond the hardware limits.
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 from conftest import REPO
 
-sys.path.insert(0, str(REPO / 'scripts'))
-import fault_injection as fi  # noqa: E402
+from ibvs_ilqg_ros.tools import fault_injection as fi
+
+fi.SCRIPTS = REPO / 'scripts'  # the recorder cases run scripts/record.py
 
 pytestmark = pytest.mark.slow
 
