@@ -1,7 +1,6 @@
 """Fault injection against the nodes as processes (slow tier): the promises of docs/reliability.md.
 
-Runs the cases of ibvs_ilqg_ros/tools/fault_injection.py (scripts/fault_injection.py regenerates
-docs/reliability.md from them)
+Runs the cases of scripts/fault_injection.py (the script that regenerates docs/reliability.md)
 and asserts each one: a killed node gives a zero command in time (the lock-step sim killed:
 within feature_timeout + 0.5 s of wall time) and control returns after a restart; an impossible
 input gives zero, an ERROR status and a warning naming the input, then control again; an unsafe
@@ -13,12 +12,13 @@ beyond the hardware limits.
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from conftest import REPO
 
-from ibvs_ilqg_ros.tools import fault_injection as fi
-
-fi.SCRIPTS = REPO / 'scripts'  # the recorder cases run scripts/record.py
+sys.path.insert(0, str(REPO / 'scripts'))
+import fault_injection as fi  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
