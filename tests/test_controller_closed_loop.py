@@ -33,6 +33,7 @@ from ibvs_ilqg_ros.nodes.controller_node import (
     build_config,
     feature_filter,
     goal_tolerance,
+    parameter_values,
 )
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
@@ -53,9 +54,8 @@ def reference(steps: int, overrides: dict) -> np.ndarray:
     inside the goal tolerance, resume beyond the resume tolerance).
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    values = {**defaults, **overrides}
-    camera = PinholeCamera(FX, FX, 320.0, 240.0, 640, 480)
-    cfg = build_config(values, defaults, camera)  # as the node
+    values = parameter_values(defaults, overrides)
+    cfg = build_config(values, PinholeCamera(FX, FX, 320.0, 240.0, 640, 480))  # as the node
     mpc = MpcController(cfg)
     goal = GoalLatch(goal_tolerance(values))
     filt = feature_filter(values, cfg)

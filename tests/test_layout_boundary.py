@@ -303,3 +303,64 @@ def test_no_tracker_vocabulary_nor_outside_paths():
     ]
     assert bad == []
     assert TRACKER.search('as_the_' + 'issue_requires') and TRACKER.search('Issue ' + '4 says')
+
+
+# One fast test starts a process on purpose: the rclpy-free import needs a fresh interpreter.
+FAST_PROCESS_TESTS = {('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy')}
+
+
+def _is_slow_mark(node: ast.expr) -> bool:
+    return 'mark.slow' in ast.unparse(node)
+
+
+def test_every_test_that_starts_a_process_is_in_the_slow_tier():
+    """A test naming ``subprocess``/``NodeProcess`` in its body carries ``@pytest.mark.slow``
+    (or its module's ``pytestmark`` does), so the fast tier stays in-process."""
+    bad, seen = [], 0
+    for path in sorted(TESTS.glob('test_*.py')):
+        tree = ast.parse(path.read_text())
+        module_slow = any(
+            isinstance(n, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == 'pytestmark' for t in n.targets)
+            and _is_slow_mark(n.value)
+            for n in tree.body
+        )
+        for fn in tree.body:
+            if not (isinstance(fn, ast.FunctionDef) and fn.name.startswith('test_')):
+                continue
+            names = {
+                n.id if isinstance(n, ast.Name) else n.attr
+                for n in ast.walk(fn)
+                if isinstance(n, ast.Name | ast.Attribute)
+            }
+            if not names & {'subprocess', 'Popen', 'NodeProcess'}:
+                continue
+            seen += 1
+            slow = module_slow or any(_is_slow_mark(d) for d in fn.decorator_list)
+            if not slow and (path.name, fn.name) not in FAST_PROCESS_TESTS:
+                bad.append(f'{path.name}::{fn.name}')
+    assert seen > 10  # the check sees the process tests (it can fail)
+    assert bad == []
+
+
+def test_the_readme_layout_table_names_every_subpackage_and_module():
+    """README's Layout table follows the tree: each subpackage has a row naming its modules."""
+    text = (REPO / 'README.md').read_text()
+    table = text[text.index('## Layout') :]
+    rows = {
+        line.split('|')[1].strip().strip('`'): line
+        for line in table.splitlines()
+        if line.startswith('| `')
+    }
+    missing = []
+    for src in (PKG_SRC, SIM_SRC):
+        for sub in sorted(p for p in src.iterdir() if (p / '__init__.py').exists()):
+            rel = f'{src.relative_to(REPO)}/{sub.name}/'
+            row = rows.get(rel) or next((r for k, r in rows.items() if rel in k), None)
+            if row is None:
+                missing.append(f'no row for {rel}')
+                continue
+            for m in sorted(sub.glob('*.py')):
+                if m.stem != '__init__' and f'`{m.stem}`' not in row:
+                    missing.append(f'{rel}{m.name} not named in its row')
+    assert missing == []

@@ -18,11 +18,9 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, PoseStamped, Twist
+from geometry_msgs.msg import PointStamped, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -33,7 +31,14 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
-from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.core.config import (
+    CONSTRAINTS,
+    COSTS,
+    MODE_PRESETS,
+    MODES,
+    PRESET_FIELDS,
+    ControllerConfig,
+)
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.input_checks import (
     camera_info_problem,
@@ -57,21 +62,27 @@ from ibvs_ilqg_ros.core.supervisor import (
 )
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    Switch,
+    declare,
+    load_defaults,
+    watch_parameters,
+)
 
 NODE_NAME = 'controller_node'
 WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
-# field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
-# preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
-# the preset, one set to another value overrides it.
+# field needs one line here and one in config/controller.yaml). ``mode`` is a switch: the fields
+# of its preset (core/config.py MODE_PRESETS) are declared with the preset's values, and setting
+# ``mode`` at run time writes the new preset into them; what the server shows is what runs.
 CORE_PARAMS = [
     Param(
         'mode',
-        "paper: the paper's cost and dual scheme; robust: feature kept in view "
-        '(fields a mode presets follow it unless set to another value than their default)',
+        "paper: the paper's cost and dual scheme; robust: feature kept in view. Setting it "
+        'writes its preset into ' + ', '.join(PRESET_FIELDS) + ' (set them after it to differ)',
         choices=MODES,
     ),
     Param(
@@ -168,6 +179,12 @@ NODE_PARAMS = [
     Param('input', 'feature topic to use', choices=('pixels', 'normalized'), read_only=True),
     Param('trigger', 'when to solve', choices=('on_feature', 'timer'), read_only=True),
     Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
+    Param(
+        'cmd_vel_stamped',
+        'publish cmd_vel as TwistStamped (stamp: the answered image, frame base_link); '
+        'false: Twist',
+        read_only=True,
+    ),
     Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
     Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
     Param('sync_timeout', 'wait for the odometry and camera_info of a feature (s)', 0.0, 1.0),
@@ -214,6 +231,11 @@ NODE_PARAMS = [
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
 _CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
+# the mode switch: each mode's preset, less the mode itself, as parameter values
+MODE_SWITCH = Switch(
+    'mode',
+    {m: {k: v for k, v in p.items() if k != 'mode'} for m, p in MODE_PRESETS.items()},
+)
 
 
 def _plain(v: Any) -> Any:
@@ -222,25 +244,16 @@ def _plain(v: Any) -> Any:
 
 def build_config(
     values: dict[str, Any],
-    defaults: dict[str, Any],
     camera: PinholeCamera | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. The
+    The values are used as they are (the mode's preset is already in them: MODE_SWITCH). The
     camera (from CameraInfo) gives the intrinsics and image size; a pixel target needs it, and
     before CameraInfo arrives the normalised target stands in (the node does not solve without
     a camera anyway).
     """
-    mode = values['mode']
-    preset = MODE_PRESETS.get(mode, {})
-    changes = {
-        name: _plain(v)
-        for name, v in values.items()
-        if name in _CORE_FIELDS
-        and name != 'mode'
-        and not (name in preset and _plain(v) == _plain(defaults.get(name)))
-    }
+    changes = {name: _plain(v) for name, v in values.items() if name in _CORE_FIELDS}
     if camera is not None:
         changes.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy)
         if camera.size is not None:
@@ -250,13 +263,23 @@ def build_config(
         x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig.for_mode(mode, **changes)
+        return ControllerConfig(**changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
                 f'target pixel ({values["target_px"]}, {values["target_py"]}) gives {exc}'
             ) from None
         raise
+
+
+def parameter_values(
+    defaults: dict[str, Any], overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The values the node declares: the config file's, the preset of the mode in effect, then
+    ``overrides`` (as ``-p`` or a params file give them)."""
+    overrides = overrides or {}
+    mode = overrides.get('mode', defaults['mode'])
+    return {**defaults, **MODE_SWITCH.presets[mode], **overrides}
 
 
 def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureFilter:
@@ -312,11 +335,11 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
-        declare(self, PARAMS, self._defaults)
+        defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
+        declare(self, PARAMS, defaults, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         check_input_bounds(self._values)
-        config = build_config(self._values, self._defaults)
+        config = build_config(self._values)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
         self._filter = feature_filter(self._values, config)
@@ -359,7 +382,10 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
         self.create_subscription(CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, latest)
         self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self._cmd_pub = self.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self._stamped = bool(self._values['cmd_vel_stamped'])
+        self._answering: Time | None = None  # stamp of the feature the worker answers
+        cmd_type = TwistStamped if self._stamped else Twist
+        self._cmd_pub = self.create_publisher(cmd_type, conventions.CMD_VEL, 10)
         self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
@@ -373,13 +399,13 @@ class ControllerNode(Node):
             self._on_watchdog,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(self, _SPECS, self._current_values, self._check_change, self._take_change)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
         self.get_logger().info(
             f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
-            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}, '
-            f'constraints {config.constraints}'
+            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}'
+            + ''.join(f', {k} {getattr(config, k)}' for k in PRESET_FIELDS)
         )
 
     # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
@@ -499,21 +525,24 @@ class ControllerNode(Node):
             self._want_check = True
             self._lock.notify_all()
 
-    def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
-        """Validate a change as a whole (ranges, then the core config); reject with the reason."""
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def _current_values(self) -> dict[str, Any]:
         with self._lock:
-            values, camera = dict(self._values), self._camera
-        try:
-            values.update(checked_changes(_SPECS, params))
-            check_input_bounds(values)
-            feature_filter(values, build_config(values, self._defaults, camera))
-            goal_tolerance(values)
-        except ValueError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return dict(self._values)
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """A change as a whole: the core config, the filter and the goal test it builds."""
+        with self._lock:
+            camera = self._camera
+        check_input_bounds(values)
+        feature_filter(values, build_config(values, camera))
+        goal_tolerance(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """The worker rebuilds the config before its next solve."""
         with self._lock:
             self._values = values
             self._config_dirty = True
-        return SetParametersResult(successful=True)
 
     # --- the worker: one cycle per wake-up, always on the latest input ---
     def _run(self) -> None:
@@ -536,6 +565,8 @@ class ControllerNode(Node):
             self._await_step_inputs()
         with self._lock:
             feature, odom, camera = self._feature, self._odom, self._camera
+            # a stamped cmd_vel of this cycle carries the stamp of the image it answers
+            self._answering = feature.stamp if solve and feature is not None else None
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
             fault = self._fault()
@@ -605,7 +636,7 @@ class ControllerNode(Node):
 
     def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
-            config = build_config(values, self._defaults, camera)
+            config = build_config(values, camera)
             self._mpc.set_config(config)
             self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
             self._filtered_stamp = None
@@ -802,8 +833,15 @@ class ControllerNode(Node):
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
         self._u_applied = u
-        msg = Twist()
-        msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
+        twist = Twist()
+        twist.linear.x, twist.angular.z = conventions.twist_from_u(u[0], u[1])
+        if not self._stamped:
+            self._send(self._cmd_pub, twist)
+            return
+        msg = TwistStamped(twist=twist)
+        stamp = self._answering or self.get_clock().now()  # the watchdog's zero: now
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = conventions.BASE_FRAME
         self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:

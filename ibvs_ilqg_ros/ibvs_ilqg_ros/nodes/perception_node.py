@@ -13,12 +13,12 @@ import math
 import sys
 import time
 from collections import deque
+from typing import Any
 
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -29,7 +29,7 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -62,6 +62,12 @@ NODE_PARAMS = [
         'diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0, read_only=True
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
+    Param(
+        'camera_info_grace_s',
+        's after the first image in which a missing CameraInfo is start-up, not a warning',
+        0.0,
+        3600.0,
+    ),
     Param(
         'image_reliability',
         'QoS reliability of the image subscription: auto (reliable when every image publisher '
@@ -97,12 +103,20 @@ class PerceptionNode(Node):
             self.destroy_node()
             raise
         self.tracker = FeatureTracker(config)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(
+            self,
+            _SPECS,
+            lambda: self._values(DETECTOR_PARAMS + NODE_PARAMS),
+            self._check_change,
+            self._take_change,
+        )
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
         self._warnings = WarnThrottle(
             lambda: self.get_logger(), lambda: self._param('warn_period_s')
         )
+        self._warned: set[str] = set()  # kinds warned about and not yet recovered
+        self.first_image_s: float | None = None  # monotonic time of the first image
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -228,27 +242,36 @@ class PerceptionNode(Node):
     def _values(self, params: list[Param]) -> dict:
         return {p.name: self._param(p.name) for p in params}
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Runtime changes: each value checked, then the detector settings as a whole."""
-        values = self._values(DETECTOR_PARAMS)
-        try:
-            values.update(checked_changes(_SPECS, params))
-            config = DetectorConfig.from_dict(values)
-        except (ValueError, KeyError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self.tracker.config = config
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    @staticmethod
+    def _detector_config(values: dict[str, Any]) -> DetectorConfig:
+        return DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked; here the detector settings as a whole."""
+        self._detector_config(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        self.tracker.config = self._detector_config(values)
         self.tracker.reset()
-        return SetParametersResult(successful=True)
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
         self._warnings.warn(text, kind)
+        self._warned.add(kind)
+
+    def _recovered(self, kind: str, text: str) -> None:
+        """Log that a problem warned about is gone (once per warning)."""
+        if kind in self._warned:
+            self._warned.discard(kind)
+            self.get_logger().info(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
+            self._recovered('camera_info', 'CameraInfo received: normalised coordinates published')
         except ValueError as exc:
             self.camera = None
             self.info_problem = f'unusable CameraInfo: {exc}'
@@ -259,6 +282,8 @@ class PerceptionNode(Node):
         self._arrivals.append(time.monotonic())
         self._count_skipped(msg)
         self.last_image_ns = self.get_clock().now().nanoseconds
+        if self.first_image_s is None:
+            self.first_image_s = time.monotonic()
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
             if self.size != (msg.height, msg.width):
@@ -278,6 +303,7 @@ class PerceptionNode(Node):
             self._set_status(WARN, 'feature not found')
         else:
             self.detections += 1
+            self._recovered('not_found', 'feature found again')
             self._publish_feature(msg, blob)
         if self._param('publish_debug_image'):
             self._publish_debug(msg, gray, blob)
@@ -303,7 +329,11 @@ class PerceptionNode(Node):
         self.pub_feature.publish(out)
         problem = self.info_problem
         if cam is None or problem:
-            self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
+            # CameraInfo may follow the first images by a moment (its publisher's first
+            # message, DDS matching): within the grace that is start-up, shown in the status
+            waited = time.monotonic() - (self.first_image_s or time.monotonic())
+            if cam is not None or waited >= self._param('camera_info_grace_s'):
+                self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
         x, y = cam.normalize(blob.u, blob.v)

@@ -28,7 +28,7 @@ from types import TracebackType
 from typing import IO, Any
 
 import yaml
-from geometry_msgs.msg import Twist
+from geometry_msgs.msg import Twist, TwistStamped
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -114,13 +114,15 @@ def node_params(
 ) -> dict[str, Any]:
     """Defaults from the installed config, then ``base``, params files, ``--set``, in that order.
 
-    A name that is not in the node's config file is refused here: a node would silently
+    A name the node does not declare (its config file's, and the node module's ``PARAMS`` where
+    it has one, e.g. the controller's mode-preset fields) is refused here: a node would silently
     ignore an undeclared parameter.
     """
     defaults = _section(
         yaml.safe_load(config_path(spec.package, spec.config).read_text()), spec.name
     )
     params = dict(defaults)
+    known = set(defaults) | declared_names(spec)
     overrides: list[tuple[str, dict[str, Any]]] = [('defaults of the run', base or {})]
     overrides += [
         (str(f), _section(yaml.safe_load(Path(f).read_text()), spec.name)) for f in params_files
@@ -128,13 +130,22 @@ def node_params(
     overrides.append(('--set', sets or {}))
     for origin, values in overrides:
         for k, v in values.items():
-            if k not in defaults and k != 'use_sim_time':
+            if k not in known and k != 'use_sim_time':
                 raise ValueError(
                     f'{origin}: {spec.name} has no parameter {k!r} '
                     f'(see {spec.package}/config/{spec.config})'
                 )
             params[k] = v
     return params
+
+
+def declared_names(spec: NodeSpec) -> set[str]:
+    """Names in the node module's ``PARAMS`` list (empty when it has none)."""
+    try:
+        module = importlib.import_module(spec.module)
+    except ImportError:
+        return set()
+    return {p.name for p in getattr(module, 'PARAMS', ())}
 
 
 def write_params(path: Path, params: dict[str, Any]) -> Path:
@@ -144,15 +155,27 @@ def write_params(path: Path, params: dict[str, Any]) -> Path:
     return path
 
 
+# A robot of a fleet keeps its simulated clock in its namespace (``/r1/clock``): the clock of
+# one robot's lock-step simulator must not step another's nodes.
+ROBOT_CLOCK = 'clock'
+
+
 def ros_args(
-    params_file: Path, *, use_sim_time: bool, namespace: str = '', remaps: Iterable[str] = ()
+    params_file: Path,
+    *,
+    use_sim_time: bool,
+    namespace: str = '',
+    remaps: Iterable[str] = (),
+    own_clock: bool = False,
 ) -> list[str]:
-    """The ``--ros-args`` of one node."""
+    """The ``--ros-args`` of one node; ``own_clock``: ``/clock`` remapped into its namespace."""
     args = ['--ros-args', '--params-file', str(params_file)]
     if use_sim_time:
         args += ['-p', 'use_sim_time:=true']
     if namespace:
         args += ['-r', f'__ns:=/{namespace.strip("/")}']
+    if own_clock:
+        args += ['-r', f'{conventions.CLOCK}:={ROBOT_CLOCK}']
     for r in remaps:
         if ':=' not in r:
             raise ValueError(f'remap {r!r}: expected from:=to')
@@ -306,25 +329,41 @@ class Monitor:
     def __init__(
         self,
         node: Node,
-        bag: Path,
+        bag: Path | None,
         goal: Goal,
         *,
         storage: str = 'mcap',
         namespace: str = '',
         exclude: Iterable[str] = (),
+        cmd_stamped: bool = False,
+        clock_topic: str = conventions.CLOCK,
+        record: Iterable[str] | None = None,
     ) -> None:
+        """``bag`` None: no recorder (another robot's monitor records the fleet); ``record``:
+        the namespaces whose loop topics the recorder expects (default: ``namespace``)."""
         self.node = node
+        types = dict(LOOP_TOPICS)
+        types.pop(conventions.CLOCK)
+        types[clock_topic] = LOOP_TOPICS[conventions.CLOCK]
+        if cmd_stamped:  # controller_node's cmd_vel_stamped
+            types[conventions.CMD_VEL] = 'geometry_msgs/msg/TwistStamped'
 
-        def name(topic: str) -> str:
-            return absolute(topic, namespace)
+        def name(topic: str, ns: str = namespace) -> str:
+            return absolute(topic, ns)
 
-        self.recorder = BagRecorder(
-            node,
-            bag,
-            storage=storage,
-            exclude=[name(t) for t in exclude],
-            expected={name(t): m for t, m in LOOP_TOPICS.items()},
-            discovery_period_s=0.1,
+        self.namespace = namespace
+        spaces = [namespace] if record is None else list(record)
+        self.recorder = (
+            BagRecorder(
+                node,
+                bag,
+                storage=storage,
+                exclude=[name(t, ns) for t in exclude for ns in spaces],
+                expected={name(t, ns): m for t, m in types.items() for ns in spaces},
+                discovery_period_s=0.1,
+            )
+            if bag is not None
+            else None
         )
         self.watch = GoalWatch(goal)
         self._lock = threading.Lock()
@@ -335,8 +374,9 @@ class Monitor:
         self.errors = 0
         self.last_error_wall = math.nan
         node.create_subscription(Float64MultiArray, name(conventions.ERROR), self._on_error, 100)
-        node.create_subscription(Twist, name(conventions.CMD_VEL), self._on_cmd, 100)
-        node.create_subscription(Clock, conventions.CLOCK, self._on_clock, 100)
+        cmd_type = TwistStamped if cmd_stamped else Twist
+        node.create_subscription(cmd_type, name(conventions.CMD_VEL), self._on_cmd, 100)
+        node.create_subscription(Clock, name(clock_topic), self._on_clock, 100)
 
     def _on_error(self, msg: Float64MultiArray) -> None:
         d = list(msg.data)
@@ -349,9 +389,10 @@ class Monitor:
             self.last_error_wall = time.monotonic()
             self.watch.update(row['stamp_s'], row['ex_px'], row['ey_px'], row['etheta'])
 
-    def _on_cmd(self, msg: Twist) -> None:
+    def _on_cmd(self, msg: Twist | TwistStamped) -> None:
+        msg = msg.twist if isinstance(msg, TwistStamped) else msg
         with self._lock:
-            self.cmd = conventions.u_from_twist(msg.linear.x, msg.angular.z)
+            self.cmd = (msg.linear.x, msg.angular.z)  # as sent: ROS signs, not the paper's
 
     def _on_clock(self, msg: Clock) -> None:
         with self._lock:
@@ -377,7 +418,8 @@ class Monitor:
             return self.watch.held
 
     def progress(self) -> str:
-        """One line: simulated time, error, command, solve time."""
+        """One line: simulated time, error, solve time and cmd_vel as sent (``linear.x``,
+        ``angular.z``: REP 103 signs, angular.z = -w of the paper)."""
         with self._lock:
             t = self.sim_time - self.sim_start
             parts = [f't={t:7.2f} s' if math.isfinite(t) else 't=   -   ']
@@ -389,9 +431,22 @@ class Monitor:
                 )
                 parts.append(f'solve {e["solve_ms"]:6.1f} ms')
             if self.cmd is not None:
-                parts.append(f'u=({self.cmd[0]:+.3f} m/s, {self.cmd[1]:+.3f} rad/s)')
+                v, wz = self.cmd
+                parts.append(f'cmd_vel linear.x {v:+.3f} m/s angular.z {wz:+.3f} rad/s')
             parts.append(f'steps {self.errors}')
         return '  '.join(parts)
+
+    def brief(self) -> str:
+        """A short progress of one robot of a fleet: time, pixel and heading error."""
+        with self._lock:
+            t = self.sim_time - self.sim_start
+            e = self.error
+        if e is None or not math.isfinite(t):
+            return f'{self.namespace}: -'
+        d = dict(zip(conventions.ERROR_FIELDS, e, strict=True))
+        px = math.hypot(d['ex_px'], d['ey_px'])
+        deg = math.degrees(abs(d['etheta']))
+        return f'{self.namespace}: t={t:5.1f} {px:7.2f} px {deg:5.2f} deg'
 
     def nodes_missing(self, names: Iterable[str], namespace: str = '') -> list[str]:
         """The names among ``names`` not yet in the ROS graph."""
@@ -401,7 +456,7 @@ class Monitor:
 
 
 class InProcess:
-    """The nodes in this process on the monitor's executor; an exception names its node."""
+    """Nodes in this process on one executor spun by a thread; an exception names its node."""
 
     def __init__(self, executor: SingleThreadedExecutor, console: Console) -> None:
         self.executor = executor

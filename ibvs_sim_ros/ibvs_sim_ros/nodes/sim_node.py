@@ -21,19 +21,17 @@ from typing import Any
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, Twist
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, check, declare, load_defaults
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
 
@@ -44,6 +42,9 @@ SIM_START_NS = 1_000_000_000
 WARN_PERIOD_S = 1.0
 DIAG_PERIOD_S = 1.0
 CONNECT_POLL_S = 0.05
+CMD_VEL_TYPES = ('auto', 'twist', 'stamped')
+_CMD_MSG = {'twist': Twist, 'stamped': TwistStamped}
+_CMD_TYPE_NAME = {'geometry_msgs/msg/Twist': 'twist', 'geometry_msgs/msg/TwistStamped': 'stamped'}
 # /diagnostics hardware_id of the simulated base and camera (status names carry the node's
 # fully qualified name, so simulated robots in namespaces are told apart)
 HARDWARE_ID = 'ibvs_sim'
@@ -56,6 +57,17 @@ PARAMS = [
         read_only=True,
     ),
     Param('rate', 'step rate 1/T (Hz) of simulated time', 0.01, 1000.0, read_only=True),
+    Param(
+        'frame_prefix',
+        "prefix of every frame id (e.g. 'r1/' for a robot of a fleet: r1/odom, r1/base_link)",
+        read_only=True,
+    ),
+    Param(
+        'cmd_vel_type',
+        'auto: subscribe with the type of the first cmd_vel publisher; twist | stamped',
+        choices=CMD_VEL_TYPES,
+        read_only=True,
+    ),
     Param('speed', 'simtime: multiple of real time, 0 = as fast as possible', 0.0, 1000.0),
     Param(
         'lockstep_timeout',
@@ -149,6 +161,12 @@ class SimNode(Node):
             self.destroy_node()  # a half-made node must not linger in the context
             raise
         self.mode: str = self.cfg['mode']
+        prefix = self.cfg['frame_prefix']
+        self.frames = {
+            'camera': prefix + conventions.CAMERA_FRAME,
+            'odom': prefix + conventions.ODOM_FRAME,
+            'base': prefix + conventions.BASE_FRAME,
+        }
         self.period_ns = round(1e9 / self.cfg['rate'])
         self.dt = self.period_ns * 1e-9
         self.t_ns = SIM_START_NS
@@ -161,6 +179,7 @@ class SimNode(Node):
             'clamped': 0,
             'lockstep_timeouts': 0,
             'start_repeats': 0,
+            'late_answers': 0,  # stamped answers to an earlier image (lock-step)
         }
         self.events: dict[str, tuple[int, str]] = {}
         self.last_diag = -math.inf
@@ -184,7 +203,15 @@ class SimNode(Node):
             if self.mode != 'realtime'
             else None
         )
-        self.sub_cmd = self.create_subscription(Twist, conventions.CMD_VEL, self.on_cmd, reliable)
+        self.sub_cmd = None
+        self.cmd_type = self.cfg['cmd_vel_type']
+        if self.cmd_type != 'auto':
+            self.subscribe_cmd(self.cmd_type)
+        else:  # the graph tells the type: a topic has one type, a subscription of another
+            # would never match (nor could both share one process's DDS participant)
+            self.type_timer = self.create_timer(
+                CONNECT_POLL_S, self.poll_cmd_type, clock=self.steady
+            )
         self.info_msg = self.camera_info()
 
         self.step_timer = None
@@ -202,13 +229,39 @@ class SimNode(Node):
             self.get_logger().info(
                 'lockstep: waiting for an image subscriber and a cmd_vel publisher'
             )
-        self.add_on_set_parameters_callback(self.on_set_parameters)
-        self.add_post_set_parameters_callback(self.after_set_parameters)
+        watch_parameters(
+            self,
+            BY_NAME,
+            lambda: {**self.cfg, 'use_sim_time': self.get_parameter('use_sim_time').value},
+            self.check_change,
+            self.take_change,
+        )
         x, z, th = self.sim.pose.X, self.sim.pose.Z, self.sim.pose.theta
         self.get_logger().info(
             f'{self.mode} at {self.cfg["rate"]:.4g} Hz, start pose (X, Z, theta) = '
             f'({x:.4f}, {z:.4f}, {th:.4f}), ground truth {self.sim.ground_truth()}'
         )
+
+    def subscribe_cmd(self, kind: str) -> None:
+        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        self.cmd_type = kind
+        self.sub_cmd = self.create_subscription(
+            _CMD_MSG[kind], conventions.CMD_VEL, self.on_cmd, reliable
+        )
+
+    def poll_cmd_type(self) -> None:
+        """cmd_vel_type auto: subscribe once a publisher shows the topic's type."""
+        topic = self.resolve_topic_name(conventions.CMD_VEL)
+        kinds = {_CMD_TYPE_NAME.get(i.topic_type) for i in self.get_publishers_info_by_topic(topic)}
+        kinds.discard(None)
+        if not kinds:
+            return
+        kind = 'stamped' if 'stamped' in kinds else 'twist'
+        if len(kinds) > 1:
+            self.get_logger().warning(f'cmd_vel published as both types: taking {kind}')
+        self.destroy_timer(self.type_timer)
+        self.subscribe_cmd(kind)
+        self.get_logger().info(f'cmd_vel: subscribed as {_CMD_MSG[kind].__name__}')
 
     # --- time ---------------------------------------------------------------------------
     def now_ns(self) -> int:
@@ -244,7 +297,12 @@ class SimNode(Node):
 
     def poll_connect(self) -> None:
         """Lock-step starts once the image has a subscriber and cmd_vel a publisher."""
-        if self.pub_image.get_subscription_count() and self.sub_cmd.get_publisher_count():
+        cmd = self.sub_cmd
+        if (
+            self.pub_image.get_subscription_count()
+            and cmd is not None
+            and cmd.get_publisher_count()
+        ):
             self.destroy_timer(self.connect_timer)
             self.connect_timer = None
             self.started = True
@@ -308,8 +366,21 @@ class SimNode(Node):
         if self.mode != 'realtime':
             self.t_ns += self.period_ns
 
-    def on_cmd(self, msg: Twist) -> None:
-        """Take a command; in lock-step it answers the current image and triggers a step."""
+    def on_cmd(self, cmd: Twist | TwistStamped) -> None:
+        """Take a command; in lock-step it answers the current image and triggers a step.
+
+        A TwistStamped answers the image of its stamp: in lock-step only the answer to the
+        current image steps (a late answer to an earlier one is applied, but does not step).
+        """
+        answers_now = True
+        if isinstance(cmd, TwistStamped):
+            stamp = cmd.header.stamp
+            answers_now = stamp.sec * 1_000_000_000 + stamp.nanosec == self.now_ns()
+            if not answers_now:
+                self.counts['late_answers'] += 1
+            msg = cmd.twist
+        else:
+            msg = cmd
         v, w = conventions.u_from_twist(msg.linear.x, msg.angular.z)
         verdict = self.filter.receive(v, w, self.now_ns() * 1e-9)
         if verdict is not Verdict.REJECTED:
@@ -340,7 +411,7 @@ class SimNode(Node):
             )
         else:
             self.event('command', DiagnosticStatus.OK, 'ok')
-        if self.mode == 'lockstep' and self.started:
+        if self.mode == 'lockstep' and self.started and answers_now:
             self.lockstep_step()
 
     # --- publishing ---------------------------------------------------------------------
@@ -360,7 +431,7 @@ class SimNode(Node):
         else:
             msg = PointStamped()
             msg.header.stamp = stamp
-            msg.header.frame_id = conventions.CAMERA_FRAME
+            msg.header.frame_id = self.frames['camera']
             msg.point.x, msg.point.y, msg.point.z = (float(c) for c in truth)
             self.pub_truth.publish(msg)
             if self.sim.feature_in_image():
@@ -374,7 +445,7 @@ class SimNode(Node):
         c = self.sim.camera
         K = c.K
         msg = CameraInfo()
-        msg.header.frame_id = conventions.CAMERA_FRAME
+        msg.header.frame_id = self.frames['camera']
         msg.width, msg.height = c.width, c.height
         msg.distortion_model = 'plumb_bob'
         msg.d = [0.0] * 5
@@ -389,7 +460,7 @@ class SimNode(Node):
         c = self.sim.camera
         msg = Image()
         msg.header.stamp = stamp
-        msg.header.frame_id = conventions.CAMERA_FRAME
+        msg.header.frame_id = self.frames['camera']
         msg.height, msg.width = c.height, c.width
         msg.encoding = c.encoding
         msg.is_bigendian = 0
@@ -402,8 +473,8 @@ class SimNode(Node):
         x, y, yaw = self.sim.odometry()
         msg = Odometry()
         msg.header.stamp = stamp
-        msg.header.frame_id = conventions.ODOM_FRAME
-        msg.child_frame_id = conventions.BASE_FRAME
+        msg.header.frame_id = self.frames['odom']
+        msg.child_frame_id = self.frames['base']
         msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
         q = conventions.quaternion_from_yaw(yaw)
         o = msg.pose.pose.orientation
@@ -451,38 +522,21 @@ class SimNode(Node):
         self.pub_diag.publish(arr)
 
     # --- parameters ---------------------------------------------------------------------
-    def on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """Refuse read-only, out-of-range or invalid runtime changes, with a reason."""
-        for prm in params:
-            p = BY_NAME.get(prm.name)
-            if prm.name == 'use_sim_time' and prm.value and self.mode == 'realtime':
-                return SetParametersResult(
-                    successful=False, reason="mode 'realtime' steps on the wall clock"
-                )
-            if p is None:
-                continue  # other rclpy parameters
-            if p.read_only:
-                return SetParametersResult(
-                    successful=False, reason=f'parameter {p.name!r} is read-only at run time'
-                )
-            try:
-                check(p, prm.value)
-            except ValueError as e:
-                return SetParametersResult(successful=False, reason=str(e))
-        return SetParametersResult(successful=True)
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked (range, read-only); here what only the node knows."""
+        if values['use_sim_time'] and self.mode == 'realtime':
+            raise ValueError("mode 'realtime' steps on the wall clock: use_sim_time must be false")
 
-    def after_set_parameters(self, params: list[Parameter]) -> None:
+    def take_change(self, values: dict[str, Any], changed: set[str]) -> None:
         """Apply accepted runtime changes."""
-        for prm in params:
-            if prm.name in BY_NAME:
-                self.cfg[prm.name] = prm.value
+        self.cfg.update({k: v for k, v in values.items() if k in BY_NAME})
         self.sim.limits = self.filter.limits = limits_from(self.cfg)
         self.filter.timeout = self.cfg['cmd_timeout']
         apply_camera_settings(self.sim.camera, self.cfg)
-        names = {prm.name for prm in params}
-        if 'speed' in names and self.mode == 'simtime':
+        if 'speed' in changed and self.mode == 'simtime':
             self.make_simtime_timer()
-        if 'lockstep_timeout' in names and self.mode == 'lockstep':
+        if 'lockstep_timeout' in changed and self.mode == 'lockstep':
             self.make_timeout_timer()
 
 
