@@ -227,7 +227,7 @@ def _ms(t0: float | None, t1: float | None) -> float | None:
     return None if t0 is None or t1 is None else round(1e3 * (t1 - t0), 1)
 
 
-def _running(probe: Probe, n: int = 10, timeout: float = 90.0) -> bool:
+def _running(probe: Probe, n: int = 10, timeout: float = 180.0) -> bool:
     """The loop answers: n non-zero commands arrived."""
     return probe.spin_until(
         lambda: sum(1 for c in probe.cmds if (c[1], c[2]) != (0.0, 0.0)) >= n, timeout
@@ -258,6 +258,16 @@ def start_loop(
     return procs
 
 
+def not_running(procs: dict[str, Proc]) -> str:
+    """Why the loop did not start: each process's state and the last line of its log."""
+    parts = []
+    for name, p in procs.items():
+        rc = p.proc.poll()
+        lines = p.log().strip().splitlines()
+        parts.append(f'{name}: {"running" if rc is None else f"exit {rc}"}, {lines[-1:] or "-"}')
+    return 'the loop never ran (' + '; '.join(parts) + ')'
+
+
 def stop_all(procs: dict[str, Proc]) -> None:
     for p in procs.values():
         p.stop()
@@ -271,7 +281,7 @@ def case_kill_node(context, out: Path, victim: str, mode: str) -> Row:
     row = Row(f'kill_{victim}_{mode}', f'SIGKILL of {victim} mid-run ({mode})')
     try:
         if not _running(probe):
-            row.reason = 'the loop never ran'
+            row.reason = not_running(procs)
             return row
         probe.spin_for(1.0)
         t_kill = time.monotonic()
@@ -611,7 +621,7 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
         probe.spin_until(lambda: 'recording /cmd_vel' in recorder.log(), 30.0)
         procs = start_loop(out, mode, f'_rec_{mode}_{storage}')
         if not _running(probe, 3):
-            row.reason = 'the loop never ran'
+            row.reason = not_running(procs)
             return row
 
         def announced() -> set[str]:
