@@ -74,6 +74,10 @@ How to read it:
   and the two best_effort lock-step rows, re-run at 00:57: in the first run the recorder case's
   loop did not start within 90 s (the machine was loaded; no kill happened) and the best_effort
   rows were judged by the >= 90 % rule meant for the reliable subscription.
+- Known flake, not understood yet: a lock-step loop started right after another case now and
+  then never starts (the sim waits for an image subscriber for 180 s; perception runs, silent).
+  In one full run of tests/test_fault_injection.py (01:12 UTC) 2 of its 3 lock-step kill cases
+  failed so, 23 of 25 tests passed; each passes when run alone.
 """
 
 
