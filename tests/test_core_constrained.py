@@ -231,3 +231,12 @@ def test_budget_exhaustion_and_overruns_are_reported() -> None:
     assert [r.overruns_in_a_row for r in results] == [1, 2, 3]
     assert all(r.overrun and r.iterations <= 2 for r in results)
     assert all(np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 1.0) for r in results)
+
+
+def test_the_second_guess_fires_on_a_stall_not_on_a_long_approach() -> None:
+    """A plan that ends farther from the target than the feature is now has stalled; one that
+    closes in from 12 m away (it cannot reach the target within N steps) has not."""
+    stalled = MpcController(ROBUST).solve((-0.2, 0.215, -0.988))
+    approach = MpcController(ROBUST).solve((0.1, 0.07, 0.5))
+    assert stalled.second_guess and not approach.second_guess
+    assert approach.converged and approach.feasible

@@ -62,7 +62,7 @@ controller_node:
     step_time_budget: 0.1      # robust: wall-time budget of a step (s, 0: none; the best
                                # feasible plan so far is used when it runs out)
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
-    stall_progress: 0.5        # robust: a stalled plan removes less than this pixel-error share
+    stall_progress: 0.0        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0

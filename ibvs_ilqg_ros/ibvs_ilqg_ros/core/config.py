@@ -95,7 +95,8 @@ class ControllerConfig:
     step_iterations: int = 0  # robust: cap on all iLQG iterations of one control step (0: none)
     step_time_budget: float = 0.0  # robust: wall-time budget of one control step (s, 0: none)
     feasibility_tol_px: float = 1e-6  # robust: a plan beyond the pixel bounds by more is infeasible
-    stall_progress: float = 0.5  # robust: a stalled plan removes less than this pixel-error share
+    stall_progress: float = 0.0  # robust: a stalled plan removes less than this pixel-error share
+    # (0: it ends no closer to the target's pixel than the feature is now)
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, N_MAX)

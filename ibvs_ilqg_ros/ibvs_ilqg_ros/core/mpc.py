@@ -279,8 +279,9 @@ class MpcController:
 
     def _stalled(self, e0: np.ndarray, res: ConstrainedResult) -> bool:
         """A plan has stalled when it ends ``stall_px`` or more from the target and removes
-        less than the fraction ``stall_progress`` of the current pixel error: a long approach
-        that makes progress is no stall (docs/robust_mode.md)."""
+        less than the share ``stall_progress`` of the current pixel error (0: it ends no closer
+        than the feature is now): a long approach that makes progress is no stall
+        (docs/robust_mode.md)."""
         c = self._config
         now = pixel_distance(e0 + self._target, self._target, self._bounds)
         end = pixel_distance(res.states[-1] + self._target, self._target, self._bounds)
