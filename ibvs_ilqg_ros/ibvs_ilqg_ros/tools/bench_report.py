@@ -3,8 +3,8 @@
 The figures of ``docs/benchmarks.md`` mean nothing without the machine and commit they were
 measured on (:func:`machine_info`, :func:`section_head`); each script owns one section of that
 file between markers and replaces only it (:func:`write_section`); JSON has no NaN
-(:func:`finite_or_null`). Shared by ``scripts/bench_solver.py``, ``scripts/bench_closed_loop.py`` and
-``scripts/bench_pipeline.py``; :func:`stats` is the median / p95 / max they all report.
+(:func:`finite_or_null`); :func:`stats` is the median / p95 / max they report. Shared by
+``scripts/bench_solver.py``, ``scripts/bench_closed_loop.py`` and ``scripts/bench_pipeline.py``.
 """
 
 from __future__ import annotations
