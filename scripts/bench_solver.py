@@ -85,7 +85,13 @@ def problems(include_robust: bool) -> list[dict]:
                 'config': rob,
                 'bounds': rob.image_bounds(),
                 'ipopt': 'ipopt_visibility',
-                'solvers': {'ilqg_robust': {}},
+                # the default (with its 0.1 s wall-time budget per step, which binds on a
+                # loaded machine) and the same without the wall-time budget (the solver's own
+                # convergence; the 150-iteration budget stays)
+                'solvers': {
+                    'ilqg_robust': {},
+                    'ilqg_robust_no_time_budget': {'step_time_budget': 0.0},
+                },
             }
         )
     return out
@@ -467,7 +473,7 @@ def solver_targets(res: dict) -> list[str]:
         )
         if s['max_visibility_violation_px'] is not None:
             line += f'; largest pixel-bound excess {s["max_visibility_violation_px"]:.2g} px'
-        if name == 'ilqg_robust':
+        if name.startswith('ilqg_robust'):
             checks = [
                 ('warm median <= 0.5 x', w <= 0.5),
                 ('cold median <= 1.0 x', c <= 1.0),
