@@ -158,8 +158,6 @@ CORE_PARAMS = [
         1.0,
     ),
 ]
-# this many control steps in a row longer than the period T make /diagnostics an ERROR
-OVERRUNS_ERROR = 3
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
@@ -742,8 +740,8 @@ class ControllerNode(Node):
         excess = result.pixel_bound_excess
         if math.isfinite(excess):
             info['pixel_bound_excess_px'] = f'{excess:.3f}'
-        # the real-time budget: a step longer than the period is a WARN, several in a row an
-        # ERROR (the robot acts on stale commands); a budget cut is reported with the count
+        # the real-time budget: a step longer than the period is a WARN (repeated overruns are
+        # the ERROR above); a step cut by its budget is reported with the counts
         info.update(
             overruns=str(result.overruns),
             overruns_in_a_row=str(result.overruns_in_a_row),
@@ -753,16 +751,13 @@ class ControllerNode(Node):
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
-        if result.overruns_in_a_row >= OVERRUNS_ERROR:
-            self._warn(f'{result.overruns_in_a_row} control steps in a row overran T = {cfg.T} s')
-            self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
-        elif result.overrun:
-            self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
-        elif not result.feasible:
-            self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
-        elif overrun:
+        if overrun:
             self._warn(overrun)
             self._diagnose(DiagnosticStatus.ERROR, 'controlling, solves overrun the period', info)
+        elif not result.feasible:
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
+        elif result.overrun:
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
