@@ -85,12 +85,11 @@ def problems(include_robust: bool) -> list[dict]:
                 'config': rob,
                 'bounds': rob.image_bounds(),
                 'ipopt': 'ipopt_visibility',
-                # the default (with its 0.1 s wall-time budget per step, which binds on a
-                # loaded machine) and the same without the wall-time budget (the solver's own
-                # convergence; the 150-iteration budget stays)
+                # the default (150 iterations per step) and the same with a 0.1 s wall-time
+                # budget per step as well (what a robot would set; it binds on a loaded machine)
                 'solvers': {
                     'ilqg_robust': {},
-                    'ilqg_robust_no_time_budget': {'step_time_budget': 0.0},
+                    'ilqg_robust_time_budget': {'step_time_budget': 0.1},
                 },
             }
         )

@@ -161,7 +161,6 @@ ROBUST_ONLY = {
     'stall_px',
     'guess_iterations',
     'step_iterations',
-    'step_time_budget',
 }
 
 
@@ -191,9 +190,7 @@ def test_defaults_are_the_papers():
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
     assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
     # read by robust only
-    assert cfg == ControllerConfig.for_mode(
-        'paper', second_guess=True, step_iterations=150, step_time_budget=0.1
-    )
+    assert cfg == ControllerConfig.for_mode('paper', second_guess=True, step_iterations=150)
     # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)

@@ -59,8 +59,8 @@ controller_node:
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
     step_iterations: 150       # robust: cap on a control step's iLQG iterations (0: none;
                                # the best feasible plan so far is used when it runs out)
-    step_time_budget: 0.1      # robust: wall-time budget of a step (s, 0: none; the best
-                               # feasible plan so far is used when it runs out)
+    step_time_budget: 0.0      # robust: wall-time budget of a step (s, 0: none; e.g. 0.1 on
+                               # a robot: then the result depends on the machine's load)
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: 0.0        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---

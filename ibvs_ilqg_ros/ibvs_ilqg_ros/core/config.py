@@ -29,7 +29,6 @@ MODE_PRESETS: dict[str, dict[str, object]] = {
         'max_iterations': 30,
         'second_guess': True,
         'step_iterations': 150,
-        'step_time_budget': 0.1,
     },
 }
 
