@@ -34,6 +34,7 @@ def test_presets_and_mode_validation():
     assert (b.fx, b.fy, b.cx, b.cy, b.margin) == (500.0, 510.0, 300.0, 200.0, 12.0)
 
 
+@pytest.mark.slow
 def test_robust_keeps_the_feature_in_view_where_the_unconstrained_plan_leaves_it():
     """The same cost without the bounds drives the feature out of the image from this start."""
     robust = ControllerConfig.for_mode('robust')
