@@ -106,8 +106,10 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
         finally:
             if proc.poll() is None:
                 proc.kill()
-        assert proc.returncode == 0, text
         summary = json.loads((tmp_path / mode / 'summary.json').read_text())
+        # 1.5 s of the paper's 11 s scenario: an honest run that did not reach its goal
+        assert proc.returncode == 3 and summary['converged'] is False, text
+        assert '[run_demo] goal not reached (--duration 1.5 s of simulated time)' in text
         assert summary['mode'] == mode
         assert set(summary['nodes_exit'].values()) == {0}, summary['nodes_exit']
         runs[mode] = (summary, load_run(tmp_path / mode / 'bag'))
@@ -161,7 +163,7 @@ def test_sigint_stops_the_run_cleanly_with_plots(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, text
+    assert proc.returncode == 128 + signal.SIGINT, text  # 130: stopped by the user
     summary = json.loads((out / 'summary.json').read_text())
     assert summary['stop_reason'] == 'signal SIGINT'
     assert summary['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}
@@ -206,3 +208,60 @@ def test_default_run_converges_to_the_goal(tmp_path):
     assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
     assert s['nodes_exit'] == {'sim_node': 0, 'perception_node': 0, 'controller_node': 0}
     assert _decode_with_mcap(out / 'bag') == {t: n for t, n in s['message_counts'].items() if n}
+
+
+def test_fleet_of_two_robots_converges_without_crosstalk(tmp_path):
+    """run_demo --robots 2: namespaces r1, r2, each its own clock and frames; both converge.
+    Both run the same scenario in lock-step: unless a lock-step timeout or a sync miss (a
+    loaded machine) changed a step (msg_conventions.md, Reproducibility), the same run to the
+    bit."""
+    from rosbags.typesys import Stores, get_typestore
+
+    out = tmp_path / 'fleet'
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), '--out', str(out), '--robots', '2', '--no-plots'],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=400,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:]
+    s = json.loads((out / 'summary.json').read_text())
+    assert s['fleet']['robots_converged'] == 2 and set(s['robots']) == {'r1', 'r2'}
+    held = [s['robots'][r]['goal_held'] for r in ('r1', 'r2')]
+    if not any(_step_breaks(out / 'bag').values()):  # no timeout, no sync miss in either
+        assert held[0] == held[1], 'the same run, to the bit'
+    for r, one in s['robots'].items():
+        assert one['converged'] and float(np.hypot(*one['final_error_px'])) < 1.0
+        assert one['final_error_deg'] < 0.5 and one['frame_prefix'] == f'{r}/'
+        counts = one['message_counts']
+        assert counts[f'/{r}/clock'] > 0 and counts[f'/{r}/cmd_vel'] > 0
+    assert '/clock' not in s['robots']['r1']['message_counts'], 'no shared clock'
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    frames = {}
+    with Reader(out / 'bag') as reader:
+        odom = [c for c in reader.connections if c.topic.endswith('/odom')]
+        for conn, _, raw in reader.messages(connections=odom):
+            m = ts.deserialize_cdr(raw, conn.msgtype)
+            frames[conn.topic] = (m.header.frame_id, m.child_frame_id)
+    assert frames == {
+        '/r1/odom': ('r1/odom', 'r1/base_link'),
+        '/r2/odom': ('r2/odom', 'r2/base_link'),
+    }
+
+
+def _step_breaks(bag) -> dict[str, int]:
+    """Per node, lock-step timeouts and sync misses in its last /diagnostics status."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    last: dict[str, int] = {}
+    with Reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic == '/diagnostics']
+        for conn, _, raw in reader.messages(connections=conns):
+            for st in ts.deserialize_cdr(raw, conn.msgtype).status:
+                vals = {kv.key: kv.value for kv in st.values}
+                for key in ('lockstep_timeouts', 'sync_misses'):
+                    if key in vals:
+                        last[f'{st.name} {key}'] = int(vals[key])
+    return last

@@ -6,14 +6,11 @@ controller_node:
   ros__parameters:
     # --- the iLQG-NMPC core (docs/spec.md §2-6) ---
     mode: robust               # robust (the default: feature kept in view) | paper.
-                               # The values below are the paper's (docs/spec.md §6). A field that the
-                               # mode presets (config.MODE_PRESETS, ControllerConfig.for_mode)
-                               # follows the preset while it keeps the value written here, so
-                               # robust actually runs with constraints: box, WN: 2000,
-                               # max_iterations: 30
-                               # (and second_guess: true, as written below); paper with
-                               # constraints: dual and the values written
-                               # here. Another value overrides the preset in either mode.
+                               # mode writes its preset (core/config.py MODE_PRESETS) into
+                               # constraints, WN, max_iterations, second_guess, step_iterations
+                               # and step_time_budget, which are therefore not written here;
+                               # ros2 param get shows them. An explicit value (params file, -p,
+                               # a set after mode) wins.
     N: 20                      # prediction steps (1..100)
     T: 0.15                    # sampling period (s), docs/spec.md §6 choice
     h: 1.0                     # camera height above the feature plane (m)
@@ -22,19 +19,13 @@ controller_node:
     Rw: [0.05, 0.05]           # diagonal of Rw
     W2: 0.01                   # weight of the stage log term
     r: 0.001                   # offset inside the log
-    WN: 2.0                    # weight of the terminal log term (robust: 2000)
     Qw: [2.0, 2.0, 2.0]        # quadratic cost, diagonal of Qw
     Pw: [1.0, 1.0, 1.0]        # quadratic cost, diagonal of Pw
-    constraints: dual          # dual (the paper's eqs 11-15) | box (projected Newton;
-                               # robust: box, the only method it allows)
     L1: 2                      # dual: iLQG iterations per dual update
     L2: 5                      # dual: dual updates per control step
     dual_rate: 0.1             # 'a' of the dual update (docs/spec.md §5 choice)
     u_min: [-1.0, -1.0]        # lower bounds of (v, w) (m/s, rad/s)
     u_max: [1.0, 1.0]          # upper bounds of (v, w)
-    max_iterations: 100        # box: most iLQG iterations per control step; it stops at
-                               # convergence first (warm: 1-2, cold: ~16; robust: 30 in its
-                               # first inner solve). Dual: L1 * L2 instead
     tol_cost: 1.0e-9           # stop on a relative cost reduction below this
     tol_grad: 1.0e-6           # stop on a feedforward step below this
     mu_init: 0.0               # Levenberg-Marquardt regularisation at a cold start
@@ -52,15 +43,10 @@ controller_node:
     al_phi: 10.0               # robust: penalty growth per outer iteration
     al_iterations: 20          # robust: outer (multiplier) iterations per control step
     al_tol_px: 0.5             # robust: excess (px) below which the exact projection takes over
-    # robust only (paper mode never reads them), so written with the values robust uses:
+    # robust only (paper mode never reads them):
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st
-    second_guess: true         # robust: on a stall also solve from the classic IBVS rollout
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
-    step_iterations: 150       # robust: cap on a control step's iLQG iterations (0: none;
-                               # the best feasible plan so far is used when it runs out)
-    step_time_budget: 0.0      # robust: wall-time budget of a step (s, 0: none; e.g. 0.1 on
-                               # a robot: then the result depends on the machine's load)
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: 0.0        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
@@ -74,6 +60,8 @@ controller_node:
     # --- the node ---
     input: pixels              # pixels: subscribe feature | normalized: feature/normalized
     trigger: on_feature        # on_feature: one solve and one cmd_vel per feature | timer
+    cmd_vel_stamped: false     # true: cmd_vel is a TwistStamped stamped with the answered image
+                               # (Nav2, ros2_control); false: Twist. Fixed at start-up
     rate: 10.0                 # solve rate with trigger = timer (Hz)
     feature_timeout: 0.5       # s without a feature: the feature is lost, send zero and hold
     odom_timeout: 0.5          # s without odometry: send zero and hold

@@ -19,18 +19,6 @@ COSTS = ('lorentzian', 'quadratic')
 N_MAX = 100
 CONSTRAINTS = ('box', 'dual')
 MODES = ('paper', 'robust')
-# The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
-MODE_PRESETS: dict[str, dict[str, object]] = {
-    'paper': {'mode': 'paper', 'constraints': 'dual'},
-    'robust': {
-        'mode': 'robust',
-        'constraints': 'box',
-        'WN': 2000.0,
-        'max_iterations': 30,
-        'second_guess': True,
-        'step_iterations': 150,
-    },
-}
 
 
 @dataclass(frozen=True)
@@ -169,6 +157,39 @@ class ControllerConfig:
         if unknown:
             raise ValueError(f'unknown ControllerConfig field(s): {", ".join(unknown)}')
         return replace(self, **changes)
+
+
+# The mode presets (measurements: docs/robust_mode.md). Each preset writes the same fields, so a
+# mode switch leaves nothing of the other mode behind: paper's are the paper's values (the
+# field defaults above) with its dual scheme; robust's are box inputs, a heavy terminal weight
+# and the second guess. controller_node declares these fields with the preset of its ``mode``.
+_DEFAULTS = {f.name: f.default for f in fields(ControllerConfig)}
+PRESET_FIELDS = (
+    'constraints',
+    'WN',
+    'max_iterations',
+    'second_guess',
+    'step_iterations',
+    'step_time_budget',
+)
+MODE_PRESETS: dict[str, dict[str, object]] = {
+    'paper': {
+        'mode': 'paper',
+        **{name: _DEFAULTS[name] for name in PRESET_FIELDS},
+        'constraints': 'dual',
+    },
+    'robust': {
+        'mode': 'robust',
+        'constraints': 'box',
+        'WN': 2000.0,
+        'max_iterations': 30,
+        'second_guess': True,
+        'step_iterations': 150,
+        # no wall-time budget by default: it makes the result depend on the machine's load
+        # (a robot sets one, e.g. 0.1 s)
+        'step_time_budget': 0.0,
+    },
+}
 
 
 def _value_error(name: str, value: object, allowed: str) -> ValueError:

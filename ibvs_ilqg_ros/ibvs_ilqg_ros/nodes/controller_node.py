@@ -14,13 +14,12 @@ import math
 import sys
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, PoseStamped, Twist
+from geometry_msgs.msg import PointStamped, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -32,7 +31,14 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
-from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.core.config import (
+    CONSTRAINTS,
+    COSTS,
+    MODE_PRESETS,
+    MODES,
+    PRESET_FIELDS,
+    ControllerConfig,
+)
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
 from ibvs_ilqg_ros.core.input_checks import (
     camera_info_problem,
@@ -56,25 +62,27 @@ from ibvs_ilqg_ros.core.supervisor import (
 )
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    Switch,
+    declare,
+    load_defaults,
+    watch_parameters,
+)
 
 NODE_NAME = 'controller_node'
 WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
-# "Repeatedly" overrunning the sampling period: this many of the last OVERRUN_WINDOW solves
-# took longer than T of wall time. The status is then ERROR (the plan's timing does not hold).
-OVERRUN_WINDOW = 5
-OVERRUN_COUNT = 3
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
-# field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
-# preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
-# the preset, one set to another value overrides it.
+# field needs one line here and one in config/controller.yaml). ``mode`` is a switch: the fields
+# of its preset (core/config.py MODE_PRESETS) are declared with the preset's values, and setting
+# ``mode`` at run time writes the new preset into them; what the server shows is what runs.
 CORE_PARAMS = [
     Param(
         'mode',
-        "paper: the paper's cost and dual scheme; robust: feature kept in view "
-        '(fields a mode presets follow it unless set to another value than their default)',
+        "paper: the paper's cost and dual scheme; robust: feature kept in view. Setting it "
+        'writes its preset into ' + ', '.join(PRESET_FIELDS) + ' (set them after it to differ)',
         choices=MODES,
     ),
     Param(
@@ -158,6 +166,8 @@ CORE_PARAMS = [
         1.0,
     ),
 ]
+# this many control steps in a row longer than the period T make /diagnostics an ERROR
+OVERRUNS_ERROR = 3
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
@@ -169,6 +179,12 @@ NODE_PARAMS = [
     Param('input', 'feature topic to use', choices=('pixels', 'normalized'), read_only=True),
     Param('trigger', 'when to solve', choices=('on_feature', 'timer'), read_only=True),
     Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
+    Param(
+        'cmd_vel_stamped',
+        'publish cmd_vel as TwistStamped (stamp: the answered image, frame base_link); '
+        'false: Twist',
+        read_only=True,
+    ),
     Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
     Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
     Param('sync_timeout', 'wait for the odometry and camera_info of a feature (s)', 0.0, 1.0),
@@ -215,6 +231,11 @@ NODE_PARAMS = [
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
 _CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
+# the mode switch: each mode's preset, less the mode itself, as parameter values
+MODE_SWITCH = Switch(
+    'mode',
+    {m: {k: v for k, v in p.items() if k != 'mode'} for m, p in MODE_PRESETS.items()},
+)
 
 
 def _plain(v: Any) -> Any:
@@ -223,25 +244,16 @@ def _plain(v: Any) -> Any:
 
 def build_config(
     values: dict[str, Any],
-    defaults: dict[str, Any],
     camera: PinholeCamera | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. The
+    The values are used as they are (the mode's preset is already in them: MODE_SWITCH). The
     camera (from CameraInfo) gives the intrinsics and image size; a pixel target needs it, and
     before CameraInfo arrives the normalised target stands in (the node does not solve without
     a camera anyway).
     """
-    mode = values['mode']
-    preset = MODE_PRESETS.get(mode, {})
-    changes = {
-        name: _plain(v)
-        for name, v in values.items()
-        if name in _CORE_FIELDS
-        and name != 'mode'
-        and not (name in preset and _plain(v) == _plain(defaults.get(name)))
-    }
+    changes = {name: _plain(v) for name, v in values.items() if name in _CORE_FIELDS}
     if camera is not None:
         changes.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy)
         if camera.size is not None:
@@ -251,13 +263,23 @@ def build_config(
         x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig.for_mode(mode, **changes)
+        return ControllerConfig(**changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
                 f'target pixel ({values["target_px"]}, {values["target_py"]}) gives {exc}'
             ) from None
         raise
+
+
+def parameter_values(
+    defaults: dict[str, Any], overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The values the node declares: the config file's, the preset of the mode in effect, then
+    ``overrides`` (as ``-p`` or a params file give them)."""
+    overrides = overrides or {}
+    mode = overrides.get('mode', defaults['mode'])
+    return {**defaults, **MODE_SWITCH.presets[mode], **overrides}
 
 
 def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureFilter:
@@ -313,11 +335,11 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
-        declare(self, PARAMS, self._defaults)
+        defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
+        declare(self, PARAMS, defaults, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         check_input_bounds(self._values)
-        config = build_config(self._values, self._defaults)
+        config = build_config(self._values)
         self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
         self._filter = feature_filter(self._values, config)
@@ -348,7 +370,6 @@ class ControllerNode(Node):
         self._fault_warned: dict[str, float] = {}
         self._answer_wall = -math.inf  # time.monotonic() of the last answer to a feature
         self._hold_key_sent: str | None = None  # the hold whose zero was sent last
-        self._overruns: deque[bool] = deque(maxlen=OVERRUN_WINDOW)
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = (
@@ -361,7 +382,10 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
         self.create_subscription(CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, latest)
         self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self._cmd_pub = self.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self._stamped = bool(self._values['cmd_vel_stamped'])
+        self._answering: Time | None = None  # stamp of the feature the worker answers
+        cmd_type = TwistStamped if self._stamped else Twist
+        self._cmd_pub = self.create_publisher(cmd_type, conventions.CMD_VEL, 10)
         self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
@@ -380,8 +404,8 @@ class ControllerNode(Node):
         self._worker.start()
         self.get_logger().info(
             f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
-            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}, '
-            f'constraints {config.constraints}'
+            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}'
+            + ''.join(f', {k} {getattr(config, k)}' for k in PRESET_FIELDS)
         )
 
     # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
@@ -511,7 +535,7 @@ class ControllerNode(Node):
         with self._lock:
             camera = self._camera
         check_input_bounds(values)
-        feature_filter(values, build_config(values, self._defaults, camera))
+        feature_filter(values, build_config(values, camera))
         goal_tolerance(values)
 
     def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
@@ -541,6 +565,8 @@ class ControllerNode(Node):
             self._await_step_inputs()
         with self._lock:
             feature, odom, camera = self._feature, self._odom, self._camera
+            # a stamped cmd_vel of this cycle carries the stamp of the image it answers
+            self._answering = feature.stamp if solve and feature is not None else None
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
             fault = self._fault()
@@ -610,7 +636,7 @@ class ControllerNode(Node):
 
     def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
-            config = build_config(values, self._defaults, camera)
+            config = build_config(values, camera)
             self._mpc.set_config(config)
             self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
             self._filtered_stamp = None
@@ -726,9 +752,6 @@ class ControllerNode(Node):
             return
         self._fallback.store(result.inputs, now, cfg.T)
         self._publish_cmd(u)
-        overrun = self._overrun(solve_ms, cfg.T)
-        if overrun:
-            info['overrun'] = overrun
         self._publish_path(f.stamp, odom, result.inputs, cfg.T)
         cost = result.cost if math.isfinite(result.cost) else -1.0
         self._publish_error(f.stamp, e, e_px, solve_ms, cost, result.iterations)
@@ -744,8 +767,8 @@ class ControllerNode(Node):
         excess = result.pixel_bound_excess
         if math.isfinite(excess):
             info['pixel_bound_excess_px'] = f'{excess:.3f}'
-        # the real-time budget: a step longer than the period is a WARN (repeated overruns are
-        # the ERROR above); a step cut by its budget is reported with the counts
+        # the real-time budget: a step longer than the period is a WARN, several in a row an
+        # ERROR (the robot acts on stale commands); a budget cut is reported with the count
         info.update(
             overruns=str(result.overruns),
             overruns_in_a_row=str(result.overruns_in_a_row),
@@ -755,29 +778,17 @@ class ControllerNode(Node):
             self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
-        if overrun:
-            self._warn(overrun)
-            self._diagnose(DiagnosticStatus.ERROR, 'controlling, solves overrun the period', info)
-        elif not result.feasible:
-            self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
+        if result.overruns_in_a_row >= OVERRUNS_ERROR:
+            self._warn(f'{result.overruns_in_a_row} control steps in a row overran T = {cfg.T} s')
+            self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
         elif result.overrun:
             self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
+        elif not result.feasible:
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
-
-    def _overrun(self, solve_ms: float, T: float) -> str | None:
-        """The reason for ERROR when OVERRUN_COUNT of the last OVERRUN_WINDOW solves took
-        longer than the sampling period T (wall time), else None."""
-        self._overruns.append(solve_ms > 1e3 * T)
-        n = sum(self._overruns)
-        if n < OVERRUN_COUNT:
-            return None
-        return (
-            f'{n} of the last {len(self._overruns)} solves took longer than the period '
-            f'T = {plain(T)} s (last {solve_ms:.1f} ms)'
-        )
 
     def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
         """The feature filter's estimate (noise x WN = 2000 would be jitter).
@@ -822,8 +833,15 @@ class ControllerNode(Node):
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
         self._u_applied = u
-        msg = Twist()
-        msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
+        twist = Twist()
+        twist.linear.x, twist.angular.z = conventions.twist_from_u(u[0], u[1])
+        if not self._stamped:
+            self._send(self._cmd_pub, twist)
+            return
+        msg = TwistStamped(twist=twist)
+        stamp = self._answering or self.get_clock().now()  # the watchdog's zero: now
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = conventions.BASE_FRAME
         self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:

@@ -63,6 +63,12 @@ NODE_PARAMS = [
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
     Param(
+        'camera_info_grace_s',
+        's after the first image in which a missing CameraInfo is start-up, not a warning',
+        0.0,
+        3600.0,
+    ),
+    Param(
         'image_reliability',
         'QoS reliability of the image subscription: auto (reliable when every image publisher '
         'is, else best_effort), reliable (large images arrive whole) or best_effort (a lost '
@@ -109,6 +115,8 @@ class PerceptionNode(Node):
         self._warnings = WarnThrottle(
             lambda: self.get_logger(), lambda: self._param('warn_period_s')
         )
+        self._warned: set[str] = set()  # kinds warned about and not yet recovered
+        self.first_image_s: float | None = None  # monotonic time of the first image
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -141,7 +149,12 @@ class PerceptionNode(Node):
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
         )
-        self.create_timer(self._param('diagnostic_period_s'), self._on_timer)
+        # steady clock: with use_sim_time a /clock that stops must not silence the status
+        self.create_timer(
+            self._param('diagnostic_period_s'),
+            self._on_timer,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self._publish_status()
 
     def image_qos(self, reliable: bool) -> QoSProfile:
@@ -245,12 +258,20 @@ class PerceptionNode(Node):
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
         self._warnings.warn(text, kind)
+        self._warned.add(kind)
+
+    def _recovered(self, kind: str, text: str) -> None:
+        """Log that a problem warned about is gone (once per warning)."""
+        if kind in self._warned:
+            self._warned.discard(kind)
+            self.get_logger().info(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
+            self._recovered('camera_info', 'CameraInfo received: normalised coordinates published')
         except ValueError as exc:
             self.camera = None
             self.info_problem = f'unusable CameraInfo: {exc}'
@@ -261,6 +282,8 @@ class PerceptionNode(Node):
         self._arrivals.append(time.monotonic())
         self._count_skipped(msg)
         self.last_image_ns = self.get_clock().now().nanoseconds
+        if self.first_image_s is None:
+            self.first_image_s = time.monotonic()
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
             if self.size != (msg.height, msg.width):
@@ -280,6 +303,7 @@ class PerceptionNode(Node):
             self._set_status(WARN, 'feature not found')
         else:
             self.detections += 1
+            self._recovered('not_found', 'feature found again')
             self._publish_feature(msg, blob)
         if self._param('publish_debug_image'):
             self._publish_debug(msg, gray, blob)
@@ -305,7 +329,11 @@ class PerceptionNode(Node):
         self.pub_feature.publish(out)
         problem = self.info_problem
         if cam is None or problem:
-            self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
+            # CameraInfo may follow the first images by a moment (its publisher's first
+            # message, DDS matching): within the grace that is start-up, shown in the status
+            waited = time.monotonic() - (self.first_image_s or time.monotonic())
+            if cam is not None or waited >= self._param('camera_info_grace_s'):
+                self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
         x, y = cam.normalize(blob.u, blob.v)
