@@ -85,7 +85,12 @@ def problems(include_robust: bool) -> list[dict]:
                 'config': rob,
                 'bounds': rob.image_bounds(),
                 'ipopt': 'ipopt_visibility',
-                'solvers': {'ilqg_robust': {}},
+                # the default (150 iterations per step) and the same with a 0.1 s wall-time
+                # budget per step as well (what a robot would set; it binds on a loaded machine)
+                'solvers': {
+                    'ilqg_robust': {},
+                    'ilqg_robust_time_budget': {'step_time_budget': 0.1},
+                },
             }
         )
     return out
@@ -467,7 +472,7 @@ def solver_targets(res: dict) -> list[str]:
         )
         if s['max_visibility_violation_px'] is not None:
             line += f'; largest pixel-bound excess {s["max_visibility_violation_px"]:.2g} px'
-        if name == 'ilqg_robust':
+        if name.startswith('ilqg_robust'):
             checks = [
                 ('warm median <= 0.5 x', w <= 0.5),
                 ('cold median <= 1.0 x', c <= 1.0),

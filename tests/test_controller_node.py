@@ -146,7 +146,6 @@ ROBUST_ONLY = {
     'stall_px',
     'guess_iterations',
     'step_iterations',
-    'step_time_budget',
 }
 
 

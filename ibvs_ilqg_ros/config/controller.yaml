@@ -48,7 +48,7 @@ controller_node:
     stall_px: 5.0              # robust: a plan ending this far from the target (px) stalled
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
-    stall_progress: 0.5        # robust: a stalled plan removes less than this pixel-error share
+    stall_progress: 0.0        # robust: a stalled plan removes less than this pixel-error share
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0
