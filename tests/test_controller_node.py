@@ -408,7 +408,7 @@ def failing_result(N: int = 20) -> MpcResult:
 def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     rig.camera_info()
     rig.step(START)
-    plan = rig.node._fallback._inputs.copy()
+    plan = rig.node.policy.fallback._inputs.copy()
     assert np.all(np.isfinite(plan))
     rig.node._mpc.solve = lambda state: failing_result()
     cmd = rig.step(START)
@@ -422,7 +422,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
         raise RuntimeError('solver exploded')
 
     rig.node._mpc.solve = boom
-    rig.node._fallback.clear()  # no valid plan left: zero
+    rig.node.policy.fallback.clear()  # no valid plan left: zero
     cmd = rig.step(START)
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
     assert 'zero' in rig.last_status().message
@@ -662,4 +662,5 @@ def test_feature_filter_parameters_are_validated(rig):
     assert rig.node.set_parameters([Parameter('filter_predict', value=False)])[0].successful
     rig.camera_info()
     rig.step(START)
-    assert tuple(rig.node._filter.gain) == (0.2, 0.3, 1.0) and not rig.node._filter.predict
+    filt = rig.node.policy.filter
+    assert tuple(filt.gain) == (0.2, 0.3, 1.0) and not filt.predict

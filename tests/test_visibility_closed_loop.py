@@ -58,7 +58,7 @@ def test_proportional_ibvs_reaches_the_pixel_target_but_not_the_heading():
 
 
 class _Failing:
-    """Solves fail every other step: the loop must apply zero and reset the warm start."""
+    """Solves fail every other step and leave no plan: the policy (as the node) applies zero."""
 
     def __init__(self) -> None:
         self.calls = 0
@@ -73,10 +73,10 @@ class _Failing:
         return type('R', (), {'u': np.array([0.5, math.nan if not ok else 0.1]), 'success': ok})
 
 
-def test_failed_solves_apply_zero():
+def test_failed_solves_without_a_plan_apply_zero():
     ctl = _Failing()
     res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=1.5))
-    assert res.failed_solves == 5 and ctl.resets == 1 + 5
+    assert res.failed_solves == 5 and ctl.calls == 10
     assert all(not np.any(r.u) for r in res.records if not r.solved)
     assert all(r.u[0] == 0.5 for r in res.records if r.solved)
 

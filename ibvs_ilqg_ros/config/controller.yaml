@@ -58,6 +58,14 @@ controller_node:
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
     step_iterations: 0         # robust: cap on a control step's iLQG iterations (0: none;
                                # a cap costs visibility, docs/robust_mode.md)
+    # --- what the base does (core/policy.py, core/actuation.py; docs/robust_mode.md) ---
+    actuation_delay: 0.0       # s from sending cmd_vel to its effect; the plan starts from the
+                               # state predicted over this plus the image age (now - stamp)
+    a_max: 0.0                 # m/s^2, the base's acceleration limits as constraints of the
+    alpha_max: 0.0             # rad/s^2 plan (0 = unlimited), as in Nav2's velocity smoother
+    depth_slack: 3.0           # m: the plan keeps the feature depth h / y within the approach's
+                               # start depth + this; start + 1.5 x this: diverged, stop (ERROR)
+    max_depth: 0.0             # m: absolute cap on the plan's feature depth (0 = none)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0

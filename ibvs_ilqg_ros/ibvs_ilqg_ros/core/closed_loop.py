@@ -2,10 +2,12 @@
 
 Shared by ``scripts/evaluate_controller.py`` and ``scripts/reproduce_paper.py``.
 The plant is the world of ``ibvs_ilqg_ros.common.geometry`` (exact arcs, not the Euler model
-eq 9 the controller predicts with); the measurement is the feature's pixel (eq 1) with optional
-Gaussian noise and the heading with optional noise; the controller node's feature filter
-(``feature_filter.FeatureFilter``) and goal hysteresis (``supervisor.GoalLatch``) sit between
-them, as in the node. Every step is recorded (:class:`StepRecord`). No rclpy import.
+eq 9 the controller predicts with), with the base's delay and acceleration limits
+(``actuation.Actuation``); the measurement is the feature's pixel (eq 1, the plant's camera) with
+optional Gaussian noise, read with the controller's camera (which may differ: a calibration
+error), and the heading with optional noise. The controller is the deployed policy
+(``policy.ControlPolicy``), the very step the node runs. Every step is recorded
+(:class:`StepRecord`). No rclpy import.
 """
 
 from __future__ import annotations
@@ -19,9 +21,19 @@ from typing import Any, Protocol
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
-from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
-from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance
+from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.feature_filter import FEATURE
+from ibvs_ilqg_ros.core.policy import (
+    AT_GOAL,
+    DIVERGED,
+    FALLBACK_PLAN,
+    FALLBACK_ZERO,
+    ControlPolicy,
+    PolicySettings,
+)
+from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
 
 PAPER_START = (0.5, 0.1, 0.0)
@@ -56,6 +68,11 @@ class LoopConfig:
     filter_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
     filter_predict: bool = True
     goal: GoalTolerance | None = None  # stop / resume hysteresis; None: always solve
+    # effects of the plant (the controller is told of them through its ControllerConfig)
+    delay_steps: int = 0  # each command acts this many periods late
+    latency_s: float = 0.0  # s between the image and its command
+    a_max: float = 0.0  # m/s^2, acceleration limits of the base (0: unlimited)
+    alpha_max: float = 0.0  # rad/s^2
     success_px: float = 1.0
     success_deg: float = 0.3
     settle_steps: int = 10  # success needs this many consecutive steps inside the tolerance
@@ -66,11 +83,14 @@ class LoopConfig:
         for name in ('T', 'h', 'time_limit_s'):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f'LoopConfig.{name} must be > 0, got {getattr(self, name)}')
-        for name in ('pixel_noise_px', 'theta_noise_deg', 'success_px', 'success_deg'):
+        names = ('pixel_noise_px', 'theta_noise_deg', 'success_px', 'success_deg', 'latency_s')
+        for name in (*names, 'a_max', 'alpha_max'):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f'LoopConfig.{name} must be >= 0, got {getattr(self, name)}')
-        if self.settle_steps < 1 or self.extra_steps < 0:
-            raise ValueError('LoopConfig.settle_steps must be >= 1 and extra_steps >= 0')
+        if self.settle_steps < 1 or self.extra_steps < 0 or self.delay_steps < 0:
+            raise ValueError(
+                'LoopConfig.settle_steps must be >= 1, extra_steps and delay_steps >= 0'
+            )
 
 
 @dataclass
@@ -91,6 +111,7 @@ class StepRecord:
     iterations: int
     cost: float
     max_violation: float  # the plan's largest pixel-bound excess (px), nan when unknown
+    status: str = ''  # what the policy did (policy.CONTROL, AT_GOAL, ...)
 
 
 @dataclass
@@ -108,6 +129,14 @@ class RunResult:
     in_view_fraction: float
     failed_solves: int
     wall_s: float
+    start_depth: float = math.nan  # true feature depth at the start (m)
+    max_depth: float = math.nan  # largest true feature depth of the run (m; inf when lost)
+    diverged: bool = False  # the policy's divergence guard stopped the robot
+
+    @property
+    def runaway(self) -> bool:
+        """The depth ever exceeded the larger of twice its start and its start plus 5 m."""
+        return self.max_depth > max(2.0 * self.start_depth, self.start_depth + 5.0)
 
     @property
     def solve_ms(self) -> np.ndarray:
@@ -122,91 +151,110 @@ class RunResult:
         return np.array([r.state for r in self.records] + [self.final_state])
 
 
-def measure(state: np.ndarray, cfg: LoopConfig, rng: np.random.Generator) -> np.ndarray:
-    """The measurement: pixel (eq 1) plus noise back to normalised, heading plus noise."""
+def measure(
+    state: np.ndarray, cfg: LoopConfig, rng: np.random.Generator, K: np.ndarray | None = None
+) -> np.ndarray:
+    """The measurement: the true pixel (eq 1, the plant's camera) plus noise, back to
+    normalised coordinates with the controller's camera ``K`` (default: the plant's), and the
+    heading plus noise."""
     z = np.array(state, dtype=float)
+    K = cfg.bounds.K if K is None else K
+    px, py = pixels(state, cfg.bounds)
     if cfg.pixel_noise_px > 0.0:
-        px, py = pixels(state, cfg.bounds) + rng.normal(0.0, cfg.pixel_noise_px, 2)
-        z[0], z[1] = pixel_to_normalized(px, py, cfg.bounds.K)
+        px, py = np.array([px, py]) + rng.normal(0.0, cfg.pixel_noise_px, 2)
+    z[0], z[1] = pixel_to_normalized(px, py, K)
     if cfg.theta_noise_deg > 0.0:
         z[2] += math.radians(rng.normal(0.0, cfg.theta_noise_deg))
     return z
 
 
+def make_policy(
+    controller: Controller | ControlPolicy,
+    cfg: LoopConfig,
+    u_bounds: tuple[tuple[float, float], tuple[float, float]],
+) -> ControlPolicy:
+    """The deployed policy around ``controller`` (a policy is used as it is).
+
+    An MPC brings its own configuration; another law (the classic IBVS) gets the loop's
+    sampling period, height, target and input bounds.
+    """
+    if isinstance(controller, ControlPolicy):
+        return controller
+    settings = PolicySettings(cfg.filter_gain, cfg.filter_predict, cfg.goal)
+    config = getattr(controller, 'config', None)
+    if not isinstance(config, ControllerConfig):
+        config = ControllerConfig(
+            T=cfg.T, h=cfg.h, target=tuple(cfg.target), u_min=u_bounds[0], u_max=u_bounds[1]
+        )
+    return ControlPolicy(config, settings, controller)
+
+
 def run(
-    controller: Controller,
+    controller: Controller | ControlPolicy,
     start: tuple[float, float, float] | np.ndarray,
     cfg: LoopConfig = LoopConfig(),
     u_bounds: tuple[tuple[float, float], tuple[float, float]] = ((-1.0, -1.0), (1.0, 1.0)),
     progress: Callable[[int, StepRecord], None] | None = None,
 ) -> RunResult:
-    """Run from ``start`` (paper state) until settled (+ ``extra_steps``), lost, or the time limit.
+    """Run from ``start`` (paper state) until settled (+ ``extra_steps``), lost, diverged or
+    the time limit.
 
-    A failed solve (``success`` False or a non-finite ``u``) applies zero and resets the warm
-    start: the safe action of the node.
+    The controller is the deployed policy (``policy.ControlPolicy``, built around
+    ``controller`` unless it is one): the same filter, goal latch, prediction and fallback as
+    the node. The plant executes each command ``latency_s`` after its image plus
+    ``delay_steps`` periods, under the acceleration limits (``actuation.Actuation``).
     """
     target = np.asarray(cfg.target, dtype=float)
-    lo, hi = np.asarray(u_bounds[0], dtype=float), np.asarray(u_bounds[1], dtype=float)
+    policy = make_policy(controller, cfg, u_bounds)
+    policy.reset()
+    ctrl_K = policy.config.image_bounds().K
     rng = np.random.default_rng(cfg.seed)
     pose = pose_from_paper_state(np.asarray(start, dtype=float), FEATURE, cfg.h)
     state = np.asarray(paper_state(pose, FEATURE, cfg.h), dtype=float)
-    filt = FeatureFilter(cfg.filter_gain, cfg.T, cfg.h, cfg.filter_predict)
-    latch = GoalLatch(cfg.goal) if cfg.goal is not None else None
-    controller.reset()
+    plant = Actuation(cfg.delay_steps * cfg.T, cfg.a_max, cfg.alpha_max)
+    applied = np.zeros(2)
     records: list[StepRecord] = []
     n_steps = int(round(cfg.time_limit_s / cfg.T))
     inside_run = 0
     settled: int | None = None
     failed = 0
     lost = False
-    u_prev: np.ndarray | None = None
+    diverged = False
+    start_depth = cfg.h / state[1]
+    max_depth = start_depth
     t0 = time.perf_counter()
     for k in range(n_steps):
-        z = measure(state, cfg, rng)
-        est = filt.update(z, u_prev)
+        stamp = k * cfg.T
+        z = measure(state, cfg, rng, ctrl_K)
+        out = policy.step(z, stamp, stamp + cfg.latency_s)
+        plant.send(stamp + cfg.latency_s, out.u)
         epx, edeg = pixel_distance(state, target, cfg.bounds), heading_error_deg(state, target)
-        holding = False
-        if latch is not None:
-            holding = latch.update(
-                pixel_distance(est, target, cfg.bounds), heading_error_deg(est, target)
-            )
-        solve_ms, solved, iters, cost, viol = 0.0, False, 0, math.nan, math.nan
-        u = np.zeros(2)
-        if not holding:
-            try:
-                res = controller.solve(est)
-                ok = bool(getattr(res, 'success', True))
-                u_res = np.asarray(res.u, dtype=float)
-                solve_ms = 1e3 * float(getattr(res, 'solve_time_s', 0.0))
-                iters = int(getattr(res, 'iterations', 0))
-                cost = float(getattr(res, 'cost', math.nan))
-                viol = float(getattr(res, 'visibility_violation', math.nan))
-            except ValueError:  # a state the model refuses (y <= 0 estimate)
-                ok, u_res = False, np.zeros(2)
-            if ok and u_res.shape == (2,) and np.all(np.isfinite(u_res)):
-                u, solved = np.clip(u_res, lo, hi), True
-            else:
-                failed += 1
-                controller.reset()
+        res = out.result
+        solved = out.solved
+        failed += out.status in (FALLBACK_PLAN, FALLBACK_ZERO)
         rec = StepRecord(
             k,
             state.copy(),
             z,
-            est,
-            u,
+            out.estimate if out.estimate is not None else z,
+            out.u.copy(),
             in_view(state, cfg.bounds),
             epx,
             edeg,
-            holding,
-            solve_ms,
+            out.status == AT_GOAL,
+            out.solve_ms if res is not None else 0.0,
             solved,
-            iters,
-            cost,
-            viol,
+            int(getattr(res, 'iterations', 0)) if res is not None else 0,
+            float(getattr(res, 'cost', math.nan)) if res is not None else math.nan,
+            float(getattr(res, 'visibility_violation', math.nan)) if res is not None else math.nan,
+            out.status,
         )
         records.append(rec)
         if progress is not None:
             progress(k, rec)
+        if out.status == DIVERGED:
+            diverged = True
+            break
         inside = epx < cfg.success_px and edeg < cfg.success_deg
         inside_run = inside_run + 1 if inside else 0
         if inside_run == cfg.settle_steps and settled is None:
@@ -215,13 +263,14 @@ def run(
             settled = None
         if settled is not None and k - settled + 1 >= cfg.settle_steps + cfg.extra_steps:
             break
-        pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
+        pose, applied = plant.move(pose, applied, stamp, stamp + cfg.T, cfg.T)
+        plant.prune(stamp + cfg.T)
         nxt = paper_state(pose, FEATURE, cfg.h)
-        u_prev = u
         if nxt is None or not nxt[1] > 0.0:
             lost = True
             break
         state = np.asarray(nxt, dtype=float)
+        max_depth = max(max_depth, cfg.h / state[1])
     views = [r.in_view for r in records]
     in_view_all = all(views) and not lost
     final_px = pixel_distance(state, target, cfg.bounds)
@@ -238,6 +287,9 @@ def run(
         in_view_fraction=float(np.mean(views)) if views else 0.0,
         failed_solves=failed,
         wall_s=time.perf_counter() - t0,
+        start_depth=float(start_depth),
+        max_depth=float(max_depth if not lost else math.inf),
+        diverged=diverged,
     )
 
 

@@ -89,6 +89,13 @@ class ControllerConfig:
     stall_px: float = 5.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
     step_iterations: int = 0  # robust: cap on all iLQG iterations of one control step (0: none)
+    # What the base does (policy.py, actuation.py; docs/robust_mode.md).
+    actuation_delay: float = 0.0  # s from sending a command to its effect, besides image age
+    a_max: float = 0.0  # m/s^2, the base's linear acceleration limit (0: unlimited)
+    alpha_max: float = 0.0  # rad/s^2, the base's angular acceleration limit (0: unlimited)
+    depth_slack: float = 3.0  # m: the plan keeps the feature's depth within the approach's
+    # start depth plus this (a tighter y_min); half as much again stops the robot (diverged)
+    max_depth: float = 0.0  # m: absolute cap on the plan's depth (0: none but depth_slack)
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, 10_000)
@@ -248,6 +255,11 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_int(cfg, 'guess_iterations', 1, 100_000)
     _check_int(cfg, 'al_inner_iterations', 1, 100_000)
     _check_int(cfg, 'step_iterations', 0, 100_000)
+    _check_float(cfg, 'actuation_delay', 0.0, 10.0)
+    _check_float(cfg, 'a_max', 0.0, math.inf)
+    _check_float(cfg, 'alpha_max', 0.0, math.inf)
+    _check_float(cfg, 'depth_slack', 0.0, math.inf)
+    _check_float(cfg, 'max_depth', 0.0, math.inf)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(
             'constraints',

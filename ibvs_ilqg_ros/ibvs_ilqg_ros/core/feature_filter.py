@@ -57,11 +57,19 @@ class FeatureFilter:
         ``dt`` defaults to ``T`` (one control step); a node passes the time between the two
         measurements' stamps.
         """
-        z = np.asarray(z, dtype=float)
         prior = self.estimate
         step = self.T if dt is None else float(dt)
         if prior is not None and self.predict and u_applied is not None:
             prior = predict_state(prior, u_applied, step, self.h) if prior[1] > 0 else None
+        return self.fuse(z, prior)
+
+    def fuse(self, z: np.ndarray, prior: np.ndarray | None) -> np.ndarray:
+        """``s <- prior + gain (z - prior)``; no (or no usable) prior starts from ``z``.
+
+        The caller moves the previous estimate to the measurement's time (``policy.py`` does,
+        with the commands the base executed: delay and acceleration limits included).
+        """
+        z = np.asarray(z, dtype=float)
         if prior is None or not np.all(np.isfinite(prior)) or prior[1] <= 0.0:
             self.estimate = z.copy()
         else:

@@ -32,14 +32,21 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
-from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.plan_path import plan_poses
+from ibvs_ilqg_ros.core.policy import (
+    AT_GOAL,
+    BAD_MEASUREMENT,
+    DIVERGED,
+    FALLBACK_PLAN,
+    FALLBACK_ZERO,
+    ControlPolicy,
+    PolicySettings,
+)
 from ibvs_ilqg_ros.core.supervisor import (
     STALE_FEATURE,
-    GoalLatch,
     GoalTolerance,
     HoldLatch,
-    PlanFallback,
     input_problem,
     safe_command,
 )
@@ -115,6 +122,22 @@ CORE_PARAMS = [
         0,
         100_000,
     ),
+    Param(
+        'actuation_delay',
+        'seconds from sending cmd_vel to its effect on the base, besides the image age',
+        0.0,
+        10.0,
+    ),
+    Param('a_max', "the base's linear acceleration limit (m/s^2), 0 = unlimited", 0.0, BIG),
+    Param('alpha_max', "the base's angular acceleration limit (rad/s^2), 0 = unlimited", 0.0, BIG),
+    Param(
+        'depth_slack',
+        "plan keeps the feature's depth within the approach's start depth plus this (m); "
+        'half as much again: diverged, stop (0: no bound)',
+        0.0,
+        BIG,
+    ),
+    Param('max_depth', "absolute cap on the plan's feature depth (m), 0 = none", 0.0, BIG),
 ]
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
@@ -200,6 +223,19 @@ def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureF
     return FeatureFilter(gain, config.T, config.h, bool(values['filter_predict']))
 
 
+def policy_settings(values: dict[str, Any]) -> PolicySettings:
+    """The control policy's settings from parameter values; ValueError on a bad set."""
+    gain = tuple(float(g) for g in values['filter_gain'])
+    if len(gain) != 3 or not all(0.0 < g <= 1.0 for g in gain):
+        raise ValueError(f'filter_gain = {list(gain)}: must be 3 numbers in (0, 1]')
+    return PolicySettings(
+        filter_gain=gain,  # type: ignore[arg-type]
+        filter_predict=bool(values['filter_predict']),
+        goal=goal_tolerance(values),
+        stop_at_goal=bool(values['stop_at_goal']),
+    )
+
+
 def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
     """The goal test's tolerances from parameter values; ValueError on an inconsistent set."""
     return GoalTolerance(
@@ -237,13 +273,9 @@ class ControllerNode(Node):
         declare(self, PARAMS, self._defaults)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         config = build_config(self._values, self._defaults)
-        self._goal = GoalLatch(goal_tolerance(self._values))
         self._mpc = MpcController(config)
-        self._filter = feature_filter(self._values, config)
-        self._u_applied = np.zeros(2)  # the last cmd_vel: the filter's predictor
-        self._filtered_stamp: Time | None = None  # stamp of the last filtered feature
+        self._policy = ControlPolicy(config, policy_settings(self._values), self._mpc)
         self._hold = HoldLatch()
-        self._fallback = PlanFallback()
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
@@ -408,9 +440,7 @@ class ControllerNode(Node):
         if not solve:
             return
         if self._hold.release():  # fresh input after a hold: the old plan is for another state
-            self._mpc.reset()
-            self._fallback.clear()
-            self._reset_filter()
+            self._policy.reset(keep_divergence=True)
             self.get_logger().info('input fresh again, controlling')
         self._control(feature, odom, K, values, now)
 
@@ -419,10 +449,8 @@ class ControllerNode(Node):
     ) -> None:
         try:
             config = build_config(values, self._defaults, K, size)
-            self._mpc.set_config(config)
-            self._filter = feature_filter(values, config)  # a new T, h or gain: start afresh
-            self._filtered_stamp = None
-            self._goal = GoalLatch(goal_tolerance(values))
+            # a new T, h or gain: the filter starts afresh; a diverged run may start again
+            self._policy.set_config(config, policy_settings(values))
             self._config_error = None
         except ValueError as exc:  # only a pixel target that K maps above the horizon
             self._config_error = f'invalid configuration: {exc}'
@@ -449,7 +477,7 @@ class ControllerNode(Node):
     def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
         """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
         first = self._hold.enter(reason)
-        self._reset_filter()  # stale or lost input: the estimate no longer describes the robot
+        self._policy.forget_estimate()  # stale or lost input: it no longer describes the robot
         if first or (answer and values['trigger'] == 'on_feature'):
             self._publish_cmd(np.zeros(2))
         if first:
@@ -459,114 +487,93 @@ class ControllerNode(Node):
     def _control(
         self, f: _Feature, odom: _Odom, K: np.ndarray, values: dict[str, Any], now: float
     ) -> None:
+        """One policy step (``core.policy.ControlPolicy.step``) and its messages."""
         cfg = self._mpc.config
-        u_min, u_max = np.array(cfg.u_min), np.array(cfg.u_max)
         if values['input'] == 'pixels':
             x, y = conventions.pixel_to_normalized(f.a, f.b, K)
         else:
             x, y = f.a, f.b
-        target = np.array(cfg.target)
-        theta_raw = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
-        theta = target[2] + conventions.wrap_angle(theta_raw - target[2])  # e_theta in [-pi, pi)
-        state = np.array([x, y, theta], dtype=float)
-        if not (np.all(np.isfinite(state)) and y > 0.0):
+        theta = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
+        stamp = f.stamp.nanoseconds * 1e-9
+        # the image's age: the command is sent now (node clock); a stamp from another clock
+        # (ahead, or more than a second behind) carries no age
+        sent = now if 0.0 <= now - stamp <= 1.0 else stamp
+        step = self._policy.step(np.array([x, y, theta], dtype=float), stamp, sent)
+        if step.status == BAD_MEASUREMENT:
             reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
             self._warn(reason + ', sent zero')
-            self._reset_filter()
-            self._publish_cmd(np.zeros(2))
+            self._publish_cmd(step.u)
             self._diagnose(DiagnosticStatus.WARN, reason, {'mode': self._mode()})
             return
-        state = self._filtered(state, f.stamp)
-        e = state - target
+        e = step.error
         e_px = np.array([K[0, 0] * e[0], K[1, 1] * e[1]])  # eq (1) is affine: dpx = fx dx
-        err_px, err_deg = float(np.hypot(*e_px)), math.degrees(abs(e[2]))
         info = {
             'error': f'({e[0]:.6f}, {e[1]:.6f}, {e[2]:.6f})',
-            'error_px': f'{err_px:.3f}',
-            'error_deg': f'{err_deg:.4f}',
+            'error_px': f'{step.error_px:.3f}',
+            'error_deg': f'{step.error_deg:.4f}',
             'mode': self._mode(),
             'sync_misses': str(self.sync_misses),
             'superseded_features': str(self.superseded_features),
+            'depth_m': f'{step.depth:.3f}',
+            'depth_bound_m': f'{step.depth_bound:.3f}',
         }
-        at_goal = self._goal.update(err_px, err_deg)
-        if at_goal and values['stop_at_goal']:
-            self._publish_cmd(np.zeros(2))
+        self._publish_cmd(step.u)
+        if step.status == DIVERGED:
+            self._warn(f'{step.failure} (set a parameter or restart to resume)')
+            self._publish_error(f.stamp, e, e_px, 0.0, -1.0, 0)
+            self._diagnose(DiagnosticStatus.ERROR, f'diverged, stopped: {step.failure}', info)
+            return
+        if step.status == AT_GOAL:
             self._publish_error(f.stamp, e, e_px, 0.0, -1.0, 0)
             self._diagnose(DiagnosticStatus.OK, 'goal reached, holding', info)
             return
-
-        t0 = time.perf_counter()
-        result: MpcResult | None = None
-        try:
-            result = self._mpc.solve(state)
-            failure = None if result.success else f'solve failed: {result.message}'
-        except Exception as exc:  # the core refuses a state or breaks: same fallback path
-            failure = f'solve raised {type(exc).__name__}: {exc}'
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        u = safe_command(result.u, u_min, u_max) if failure is None else None
-        if failure is None and u is None:
-            failure = f'solve returned a non-finite input {result.u}'
-        if u is None:
-            u = self._fallback.next_input(now, u_min, u_max)
-            used = 'the previous plan' if u is not None else 'zero'
-            u = np.zeros(2) if u is None else u
-            self._warn(f'{failure}; applying {used}')
-            self._publish_cmd(u)
-            info.update(fallback=f'{failure}; applied {used}', solve_ms=f'{solve_ms:.3f}')
-            self._publish_error(f.stamp, e, e_px, solve_ms, -1.0, 0)
+        if step.status in (FALLBACK_PLAN, FALLBACK_ZERO):
+            used = 'the previous plan' if step.status == FALLBACK_PLAN else 'zero'
+            if not step.repeated:
+                self._warn(f'{step.failure}; applying {used}')
+            info.update(fallback=f'{step.failure}; applied {used}', solve_ms=f'{step.solve_ms:.3f}')
+            self._publish_error(f.stamp, e, e_px, step.solve_ms, -1.0, 0)
             self._diagnose(DiagnosticStatus.WARN, f'fallback to {used}', info)
             return
-        self._fallback.store(result.inputs, now, cfg.T)
-        self._publish_cmd(u)
-        self._publish_path(f.stamp, odom, result.inputs, cfg.T)
-        cost = result.cost if math.isfinite(result.cost) else -1.0
-        self._publish_error(f.stamp, e, e_px, solve_ms, cost, result.iterations)
+        result, u = step.result, step.u
+        inputs = getattr(result, 'inputs', None)
+        if inputs is not None and not step.repeated:
+            self._publish_path(f.stamp, odom, inputs, cfg.T)
+        cost = float(getattr(result, 'cost', -1.0))
+        cost = cost if math.isfinite(cost) else -1.0
+        iterations = int(getattr(result, 'iterations', 0))
+        self._publish_error(f.stamp, e, e_px, step.solve_ms, cost, iterations)
         info.update(
-            cost=f'{result.cost:.6g}',
-            iterations=str(result.iterations),
-            solve_ms=f'{solve_ms:.3f}',
-            converged=str(result.converged),
+            cost=f'{cost:.6g}',
+            iterations=str(iterations),
+            solve_ms=f'{step.solve_ms:.3f}',
+            converged=str(getattr(result, 'converged', True)),
             u=f'({u[0]:.4f}, {u[1]:.4f})',
         )
         # a plan that leaves the image is applied (it is the best there is) but never
         # silently: WARN with its excess, and a count for the run's statistics
-        violation = result.visibility_violation
+        violation = float(getattr(result, 'visibility_violation', math.nan))
         if math.isfinite(violation):
             info['visibility_violation_px'] = f'{violation:.3f}'
-        if not result.feasible:
-            self.infeasible_plans += 1
+        if not getattr(result, 'feasible', True):
+            if not step.repeated:
+                self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {violation:.2f} px (visibility bounds)')
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
-        elif at_goal:
+        elif step.at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
 
-    def _filtered(self, state: np.ndarray, stamp: Time) -> np.ndarray:
-        """The feature filter's estimate (noise x WN = 2000 would be jitter).
+    @property
+    def policy(self) -> ControlPolicy:
+        """The control policy the node runs (the ROS-free loop runs the same)."""
+        return self._policy
 
-        Each feature is fused once, predicted with the last cmd_vel over the time between the
-        stamps; a feature solved again (timer trigger) reuses its estimate.
-        """
-        last = self._filtered_stamp
-        if last is not None and stamp == last and self._filter.estimate is not None:
-            return self._filter.estimate.copy()
-        dt = None if last is None else (stamp.nanoseconds - last.nanoseconds) * 1e-9
-        if dt is not None and not 0.0 < dt <= self._values['feature_timeout']:
-            self._filter.reset()  # out of order or a gap: the prediction would be a guess
-            dt = None
-        self._filtered_stamp = stamp
-        est = self._filter.update(state, self._u_applied, dt)
-        if not (np.all(np.isfinite(est)) and est[1] > 0.0):  # never hand the solver less
-            self._filter.reset()
-            est = self._filter.update(state, None)
-        est[2] = state[2] + conventions.wrap_angle(est[2] - state[2])  # stay within pi of theta*
-        return est
-
-    def _reset_filter(self) -> None:
-        self._filter.reset()
-        self._filtered_stamp = None
+    @property
+    def _goal(self):  # the goal latch, for tests and tools that inspect the node
+        return self._policy.goal
 
     # --- output ---
     def _mode(self) -> str:
@@ -581,7 +588,6 @@ class ControllerNode(Node):
         u = safe_command(u, np.array(cfg.u_min), np.array(cfg.u_max))
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
-        self._u_applied = u
         msg = Twist()
         msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
         self._send(self._cmd_pub, msg)

@@ -1,0 +1,315 @@
+"""The deployed control policy, written once: measurement and time in, command and report out.
+
+``ControlPolicy.step`` is what ``nodes/controller_node.py`` runs for every feature and what
+``closed_loop.run`` (and so ``scripts/evaluate_controller.py``) runs for every simulated image,
+so the evaluation measures the controller the robot runs. One step:
+
+1. a measurement already answered (same stamp) gets the same command again: one solve per
+   measurement, so the answer never depends on how often it was asked (timer ticks, a
+   republished image);
+2. the feature filter (``feature_filter.FeatureFilter``) fuses the measurement with the
+   previous estimate moved by the commands the base actually executed meanwhile
+   (``actuation.Actuation``: the delay and the acceleration limits of the base);
+3. a depth beyond the divergence bound stops the robot for good (``DIVERGED``: the caller
+   reports it as an error) until :meth:`ControlPolicy.reset`;
+4. the goal latch (``supervisor.GoalLatch``) holds the robot still inside the goal tolerance;
+5. the plan starts where the robot will be when the new command acts: the estimate moved over
+   the image's age and ``actuation_delay`` with the commands already sent;
+6. the MPC solves; its first input is limited to what the base can reach in one period;
+7. a failed solve replays the previous plan (``supervisor.PlanFallback``) while it lasts,
+   else zero.
+
+Why replay and not zero on a failed solve: the previous plan kept the feature in the image and
+respected the base's limits over its whole horizon, while a zero is an unplanned stop that a
+base with acceleration limits cannot make at once and that, under lag, lets the feature drift.
+The plan is indexed by measurement stamps, so the node and the ROS-free loop pick the same
+input. No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
+from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance, PlanFallback, safe_command
+
+# What a step did (PolicyStep.status).
+CONTROL = 'control'  # solved, the plan's first input sent
+AT_GOAL = 'at goal'  # inside the goal tolerance: zero sent
+FALLBACK_PLAN = 'fallback: previous plan'  # solve failed: the previous plan's input sent
+FALLBACK_ZERO = 'fallback: zero'  # solve failed and no valid plan: zero sent
+BAD_MEASUREMENT = 'bad measurement'  # not finite or above the horizon: zero sent
+DIVERGED = 'diverged'  # the depth passed the divergence bound: stopped until reset
+
+
+class Controller(Protocol):
+    """What the policy needs of a controller (``MpcController`` and ``ClassicIbvs`` have it)."""
+
+    def solve(self, state: np.ndarray) -> Any: ...
+
+    def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class PolicySettings:
+    """The policy's settings beyond the plan's (``ControllerConfig``)."""
+
+    filter_gain: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    filter_predict: bool = True
+    goal: GoalTolerance | None = None  # None: never hold at the goal
+    stop_at_goal: bool = True  # False: keep regulating inside the tolerance
+
+
+@dataclass
+class PolicyStep:
+    """One step's command and what led to it."""
+
+    u: np.ndarray  # the command sent (clamped, finite)
+    status: str
+    stamp: float
+    measured: np.ndarray | None  # measured state (theta within pi of theta*)
+    estimate: np.ndarray | None  # filtered state at the image time
+    plan_start: np.ndarray | None  # estimate moved to when the command acts (the plan's state 0)
+    error: np.ndarray | None  # estimate - target
+    error_px: float
+    error_deg: float
+    at_goal: bool
+    result: Any = None  # the controller's answer when it solved
+    solve_ms: float = 0.0
+    failure: str | None = None
+    repeated: bool = False  # the same measurement again: nothing solved, same command
+    depth: float = math.nan  # estimated feature depth h / y (m)
+    depth_bound: float = math.nan  # the plan's depth bound (m)
+
+    @property
+    def solved(self) -> bool:
+        return self.status == CONTROL and not self.repeated
+
+
+class ControlPolicy:
+    """Filter, divergence guard, goal latch, delay prediction, MPC and fallback in one step."""
+
+    def __init__(
+        self,
+        config: ControllerConfig,
+        settings: PolicySettings | None = None,
+        controller: Controller | None = None,
+    ) -> None:
+        if controller is None:
+            from ibvs_ilqg_ros.core.mpc import MpcController
+
+            controller = MpcController(config)
+        self.controller = controller
+        # an MPC takes the depth bound and new configurations; another law (ClassicIbvs) not
+        self._own_mpc = hasattr(controller, 'set_config') and isinstance(
+            getattr(controller, 'config', None), ControllerConfig
+        )
+        self._configure(config, PolicySettings() if settings is None else settings)
+        self.reset()
+
+    # --- configuration ---
+    def _configure(self, config: ControllerConfig, settings: PolicySettings) -> None:
+        self.config, self.settings = config, settings
+        self.filter = FeatureFilter(
+            settings.filter_gain, config.T, config.h, settings.filter_predict
+        )
+        self.goal = GoalLatch(settings.goal) if settings.goal is not None else None
+        self.actuation = Actuation(config.actuation_delay, config.a_max, config.alpha_max)
+        self._target = np.asarray(config.target, dtype=float)
+        self._u_min, self._u_max = np.array(config.u_min), np.array(config.u_max)
+
+    def set_config(self, config: ControllerConfig, settings: PolicySettings | None = None) -> None:
+        """New parameters: the filter and the command record start afresh, the warm start
+        survives in the MPC when N is unchanged (``MpcController.set_config``)."""
+        self._configure(config, self.settings if settings is None else settings)
+        if self._own_mpc:
+            self.controller.set_config(config)
+        self.forget_estimate()
+        self._applied = np.zeros(2)
+        self._depth0 = None
+        self.diverged = False
+
+    def reset(self, keep_divergence: bool = False) -> None:
+        """A new approach: forget the estimate, the plan, the commands (the base is taken to
+        be at rest) and, unless ``keep_divergence``, a divergence stop."""
+        self.controller.reset()
+        self.actuation.reset()
+        self.fallback = PlanFallback()
+        self.forget_estimate()
+        self._applied = np.zeros(2)  # velocity the base executes at _est_stamp (estimated)
+        self._depth0: float | None = None  # depth at the approach's first measurement
+        if not (keep_divergence and getattr(self, 'diverged', False)):
+            self.diverged = False
+
+    def forget_estimate(self) -> None:
+        """Input went stale or bad: the next measurement starts the estimate afresh."""
+        self.filter.reset()
+        self._last: PolicyStep | None = None
+        self._est_stamp: float | None = None
+
+    # --- geometry helpers ---
+    def _move(self, state: np.ndarray, applied: np.ndarray, t0: float, t1: float):
+        """The paper state and base velocity at ``t1`` under the commands sent (None: lost)."""
+        h = self.config.h
+        pose = pose_from_paper_state(state, FEATURE, h)
+        pose, applied = self.actuation.move(pose, applied, t0, t1, self.config.T)
+        s = paper_state(pose, FEATURE, h)
+        if s is None or not (np.all(np.isfinite(s)) and s[1] > 0.0):
+            return None, applied
+        return s, applied
+
+    def depth_bound(self) -> float:
+        """The plan's largest feature depth (m): the approach's start + ``depth_slack``, at
+        most ``max_depth`` when that is set (0: no absolute cap)."""
+        c = self.config
+        target_depth = c.h / self._target[1]
+        start = target_depth if self._depth0 is None else max(self._depth0, target_depth)
+        bound = start + c.depth_slack if c.depth_slack > 0.0 else math.inf
+        if c.max_depth > 0.0:
+            bound = min(bound, max(c.max_depth, target_depth + 1e-3))
+        return bound
+
+    def divergence_depth(self) -> float:
+        """Depth (m) beyond which the run counts as diverged: the plan bound plus half the slack."""
+        c = self.config
+        extra = 0.5 * c.depth_slack if c.depth_slack > 0.0 else 0.5 * c.max_depth
+        return self.depth_bound() + extra
+
+    def _errors(self, est: np.ndarray) -> tuple[np.ndarray, float, float]:
+        e = est - self._target
+        e[2] = wrap_angle(float(e[2]))
+        c = self.config
+        e_px = math.hypot(c.fx * e[0], c.fy * e[1])  # eq (1) is affine: dpx = fx dx
+        return e, e_px, math.degrees(abs(e[2]))
+
+    # --- the step ---
+    def step(self, z: np.ndarray, stamp: float, now: float | None = None) -> PolicyStep:
+        """The command for measurement ``z = (x, y, theta)`` of the image taken at ``stamp``.
+
+        ``now`` (s, same clock) is when the command is sent; the image's age ``now - stamp``
+        and ``actuation_delay`` are predicted over. Default: ``now = stamp``.
+        """
+        stamp = float(stamp)
+        now = stamp if now is None else max(float(now), stamp)
+        last = self._last
+        if last is not None and stamp == last.stamp:
+            out = PolicyStep(**{**last.__dict__, 'repeated': True, 'solve_ms': 0.0})
+            return out
+        z = np.array(z, dtype=float)
+        if z.shape != (3,) or not (np.all(np.isfinite(z)) and z[1] > 0.0):
+            self.forget_estimate()
+            return self._finish(
+                PolicyStep(
+                    np.zeros(2), BAD_MEASUREMENT, stamp, None, None, None, None,
+                    math.nan, math.nan, False,
+                    failure=f'measurement {z.tolist()}: needs 3 finite numbers with y > 0',
+                ),
+                now,
+            )  # fmt: skip
+        z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
+        est = self._estimate(z, stamp)
+        e, e_px, e_deg = self._errors(est)
+        depth = self.config.h / est[1]
+        if self._depth0 is None:
+            self._depth0 = depth
+        report = dict(measured=z, estimate=est, error=e, error_px=e_px, error_deg=e_deg)
+        report.update(depth=depth, depth_bound=self.depth_bound())
+        if self.diverged or depth > self.divergence_depth():
+            self.diverged = True
+            fail = f'feature depth {depth:.1f} m beyond {self.divergence_depth():.1f} m: stopped'
+            step = PolicyStep(np.zeros(2), DIVERGED, stamp, plan_start=None, at_goal=False,
+                              failure=fail, **report)  # fmt: skip
+            return self._finish(step, now)
+        at_goal = self.goal.update(e_px, e_deg) if self.goal is not None else False
+        if at_goal and self.settings.stop_at_goal:
+            step = PolicyStep(np.zeros(2), AT_GOAL, stamp, plan_start=None, at_goal=True, **report)
+            return self._finish(step, now)
+        start, applied = self._plan_start(est, stamp, now)
+        self._bound_depth()
+        t0 = time.perf_counter()
+        result, failure = None, None
+        try:
+            result = self.controller.solve(start)
+            ok = bool(getattr(result, 'success', True))
+            failure = None if ok else f'solve failed: {getattr(result, "message", "")}'
+        except Exception as exc:  # the core refuses a state or breaks: the fallback path
+            failure = f'solve raised {type(exc).__name__}: {exc}'
+        solve_ms = 1e3 * (time.perf_counter() - t0)
+        u = safe_command(result.u, self._u_min, self._u_max) if failure is None else None
+        if failure is None and u is None:
+            failure = f'solve returned a non-finite input {result.u}'
+        if u is None:
+            u = self.fallback.next_input(stamp, self._u_min, self._u_max)
+            status = FALLBACK_PLAN if u is not None else FALLBACK_ZERO
+            u = np.zeros(2) if u is None else u
+        else:
+            status = CONTROL
+            inputs = getattr(result, 'inputs', None)
+            if inputs is not None:
+                self.fallback.store(inputs, stamp, self.config.T)
+        u = self._reachable(u, applied)
+        step = PolicyStep(u, status, stamp, plan_start=start, at_goal=at_goal, result=result,
+                          solve_ms=solve_ms, failure=failure, **report)  # fmt: skip
+        return self._finish(step, now)
+
+    def _estimate(self, z: np.ndarray, stamp: float) -> np.ndarray:
+        """The filtered state at ``stamp``: the previous estimate moved by what the base did."""
+        prior, last = self.filter.estimate, self._est_stamp
+        if prior is not None and last is not None:
+            if stamp > last:
+                moved, self._applied = self._move(prior, self._applied, last, stamp)
+                prior = moved if self.settings.filter_predict else prior
+            else:
+                prior = None  # out of order: the prediction would be a guess
+        est = self.filter.fuse(z, prior)
+        if not (np.all(np.isfinite(est)) and est[1] > 0.0):  # never hand the solver less
+            self.filter.reset()
+            est = self.filter.fuse(z, None)
+        est[2] = z[2] + wrap_angle(float(est[2]) - float(z[2]))
+        self._est_stamp = stamp
+        self.actuation.prune(stamp)
+        return est
+
+    def _plan_start(self, est: np.ndarray, stamp: float, now: float):
+        """The estimate moved to when the new command acts (``now + actuation_delay``)."""
+        t_act = now + self.config.actuation_delay
+        if t_act <= stamp:
+            return est, self._applied
+        moved, applied = self._move(est, self._applied, stamp, t_act)
+        if moved is None:
+            return est, applied
+        moved[2] = est[2] + wrap_angle(float(moved[2]) - float(est[2]))
+        return moved, applied
+
+    def _bound_depth(self) -> None:
+        """The plan's depth bound as the MPC's y_min (a linear state constraint y >= h / Z)."""
+        if not self._own_mpc:
+            return
+        c, bound = self.config, self.depth_bound()
+        y_min = max(c.y_min, c.h / bound) if math.isfinite(bound) else c.y_min
+        current = self.controller.config
+        if abs(current.y_min - y_min) > 1e-12:
+            self.controller.set_config(current.replace(y_min=y_min))
+
+    def _reachable(self, u: np.ndarray, applied: np.ndarray) -> np.ndarray:
+        """``u`` limited to what the base reaches in one period from ``applied``."""
+        c = self.config
+        out = np.array(u, dtype=float)
+        for i, lim in enumerate((c.a_max, c.alpha_max)):
+            if lim > 0.0:
+                out[i] = min(max(out[i], applied[i] - lim * c.T), applied[i] + lim * c.T)
+        return np.clip(out, self._u_min, self._u_max)
+
+    def _finish(self, step: PolicyStep, now: float) -> PolicyStep:
+        self.actuation.send(now, step.u)
+        self._last = step
+        return step
