@@ -34,3 +34,6 @@ sim_node:
     w_max: 1.0
     a_max: 0.0                # m/s^2, 0 = unlimited
     alpha_max: 0.0            # rad/s^2, 0 = unlimited
+    cmd_delay: 0.0            # s from a cmd_vel's arrival to its effect (sim time in simtime/lockstep)
+    # calibration error: CameraInfo reports fx, fy times this, images are rendered with fx, fy
+    camera_info_focal_scale: 1.0

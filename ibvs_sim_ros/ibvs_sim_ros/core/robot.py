@@ -3,7 +3,8 @@
 A real base protects itself from its controller: a command with a NaN or infinite
 field is ignored, one beyond the hardware limits is clamped, and with no command for longer than
 ``timeout`` the robot stops. Optional acceleration limits shape the applied velocity from step
-to step, as a motor controller would. Commands are the paper's ``(v, w)`` (docs/spec.md §2). No
+to step, as a motor controller would, and an optional ``delay`` makes each command act that long
+after it arrives (a base's command pipeline: bus, motor driver, velocity loop). Commands are the paper's ``(v, w)`` (docs/spec.md §2). No
 rclpy.
 """
 
@@ -63,15 +64,21 @@ class Verdict(enum.Enum):
 class CommandFilter:
     """The last valid command, clamped to the limits, and its age for the watchdog.
 
-    Times are in seconds of whatever clock the caller steps with (wall or simulated).
+    With ``delay`` (s) a command acts from ``delay`` after its arrival; until the first one
+    acts the robot is commanded zero. Times are in seconds of whatever clock the caller steps
+    with (wall or simulated).
     """
 
-    def __init__(self, limits: Limits, timeout: float) -> None:
+    def __init__(self, limits: Limits, timeout: float, delay: float = 0.0) -> None:
+        if not (math.isfinite(delay) and delay >= 0.0):
+            raise ValueError(f'cmd_delay must be finite and >= 0, got {delay}')
         self.limits = limits
         self.timeout = timeout
+        self.delay = float(delay)
         self.v = 0.0
         self.w = 0.0
         self.stamp: float | None = None
+        self._queue: list[tuple[float, float, float]] = []  # (arrival, v, w), oldest first
 
     def receive(self, v: float, w: float, now: float) -> Verdict:
         """Take a command arriving at ``now``; a non-finite one is ignored (REJECTED)."""
@@ -79,6 +86,7 @@ class CommandFilter:
             return Verdict.REJECTED
         self.v, self.w, clamped = clamp_to_limits(v, w, self.limits)
         self.stamp = now
+        self._queue.append((now, self.v, self.w))
         return Verdict.CLAMPED if clamped else Verdict.ACCEPTED
 
     def timed_out(self, now: float) -> bool:
@@ -92,5 +100,9 @@ class CommandFilter:
         """
         if self.stamp is None or self.timed_out(now):
             return 0.0, 0.0
-        v, w, _ = clamp_to_limits(self.v, self.w, self.limits)
+        acting = [c for c in self._queue if c[0] + self.delay <= now + 1e-9]
+        if not acting:
+            return 0.0, 0.0  # nothing has reached the wheels yet
+        self._queue = self._queue[len(acting) - 1 :]  # older ones never act again
+        v, w, _ = clamp_to_limits(acting[-1][1], acting[-1][2], self.limits)
         return v, w

@@ -64,3 +64,7 @@ def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
     camera.background = int(cfg['background'])
     camera.foreground = int(cfg['foreground'])
     camera.noise_sigma = float(cfg['noise_sigma'])
+    scale = float(cfg['camera_info_focal_scale'])
+    if not scale > 0.0:
+        raise ValueError(f'parameter camera_info_focal_scale = {scale}: must be > 0')
+    camera.info_focal_scale = scale

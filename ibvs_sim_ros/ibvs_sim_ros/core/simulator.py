@@ -38,13 +38,25 @@ class Camera:
     background: int = 0
     foreground: int = 255
     noise_sigma: float = 0.0
+    # CameraInfo reports fx, fy times this while images use K: a calibration error
+    info_focal_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.info_focal_scale) and self.info_focal_scale > 0.0):
+            raise ValueError(f'camera_info_focal_scale must be > 0, got {self.info_focal_scale}')
         self.K = np.asarray(self.K, dtype=float)
         if self.K.shape != (3, 3) or self.K[0, 0] == 0.0 or self.K[1, 1] == 0.0:
             raise ValueError(f'K must be 3x3 with non-zero focal lengths, got {self.K.tolist()}')
         if self.encoding not in ENCODINGS:
             raise ValueError(f'encoding must be one of {ENCODINGS}, got {self.encoding!r}')
+
+    @property
+    def reported_K(self) -> np.ndarray:
+        """The intrinsics the CameraInfo claims: K with fx, fy scaled by info_focal_scale."""
+        K = self.K.copy()
+        K[0, 0] *= self.info_focal_scale
+        K[1, 1] *= self.info_focal_scale
+        return K
 
     @property
     def channels(self) -> int:

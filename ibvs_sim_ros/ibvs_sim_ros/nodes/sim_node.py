@@ -120,6 +120,18 @@ PARAMS = [
     Param('w_max', 'hardware limit |w| (rad/s)', 0.0, 100.0),
     Param('a_max', 'linear acceleration limit (m/s^2), 0 = unlimited', 0.0, 1000.0),
     Param('alpha_max', 'angular acceleration limit (rad/s^2), 0 = unlimited', 0.0, 1000.0),
+    Param(
+        'cmd_delay',
+        'seconds from the arrival of a cmd_vel to its effect (sim time in simtime/lockstep)',
+        0.0,
+        10.0,
+    ),
+    Param(
+        'camera_info_focal_scale',
+        'CameraInfo reports fx, fy times this; images use the true ones (calibration error)',
+        0.01,
+        100.0,
+    ),
 ]
 BY_NAME = {p.name: p for p in PARAMS}
 
@@ -150,7 +162,7 @@ class SimNode(Node):
         self.period_ns = round(1e9 / self.cfg['rate'])
         self.dt = self.period_ns * 1e-9
         self.t_ns = SIM_START_NS
-        self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
+        self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'], self.cfg['cmd_delay'])
         self.started = False
         self.counts = {
             'steps': 0,
@@ -356,9 +368,10 @@ class SimNode(Node):
         self.publish_diagnostics()
 
     def camera_info(self) -> CameraInfo:
-        """CameraInfo of the simulated camera: K, plumb_bob with zero distortion, P = [K | 0]."""
+        """CameraInfo of the simulated camera: K (focal lengths times camera_info_focal_scale),
+        plumb_bob with zero distortion, P = [K | 0]."""
         c = self.sim.camera
-        K = c.K
+        K = c.reported_K
         msg = CameraInfo()
         msg.header.frame_id = conventions.CAMERA_FRAME
         msg.width, msg.height = c.width, c.height
@@ -470,7 +483,9 @@ class SimNode(Node):
                 self.cfg[prm.name] = prm.value
         self.sim.limits = self.filter.limits = limits_from(self.cfg)
         self.filter.timeout = self.cfg['cmd_timeout']
+        self.filter.delay = float(self.cfg['cmd_delay'])
         apply_camera_settings(self.sim.camera, self.cfg)
+        self.info_msg = self.camera_info()
         names = {prm.name for prm in params}
         if 'speed' in names and self.mode == 'simtime':
             self.make_simtime_timer()
