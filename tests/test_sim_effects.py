@@ -1,4 +1,5 @@
-"""The simulator's effects of a real base and camera: command delay, CameraInfo calibration error."""
+"""The simulator's effects of a real base and camera: command delay, a CameraInfo calibration
+error."""
 
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ A real base protects itself from its controller: a command with a NaN or infinit
 field is ignored, one beyond the hardware limits is clamped, and with no command for longer than
 ``timeout`` the robot stops. Optional acceleration limits shape the applied velocity from step
 to step, as a motor controller would, and an optional ``delay`` makes each command act that long
-after it arrives (a base's command pipeline: bus, motor driver, velocity loop). Commands are the paper's ``(v, w)`` (docs/spec.md §2). No
-rclpy.
+after it arrives (a base's command pipeline: bus, motor driver, velocity loop). Commands are
+the paper's ``(v, w)`` (docs/spec.md §2). No rclpy.
 """
 
 from __future__ import annotations
