@@ -111,3 +111,23 @@ def test_plan_path_signs():
     assert np.all(np.diff(poses[:, 2]) < 0.0)
     assert np.all(poses[1:, 1] < 0.0)
     assert poses.shape == (5, 3)
+
+
+def test_goal_latch_parks_a_hovering_robot_and_resumes_only_on_a_lasting_error():
+    tol = sv.GoalTolerance(
+        px=0.5, deg=0.15, resume_px=0.9, resume_deg=0.28, settle_px=0.8, settle_deg=0.25,
+        settle_steps=3, resume_steps=2,
+    )  # fmt: skip
+    latch = sv.GoalLatch(tol)
+    assert not latch.update(0.7, 0.2)  # inside the settle band: 1 step
+    assert not latch.update(0.6, 0.2)
+    assert not latch.update(0.85, 0.2)  # left the settle band: count restarts
+    assert not latch.update(0.7, 0.2)
+    assert not latch.update(0.7, 0.2)
+    assert latch.update(0.7, 0.2), 'hovering inside the settle band for 3 steps: parked'
+    assert latch.update(0.95, 0.2), 'one step beyond resume: still parked (noise)'
+    assert latch.update(0.6, 0.2)
+    assert latch.update(0.95, 0.2)
+    assert not latch.update(0.6, 0.29), 'two steps in a row beyond resume: re-approach'
+    with pytest.raises(ValueError, match='settle'):
+        sv.GoalTolerance(resume_px=0.9, settle_px=1.0, settle_steps=2)

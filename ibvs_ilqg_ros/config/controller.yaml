@@ -84,9 +84,13 @@ controller_node:
                                # first camera_info of a feature (0: do not wait)
     stop_at_goal: true         # hold still inside the goal tolerance (else keep regulating)
     goal_tolerance_px: 0.5     # goal reached below this pixel error ...
-    goal_tolerance_deg: 0.15   # ... and this heading error (deg)
-    resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
-    resume_tolerance_deg: 1.0  # ... or this heading error (deg)
+    goal_tolerance_deg: 0.15   # ... and this heading error (deg),
+    settle_tolerance_px: 0.8   # or after settle_steps in a row below this pixel error ...
+    settle_tolerance_deg: 0.25 # ... and this heading error (a unicycle fixes the last tenth of a
+    settle_steps: 5            # degree only by a parking manoeuvre: better parked; 0 = off)
+    resume_tolerance_px: 0.9   # at the goal, resume after resume_steps in a row above this
+    resume_tolerance_deg: 0.28 # pixel error or this heading error (deg): inside the 1 px, 0.3
+    resume_steps: 5            # deg success tolerance, so it never stays parked outside it
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
     # --- the feature filter (feature_filter.py; docs/robust_mode.md) ---
     filter_gain: [0.1, 0.1, 0.1]   # (x, y, theta) gains in (0, 1]: 0.1 averages 0.5 px noise

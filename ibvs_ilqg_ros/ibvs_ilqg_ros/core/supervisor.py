@@ -71,15 +71,28 @@ class HoldLatch:
 
 @dataclass(frozen=True)
 class GoalTolerance:
-    """Goal test with hysteresis: stop inside (px, deg), resume only beyond (resume_px, deg)."""
+    """Goal test with hysteresis (pixel error px, heading error deg).
+
+    The robot is at the goal once inside ``(px, deg)``, or once inside ``(settle_px,
+    settle_deg)`` for ``settle_steps`` steps in a row (0: never): a unicycle corrects the last
+    fraction of a degree only by a parking manoeuvre, so a controller may hover there, and
+    it is better parked. It resumes once beyond ``(resume_px, resume_deg)`` for
+    ``resume_steps`` steps in a row, so a single noisy measurement does not move it. Keep the
+    resume band inside the tolerance that counts as success: a robot pushed out of it then
+    re-approaches instead of staying parked outside.
+    """
 
     px: float = 0.5
     deg: float = 0.15
     resume_px: float = 3.0
     resume_deg: float = 1.0
+    settle_px: float = 0.0
+    settle_deg: float = 0.0
+    settle_steps: int = 0
+    resume_steps: int = 1
 
     def __post_init__(self) -> None:
-        for name in ('px', 'deg', 'resume_px', 'resume_deg'):
+        for name in ('px', 'deg', 'resume_px', 'resume_deg', 'settle_px', 'settle_deg'):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f'goal tolerance {name} = {v!r}: must be finite and >= 0')
@@ -88,6 +101,17 @@ class GoalTolerance:
                 f'resume tolerances ({self.resume_px} px, {self.resume_deg} deg) must be >= '
                 f'the goal tolerances ({self.px} px, {self.deg} deg)'
             )
+        if self.settle_steps > 0 and (
+            self.resume_px < self.settle_px or self.resume_deg < self.settle_deg
+        ):
+            raise ValueError(
+                f'resume tolerances ({self.resume_px} px, {self.resume_deg} deg) must be >= '
+                f'the settle tolerances ({self.settle_px} px, {self.settle_deg} deg)'
+            )
+        for name, low in (('settle_steps', 0), ('resume_steps', 1)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= 10_000:
+                raise ValueError(f'goal {name} = {v!r}: must be an integer in [{low}, 10000]')
 
 
 class GoalLatch:
@@ -96,14 +120,24 @@ class GoalLatch:
     def __init__(self, tolerance: GoalTolerance) -> None:
         self.tolerance = tolerance
         self.at_goal = False
+        self._settling = 0  # steps in a row inside the settle tolerance
+        self._leaving = 0  # steps in a row beyond the resume tolerance
 
     def update(self, error_px: float, error_deg: float) -> bool:
         """Feed |pixel error| (px) and |heading error| (deg); returns the new at-goal state."""
         t = self.tolerance
         if self.at_goal:
-            self.at_goal = error_px <= t.resume_px and error_deg <= t.resume_deg
-        else:
-            self.at_goal = error_px <= t.px and error_deg <= t.deg
+            beyond = error_px > t.resume_px or error_deg > t.resume_deg
+            self._leaving = self._leaving + 1 if beyond else 0
+            if self._leaving >= t.resume_steps:
+                self.at_goal, self._leaving, self._settling = False, 0, 0
+            return self.at_goal
+        settling = t.settle_steps > 0 and error_px <= t.settle_px and error_deg <= t.settle_deg
+        self._settling = self._settling + 1 if settling else 0
+        if (error_px <= t.px and error_deg <= t.deg) or (
+            t.settle_steps > 0 and self._settling >= t.settle_steps
+        ):
+            self.at_goal, self._settling, self._leaving = True, 0, 0
         return self.at_goal
 
 

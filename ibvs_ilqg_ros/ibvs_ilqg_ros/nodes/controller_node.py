@@ -158,6 +158,14 @@ NODE_PARAMS = [
     Param('goal_tolerance_deg', 'goal heading error (deg)', 0.0, 180.0),
     Param('resume_tolerance_px', 'pixel error that ends a goal hold (px)', 0.0, 1e4),
     Param('resume_tolerance_deg', 'heading error that ends a goal hold (deg)', 0.0, 180.0),
+    Param('settle_tolerance_px', 'goal also reached after settle_steps inside this (px)', 0.0, 1e4),
+    Param(
+        'settle_tolerance_deg', 'goal also reached after settle_steps inside this (deg)', 0.0, 180.0
+    ),
+    Param(
+        'settle_steps', 'steps inside the settle tolerance that reach the goal (0: off)', 0, 10_000
+    ),
+    Param('resume_steps', 'steps in a row beyond the resume tolerance that end a hold', 1, 10_000),
     Param('diagnostics_period', 'seconds between unchanged /diagnostics', 0.01, 60.0),
     Param(
         'filter_gain',
@@ -243,6 +251,10 @@ def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
         values['goal_tolerance_deg'],
         values['resume_tolerance_px'],
         values['resume_tolerance_deg'],
+        values['settle_tolerance_px'],
+        values['settle_tolerance_deg'],
+        values['settle_steps'],
+        values['resume_steps'],
     )
 
 
