@@ -21,6 +21,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.mpc import MpcController
@@ -80,7 +81,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
     # the ROS-free side: the same configuration as the node's parameters give
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
-    config = build_config(values, defaults, K, (640, 480))
+    config = build_config(values, defaults, PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480))
     policy = ControlPolicy(config, policy_settings(values), MpcController(config))
     node_calls, ref_calls = {'n': 0}, {'n': 0}
     node._mpc.solve = failing(node._mpc.solve, node_calls)
@@ -92,7 +93,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
         ns = 1_000_000_000
         clock_pub.publish(Clock(clock=rclpy.time.Time(nanoseconds=ns).to_msg()))
         info_pub.publish(info)
-        assert spin_until(lambda: node._K is not None)
+        assert spin_until(lambda: node._camera is not None)
         pose = pose_from_paper_state(np.array(START), FEATURE, 1.0)
         statuses = []
         for k in range(STEPS):

@@ -110,7 +110,7 @@ class StepRecord:
     solved: bool  # a solve ran and succeeded
     iterations: int
     cost: float
-    max_violation: float  # the plan's largest pixel-bound excess (px), nan when unknown
+    pixel_bound_excess: float  # the plan's largest pixel-bound excess (px), nan when unknown
     status: str = ''  # what the policy did (policy.CONTROL, AT_GOAL, ...)
 
 
@@ -246,7 +246,7 @@ def run(
             solved,
             int(getattr(res, 'iterations', 0)) if res is not None else 0,
             float(getattr(res, 'cost', math.nan)) if res is not None else math.nan,
-            float(getattr(res, 'visibility_violation', math.nan)) if res is not None else math.nan,
+            float(getattr(res, 'pixel_bound_excess', math.nan)) if res is not None else math.nan,
             out.status,
         )
         records.append(rec)

@@ -273,11 +273,13 @@ def print_summary(name: str, s: dict[str, Any], indent: str = '') -> None:
 def deployed_policy(values: dict[str, Any], K: np.ndarray, size: tuple[int, int] = (640, 480)):
     """The ControlPolicy controller_node runs with these parameters (config/controller.yaml
     defaults, ``values`` on top) and this CameraInfo: the node's own build functions."""
+    from ibvs_ilqg_ros.common.camera import PinholeCamera
     from ibvs_ilqg_ros.core.policy import ControlPolicy
     from ibvs_ilqg_ros.node_support.ros_params import load_defaults
     from ibvs_ilqg_ros.nodes.controller_node import build_config, policy_settings
 
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     merged = {**defaults, **values}
-    config = build_config(merged, defaults, K, size)
+    camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], size[0], size[1])
+    config = build_config(merged, defaults, camera)
     return ControlPolicy(config, policy_settings(merged))
