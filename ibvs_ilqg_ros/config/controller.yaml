@@ -45,7 +45,8 @@ controller_node:
     accept_ratio: 0.1          # accept a step when actual / expected reduction exceeds this
     second_order: true         # iLQG with the model's second derivatives (false: iLQR)
     warm_start: true           # start each solve from the previous plan shifted by one step
-    margin: 10.0               # robust: px kept between the feature and the image border
+    margin: 25.0               # robust: px kept between the feature and the image border (the
+                               # plan's Euler model, eq 9, errs by up to ~10 px per fast step)
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
@@ -63,8 +64,9 @@ controller_node:
                                # state predicted over this plus the image age (now - stamp)
     a_max: 0.0                 # m/s^2, the base's acceleration limits as constraints of the
     alpha_max: 0.0             # rad/s^2 plan (0 = unlimited), as in Nav2's velocity smoother
-    depth_slack: 3.0           # m: the plan keeps the feature depth h / y within the approach's
-                               # start depth + this; start + 1.5 x this: diverged, stop (ERROR)
+    depth_slack: 3.0           # m: the plan keeps the feature depth h / y within the larger of
+    depth_ratio: 1.5           # the approach's start depth + depth_slack and x depth_ratio; half
+                               # that allowance again: diverged, the robot stops (ERROR)
     max_depth: 0.0             # m: absolute cap on the plan's feature depth (0 = none)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
@@ -87,7 +89,7 @@ controller_node:
     goal_tolerance_deg: 0.15   # ... and this heading error (deg),
     settle_tolerance_px: 0.8   # or after settle_steps in a row below this pixel error ...
     settle_tolerance_deg: 0.25 # ... and this heading error (a unicycle fixes the last tenth of a
-    settle_steps: 5            # degree only by a parking manoeuvre: better parked; 0 = off)
+    settle_steps: 15           # degree only by a parking manoeuvre: better parked; 0 = off)
     resume_tolerance_px: 0.9   # at the goal, resume after resume_steps in a row above this
     resume_tolerance_deg: 0.28 # pixel error or this heading error (deg): inside the 1 px, 0.3
     resume_steps: 5            # deg success tolerance, so it never stays parked outside it

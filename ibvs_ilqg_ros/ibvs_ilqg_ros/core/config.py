@@ -93,8 +93,9 @@ class ControllerConfig:
     actuation_delay: float = 0.0  # s from sending a command to its effect, besides image age
     a_max: float = 0.0  # m/s^2, the base's linear acceleration limit (0: unlimited)
     alpha_max: float = 0.0  # rad/s^2, the base's angular acceleration limit (0: unlimited)
-    depth_slack: float = 3.0  # m: the plan keeps the feature's depth within the approach's
-    # start depth plus this (a tighter y_min); half as much again stops the robot (diverged)
+    depth_slack: float = 3.0  # m: the plan keeps the feature's depth within the larger of the
+    depth_ratio: float = 1.5  # approach's start depth plus depth_slack and times depth_ratio
+    # (a tighter y_min); half that allowance again stops the robot (diverged, policy.py)
     max_depth: float = 0.0  # m: absolute cap on the plan's depth (0: none but depth_slack)
 
     def __post_init__(self) -> None:
@@ -259,6 +260,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'a_max', 0.0, math.inf)
     _check_float(cfg, 'alpha_max', 0.0, math.inf)
     _check_float(cfg, 'depth_slack', 0.0, math.inf)
+    _check_float(cfg, 'depth_ratio', 0.0, math.inf)
     _check_float(cfg, 'max_depth', 0.0, math.inf)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(

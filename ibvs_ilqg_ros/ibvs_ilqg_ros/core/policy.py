@@ -51,6 +51,23 @@ BAD_MEASUREMENT = 'bad measurement'  # not finite or above the horizon: zero sen
 DIVERGED = 'diverged'  # the depth passed the divergence bound: stopped until reset
 
 
+def make_controller(config: ControllerConfig) -> Controller:
+    """The MPC a configuration needs: with acceleration limits in robust mode, the rate model
+    (``rate_plan.RateMpc``: the limits are constraints of the plan), else ``MpcController``."""
+    if config.mode == 'robust' and (config.a_max > 0.0 or config.alpha_max > 0.0):
+        from ibvs_ilqg_ros.core.rate_plan import RateMpc
+
+        return RateMpc(config)
+    from ibvs_ilqg_ros.core.mpc import MpcController
+
+    return MpcController(config)
+
+
+def _needs(config: ControllerConfig) -> str:
+    rate = config.mode == 'robust' and (config.a_max > 0.0 or config.alpha_max > 0.0)
+    return 'RateMpc' if rate else 'MpcController'
+
+
 class Controller(Protocol):
     """What the policy needs of a controller (``MpcController`` and ``ClassicIbvs`` have it)."""
 
@@ -104,11 +121,8 @@ class ControlPolicy:
         settings: PolicySettings | None = None,
         controller: Controller | None = None,
     ) -> None:
-        if controller is None:
-            from ibvs_ilqg_ros.core.mpc import MpcController
-
-            controller = MpcController(config)
-        self.controller = controller
+        self._built = controller is None  # the policy chose the MPC and may replace it
+        self.controller = make_controller(config) if controller is None else controller
         # an MPC takes the depth bound and new configurations; another law (ClassicIbvs) not
         self._own_mpc = hasattr(controller, 'set_config') and isinstance(
             getattr(controller, 'config', None), ControllerConfig
@@ -131,7 +145,9 @@ class ControlPolicy:
         """New parameters: the filter and the command record start afresh, the warm start
         survives in the MPC when N is unchanged (``MpcController.set_config``)."""
         self._configure(config, self.settings if settings is None else settings)
-        if self._own_mpc:
+        if self._built and type(self.controller).__name__ != _needs(config):
+            self.controller = make_controller(config)  # acceleration limits switched on or off
+        elif self._own_mpc:
             self.controller.set_config(config)
         self.forget_estimate()
         self._applied = np.zeros(2)
@@ -168,21 +184,28 @@ class ControlPolicy:
         return s, applied
 
     def depth_bound(self) -> float:
-        """The plan's largest feature depth (m): the approach's start + ``depth_slack``, at
-        most ``max_depth`` when that is set (0: no absolute cap)."""
+        """The plan's largest feature depth (m): the larger of ``depth_ratio`` times and
+        ``depth_slack`` beyond the approach's start depth (never below the target's), at most
+        ``max_depth`` when that is set (0: no absolute cap); infinite with both at 0."""
         c = self.config
         target_depth = c.h / self._target[1]
         start = target_depth if self._depth0 is None else max(self._depth0, target_depth)
-        bound = start + c.depth_slack if c.depth_slack > 0.0 else math.inf
+        bound = math.inf
+        if c.depth_slack > 0.0 or c.depth_ratio > 0.0:
+            bound = max(start + c.depth_slack, start * max(c.depth_ratio, 1.0))
         if c.max_depth > 0.0:
             bound = min(bound, max(c.max_depth, target_depth + 1e-3))
         return bound
 
     def divergence_depth(self) -> float:
-        """Depth (m) beyond which the run counts as diverged: the plan bound plus half the slack."""
+        """Depth (m) beyond which the run counts as diverged and the robot stops: half the
+        plan bound's allowance beyond the start again (a plan that kept its bound never gets
+        there)."""
         c = self.config
-        extra = 0.5 * c.depth_slack if c.depth_slack > 0.0 else 0.5 * c.max_depth
-        return self.depth_bound() + extra
+        target_depth = c.h / self._target[1]
+        start = target_depth if self._depth0 is None else max(self._depth0, target_depth)
+        bound = self.depth_bound()
+        return bound + 0.5 * (bound - start) if math.isfinite(bound) else math.inf
 
     def _errors(self, est: np.ndarray) -> tuple[np.ndarray, float, float]:
         e = est - self._target
@@ -238,7 +261,10 @@ class ControlPolicy:
         t0 = time.perf_counter()
         result, failure = None, None
         try:
-            result = self.controller.solve(start)
+            if getattr(self.controller, 'takes_applied_input', False):
+                result = self.controller.solve(start, applied)
+            else:
+                result = self.controller.solve(start)
             ok = bool(getattr(result, 'success', True))
             failure = None if ok else f'solve failed: {getattr(result, "message", "")}'
         except Exception as exc:  # the core refuses a state or breaks: the fallback path

@@ -33,7 +33,6 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
-from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.plan_path import plan_poses
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
@@ -133,11 +132,12 @@ CORE_PARAMS = [
     Param('alpha_max', "the base's angular acceleration limit (rad/s^2), 0 = unlimited", 0.0, BIG),
     Param(
         'depth_slack',
-        "plan keeps the feature's depth within the approach's start depth plus this (m); "
-        'half as much again: diverged, stop (0: no bound)',
+        "plan keeps the feature's depth within the approach's start depth plus this (m) "
+        'or times depth_ratio, the larger; half that allowance again: diverged, stop',
         0.0,
         BIG,
     ),
+    Param('depth_ratio', 'see depth_slack (both 0: no depth bound)', 0.0, BIG),
     Param('max_depth', "absolute cap on the plan's feature depth (m), 0 = none", 0.0, BIG),
 ]
 NODE_PARAMS = [
@@ -286,8 +286,7 @@ class ControllerNode(Node):
         declare(self, PARAMS, self._defaults)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         config = build_config(self._values, self._defaults)
-        self._mpc = MpcController(config)
-        self._policy = ControlPolicy(config, policy_settings(self._values), self._mpc)
+        self._policy = ControlPolicy(config, policy_settings(self._values))
         self._hold = HoldLatch()
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
@@ -574,6 +573,10 @@ class ControllerNode(Node):
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
         else:
             self._diagnose(DiagnosticStatus.OK, 'controlling', info)
+
+    @property
+    def _mpc(self):  # the policy's MPC (MpcController, or RateMpc with acceleration limits)
+        return self._policy.controller
 
     @property
     def policy(self) -> ControlPolicy:
