@@ -24,7 +24,6 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
-from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.policy import FALLBACK_PLAN, ControlPolicy
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode, build_config, policy_settings
@@ -37,9 +36,9 @@ REPEAT_AT = 0  # this step's image arrives twice
 
 
 def failing(solve, calls: dict):
-    def wrapped(state):
+    def wrapped(state, *args):
         calls['n'] += 1
-        res = solve(state)
+        res = solve(state, *args)
         if calls['n'] == FAIL_AT + 1:
             res.success = False
             res.message = 'forced failure (test)'
@@ -82,7 +81,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
     config = build_config(values, defaults, PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480))
-    policy = ControlPolicy(config, policy_settings(values), MpcController(config))
+    policy = ControlPolicy(config, policy_settings(values))  # the MPC the node would pick
     node_calls, ref_calls = {'n': 0}, {'n': 0}
     node._mpc.solve = failing(node._mpc.solve, node_calls)
     policy.controller.solve = failing(policy.controller.solve, ref_calls)
@@ -124,6 +123,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
                 np.testing.assert_allclose(got, out.u, atol=1e-9, err_msg=f'step {k}')
             pose = integrate_unicycle(pose, float(out.u[0]), float(out.u[1]), 0.15)
         assert statuses[FAIL_AT + 1] == FALLBACK_PLAN, statuses  # +1: the repeated image
+        assert type(node._mpc) is type(policy.controller)
         assert node_calls['n'] == ref_calls['n'] == STEPS, 'one solve per new measurement'
         assert not math.isnan(float(cmds[-1].linear.x))
     finally:

@@ -78,7 +78,9 @@ class ControllerConfig:
     cy: float = ImageBounds.cy
     width: float = ImageBounds.width  # image size (px)
     height: float = ImageBounds.height
-    margin: float = ImageBounds.margin  # robust: px kept between the feature and the border
+    # robust: px kept between the feature and the border; wider than ImageBounds' 10 px: the
+    # plan's Euler model (eq 9) errs by up to ~10 px per fast step near the border
+    margin: float = 25.0
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration

@@ -124,8 +124,8 @@ class ControlPolicy:
         self._built = controller is None  # the policy chose the MPC and may replace it
         self.controller = make_controller(config) if controller is None else controller
         # an MPC takes the depth bound and new configurations; another law (ClassicIbvs) not
-        self._own_mpc = hasattr(controller, 'set_config') and isinstance(
-            getattr(controller, 'config', None), ControllerConfig
+        self._own_mpc = hasattr(self.controller, 'set_config') and isinstance(
+            getattr(self.controller, 'config', None), ControllerConfig
         )
         self._configure(config, PolicySettings() if settings is None else settings)
         self.reset()
@@ -147,6 +147,7 @@ class ControlPolicy:
         self._configure(config, self.settings if settings is None else settings)
         if self._built and type(self.controller).__name__ != _needs(config):
             self.controller = make_controller(config)  # acceleration limits switched on or off
+            self.controller.reset()
         elif self._own_mpc:
             self.controller.set_config(config)
         self.forget_estimate()

@@ -1,0 +1,141 @@
+"""The deployed control policy (core/policy.py) and what the base does (core/actuation.py)."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.feature_filter import FEATURE
+from ibvs_ilqg_ros.core.policy import (
+    AT_GOAL,
+    CONTROL,
+    DIVERGED,
+    FALLBACK_PLAN,
+    FALLBACK_ZERO,
+    ControlPolicy,
+    PolicySettings,
+)
+from ibvs_ilqg_ros.core.supervisor import GoalTolerance
+
+ROBUST = ControllerConfig.for_mode('robust')
+
+
+class Scripted:
+    """A controller that returns a fixed plan and counts its solves; ``fail`` makes it fail."""
+
+    def __init__(self, N: int = 5) -> None:
+        self.calls, self.fail, self.N = 0, False, N
+        self.states: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        pass
+
+    def solve(self, state):
+        self.calls += 1
+        self.states.append(np.array(state))
+        inputs = np.array([[0.1 * (k + 1), -0.05 * k] for k in range(self.N)])
+        return SimpleNamespace(u=inputs[0], inputs=inputs, success=not self.fail, message='x')
+
+
+def test_actuation_delays_commands_and_limits_the_acceleration():
+    act = Actuation(delay=0.3, a_max=1.0, alpha_max=0.0)
+    act.send(0.0, np.array([1.0, 0.5]))
+    np.testing.assert_array_equal(act.command_at(0.29), [0.0, 0.0])
+    np.testing.assert_array_equal(act.command_at(0.3), [1.0, 0.5])
+    pose = pose_from_paper_state(np.array([0.0, 0.2, 0.0]), FEATURE, 1.0)
+    end, applied = act.move(pose, np.zeros(2), 0.0, 0.6, step=0.15)
+    # nothing for 0.3 s, then v ramps by a_max * 0.15 per period, w jumps (unlimited)
+    np.testing.assert_allclose(applied, [0.3, 0.5])
+    ref = pose
+    for v in (0.15, 0.3):
+        ref = integrate_unicycle(ref, v, 0.5, 0.15)
+    np.testing.assert_allclose([end.X, end.Z, end.theta], [ref.X, ref.Z, ref.theta], atol=1e-12)
+
+
+def test_one_solve_per_measurement_and_the_same_command_again():
+    ctl = Scripted()
+    pol = ControlPolicy(ROBUST, PolicySettings(), ctl)
+    a = pol.step(np.array([0.1, 0.2, 0.0]), stamp=1.0)
+    b = pol.step(np.array([0.1, 0.2, 0.0]), stamp=1.0, now=1.4)
+    assert ctl.calls == 1 and b.repeated and a.status == b.status == CONTROL
+    np.testing.assert_array_equal(a.u, b.u)
+    pol.step(np.array([0.1, 0.2, 0.0]), stamp=1.15)
+    assert ctl.calls == 2
+
+
+def test_a_failed_solve_replays_the_previous_plan_by_stamp_then_zero():
+    ctl = Scripted(N=3)
+    pol = ControlPolicy(ROBUST, PolicySettings(), ctl)
+    pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.0)
+    ctl.fail = True
+    out = pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.30)  # two periods later: input 2
+    assert out.status == FALLBACK_PLAN
+    np.testing.assert_allclose(out.u, [0.3, -0.1])
+    out = pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.45)  # beyond the 3-step plan
+    assert out.status == FALLBACK_ZERO and not np.any(out.u)
+
+
+def test_the_plan_starts_where_the_robot_is_when_the_command_acts():
+    cfg = ROBUST.replace(actuation_delay=0.15)
+    ctl = Scripted()
+    pol = ControlPolicy(cfg, PolicySettings(), ctl)
+    s0 = np.array([0.1, 0.2, 0.3])
+    out = pol.step(s0, stamp=0.0)
+    np.testing.assert_allclose(ctl.states[0], s0)  # nothing sent yet: the robot stands
+    pose = pose_from_paper_state(s0, FEATURE, 1.0)  # the robot did not move in the delay
+    s1 = paper_state(pose, FEATURE, 1.0)
+    pol.step(s1, stamp=0.15, now=0.17)  # 20 ms image age
+    # the first command acts from 0.15 on; the new one from 0.32: 0.17 s of the first
+    ref = integrate_unicycle(pose, float(out.u[0]), float(out.u[1]), 0.17)
+    np.testing.assert_allclose(ctl.states[1], paper_state(ref, FEATURE, 1.0), atol=1e-12)
+
+
+def test_a_run_beyond_the_depth_bound_stops_for_good():
+    pol = ControlPolicy(ROBUST, PolicySettings(), Scripted())
+    assert pol.step(np.array([0.0, 0.25, 0.0]), stamp=0.0).status == CONTROL  # 4 m
+    assert pol.depth_bound() == pytest.approx(7.0)  # max(4 + 3, 4 x 1.5)
+    assert pol.divergence_depth() == pytest.approx(8.5)
+    out = pol.step(np.array([0.0, 1.0 / 8.6, 0.0]), stamp=0.15)
+    assert out.status == DIVERGED and not np.any(out.u)
+    assert pol.step(np.array([0.0, 0.25, 0.0]), stamp=0.3).status == DIVERGED, 'latched'
+    pol.reset(keep_divergence=True)
+    assert pol.step(np.array([0.0, 0.25, 0.0]), stamp=0.45).status == DIVERGED
+    pol.reset()
+    assert pol.step(np.array([0.0, 0.25, 0.0]), stamp=0.6).status == CONTROL
+
+
+def test_the_depth_bound_reaches_the_mpc_as_y_min():
+    pol = ControlPolicy(ROBUST)
+    pol.step(np.array([0.0, 0.1, 0.0]), stamp=0.0)  # 10 m: bound 15 m
+    assert pol.controller.config.y_min == pytest.approx(1.0 / 15.0)
+
+
+def test_goal_hold_and_the_closed_loop_run_the_same_policy():
+    goal = GoalTolerance(px=0.5, deg=0.15, resume_px=0.9, resume_deg=0.28)
+    pol = ControlPolicy(ROBUST, PolicySettings(goal=goal), Scripted())
+    assert pol.step(np.array(cl.PAPER_TARGET), stamp=0.0).status == AT_GOAL
+    r = cl.run(pol, cl.PAPER_START, cl.LoopConfig(time_limit_s=0.6))
+    assert [x.status for x in r.records] == [CONTROL] * 4
+
+
+@pytest.mark.parametrize('delay_steps', [1, 2])
+def test_with_a_known_delay_the_prediction_is_exact(delay_steps):
+    """The ROS-free plant with the delay the controller is told: the plan start equals the
+    true state when the command acts."""
+    cfg = ROBUST.replace(actuation_delay=delay_steps * 0.15)
+    pol = ControlPolicy(cfg, PolicySettings(filter_gain=(0.3, 0.3, 0.3)), Scripted())
+    seen: list = []
+    r = cl.run(pol, cl.PAPER_START, cl.LoopConfig(time_limit_s=1.5, delay_steps=delay_steps))
+    for rec in r.records:
+        seen.append(rec.state)
+    starts = pol.controller.states
+    for k in range(len(seen) - delay_steps):
+        np.testing.assert_allclose(starts[k][:2], seen[k + delay_steps][:2], atol=1e-9)
+        assert math.isclose(starts[k][2], seen[k + delay_steps][2], abs_tol=1e-9)
