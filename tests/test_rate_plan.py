@@ -1,0 +1,72 @@
+"""The plan model with the last input as state (core/rate_plan.py): derivatives and limits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.model import ErrorModel
+from ibvs_ilqg_ros.core.mpc import make_cost
+from ibvs_ilqg_ros.core.rate_plan import RateCost, RateModel, RateMpc
+
+CFG = ControllerConfig.for_mode('robust', a_max=1.0, alpha_max=2.0)
+
+
+def _model() -> RateModel:
+    return RateModel(ErrorModel(CFG.T, CFG.h, CFG.target), CFG.u_min, CFG.u_max)
+
+
+def _fd(f, x, eps=1e-6):
+    cols = []
+    for i in range(len(x)):
+        d = np.zeros_like(x)
+        d[i] = eps
+        cols.append((f(x + d) - f(x - d)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def test_rate_model_jacobians_match_finite_differences_inside_the_bounds():
+    m = _model()
+    z = np.array([0.2, -0.1, 0.3, 0.4, -0.5])
+    du = np.array([0.1, -0.2])
+    fz, fd = m.jacobians(z[None], du[None])
+    np.testing.assert_allclose(fz[0], _fd(lambda q: m.step(q, du), z), atol=1e-7)
+    np.testing.assert_allclose(fd[0], _fd(lambda q: m.step(z, q), du), atol=1e-7)
+    fzz, fdz = m.hessians(z[None], du[None])
+    jac = lambda q: m.jacobians(q[None], du[None])[0][0]  # noqa: E731
+    np.testing.assert_allclose(fzz[0], _fd(jac, z), atol=1e-6)
+
+
+def test_rate_cost_gradients_match_finite_differences():
+    m = _model()
+    c = RateCost(make_cost(CFG), m)
+    z = np.array([[0.2, -0.1, 0.3, 0.4, -0.5]])
+    du = np.array([[0.1, -0.2]])
+    d = c.stage(z, du)
+    np.testing.assert_allclose(
+        d.le[0], _fd(lambda q: c.stage_value(q[None], du), z[0])[0], atol=1e-6
+    )
+    np.testing.assert_allclose(
+        d.lu[0], _fd(lambda q: c.stage_value(z, q[None]), du[0])[0], atol=1e-6
+    )
+
+
+def test_the_velocity_stays_in_its_bounds_and_changes_at_most_by_the_limits():
+    m = _model()
+    z = np.array([0.0, 0.0, 0.0, 0.95, -0.95])
+    nxt = m.step(z, np.array([0.15, -0.3]))
+    np.testing.assert_allclose(nxt[3:], [1.0, -1.0])  # clipped to u_max, u_min
+
+
+def test_plans_respect_the_acceleration_limits_from_the_applied_velocity():
+    mpc = RateMpc(CFG)
+    u_prev = np.array([0.2, -0.4])
+    res = mpc.solve(np.array(cl.PAPER_START), u_prev)
+    assert res.success
+    u = np.vstack((u_prev, res.inputs))
+    steps = np.abs(np.diff(u, axis=0))
+    assert np.all(steps[:, 0] <= CFG.a_max * CFG.T + 1e-9)
+    assert np.all(steps[:, 1] <= CFG.alpha_max * CFG.T + 1e-9)
+    assert np.all(np.abs(res.inputs) <= 1.0 + 1e-12)
+    np.testing.assert_allclose(res.u, res.inputs[0])
