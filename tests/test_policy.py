@@ -139,3 +139,21 @@ def test_with_a_known_delay_the_prediction_is_exact(delay_steps):
     for k in range(len(seen) - delay_steps):
         np.testing.assert_allclose(starts[k][:2], seen[k + delay_steps][:2], atol=1e-9)
         assert math.isclose(starts[k][2], seen[k + delay_steps][2], abs_tol=1e-9)
+
+
+def test_a_plan_that_leaves_the_image_gives_way_to_the_previous_plan():
+    ctl = Scripted(N=4)
+    pol = ControlPolicy(ROBUST, PolicySettings(), ctl)
+    first = pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.0)
+    assert first.status == CONTROL
+    real = ctl.solve
+
+    def leaving(state):
+        res = real(state)
+        res.pixel_bound_excess, res.u = ROBUST.margin + 40.0, np.array([-1.0, 1.0])
+        return res
+
+    ctl.solve = leaving
+    out = pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.15)
+    assert out.status == FALLBACK_PLAN and 'leaves the image' in out.failure
+    np.testing.assert_allclose(out.u, [0.2, -0.05])  # input 1 of the first plan

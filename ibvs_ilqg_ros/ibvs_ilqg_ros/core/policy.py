@@ -16,8 +16,9 @@ so the evaluation measures the controller the robot runs. One step:
 5. the plan starts where the robot will be when the new command acts: the estimate moved over
    the image's age and ``actuation_delay`` with the commands already sent;
 6. the MPC solves; its first input is limited to what the base can reach in one period;
-7. a failed solve replays the previous plan (``supervisor.PlanFallback``) while it lasts,
-   else zero.
+7. a failed solve, or a plan whose feature leaves the image (not only the margin), replays
+   the previous plan (``supervisor.PlanFallback``) while it lasts, else zero (a plan that
+   leaves the image is applied only when there is no other).
 
 Why replay and not zero on a failed solve: the previous plan kept the feature in the image and
 respected the base's limits over its whole horizon, while a zero is an unplanned stop that a
@@ -281,7 +282,13 @@ class ControlPolicy:
         else:
             status = CONTROL
             inputs = getattr(result, 'inputs', None)
-            if inputs is not None:
+            excess = float(getattr(result, 'pixel_bound_excess', -math.inf))
+            if excess > self.config.margin:  # the plan itself leaves the image
+                replay = self.fallback.next_input(stamp, self._u_min, self._u_max)
+                if replay is not None:  # the previous plan kept it inside: keep to that one
+                    status, u = FALLBACK_PLAN, replay
+                    failure = f'plan leaves the image by {excess - self.config.margin:.1f} px'
+            elif inputs is not None:
                 self.fallback.store(inputs, stamp, self.config.T)
         u = self._reachable(u, applied)
         step = PolicyStep(u, status, stamp, plan_start=start, at_goal=at_goal, result=result,

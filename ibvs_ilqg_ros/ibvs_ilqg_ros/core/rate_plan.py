@@ -29,6 +29,9 @@ from ibvs_ilqg_ros.core.mpc import MpcResult, make_cost, make_settings
 from ibvs_ilqg_ros.core.visibility import VisibilityTerm, pixel_bound_excess, solve_visible
 
 RATE_WEIGHT = 1e-3  # weight of |du|^2: small beside Rw = 0.05 on |u|^2, enough to settle du
+# iLQG iterations per control step when the configuration sets no cap (step_iterations 0): the
+# general 5-state passes cost about 3x the 3-state ones, and a warm step rarely needs more
+STEP_ITERATIONS = 25
 
 
 class RateModel:
@@ -39,6 +42,7 @@ class RateModel:
         self.T = base.T
         self.lo = np.asarray(u_min, dtype=float)
         self.hi = np.asarray(u_max, dtype=float)
+        (self._lo0, self._lo1), (self._hi0, self._hi1) = self.lo.tolist(), self.hi.tolist()
 
     def applied(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The input ``u = clip(u_prev + du)`` and the clip's derivative (1 inside, 0 beyond)."""
@@ -48,6 +52,11 @@ class RateModel:
         return u, inside
 
     def step(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
+        if np.ndim(z) == 1:  # the forward pass: one state at a time, on plain floats
+            v = min(max(float(z[3]) + float(du[0]), self._lo0), self._hi0)
+            w = min(max(float(z[4]) + float(du[1]), self._lo1), self._hi1)
+            e0, e1, e2 = self.base.step_scalar(float(z[0]), float(z[1]), float(z[2]), v, w)
+            return np.array((e0, e1, e2, v, w))
         u, _ = self.applied(z, du)
         out = np.empty(np.shape(z))
         out[..., :3] = self.base.step(z[..., :3], u)
@@ -290,7 +299,7 @@ class RateMpc:
             c.al_phi,
             c.al_tol_px,
             make_settings(c, c.al_inner_iterations),
-            c.step_iterations or None,
+            c.step_iterations or STEP_ITERATIONS,
         )
         if res.success:
             res.cost = trajectory_cost(self._cost, res.states, res.inputs)
