@@ -23,16 +23,11 @@ from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
-from ibvs_ilqg_ros.core.mpc import MpcController
-from ibvs_ilqg_ros.core.supervisor import GoalLatch
+from ibvs_ilqg_ros.core.policy import ControlPolicy
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-from ibvs_ilqg_ros.nodes.controller_node import (
-    ControllerNode,
-    build_config,
-    feature_filter,
-    goal_tolerance,
-)
+from ibvs_ilqg_ros.nodes.controller_node import ControllerNode, build_config, policy_settings
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
 
@@ -46,29 +41,21 @@ COMPARED = {'mode': 'paper', 'constraints': 'box'}  # the paper's cost, box inpu
 def reference(steps: int, overrides: dict) -> np.ndarray:
     """States (x, y, theta) of the ROS-free loop: exact feature measurement, exact arcs.
 
-    The core's MpcController with the node's configuration, feature filter and goal test (stop
-    inside the goal tolerance, resume beyond the resume tolerance).
+    The deployed policy (core/policy.py) with the node's configuration: the node's own
+    build_config and policy_settings.
     """
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     values = {**defaults, **overrides}
-    K = conventions.camera_matrix(FX, FX, 320.0, 240.0)
-    cfg = build_config(values, defaults, K, (640, 480))  # as the node
-    mpc = MpcController(cfg)
-    goal = GoalLatch(goal_tolerance(values))
-    filt = feature_filter(values, cfg)
-    u = None
+    camera = PinholeCamera(FX, FX, 320.0, 240.0, 640, 480)
+    policy = ControlPolicy(build_config(values, defaults, camera), policy_settings(values))
+    cfg = policy.config
     feature = np.zeros(2)
     pose = pose_from_paper_state(np.array(START), feature, cfg.h)
     states = []
-    for _ in range(steps):
+    for k in range(steps):
         s = paper_state(pose, feature, cfg.h)
         states.append(s)
-        s = filt.update(s, u)
-        e = s - np.array(cfg.target)
-        at_goal = goal.update(
-            float(np.hypot(FX * e[0], FX * e[1])), math.degrees(abs(conventions.wrap_angle(e[2])))
-        )
-        u = np.zeros(2) if at_goal else mpc.solve(s).u
+        u = policy.step(s, 1.0 + k * cfg.T).u
         pose = integrate_unicycle(pose, float(u[0]), float(u[1]), cfg.T)
     return np.array(states)
 
