@@ -37,7 +37,8 @@ controller_node:
     accept_ratio: 0.1          # accept a step when actual / expected reduction exceeds this
     second_order: true         # iLQG with the model's second derivatives (false: iLQR)
     warm_start: true           # start each solve from the previous plan shifted by one step
-    margin: 10.0               # robust: px kept between the feature and the image border
+    margin: 25.0               # robust: px kept between the feature and the image border (the
+                               # plan's Euler model, eq 9, errs by up to ~10 px per fast step)
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
@@ -49,6 +50,15 @@ controller_node:
     guess_iterations: 10       # robust: iLQG iterations per inner solve of the second guess
     feasibility_tol_px: 1.0e-6 # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: 0.0        # robust: a stalled plan removes less than this pixel-error share
+    # --- what the base does (core/policy.py, core/actuation.py; docs/robust_mode.md) ---
+    actuation_delay: 0.0       # s from sending cmd_vel to its effect; the plan starts from the
+                               # state predicted over this plus the image age (now - stamp)
+    a_max: 0.0                 # m/s^2, the base's acceleration limits as constraints of the
+    alpha_max: 0.0             # rad/s^2 plan (0 = unlimited), as in Nav2's velocity smoother
+    depth_slack: 3.0           # m: the plan keeps the feature depth h / y within the larger of
+    depth_ratio: 1.5           # the approach's start depth + depth_slack and x depth_ratio; half
+                               # that allowance again: diverged, the robot stops (ERROR)
+    max_depth: 0.0             # m: absolute cap on the plan's feature depth (0 = none)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0
@@ -68,10 +78,14 @@ controller_node:
     sync_timeout: 0.1          # s to wait for the odometry (stamp >= the feature's) and the
                                # first camera_info of a feature (0: do not wait)
     stop_at_goal: true         # hold still inside the goal tolerance (else keep regulating)
-    goal_tolerance_px: 0.5     # goal reached below this pixel error ...
-    goal_tolerance_deg: 0.15   # ... and this heading error (deg)
-    resume_tolerance_px: 3.0   # at the goal, resume above this pixel error ...
-    resume_tolerance_deg: 1.0  # ... or this heading error (deg)
+    goal_tolerance_px: 0.4     # goal reached below this pixel error ...
+    goal_tolerance_deg: 0.15   # ... and this heading error (deg),
+    settle_tolerance_px: 0.8   # or after settle_steps in a row below this pixel error ...
+    settle_tolerance_deg: 0.25 # ... and this heading error (a unicycle fixes the last tenth of a
+    settle_steps: 15           # degree only by a parking manoeuvre: better parked; 0 = off)
+    resume_tolerance_px: 0.9   # at the goal, resume after resume_steps in a row above this
+    resume_tolerance_deg: 0.28 # pixel error or this heading error (deg): inside the 1 px, 0.3
+    resume_steps: 5            # deg success tolerance, so it never stays parked outside it
     diagnostics_period: 0.5    # s between /diagnostics messages while the status is unchanged
     # --- safety (docs/reliability.md) ---
     v_limit: 1.0               # the base's hardware limit |v| (m/s, docs/spec.md §5); read-only:

@@ -69,7 +69,9 @@ class ControllerConfig:
     cy: float = ImageBounds.cy
     width: float = ImageBounds.width  # image size (px)
     height: float = ImageBounds.height
-    margin: float = ImageBounds.margin  # robust: px kept between the feature and the border
+    # robust: px kept between the feature and the border; wider than ImageBounds' 10 px: the
+    # plan's Euler model (eq 9) errs by up to ~10 px per fast step near the border
+    margin: float = 25.0
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
@@ -84,6 +86,14 @@ class ControllerConfig:
     feasibility_tol_px: float = 1e-6  # robust: a plan beyond the pixel bounds by more is infeasible
     stall_progress: float = 0.0  # robust: a stalled plan removes less than this pixel-error share
     # (0: it ends no closer to the target's pixel than the feature is now)
+    # What the base does (policy.py, actuation.py; docs/robust_mode.md).
+    actuation_delay: float = 0.0  # s from sending a command to its effect, besides image age
+    a_max: float = 0.0  # m/s^2, the base's linear acceleration limit (0: unlimited)
+    alpha_max: float = 0.0  # rad/s^2, the base's angular acceleration limit (0: unlimited)
+    depth_slack: float = 3.0  # m: the plan keeps the feature's depth within the larger of the
+    depth_ratio: float = 1.5  # approach's start depth plus depth_slack and times depth_ratio
+    # (a tighter y_min); half that allowance again stops the robot (diverged, policy.py)
+    max_depth: float = 0.0  # m: absolute cap on the plan's depth (0: none but depth_slack)
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, N_MAX)
@@ -279,6 +289,12 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'step_time_budget', 0.0, 10.0)
     _check_float(cfg, 'feasibility_tol_px', 1e-12, 10.0)
     _check_float(cfg, 'stall_progress', 0.0, 1.0)
+    _check_float(cfg, 'actuation_delay', 0.0, 10.0)
+    _check_float(cfg, 'a_max', 0.0, math.inf)
+    _check_float(cfg, 'alpha_max', 0.0, math.inf)
+    _check_float(cfg, 'depth_slack', 0.0, math.inf)
+    _check_float(cfg, 'depth_ratio', 0.0, math.inf)
+    _check_float(cfg, 'max_depth', 0.0, math.inf)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(
             'constraints',

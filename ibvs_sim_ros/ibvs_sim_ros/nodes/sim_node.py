@@ -134,6 +134,18 @@ PARAMS = [
     Param('w_max', 'hardware limit |w| (rad/s)', 0.0, 100.0),
     Param('a_max', 'linear acceleration limit (m/s^2), 0 = unlimited', 0.0, 1000.0),
     Param('alpha_max', 'angular acceleration limit (rad/s^2), 0 = unlimited', 0.0, 1000.0),
+    Param(
+        'cmd_delay',
+        'seconds from the arrival of a cmd_vel to its effect (sim time in simtime/lockstep)',
+        0.0,
+        10.0,
+    ),
+    Param(
+        'camera_info_focal_scale',
+        'CameraInfo reports fx, fy times this; images use the true ones (calibration error)',
+        0.01,
+        100.0,
+    ),
 ]
 BY_NAME = {p.name: p for p in PARAMS}
 
@@ -170,7 +182,7 @@ class SimNode(Node):
         self.period_ns = round(1e9 / self.cfg['rate'])
         self.dt = self.period_ns * 1e-9
         self.t_ns = SIM_START_NS
-        self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'])
+        self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'], self.cfg['cmd_delay'])
         self.cmd_wall: float | None = None  # time.monotonic() of the last valid command
         self.started = False
         self.counts = {
@@ -441,9 +453,10 @@ class SimNode(Node):
         self.publish_diagnostics()
 
     def camera_info(self) -> CameraInfo:
-        """CameraInfo of the simulated camera: K, plumb_bob with zero distortion, P = [K | 0]."""
+        """CameraInfo of the simulated camera: K (focal lengths times camera_info_focal_scale),
+        plumb_bob with zero distortion, P = [K | 0]."""
         c = self.sim.camera
-        K = c.K
+        K = c.reported_K
         msg = CameraInfo()
         msg.header.frame_id = self.frames['camera']
         msg.width, msg.height = c.width, c.height
@@ -533,7 +546,9 @@ class SimNode(Node):
         self.cfg.update({k: v for k, v in values.items() if k in BY_NAME})
         self.sim.limits = self.filter.limits = limits_from(self.cfg)
         self.filter.timeout = self.cfg['cmd_timeout']
+        self.filter.delay = float(self.cfg['cmd_delay'])
         apply_camera_settings(self.sim.camera, self.cfg)
+        self.info_msg = self.camera_info()
         if 'speed' in changed and self.mode == 'simtime':
             self.make_simtime_timer()
         if 'lockstep_timeout' in changed and self.mode == 'lockstep':
