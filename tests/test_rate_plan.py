@@ -8,13 +8,19 @@ from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.model import ErrorModel
 from ibvs_ilqg_ros.core.mpc import make_cost
-from ibvs_ilqg_ros.core.rate_plan import RateCost, RateModel, RateMpc
+from ibvs_ilqg_ros.core.rate_plan import (
+    VELOCITY_ROW_SCALE,
+    RateCost,
+    RateModel,
+    RateMpc,
+    velocity_constraints,
+)
 
 CFG = ControllerConfig.for_mode('robust', a_max=1.0, alpha_max=2.0)
 
 
 def _model() -> RateModel:
-    return RateModel(ErrorModel(CFG.T, CFG.h, CFG.target), CFG.u_min, CFG.u_max)
+    return RateModel(ErrorModel(CFG.T, CFG.h, CFG.target))
 
 
 def _fd(f, x, eps=1e-6):
@@ -26,7 +32,7 @@ def _fd(f, x, eps=1e-6):
     return np.stack(cols, axis=-1)
 
 
-def test_rate_model_jacobians_match_finite_differences_inside_the_bounds():
+def test_rate_model_jacobians_match_finite_differences():
     m = _model()
     z = np.array([0.2, -0.1, 0.3, 0.4, -0.5])
     du = np.array([0.1, -0.2])
@@ -52,11 +58,24 @@ def test_rate_cost_gradients_match_finite_differences():
     )
 
 
-def test_the_velocity_stays_in_its_bounds_and_changes_at_most_by_the_limits():
-    m = _model()
-    z = np.array([0.0, 0.0, 0.0, 0.95, -0.95])
-    nxt = m.step(z, np.array([0.15, -0.3]))
-    np.testing.assert_allclose(nxt[3:], [1.0, -1.0])  # clipped to u_max, u_min
+def test_the_velocity_bounds_are_rows_on_the_velocity_columns():
+    rows = velocity_constraints(CFG.u_min, CFG.u_max)
+    z = np.array([[0, 0, 0, 0, 0], [0.3, 0.2, 0.1, 1.05, -0.9], [0, 0, 0, 0.5, -1.2]], float)
+    excess = rows.residual(z)[1:] / VELOCITY_ROW_SCALE  # m/s, rad/s beyond u_max, u_min
+    np.testing.assert_allclose(excess[0], [0.05, -1.9, -2.05, -0.1], atol=1e-12)
+    np.testing.assert_allclose(excess[1], [-0.5, -2.2, -1.5, 0.2], atol=1e-12)
+    assert np.all(rows.C[:, :3] == 0.0)  # the error columns are the pixel rows' concern
+
+
+def test_plans_keep_the_velocity_bounds_from_a_velocity_near_them():
+    mpc = RateMpc(CFG)
+    u_prev = np.array([0.95, -0.2])  # the plan from the paper's start runs at v = u_max
+    res = mpc.solve(np.array(cl.PAPER_START), u_prev)
+    assert res.success and res.feasible
+    assert np.all(res.inputs >= np.array(CFG.u_min) - 1e-8)
+    assert np.all(res.inputs <= np.array(CFG.u_max) + 1e-8)
+    assert res.pixel_bound_excess <= CFG.feasibility_tol_px
+    assert np.max(res.inputs[:, 0]) >= CFG.u_max[0] - 1e-6, 'the velocity row is active'
 
 
 def test_plans_respect_the_acceleration_limits_from_the_applied_velocity():
@@ -68,5 +87,5 @@ def test_plans_respect_the_acceleration_limits_from_the_applied_velocity():
     steps = np.abs(np.diff(u, axis=0))
     assert np.all(steps[:, 0] <= CFG.a_max * CFG.T + 1e-9)
     assert np.all(steps[:, 1] <= CFG.alpha_max * CFG.T + 1e-9)
-    assert np.all(np.abs(res.inputs) <= 1.0 + 1e-12)
+    assert np.all(np.abs(res.inputs) <= 1.0 + 1e-8)  # velocity rows to feasibility_tol_px
     np.testing.assert_allclose(res.u, res.inputs[0])

@@ -2,62 +2,72 @@
 
 State ``z = (e_x, e_y, e_theta, v_prev, w_prev)`` (the error of docs/spec.md §2 and the input
 applied in the previous period), decision ``du = (dv, dw)``, the change of the input:
-``u_k = clip(u_prev_k + du_k, u_min, u_max)``, ``z_{k+1} = (f(e_k, u_k), u_k)`` with ``f`` eq (9).
-The acceleration limits are the box ``|dv| <= a_max T``, ``|dw| <= alpha_max T`` of the
-box-constrained iLQG (``core/ilqg.py``, any n and m); the velocity bounds are kept by the clip
-(its derivative is 1 inside the bounds and 0 beyond, so a plan never gains by pushing past
-them, and a small rate weight draws ``du`` back). State 0 holds the velocity the base executes
+``u_k = u_prev_k + du_k``, ``z_{k+1} = (f(e_k, u_k), u_k)`` with ``f`` eq (9). The acceleration
+limits are the input box ``|dv| <= a_max T``, ``|dw| <= alpha_max T``; the velocity bounds
+``u_min <= u_k <= u_max`` are linear rows on the velocity components of ``z_1..z_N``, beside
+the pixel and depth rows of ``visibility.pixel_constraints`` (zero columns for the velocities),
+all solved exactly by ``constrained.solve_constrained`` (augmented-Lagrangian iLQG of any state
+size, then a Newton polish on the active rows). State 0 holds the velocity the base executes
 when the plan's first input acts (``policy.ControlPolicy`` predicts it), so the first input is
-reachable. The cost is the base cost of ``(e_k, u_k)`` plus ``rate_weight |du|^2``; the pixel
-bounds act on ``e`` as in robust mode (``visibility.VisibilityTerm``, augmented Lagrangian).
-No rclpy import.
+reachable. The cost is the base cost of ``(e_k, u_k)`` plus ``rate_weight |du|^2``. No rclpy
+import.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
+from ibvs_ilqg_ros.core.constrained import (
+    ConstrainedResult,
+    ConstrainedWarm,
+    LinearStateConstraints,
+    solve_constrained,
+)
+from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.mpc import MpcResult, make_cost, make_settings
-from ibvs_ilqg_ros.core.visibility import VisibilityTerm, pixel_bound_excess, solve_visible
+from ibvs_ilqg_ros.core.mpc import (
+    MpcResult,
+    input_bound_excess,
+    make_constrained_settings,
+    make_cost,
+)
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
 RATE_WEIGHT = 1e-3  # weight of |du|^2: small beside Rw = 0.05 on |u|^2, enough to settle du
 # iLQG iterations per control step when the configuration sets no cap (step_iterations 0): the
 # general 5-state passes cost about 3x the 3-state ones, and a warm step rarely needs more
 STEP_ITERATIONS = 25
+# row units per m/s (rad/s) of the velocity rows: the solver's tolerances are in row units
+# (px for the pixel rows), so al_tol_px = 0.5 hands a plan 5 mm/s beyond a bound to the polish
+VELOCITY_ROW_SCALE = 100.0
 
 
 class RateModel:
     """Eq (9) with the last applied input as state and its change as input (n = 5, m = 2)."""
 
-    def __init__(self, base: ErrorModel, u_min: ArrayLike, u_max: ArrayLike) -> None:
+    def __init__(self, base: ErrorModel) -> None:
         self.base = base
         self.T = base.T
-        self.lo = np.asarray(u_min, dtype=float)
-        self.hi = np.asarray(u_max, dtype=float)
-        (self._lo0, self._lo1), (self._hi0, self._hi1) = self.lo.tolist(), self.hi.tolist()
 
-    def applied(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The input ``u = clip(u_prev + du)`` and the clip's derivative (1 inside, 0 beyond)."""
-        raw = z[..., 3:5] + du
-        u = np.clip(raw, self.lo, self.hi)
-        inside = ((raw >= self.lo - 1e-12) & (raw <= self.hi + 1e-12)).astype(float)
-        return u, inside
+    @staticmethod
+    def applied(z: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """The input ``u = u_prev + du`` the step applies."""
+        return z[..., 3:5] + du
 
     def step(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
         if np.ndim(z) == 1:  # the forward pass: one state at a time, on plain floats
-            v = min(max(float(z[3]) + float(du[0]), self._lo0), self._hi0)
-            w = min(max(float(z[4]) + float(du[1]), self._lo1), self._hi1)
+            v = float(z[3]) + float(du[0])
+            w = float(z[4]) + float(du[1])
             e0, e1, e2 = self.base.step_scalar(float(z[0]), float(z[1]), float(z[2]), v, w)
             return np.array((e0, e1, e2, v, w))
-        u, _ = self.applied(z, du)
+        u = self.applied(z, du)
         out = np.empty(np.shape(z))
         out[..., :3] = self.base.step(z[..., :3], u)
         out[..., 3:5] = u
@@ -67,31 +77,40 @@ class RateModel:
         return self.base.valid(z[..., :3])
 
     def jacobians(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, d = self.applied(z, du)
-        fe, fu = self.base.jacobians(z[:, :3], u)
+        fe, fu = self.base.jacobians(z[:, :3], self.applied(z, du))
         n = len(z)
         fz = np.zeros((n, 5, 5))
         fd = np.zeros((n, 5, 2))
-        fud = fu * d[:, None, :]  # d u / d du = d u / d u_prev = diag(inside)
         fz[:, :3, :3] = fe
-        fz[:, :3, 3:5] = fud
-        fz[:, 3, 3], fz[:, 4, 4] = d[:, 0], d[:, 1]
-        fd[:, :3, :] = fud
-        fd[:, 3, 0], fd[:, 4, 1] = d[:, 0], d[:, 1]
+        fz[:, :3, 3:5] = fu  # d u / d u_prev = d u / d du = I
+        fz[:, 3, 3] = fz[:, 4, 4] = 1.0
+        fd[:, :3, :] = fu
+        fd[:, 3, 0] = fd[:, 4, 1] = 1.0
         return fz, fd
 
     def hessians(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, d = self.applied(z, du)
-        fee, fue = self.base.hessians(z[:, :3], u)  # f_uu = 0: the model is linear in u
+        fee, fue = self.base.hessians(z[:, :3], self.applied(z, du))  # f_uu = 0: linear in u
         n = len(z)
         fzz = np.zeros((n, 5, 5, 5))
         fdz = np.zeros((n, 5, 2, 5))
-        fue_d = fue * d[:, None, :, None]  # [k, i, a(u), b(e)]
-        fzz[:, :3, :3, :3] = fee
-        fzz[:, :3, 3:5, :3] = fue_d
-        fzz[:, :3, :3, 3:5] = np.swapaxes(fue_d, 2, 3)
-        fdz[:, :3, :, :3] = fue_d
+        fzz[:, :3, :3, :3] = fee  # fue: [k, i, a(u), b(e)]
+        fzz[:, :3, 3:5, :3] = fue
+        fzz[:, :3, :3, 3:5] = np.swapaxes(fue, 2, 3)
+        fdz[:, :3, :, :3] = fue
         return fzz, fdz
+
+
+def velocity_constraints(
+    u_min: ArrayLike, u_max: ArrayLike, scale: float = VELOCITY_ROW_SCALE
+) -> LinearStateConstraints:
+    """``u_min <= (v, w) <= u_max`` as rows on the velocity columns 3, 4 of ``z_1..z_N``
+    (``scale`` row units per m/s, rad/s)."""
+    lo = np.asarray(u_min, dtype=float)
+    hi = np.asarray(u_max, dtype=float)
+    C = np.zeros((4, 5))
+    C[0, 3] = C[1, 4] = scale
+    C[2, 3] = C[3, 4] = -scale
+    return LinearStateConstraints(C, scale * np.concatenate((hi, -lo)))
 
 
 class RateCost:
@@ -101,31 +120,27 @@ class RateCost:
         self.base, self.model, self.r = base, model, float(rate_weight)
 
     def stage_value(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
-        u, _ = self.model.applied(z, du)
+        u = self.model.applied(z, du)
         return self.base.stage_value(z[:, :3], u) + self.r * np.sum(du * du, axis=1)
 
     def terminal_value(self, z: np.ndarray) -> float:
         return float(self.base.terminal_value(z[:3]))
 
     def stage(self, z: np.ndarray, du: np.ndarray) -> StageDerivatives:
-        u, d = self.model.applied(z, du)
-        b = self.base.stage(z[:, :3], u)
+        b = self.base.stage(z[:, :3], self.model.applied(z, du))
         n = len(z)
-        lu = b.lu * d  # chain through the clip
-        luu = b.luu * d[:, :, None] * d[:, None, :]
-        lue = b.lue * d[:, :, None]
         le = np.zeros((n, 5))
-        le[:, :3], le[:, 3:5] = b.le, lu
+        le[:, :3], le[:, 3:5] = b.le, b.lu  # d u / d u_prev = I
         lee = np.zeros((n, 5, 5))
         lee[:, :3, :3] = b.lee
-        lee[:, 3:5, :3] = lue
-        lee[:, :3, 3:5] = np.swapaxes(lue, 1, 2)
-        lee[:, 3:5, 3:5] = luu
+        lee[:, 3:5, :3] = b.lue
+        lee[:, :3, 3:5] = np.swapaxes(b.lue, 1, 2)
+        lee[:, 3:5, 3:5] = b.luu
         ldz = np.zeros((n, 2, 5))
-        ldz[:, :, :3], ldz[:, :, 3:5] = lue, luu
+        ldz[:, :, :3], ldz[:, :, 3:5] = b.lue, b.luu
         value = b.value + self.r * np.sum(du * du, axis=1)
         return StageDerivatives(
-            value, le, lu + 2.0 * self.r * du, lee, luu + 2.0 * self.r * np.eye(2), ldz
+            value, le, b.lu + 2.0 * self.r * du, lee, b.luu + 2.0 * self.r * np.eye(2), ldz
         )
 
     def terminal(self, z: np.ndarray) -> TerminalDerivatives:
@@ -137,63 +152,14 @@ class RateCost:
         return TerminalDerivatives(t.value, le, lee)
 
 
-class RateVisibility:
-    """``VisibilityTerm`` (pixel bounds on ``e``) over the augmented state ``z``."""
-
-    def __init__(self, vis: VisibilityTerm) -> None:
-        self.vis = vis
-
-    @property
-    def mu(self) -> float:
-        return self.vis.mu
-
-    @mu.setter
-    def mu(self, value: float) -> None:
-        self.vis.mu = value
-
-    def stage_value(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
-        return self.vis.stage_value(z[:, :3], du)
-
-    def terminal_value(self, z: np.ndarray) -> float:
-        return self.vis.terminal_value(z[:3])
-
-    def stage(self, z: np.ndarray, du: np.ndarray) -> StageDerivatives:
-        s = self.vis.stage(z[:, :3], du)
-        n = len(z)
-        le = np.zeros((n, 5))
-        le[:, :3] = s.le
-        lee = np.zeros((n, 5, 5))
-        lee[:, :3, :3] = s.lee
-        return StageDerivatives(s.value, le, s.lu, lee, s.luu, np.zeros((n, 2, 5)))
-
-    def terminal(self, z: np.ndarray) -> TerminalDerivatives:
-        t = self.vis.terminal(z[:3])
-        le = np.zeros(5)
-        le[:3] = t.le
-        lee = np.zeros((5, 5))
-        lee[:3, :3] = t.lee
-        return TerminalDerivatives(t.value, le, lee)
-
-    def pixel_bound_excess(self, states: np.ndarray) -> float:
-        return self.vis.pixel_bound_excess(states[:, :3])
-
-    def update_multipliers(self, states: np.ndarray) -> None:
-        self.vis.update_multipliers(states[:, :3])
-
-    def reset(self) -> None:
-        self.vis.reset()
-
-    def shift(self) -> None:
-        self.vis.shift()
-
-
 class RateMpc:
     """Robust mode's receding-horizon solve on the rate model (acceleration limits in the plan).
 
     ``solve(state, u_prev)``: ``u_prev`` is the velocity the base executes when the first
-    input acts. Same configuration, cost, pixel bounds and augmented Lagrangian as
-    ``mpc.MpcController`` in robust mode; warm started from the previous plan shifted by one
-    step; a failed warm solve is retried from holding the velocity (``du = 0``).
+    input acts. Same configuration, cost, pixel and depth rows and constrained solver
+    (``constrained.solve_constrained`` with ``mpc.make_constrained_settings``) as
+    ``mpc.MpcController`` in robust mode; warm started from the previous plan and multipliers
+    shifted by one step; a failed warm solve is retried from holding the velocity (``du = 0``).
     """
 
     takes_applied_input = True  # ControlPolicy passes the base's velocity to solve()
@@ -201,6 +167,7 @@ class RateMpc:
     def __init__(self, config: ControllerConfig) -> None:
         self._config = config
         self._pending: ControllerConfig | None = None
+        self._overruns = self._overruns_in_a_row = 0
         self._build()
 
     @property
@@ -212,31 +179,37 @@ class RateMpc:
 
     def _build(self) -> None:
         c = self._config
-        self._base_model = ErrorModel(c.T, c.h, c.target)
-        self._model = RateModel(self._base_model, c.u_min, c.u_max)
-        self._base_cost = make_cost(c)
-        self._cost = RateCost(self._base_cost, self._model)
+        self._model = RateModel(ErrorModel(c.T, c.h, c.target))
+        self._cost = RateCost(make_cost(c), self._model)
         self._target = np.asarray(c.target, dtype=float)
         self._bounds = c.image_bounds()
-        self._vis = RateVisibility(VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu))
+        self._cons = LinearStateConstraints.stack(
+            pixel_constraints(self._bounds, self._target, n=5),
+            velocity_constraints(c.u_min, c.u_max),
+        )
+        settings = make_constrained_settings(c)
+        if settings.max_iterations is None:
+            settings = replace(settings, max_iterations=STEP_ITERATIONS)
+        self._settings = settings
         span = np.asarray(c.u_max) - np.asarray(c.u_min)
         rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
         self._du_max = np.where(rate > 0.0, np.minimum(rate, span), span)
         self.reset()
 
     def reset(self) -> None:
+        """Forget the warm start (planned changes, multipliers, regularisation)."""
         self._dus = np.zeros((self._config.N, 2))
         self._mu, self._delta = self._config.mu_init, 1.0
-        self._vis.reset()
+        self._warm: ConstrainedWarm | None = None
 
     def _apply_pending(self) -> None:
         if self._pending is None:
             return
-        old, old_N = self._dus, self._config.N
+        old, old_warm, old_N = self._dus, self._warm, self._config.N
         self._config, self._pending = self._pending, None
         self._build()
-        if old_N == self._config.N:
-            self._dus = old
+        if old_N == self._config.N and self._config.warm_start:
+            self._dus, self._warm = old, old_warm
 
     def solve(self, state: ArrayLike, u_prev: ArrayLike | None = None) -> MpcResult:
         t0 = time.perf_counter()
@@ -247,23 +220,31 @@ class RateMpc:
         e[2] = wrap_angle(float(e[2]))
         up = np.zeros(2) if u_prev is None else np.clip(np.asarray(u_prev, float), c.u_min, c.u_max)
         z0 = np.concatenate((e, up))
-        res, it = self._solve(z0, self._dus)
+        res = self._solve(z0)
+        it = res.iterations
         if not res.success:
             self.reset()
-            res, more = self._solve(z0, self._dus)
-            it += more
+            res = self._solve(z0)
+            it += res.iterations
         us = res.states[1:, 3:5] if len(res.states) > 1 else np.zeros((0, 2))
         ok = bool(res.success and us.shape[0] and np.all(np.isfinite(us)))
         if ok:
             u = np.clip(us[0], c.u_min, c.u_max)
-            self._dus = np.vstack((res.inputs[1:], np.zeros((1, 2))))
+            if c.warm_start:
+                self._dus = np.vstack((res.inputs[1:], np.zeros((1, 2))))
+                self._warm = res.warm.shifted()
+            else:
+                self.reset()
             self._mu, self._delta = res.mu, res.delta
-            self._vis.shift()
         else:
             u = np.zeros(2)
             self.reset()
         states = res.states[:, :3] + self._target
         excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        elapsed = time.perf_counter() - t0
+        overrun = elapsed > c.T
+        self._overruns += int(overrun)
+        self._overruns_in_a_row = self._overruns_in_a_row + 1 if overrun else 0
         return MpcResult(
             u=u,
             u_unclamped=us[0].copy() if us.shape[0] else np.zeros(2),
@@ -272,35 +253,31 @@ class RateMpc:
             cost=float(res.cost),
             iterations=int(it),
             regularization=float(res.mu),
-            input_bound_excess=0.0,
+            input_bound_excess=input_bound_excess(us, c.u_min, c.u_max),
             converged=bool(res.converged),
             success=ok,
-            solve_time_s=time.perf_counter() - t0,
+            solve_time_s=elapsed,
             message=res.message,
             pixel_bound_excess=excess,
-            feasible=bool(excess <= c.al_tol_px),
+            # every row holds: pixels, depth and the velocity bounds
+            feasible=bool(res.feasible),
+            budget_exhausted=bool(res.budget_exhausted),
+            overrun=overrun,
+            overruns_in_a_row=self._overruns_in_a_row,
+            overruns=self._overruns,
         )
 
-    def _solve(self, z0: np.ndarray, dus: np.ndarray):
-        c = self._config
-        res, it = solve_visible(
+    def _solve(self, z0: np.ndarray) -> ConstrainedResult:
+        return solve_constrained(
             self._model,
             self._cost,
-            self._vis,
             z0,
-            dus,
-            make_settings(c),
-            self._mu,
-            self._delta,
+            self._dus,
+            self._settings,
             -self._du_max,
             self._du_max,
-            c.al_iterations,
-            c.al_mu,
-            c.al_phi,
-            c.al_tol_px,
-            make_settings(c, c.al_inner_iterations),
-            c.step_iterations or STEP_ITERATIONS,
+            self._cons,
+            self._warm,
+            self._mu,
+            self._delta,
         )
-        if res.success:
-            res.cost = trajectory_cost(self._cost, res.states, res.inputs)
-        return res, it
