@@ -63,6 +63,9 @@ def failing(solve, calls: dict):
 def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
     ctx = rclpy_context
     params = [Parameter('use_sim_time', value=True)]
+    # the reference solve below runs between two images: on a loaded machine it may take
+    # longer than the node's wall-time input timeouts, which are not what this test compares
+    params += [Parameter('feature_timeout', value=60.0), Parameter('odom_timeout', value=60.0)]
     params += [Parameter(k, value=v) for k, v in overrides.items()]
     node = ControllerNode(context=ctx, parameter_overrides=params)
     io = rclpy.create_node('parity_io', context=ctx)
