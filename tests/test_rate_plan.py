@@ -89,3 +89,13 @@ def test_plans_respect_the_acceleration_limits_from_the_applied_velocity():
     assert np.all(steps[:, 1] <= CFG.alpha_max * CFG.T + 1e-9)
     assert np.all(np.abs(res.inputs) <= 1.0 + 1e-8)  # velocity rows to feasibility_tol_px
     np.testing.assert_allclose(res.u, res.inputs[0])
+
+
+def test_a_failed_solve_is_retried_from_braking():
+    """Holding (0.98, -0.98) from the paper's start loses the feature (y <= 0 in the rollout):
+    the retry from braking to a stop still gives a plan, reachable from the applied velocity."""
+    u_prev = np.array([0.98, -0.98])
+    res = RateMpc(CFG).solve(np.array(cl.PAPER_START), u_prev)
+    assert res.success
+    assert abs(res.u[0] - u_prev[0]) <= CFG.a_max * CFG.T + 1e-9
+    assert abs(res.u[1] - u_prev[1]) <= CFG.alpha_max * CFG.T + 1e-9

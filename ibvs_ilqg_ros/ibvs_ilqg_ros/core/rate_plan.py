@@ -159,7 +159,7 @@ class RateMpc:
     input acts. Same configuration, cost, pixel and depth rows and constrained solver
     (``constrained.solve_constrained`` with ``mpc.make_constrained_settings``) as
     ``mpc.MpcController`` in robust mode; warm started from the previous plan and multipliers
-    shifted by one step; a failed warm solve is retried from holding the velocity (``du = 0``).
+    shifted by one step; a failed warm solve is retried from braking to a stop.
     """
 
     takes_applied_input = True  # ControlPolicy passes the base's velocity to solve()
@@ -224,6 +224,7 @@ class RateMpc:
         it = res.iterations
         if not res.success:
             self.reset()
+            self._dus = self._braking(up)
             res = self._solve(z0)
             it += res.iterations
         us = res.states[1:, 3:5] if len(res.states) > 1 else np.zeros((0, 2))
@@ -266,6 +267,16 @@ class RateMpc:
             overruns_in_a_row=self._overruns_in_a_row,
             overruns=self._overruns,
         )
+
+    def _braking(self, u_prev: np.ndarray) -> np.ndarray:
+        """Changes that stop the base as fast as the limits allow: a rollout that holds a
+        fast velocity may lose the feature (y <= 0), one that stops soon rarely does."""
+        u = np.array(u_prev, dtype=float)
+        out = np.zeros((self._config.N, 2))
+        for k in range(self._config.N):
+            out[k] = np.clip(-u, -self._du_max, self._du_max)
+            u = u + out[k]
+        return out
 
     def _solve(self, z0: np.ndarray) -> ConstrainedResult:
         return solve_constrained(
