@@ -1,7 +1,9 @@
 """controller_node: the iLQG-NMPC as a ROS 2 node.
 
-Feature (pixels or normalised) + odometry heading -> paper state (docs/spec.md §7) -> feature filter
-(``feature_filter.FeatureFilter``) -> ``MpcController.solve`` -> clamped ``cmd_vel``.
+Feature (pixels or normalised) + odometry heading -> paper state (docs/spec.md §7) ->
+``policy.ControlPolicy.step`` (feature filter, goal latch, the plan's start predicted over the
+image's age and ``actuation_delay``, ``MpcController`` or ``rate_plan.RateMpc``, fallback) ->
+clamped ``cmd_vel``; the ROS-free loop (``closed_loop.run``) runs the same policy.
 The solve runs on a worker thread that always takes the latest input, so a slow solve never
 backs up the subscriptions, with any executor (a SingleThreadedExecutor in-process included).
 What to do on stale input, at the goal or on a failed solve is decided
