@@ -9,28 +9,33 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import rclpy
+import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped, Twist
 from nav_msgs.msg import Odometry, Path
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.config import MODE_PRESETS, PRESET_FIELDS, ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcResult
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-from ibvs_ilqg_ros.nodes.controller_node import PARAMS, ControllerNode, build_config
+from ibvs_ilqg_ros.nodes.controller_node import (
+    PARAMS,
+    ControllerNode,
+    build_config,
+    parameter_values,
+)
 
 PAPER_K = (-542.5, -542.5, 320.0, 240.0)
 TARGET = (0.0, 0.35, math.pi / 4)
 START = (0.5, 0.1, 0.0)
 
 
-class Rig:
+class Rig(ros_harness.Rig):
     """The node under test plus a test node that plays camera, perception and robot base."""
 
     def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
@@ -55,21 +60,8 @@ class Rig:
         self.io.create_subscription(
             DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100
         )
-        self.executor = SingleThreadedExecutor(context=ctx)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.io)
+        super().__init__(ctx, self.node, self.io)
         self.stamp_ns = 1_000_000_000
-
-    def spin_until(self, done, timeout: float = 5.0) -> bool:
-        end = time.monotonic() + timeout
-        while not done() and time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.005)
 
     def camera_info(self) -> None:
         msg = CameraInfo()
@@ -117,13 +109,6 @@ class Rig:
     def last_status(self):
         return self.diags[-1].status[0]
 
-    def close(self) -> None:
-        self.executor.remove_node(self.node)
-        self.executor.remove_node(self.io)
-        self.node.destroy_node()
-        self.io.destroy_node()
-        self.executor.shutdown()
-
 
 @pytest.fixture
 def rig(rclpy_context, request):
@@ -161,12 +146,16 @@ ROBUST_ONLY = {
     'stall_px',
     'guess_iterations',
     'step_iterations',
+    'step_time_budget',
 }
 
 
 def test_defaults_are_the_papers():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    assert {p.name for p in PARAMS} == set(defaults), 'config file and declarations differ'
+    preset = set(PRESET_FIELDS)
+    assert {p.name for p in PARAMS} == set(defaults) | preset, 'config file and declarations'
+    assert not preset & set(defaults), 'the mode presets its fields: the file leaves them out'
+    assert all(set(p) == {'mode', *PRESET_FIELDS} for p in MODE_PRESETS.values())
     assert defaults['mode'] == 'robust', 'robust is the node default'
     core = ControllerConfig.for_mode('paper')
     robust_core = ControllerConfig.for_mode('robust')
@@ -176,7 +165,8 @@ def test_defaults_are_the_papers():
             value = tuple(value) if isinstance(value, list) else value
             assert value == getattr(ref, name), f'{name}: {value!r} != {getattr(ref, name)!r}'
     # the default mode runs the robust preset over those values
-    robust = build_config(defaults, defaults)
+    robust = build_config(parameter_values(defaults))
+    assert robust == ControllerConfig.for_mode('robust', target=robust.target)
     assert (robust.mode, robust.constraints, robust.WN, robust.max_iterations) == (
         'robust',
         'box',
@@ -186,10 +176,9 @@ def test_defaults_are_the_papers():
     assert robust.second_guess is True
     assert (robust.N, robust.T, robust.W1, robust.Rw) == (20, 0.15, (1.0, 3.0, 0.5), (0.05, 0.05))
     # paper mode, one parameter away, is exactly the paper's
-    cfg = build_config({**defaults, 'mode': 'paper'}, defaults)
+    cfg = build_config(parameter_values(defaults, {'mode': 'paper'}))
     assert cfg.mode == 'paper' and cfg.constraints == 'dual', 'the paper mode is its dual scheme'
-    assert cfg.max_iterations == 100  # box's cap (the dual runs L1 * L2 = 10)
-    assert cfg == ControllerConfig.for_mode('paper', second_guess=True)  # read by robust only
+    assert cfg == ControllerConfig.for_mode('paper', target=cfg.target)
     # the feature filter, on by default (docs/robust_mode.md: gain 0.1, predicted)
     assert (defaults['filter_gain'], defaults['filter_predict']) == ([0.1, 0.1, 0.1], True)
     assert (cfg.N, cfg.T, cfg.h, cfg.cost, cfg.L1, cfg.L2) == (20, 0.15, 1.0, 'lorentzian', 2, 5)
@@ -200,7 +189,7 @@ def test_defaults_are_the_papers():
     assert cfg.target == pytest.approx(TARGET)
     # the pixel target of the config file is the normalised one through the paper's K
     pixel = build_config(
-        {**defaults, 'target_type': 'pixel'}, defaults, PinholeCamera(*PAPER_K, 640, 480)
+        parameter_values(defaults, {'target_type': 'pixel'}), PinholeCamera(*PAPER_K, 640, 480)
     )
     assert pixel.target == pytest.approx(TARGET, abs=1e-12)
 
@@ -208,18 +197,18 @@ def test_defaults_are_the_papers():
 def test_mode_presets_and_camera_info_reach_the_core_config():
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
     camera = PinholeCamera(600.0, 610.0, 330.0, 250.0, 800, 600)
-    robust = build_config({**defaults, 'mode': 'robust'}, defaults, camera)
+    robust = build_config(parameter_values(defaults, {'mode': 'robust'}), camera)
     preset = ControllerConfig.for_mode('robust')
     assert robust.mode == 'robust' and robust.constraints == 'box'
     assert (robust.WN, robust.max_iterations) == (preset.WN, preset.max_iterations)
     assert (robust.fx, robust.fy, robust.cx, robust.cy) == (600.0, 610.0, 330.0, 250.0)
     assert (robust.width, robust.height) == (800.0, 600.0)
-    # a preset field set to another value than its default overrides the preset
-    own = build_config({**defaults, 'mode': 'robust', 'WN': 50.0}, defaults)
-    assert own.WN == 50.0
-    paper_box = build_config({**defaults, 'mode': 'paper', 'constraints': 'box'}, defaults)
+    # an explicit value overrides the preset, whatever it is (the paper's 2.0 included)
+    for wn in (50.0, 2.0):
+        assert build_config(parameter_values(defaults, {'WN': wn})).WN == wn
+    paper_box = build_config(parameter_values(defaults, {'mode': 'paper', 'constraints': 'box'}))
     assert (paper_box.mode, paper_box.constraints, paper_box.WN) == ('paper', 'box', 2.0)
-    # the robust knobs reach the core, both ways (second_guess is robust's own value in the file)
+    # the robust knobs reach the core, both ways
     knobs = {
         'second_guess': False,
         'stall_px': 12.0,
@@ -227,14 +216,11 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
         'al_inner_iterations': 4,
         'step_iterations': 60,
     }
-    tuned = build_config({**defaults, **knobs}, defaults)
+    tuned = build_config(parameter_values(defaults, knobs))
     assert {k: getattr(tuned, k) for k in knobs} == knobs and tuned.mode == 'robust'
-    assert build_config(defaults, defaults).second_guess is True
     with pytest.raises(ValueError, match='margin'):  # the core validates the whole config
         build_config(
-            {**defaults, 'mode': 'robust', 'margin': 300.0},
-            defaults,
-            replace(camera, width=400, height=300),
+            parameter_values(defaults, {'margin': 300.0}), replace(camera, width=400, height=300)
         )
 
 
@@ -293,7 +279,9 @@ def test_paper_start_gives_bounded_command_path_error_and_diagnostics(rig):
     ],
 )
 def test_extreme_states_still_give_bounded_finite_commands(rclpy_context, state):
-    rig = Rig(rclpy_context)
+    # a robust solve at these states took > 0.5 s on a loaded 2-core machine, so the watchdog
+    # held with an extra zero before the answer: the timeouts are not under test here
+    rig = Rig(rclpy_context, {'feature_timeout': 5.0, 'odom_timeout': 5.0})
     try:
         rig.camera_info()
         for _ in range(2):
@@ -314,7 +302,8 @@ def test_bad_features_give_zero_without_crashing(rig):
         cmd = rig.step(state)
         assert_safe(cmd)
         assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
-        assert 'bad feature' in rig.last_status().message
+        message = rig.last_status().message  # y <= 0: bad feature; not finite: refused
+        assert 'bad feature' in message or 'refused feature' in message
     assert_safe(rig.step(START))
     assert rig.cmds[-1].linear.x > 0.0, 'recovers on a good feature'
 
@@ -541,7 +530,8 @@ def test_goal_reached_holds_and_reports(rig):
     for _ in range(4):  # resume_steps = 5 (config/controller.yaml): a lasting error
         assert (rig.step(far).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
     assert rig.step(far).angular.z != 0.0
-    assert rig.last_status().message == 'controlling'
+    # 'controlling' (or, on a loaded machine, 'controlling, step overran the period')
+    assert rig.last_status().message.startswith('controlling')
 
 
 @pytest.mark.parametrize('rig', [{'stop_at_goal': False}], indirect=True)

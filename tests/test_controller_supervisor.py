@@ -131,3 +131,19 @@ def test_goal_latch_parks_a_hovering_robot_and_resumes_only_on_a_lasting_error()
     assert not latch.update(0.6, 0.29), 'two steps in a row beyond resume: re-approach'
     with pytest.raises(ValueError, match='settle'):
         sv.GoalTolerance(resume_px=0.9, settle_px=1.0, settle_steps=2)
+
+
+def test_wall_timeouts_count_from_the_later_of_arrival_and_answer():
+    from ibvs_ilqg_ros.core.supervisor import (
+        WALL_STALE_FEATURE,
+        WALL_STALE_ODOM,
+        wall_input_problem,
+    )
+
+    # fresh: both arrived 0.1 s ago
+    assert wall_input_problem(10.0, 9.9, 9.9, 9.95, 0.5, 0.5) is None
+    # a slow solve (answered just now, feature 2 s old): in lock-step nothing could come since
+    assert wall_input_problem(10.0, 8.0, 8.0, 9.9, 0.5, 0.5) is None
+    # nothing since the answer for longer than the timeout: a stopped /clock is a lost input
+    assert wall_input_problem(10.0, 9.0, 9.0, 9.4, 0.5, 0.5) == WALL_STALE_FEATURE
+    assert wall_input_problem(10.0, 9.9, 9.0, 9.4, 0.5, 0.5) == WALL_STALE_ODOM

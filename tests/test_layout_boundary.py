@@ -4,6 +4,8 @@
   Python where ``rclpy`` cannot be imported.
 - ``ibvs_sim_ros`` uses of ``ibvs_ilqg_ros`` only the shared surface (``common``) and the node
   plumbing (``node_support``).
+- Scripts are programs, not a library: no script imports another script, no test imports one;
+  what they share lives in ``ibvs_ilqg_ros.tools``.
 - ``install_requires`` names every third-party module the ROS-free subpackages import.
 """
 
@@ -23,6 +25,8 @@ from conftest import REPO
 ROS_FREE = ('core', 'perception', 'common')
 PKG_SRC = REPO / 'ibvs_ilqg_ros' / 'ibvs_ilqg_ros'
 SIM_SRC = REPO / 'ibvs_sim_ros' / 'ibvs_sim_ros'
+SCRIPTS = REPO / 'scripts'
+TESTS = REPO / 'tests'
 
 # Runs in a fresh interpreter: a finder placed first on sys.meta_path refuses rclpy (and its
 # submodules) before anything is imported, then every module of the ROS-free subpackages is
@@ -132,6 +136,44 @@ def test_sim_uses_only_the_shared_surface_of_the_controller_package():
     )
 
 
+def script_imports(path: Path) -> list[str]:
+    """Imports of a script's module name, and ``sys.path`` edits that put scripts/ on it."""
+    scripts = {p.stem for p in SCRIPTS.glob('*.py')}
+    bad = sorted(
+        {
+            f'{path.relative_to(REPO)}:{line} imports script {name.split(".")[0]}'
+            for line, name in imported_names(path)
+            if name.split('.')[0] in scripts
+        }
+    )
+    if re.search(r"sys\.path\.(?:insert|append)\([^)]*['\"]scripts['\"]", path.read_text()):
+        bad.append(f'{path.relative_to(REPO)} puts scripts/ on sys.path')
+    return bad
+
+
+def test_no_script_imports_another_script():
+    bad = [b for p in sorted(SCRIPTS.glob('*.py')) for b in script_imports(p)]
+    assert bad == []
+
+
+def test_no_test_imports_a_script():
+    bad = [b for p in sorted(TESTS.glob('*.py')) for b in script_imports(p)]
+    assert bad == []
+
+
+def test_the_script_import_check_can_fail(tmp_path):
+    fake = tmp_path / 'uses_a_script.py'
+    fake.write_text(
+        "import sys\nsys.path.insert(0, str(ROOT / 'scr" + "ipts'))\nfrom run_demo import x\n"
+    )
+    orig = REPO
+    try:
+        globals()['REPO'] = tmp_path  # relative_to needs a common root
+        assert len(script_imports(fake)) == 2
+    finally:
+        globals()['REPO'] = orig
+
+
 def requirement_names(dist: str) -> set[str]:
     reqs = importlib.metadata.requires(dist) or []
     return {
@@ -226,6 +268,99 @@ def test_every_cited_repository_path_exists():
             path = m.group(1)
             if '*' in path or '<' in path:
                 continue
-            if not (REPO / path).exists():
+            pkg = path.split('/')[0]
+            # a path inside the Python package may leave out the outer package folder
+            in_pkg = REPO / pkg / path if pkg in ('ibvs_ilqg_ros', 'ibvs_sim_ros') else None
+            if not (REPO / path).exists() and not (in_pkg and in_pkg.exists()):
                 bad.append(f'{p.relative_to(REPO)}: {path}')
     assert bad == []
+
+
+# A reference names a file of the repository or an equation of the paper, never a tracker's
+# numbered tickets or its wording, nor a path outside the repository. The patterns are built
+# from pieces so that this file does not match itself.
+TRACKER = re.compile(
+    '|'.join(
+        (
+            r'(?<![a-z])issues?[ _#]*\d+',
+            r'(?<![a-z])the[ _]' + 'issue',
+            r'(?<![a-z])must[ _]' + 'show',
+            r'\bSPEC \d',
+            r'\.\./' + 'shared',
+            '/work/' + 'shared',
+        )
+    ),
+    re.I,
+)
+
+
+def test_no_tracker_vocabulary_nor_outside_paths():
+    bad = [
+        f'{p.relative_to(REPO)}:{i}: {line.strip()[:80]}'
+        for p in tracked_text_files()
+        for i, line in enumerate(p.read_text(errors='replace').splitlines(), 1)
+        if TRACKER.search(line)
+    ]
+    assert bad == []
+    assert TRACKER.search('as_the_' + 'issue_requires') and TRACKER.search('Issue ' + '4 says')
+
+
+# One fast test starts a process on purpose: the rclpy-free import needs a fresh interpreter.
+FAST_PROCESS_TESTS = {('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy')}
+
+
+def _is_slow_mark(node: ast.expr) -> bool:
+    return 'mark.slow' in ast.unparse(node)
+
+
+def test_every_test_that_starts_a_process_is_in_the_slow_tier():
+    """A test naming ``subprocess``/``NodeProcess`` in its body carries ``@pytest.mark.slow``
+    (or its module's ``pytestmark`` does), so the fast tier stays in-process."""
+    bad, seen = [], 0
+    for path in sorted(TESTS.glob('test_*.py')):
+        tree = ast.parse(path.read_text())
+        module_slow = any(
+            isinstance(n, ast.Assign)
+            and any(isinstance(t, ast.Name) and t.id == 'pytestmark' for t in n.targets)
+            and _is_slow_mark(n.value)
+            for n in tree.body
+        )
+        for fn in tree.body:
+            if not (isinstance(fn, ast.FunctionDef) and fn.name.startswith('test_')):
+                continue
+            names = {
+                n.id if isinstance(n, ast.Name) else n.attr
+                for n in ast.walk(fn)
+                if isinstance(n, ast.Name | ast.Attribute)
+            }
+            if not names & {'subprocess', 'Popen', 'NodeProcess'}:
+                continue
+            seen += 1
+            slow = module_slow or any(_is_slow_mark(d) for d in fn.decorator_list)
+            if not slow and (path.name, fn.name) not in FAST_PROCESS_TESTS:
+                bad.append(f'{path.name}::{fn.name}')
+    assert seen > 10  # the check sees the process tests (it can fail)
+    assert bad == []
+
+
+def test_the_readme_layout_table_names_every_subpackage_and_module():
+    """README's Layout table follows the tree: each subpackage has a row naming its modules."""
+    text = (REPO / 'README.md').read_text()
+    table = text[text.index('## Layout') :]
+    rows = {
+        line.split('|')[1].strip().strip('`'): line
+        for line in table.splitlines()
+        if line.startswith('| `')
+    }
+    missing = []
+    for src in (PKG_SRC, SIM_SRC):
+        for sub in sorted(p for p in src.iterdir() if (p / '__init__.py').exists()):
+            rel = f'{src.relative_to(REPO)}/{sub.name}/'
+            row = rows.get(rel) or next((r for k, r in rows.items() if rel in k), None)
+            if row is None:
+                missing.append(f'no row for {rel}')
+                continue
+            for m in sorted(sub.glob('*.py')):
+                if m.stem != '__init__' and f'`{m.stem}`' not in row:
+                    missing.append(f'{rel}{m.name} not named in its row')
+    assert missing == []

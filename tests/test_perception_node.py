@@ -9,14 +9,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 import rclpy
+import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
@@ -53,7 +52,7 @@ def feature_image(px: float, py: float, K: np.ndarray, **kw) -> np.ndarray:
     return render(np.array([2.0 * x, 2.0 * y, 2.0]), K, **kw)
 
 
-class Rig:
+class Rig(ros_harness.Rig):
     """The node under test, a publisher node and everything received, on one executor."""
 
     def __init__(self, context, image_qos=qos_profile_sensor_data, overrides=()):
@@ -61,9 +60,7 @@ class Rig:
             context=context, namespace=NS, parameter_overrides=list(overrides)
         )
         self.peer = rclpy.create_node('perception_test_peer', context=context, namespace=NS)
-        self.executor = SingleThreadedExecutor(context=context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.peer)
+        super().__init__(context, self.node, self.peer)
         self.pub_image = self.peer.create_publisher(Image, conventions.IMAGE, image_qos)
         self.pub_info = self.peer.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
         self.got: dict[str, list] = {'feature': [], 'normalized': [], 'debug': [], 'diag': []}
@@ -77,14 +74,6 @@ class Rig:
         self.spin_until(lambda: self.pub_image.get_subscription_count() > 0, 5.0)
         self.spin_until(lambda: self.node.count_publishers(conventions.IMAGE) > 0, 5.0)
 
-    def spin_until(self, done, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if done():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return done()
-
     def send(self, msg: Image, kind: str = 'feature', timeout: float = 3.0) -> bool:
         """Publish until the node has processed the image (the first may precede discovery)."""
         before = self.node.frames
@@ -95,7 +84,8 @@ class Rig:
         return self.spin_until(lambda: self.node.frames > before, 0.5)
 
     def statuses(self) -> list[DiagnosticStatus]:
-        name, node = f'{self.node.get_name()}: feature', self.node.get_fully_qualified_name()
+        node = self.node.get_fully_qualified_name()
+        name = f'{node}: feature'
         statuses = (s for a in self.got['diag'] for s in a.status)
         return [s for s in statuses if s.name == name and s.hardware_id == node]
 
@@ -105,11 +95,6 @@ class Rig:
 
         assert self.spin_until(found, timeout), [(s.level, s.message) for s in self.statuses()]
         return next(s for s in self.statuses() if s.level == level and text in s.message)
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.peer.destroy_node()
 
 
 @pytest.fixture
@@ -155,7 +140,7 @@ def test_image_publishers_of_either_reliability_are_heard(rclpy_context, reliabi
 def test_without_camera_info_only_pixels_are_published(rig):
     assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
     assert rig.spin_until(lambda: rig.got['feature'], 2.0)
-    rig.spin_until(lambda: False, 0.3)
+    rig.spin_for(0.3)
     assert rig.got['normalized'] == []
     rig.wait_status(DiagnosticStatus.WARN, 'no CameraInfo')
     bad = info_msg(REAL_K)
@@ -273,14 +258,22 @@ def test_bad_parameters_are_refused_naming_them(rclpy_context):
         node.destroy_node()
 
 
-def test_camera_info_for_another_image_size_gives_pixels_only(rig):
+def test_camera_info_for_another_image_size_is_refused(rig):
     info = info_msg(REAL_K)
     info.width, info.height = 320, 240
     rig.pub_info.publish(info)
     assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 3, 0))
-    rig.wait_status(DiagnosticStatus.WARN, 'CameraInfo is for 320 x 240, the image is 640 x 480')
-    assert rig.got['feature'] and rig.got['normalized'] == []
+    rig.wait_status(
+        DiagnosticStatus.ERROR, 'refused camera_info: it is for 320 x 240, the image is 640 x 480'
+    )
+    rig.spin_until(lambda: False, 0.2)
+    assert rig.got['feature'] == [] and rig.got['normalized'] == []  # nothing to drive on
+    rig.pub_info.publish(info_msg(REAL_K))  # the right size: features again
+    assert rig.spin_until(lambda: rig.node.camera.size == (640, 480), 3.0)
+    assert rig.send(image_msg(feature_image(300.0, 200.0, REAL_K), 'mono8', 4, 0))
+    assert rig.spin_until(lambda: rig.got['normalized'], 2.0)
+    rig.wait_status(DiagnosticStatus.OK, 'feature tracked')
 
 
 def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
@@ -301,12 +294,13 @@ def test_warnings_are_throttled_per_kind_of_problem(rig, monkeypatch):
     assert len(logged) == 2 and logged[1].startswith('bad image: data length')
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ('arg', 'text'),
     [
         ('threshold:=300', 'threshold out of range'),
         ('polarity:=grey', "'polarity'"),
-        ('min_area:=30', "'min_area'"),
+        ('min_area:=big', "'min_area'"),  # a word for a number (30 would be 30.0)
     ],
 )
 def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text):
@@ -314,3 +308,43 @@ def test_the_executable_refuses_a_bad_parameter_at_start_up_naming_it(arg, text)
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
     assert done.returncode == 2
     assert text in done.stderr and 'Traceback' not in done.stderr, done.stderr
+
+
+class _Log:
+    """Stands in for the node's logger: (level, text) of each line."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __call__(self):
+        return self
+
+    def warning(self, text):
+        self.lines.append(('warn', text))
+
+    def info(self, text):
+        self.lines.append(('info', text))
+
+
+@pytest.mark.parametrize(
+    ('grace', 'warned'), [(60.0, False), (0.0, True)], ids=['within-grace', 'late']
+)
+def test_camera_info_after_the_first_images(rclpy_context, monkeypatch, grace, warned):
+    """CameraInfo a moment after the first images is start-up: no warning within
+    camera_info_grace_s, only the status; past it a warning, and its arrival is logged."""
+    rig = Rig(rclpy_context, overrides=[Parameter('camera_info_grace_s', value=grace)])
+    log = _Log()
+    monkeypatch.setattr(rig.node, 'get_logger', log)
+    try:
+        for i in range(3):
+            assert rig.send(image_msg(feature_image(300.0, 200.0, PAPER_K), 'mono8', i, 0))
+        rig.wait_status(DiagnosticStatus.WARN, 'no CameraInfo received')
+        rig.pub_info.publish(info_msg(PAPER_K))
+        assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
+        assert rig.send(image_msg(feature_image(300.0, 200.0, PAPER_K), 'mono8', 5, 0))
+        assert rig.spin_until(lambda: rig.got['normalized'], 3.0), 'normalised once CameraInfo'
+        warnings = [t for lvl, t in log.lines if lvl == 'warn' and 'CameraInfo' in t]
+        recovered = [t for lvl, t in log.lines if lvl == 'info' and 'CameraInfo received' in t]
+        assert bool(warnings) is warned and bool(recovered) is warned, log.lines
+    finally:
+        rig.close()

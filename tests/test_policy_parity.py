@@ -26,7 +26,12 @@ from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.policy import FALLBACK_PLAN, ControlPolicy
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-from ibvs_ilqg_ros.nodes.controller_node import ControllerNode, build_config, policy_settings
+from ibvs_ilqg_ros.nodes.controller_node import (
+    ControllerNode,
+    build_config,
+    parameter_values,
+    policy_settings,
+)
 
 K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 START = (-0.242198, 0.276881, -0.325766)  # a start whose first plan once depended on timing
@@ -79,8 +84,8 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
 
     # the ROS-free side: the same configuration as the node's parameters give
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    values = {**defaults, **overrides}
-    config = build_config(values, defaults, PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480))
+    values = parameter_values(defaults, overrides)
+    config = build_config(values, PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480))
     policy = ControlPolicy(config, policy_settings(values))  # the MPC the node would pick
     node_calls, ref_calls = {'n': 0}, {'n': 0}
     node._mpc.solve = failing(node._mpc.solve, node_calls)

@@ -15,19 +15,10 @@ from dataclasses import dataclass, fields, replace
 from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 COSTS = ('lorentzian', 'quadratic')
+# Longest horizon: a robust step at N = 100 still fits T = 0.15 s on 2 cores (docs/benchmarks.md).
+N_MAX = 100
 CONSTRAINTS = ('box', 'dual')
 MODES = ('paper', 'robust')
-# The mode presets of ControllerConfig.for_mode (measurements: docs/robust_mode.md).
-MODE_PRESETS: dict[str, dict[str, object]] = {
-    'paper': {'mode': 'paper', 'constraints': 'dual'},
-    'robust': {
-        'mode': 'robust',
-        'constraints': 'box',
-        'WN': 2000.0,
-        'max_iterations': 30,
-        'second_guess': True,
-    },
-}
 
 
 @dataclass(frozen=True)
@@ -84,13 +75,16 @@ class ControllerConfig:
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
-    al_iterations: int = 5  # robust: outer (multiplier) iterations per control step
-    al_tol_px: float = 0.5  # robust: a plan exceeding the bounds by more is infeasible
+    al_iterations: int = 20  # robust: outer (multiplier) iterations per control step
+    al_tol_px: float = 0.5  # robust: excess (px) below which the exact projection takes over
     al_inner_iterations: int = 10  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
     stall_px: float = 5.0  # robust: a plan ending this far from the target (px) has stalled
     guess_iterations: int = 10  # robust: iLQG iterations per inner solve of the second guess
     step_iterations: int = 0  # robust: cap on all iLQG iterations of one control step (0: none)
+    step_time_budget: float = 0.0  # robust: wall-time budget of one control step (s, 0: none)
+    feasibility_tol_px: float = 1e-6  # robust: a plan beyond the pixel bounds by more is infeasible
+    stall_progress: float = 0.5  # robust: a stalled plan removes less than this pixel-error share
     # What the base does (policy.py, actuation.py; docs/robust_mode.md).
     actuation_delay: float = 0.0  # s from sending a command to its effect, besides image age
     a_max: float = 0.0  # m/s^2, the base's linear acceleration limit (0: unlimited)
@@ -101,7 +95,7 @@ class ControllerConfig:
     max_depth: float = 0.0  # m: absolute cap on the plan's depth (0: none but depth_slack)
 
     def __post_init__(self) -> None:
-        _check_int(self, 'N', 1, 10_000)
+        _check_int(self, 'N', 1, N_MAX)
         _check_float(self, 'T', 0.0, math.inf, open_low=True)
         _check_float(self, 'h', 0.0, math.inf, open_low=True)
         _check_choice(self, 'cost', COSTS)
@@ -172,6 +166,37 @@ class ControllerConfig:
         if unknown:
             raise ValueError(f'unknown ControllerConfig field(s): {", ".join(unknown)}')
         return replace(self, **changes)
+
+
+# The mode presets (measurements: docs/robust_mode.md). Each preset writes the same fields, so a
+# mode switch leaves nothing of the other mode behind: paper's are the paper's values (the
+# field defaults above) with its dual scheme; robust's are box inputs, a heavy terminal weight
+# and the second guess. controller_node declares these fields with the preset of its ``mode``.
+_DEFAULTS = {f.name: f.default for f in fields(ControllerConfig)}
+PRESET_FIELDS = (
+    'constraints',
+    'WN',
+    'max_iterations',
+    'second_guess',
+    'step_iterations',
+    'step_time_budget',
+)
+MODE_PRESETS: dict[str, dict[str, object]] = {
+    'paper': {
+        'mode': 'paper',
+        **{name: _DEFAULTS[name] for name in PRESET_FIELDS},
+        'constraints': 'dual',
+    },
+    'robust': {
+        'mode': 'robust',
+        'constraints': 'box',
+        'WN': 2000.0,
+        'max_iterations': 30,
+        'second_guess': True,
+        'step_iterations': 150,
+        'step_time_budget': 0.1,
+    },
+}
 
 
 def _value_error(name: str, value: object, allowed: str) -> ValueError:
@@ -258,6 +283,9 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_int(cfg, 'guess_iterations', 1, 100_000)
     _check_int(cfg, 'al_inner_iterations', 1, 100_000)
     _check_int(cfg, 'step_iterations', 0, 100_000)
+    _check_float(cfg, 'step_time_budget', 0.0, 10.0)
+    _check_float(cfg, 'feasibility_tol_px', 1e-12, 10.0)
+    _check_float(cfg, 'stall_progress', 0.0, 1.0)
     _check_float(cfg, 'actuation_delay', 0.0, 10.0)
     _check_float(cfg, 'a_max', 0.0, math.inf)
     _check_float(cfg, 'alpha_max', 0.0, math.inf)

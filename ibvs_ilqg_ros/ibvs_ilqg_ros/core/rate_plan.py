@@ -9,7 +9,8 @@ box-constrained iLQG (``core/ilqg.py``, any n and m); the velocity bounds are ke
 them, and a small rate weight draws ``du`` back). State 0 holds the velocity the base executes
 when the plan's first input acts (``policy.ControlPolicy`` predicts it), so the first input is
 reachable. The cost is the base cost of ``(e_k, u_k)`` plus ``rate_weight |du|^2``; the pixel
-bounds act on ``e`` as in robust mode (``visibility.VisibilityTerm``, augmented Lagrangian).
+and depth bounds act on ``e`` as in robust mode (``visibility.pixel_constraints`` padded to the
+5 states, solved exactly by ``constrained.solve_constrained``).
 No rclpy import.
 """
 
@@ -17,19 +18,21 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
+from ibvs_ilqg_ros.core.constrained import ConstrainedWarm, solve_constrained
+from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.mpc import MpcResult, make_cost, make_settings
-from ibvs_ilqg_ros.core.visibility import VisibilityTerm, pixel_bound_excess, solve_visible
+from ibvs_ilqg_ros.core.mpc import MpcResult, make_constrained_settings, make_cost
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
 RATE_WEIGHT = 1e-3  # weight of |du|^2: small beside Rw = 0.05 on |u|^2, enough to settle du
-# iLQG iterations per control step when the configuration sets no cap (step_iterations 0): the
+# at most this many iLQG iterations per control step (fewer if step_iterations says so): the
 # general 5-state passes cost about 3x the 3-state ones, and a warm step rarely needs more
 STEP_ITERATIONS = 25
 
@@ -137,56 +140,6 @@ class RateCost:
         return TerminalDerivatives(t.value, le, lee)
 
 
-class RateVisibility:
-    """``VisibilityTerm`` (pixel bounds on ``e``) over the augmented state ``z``."""
-
-    def __init__(self, vis: VisibilityTerm) -> None:
-        self.vis = vis
-
-    @property
-    def mu(self) -> float:
-        return self.vis.mu
-
-    @mu.setter
-    def mu(self, value: float) -> None:
-        self.vis.mu = value
-
-    def stage_value(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
-        return self.vis.stage_value(z[:, :3], du)
-
-    def terminal_value(self, z: np.ndarray) -> float:
-        return self.vis.terminal_value(z[:3])
-
-    def stage(self, z: np.ndarray, du: np.ndarray) -> StageDerivatives:
-        s = self.vis.stage(z[:, :3], du)
-        n = len(z)
-        le = np.zeros((n, 5))
-        le[:, :3] = s.le
-        lee = np.zeros((n, 5, 5))
-        lee[:, :3, :3] = s.lee
-        return StageDerivatives(s.value, le, s.lu, lee, s.luu, np.zeros((n, 2, 5)))
-
-    def terminal(self, z: np.ndarray) -> TerminalDerivatives:
-        t = self.vis.terminal(z[:3])
-        le = np.zeros(5)
-        le[:3] = t.le
-        lee = np.zeros((5, 5))
-        lee[:3, :3] = t.lee
-        return TerminalDerivatives(t.value, le, lee)
-
-    def pixel_bound_excess(self, states: np.ndarray) -> float:
-        return self.vis.pixel_bound_excess(states[:, :3])
-
-    def update_multipliers(self, states: np.ndarray) -> None:
-        self.vis.update_multipliers(states[:, :3])
-
-    def reset(self) -> None:
-        self.vis.reset()
-
-    def shift(self) -> None:
-        self.vis.shift()
-
-
 class RateMpc:
     """Robust mode's receding-horizon solve on the rate model (acceleration limits in the plan).
 
@@ -218,7 +171,13 @@ class RateMpc:
         self._cost = RateCost(self._base_cost, self._model)
         self._target = np.asarray(c.target, dtype=float)
         self._bounds = c.image_bounds()
-        self._vis = RateVisibility(VisibilityTerm(self._bounds, self._target, c.N, mu=c.al_mu))
+        # the pixel and depth rows on (x, y, theta); the velocity columns are zero (the clip
+        # keeps the velocity bounds)
+        self._cons = pixel_constraints(self._bounds, self._target, n=5)
+        settings = make_constrained_settings(c)
+        cap = settings.max_iterations or STEP_ITERATIONS
+        settings = replace(settings, max_iterations=min(cap, STEP_ITERATIONS))
+        self._csettings = settings
         span = np.asarray(c.u_max) - np.asarray(c.u_min)
         rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
         self._du_max = np.where(rate > 0.0, np.minimum(rate, span), span)
@@ -227,7 +186,7 @@ class RateMpc:
     def reset(self) -> None:
         self._dus = np.zeros((self._config.N, 2))
         self._mu, self._delta = self._config.mu_init, 1.0
-        self._vis.reset()
+        self._warm: ConstrainedWarm | None = None
 
     def _apply_pending(self) -> None:
         if self._pending is None:
@@ -258,7 +217,7 @@ class RateMpc:
             u = np.clip(us[0], c.u_min, c.u_max)
             self._dus = np.vstack((res.inputs[1:], np.zeros((1, 2))))
             self._mu, self._delta = res.mu, res.delta
-            self._vis.shift()
+            self._warm = res.warm.shifted()
         else:
             u = np.zeros(2)
             self.reset()
@@ -278,29 +237,22 @@ class RateMpc:
             solve_time_s=time.perf_counter() - t0,
             message=res.message,
             pixel_bound_excess=excess,
-            feasible=bool(excess <= c.al_tol_px),
+            feasible=bool(res.feasible),
+            budget_exhausted=bool(res.budget_exhausted),
         )
 
     def _solve(self, z0: np.ndarray, dus: np.ndarray):
-        c = self._config
-        res, it = solve_visible(
+        res = solve_constrained(
             self._model,
             self._cost,
-            self._vis,
             z0,
             dus,
-            make_settings(c),
-            self._mu,
-            self._delta,
+            self._csettings,
             -self._du_max,
             self._du_max,
-            c.al_iterations,
-            c.al_mu,
-            c.al_phi,
-            c.al_tol_px,
-            make_settings(c, c.al_inner_iterations),
-            c.step_iterations or STEP_ITERATIONS,
+            self._cons,
+            self._warm,
+            self._mu,
+            self._delta,
         )
-        if res.success:
-            res.cost = trajectory_cost(self._cost, res.states, res.inputs)
-        return res, it
+        return res, res.iterations

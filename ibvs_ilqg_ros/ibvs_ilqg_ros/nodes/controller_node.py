@@ -11,18 +11,17 @@ by :mod:`ibvs_ilqg_ros.core.supervisor`; the node only moves data between ROS an
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped, PoseStamped, Twist
+from geometry_msgs.msg import PointStamped, PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.time import Time
@@ -31,8 +30,23 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.core.config import CONSTRAINTS, COSTS, MODE_PRESETS, MODES, ControllerConfig
+from ibvs_ilqg_ros.common.text import plain
+from ibvs_ilqg_ros.core.config import (
+    CONSTRAINTS,
+    COSTS,
+    MODE_PRESETS,
+    MODES,
+    PRESET_FIELDS,
+    ControllerConfig,
+)
 from ibvs_ilqg_ros.core.feature_filter import FeatureFilter
+from ibvs_ilqg_ros.core.input_checks import (
+    camera_info_problem,
+    feature_problem,
+    input_bounds_problem,
+    planar_odometry_problem,
+    stamp_problem,
+)
 from ibvs_ilqg_ros.core.plan_path import plan_poses
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
@@ -45,29 +59,41 @@ from ibvs_ilqg_ros.core.policy import (
 )
 from ibvs_ilqg_ros.core.supervisor import (
     STALE_FEATURE,
+    WALL_STALE_FEATURE,
     GoalTolerance,
     HoldLatch,
     input_problem,
     safe_command,
+    wall_input_problem,
 )
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    Switch,
+    declare,
+    load_defaults,
+    watch_parameters,
+)
 
 NODE_NAME = 'controller_node'
+WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 BIG = 1e6
 
 # Parameters named like a ControllerConfig field are passed to the core as they are (a new core
-# field needs one line here and one in config/controller.yaml). ``mode`` selects the core's
-# preset (ControllerConfig.for_mode); a preset's field left at its config-file default follows
-# the preset, one set to another value overrides it.
+# field needs one line here and one in config/controller.yaml). ``mode`` is a switch: the fields
+# of its preset (core/config.py MODE_PRESETS) are declared with the preset's values, and setting
+# ``mode`` at run time writes the new preset into them; what the server shows is what runs.
 CORE_PARAMS = [
     Param(
         'mode',
-        "paper: the paper's cost and dual scheme; robust: feature kept in view "
-        '(fields a mode presets follow it unless set to another value than their default)',
+        "paper: the paper's cost and dual scheme; robust: feature kept in view. Setting it "
+        'writes its preset into ' + ', '.join(PRESET_FIELDS) + ' (set them after it to differ)',
         choices=MODES,
     ),
-    Param('N', 'prediction steps', 1, 1000),
+    Param(
+        'N', 'prediction steps (up to 100: a step fits T on 2 cores, docs/benchmarks.md)', 1, 100
+    ),
     Param('T', 'sampling period (s)', 1e-4, 10.0),
     Param('h', 'camera height above the feature plane (m)', 1e-6, 1e3),
     Param('cost', 'stage and terminal cost (docs/spec.md §3)', choices=COSTS),
@@ -82,8 +108,18 @@ CORE_PARAMS = [
     Param('L1', 'dual: iLQG iterations per dual update', 1, 1000),
     Param('L2', 'dual: dual updates per control step', 1, 1000),
     Param('dual_rate', "'a' of the dual update", 1e-12, BIG),
-    Param('u_min', 'lower bounds of (v, w) (m/s, rad/s), <= u_max', -BIG, BIG),
-    Param('u_max', 'upper bounds of (v, w) (m/s, rad/s), >= u_min', -BIG, BIG),
+    Param(
+        'u_min',
+        'lower bounds of (v, w) (m/s, rad/s): -(v_limit, w_limit) <= u_min <= 0',
+        -BIG,
+        BIG,
+    ),
+    Param(
+        'u_max',
+        'upper bounds of (v, w) (m/s, rad/s): 0 <= u_max <= (v_limit, w_limit)',
+        -BIG,
+        BIG,
+    ),
     Param('max_iterations', 'iLQG iterations per control step', 1, 100_000),
     Param('tol_cost', 'stop on a relative cost reduction below this', 0.0, BIG),
     Param('tol_grad', 'stop on a feedforward step below this', 0.0, BIG),
@@ -101,7 +137,7 @@ CORE_PARAMS = [
     Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration', 1e-12, BIG),
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
     Param('al_iterations', 'robust: outer (multiplier) iterations per control step', 1, 1000),
-    Param('al_tol_px', 'robust: a plan beyond the bounds by more is infeasible (px)', 0.0, BIG),
+    Param('al_tol_px', 'robust: excess (px) below which the exact projection takes over', 0.0, BIG),
     Param(
         'al_inner_iterations',
         'robust: iLQG iterations of each outer iteration after the first',
@@ -139,7 +175,22 @@ CORE_PARAMS = [
     ),
     Param('depth_ratio', 'see depth_slack (both 0: no depth bound)', 0.0, BIG),
     Param('max_depth', "absolute cap on the plan's feature depth (m), 0 = none", 0.0, BIG),
+    Param('step_time_budget', 'robust: wall-time budget of a control step (s, 0: none)', 0.0, 10.0),
+    Param(
+        'feasibility_tol_px',
+        'robust: a plan beyond the pixel bounds by more is infeasible (px)',
+        1e-12,
+        10.0,
+    ),
+    Param(
+        'stall_progress',
+        'robust: a stalled plan removes less than this pixel-error share',
+        0.0,
+        1.0,
+    ),
 ]
+# this many control steps in a row longer than the period T make /diagnostics an ERROR
+OVERRUNS_ERROR = 3
 NODE_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel')),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0),
@@ -151,6 +202,12 @@ NODE_PARAMS = [
     Param('input', 'feature topic to use', choices=('pixels', 'normalized'), read_only=True),
     Param('trigger', 'when to solve', choices=('on_feature', 'timer'), read_only=True),
     Param('rate', 'solve rate with trigger timer (Hz)', 0.01, 1000.0, read_only=True),
+    Param(
+        'cmd_vel_stamped',
+        'publish cmd_vel as TwistStamped (stamp: the answered image, frame base_link); '
+        'false: Twist',
+        read_only=True,
+    ),
     Param('feature_timeout', 'feature age that counts as lost (s)', 1e-3, 3600.0),
     Param('odom_timeout', 'odometry age that counts as stale (s)', 1e-3, 3600.0),
     Param('sync_timeout', 'wait for the odometry and camera_info of a feature (s)', 0.0, 1.0),
@@ -175,10 +232,41 @@ NODE_PARAMS = [
         1.0,
     ),
     Param('filter_predict', 'feature filter predicts with the last cmd_vel along the exact arc'),
+    Param(
+        'v_limit',
+        "the base's hardware limit |v| (m/s): u_min and u_max stay within it",
+        1e-6,
+        100.0,
+        read_only=True,
+    ),
+    Param(
+        'w_limit',
+        "the base's hardware limit |w| (rad/s): u_min and u_max stay within it",
+        1e-6,
+        100.0,
+        read_only=True,
+    ),
+    Param(
+        'feature_tolerance_px',
+        'px beyond the camera_info image a feature may lie; farther: refused, zero cmd_vel',
+        0.0,
+        1e4,
+    ),
+    Param(
+        'stamp_tolerance',
+        's between a feature or odometry stamp and the node clock; farther: refused',
+        1e-3,
+        1e6,
+    ),
 ]
 PARAMS = CORE_PARAMS + NODE_PARAMS
 _SPECS = {p.name: p for p in PARAMS}
 _CORE_FIELDS = {f.name for f in fields(ControllerConfig)}
+# the mode switch: each mode's preset, less the mode itself, as parameter values
+MODE_SWITCH = Switch(
+    'mode',
+    {m: {k: v for k, v in p.items() if k != 'mode'} for m, p in MODE_PRESETS.items()},
+)
 
 
 def _plain(v: Any) -> Any:
@@ -187,25 +275,16 @@ def _plain(v: Any) -> Any:
 
 def build_config(
     values: dict[str, Any],
-    defaults: dict[str, Any],
     camera: PinholeCamera | None = None,
 ) -> ControllerConfig:
     """ControllerConfig from parameter values and CameraInfo; ValueError names the bad field.
 
-    The mode's preset applies to its fields still at their config-file ``defaults``. The
+    The values are used as they are (the mode's preset is already in them: MODE_SWITCH). The
     camera (from CameraInfo) gives the intrinsics and image size; a pixel target needs it, and
     before CameraInfo arrives the normalised target stands in (the node does not solve without
     a camera anyway).
     """
-    mode = values['mode']
-    preset = MODE_PRESETS.get(mode, {})
-    changes = {
-        name: _plain(v)
-        for name, v in values.items()
-        if name in _CORE_FIELDS
-        and name != 'mode'
-        and not (name in preset and _plain(v) == _plain(defaults.get(name)))
-    }
+    changes = {name: _plain(v) for name, v in values.items() if name in _CORE_FIELDS}
     if camera is not None:
         changes.update(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy)
         if camera.size is not None:
@@ -215,7 +294,7 @@ def build_config(
         x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig.for_mode(mode, **changes)
+        return ControllerConfig(**changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
@@ -224,11 +303,21 @@ def build_config(
         raise
 
 
+def parameter_values(
+    defaults: dict[str, Any], overrides: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The values the node declares: the config file's, the preset of the mode in effect, then
+    ``overrides`` (as ``-p`` or a params file give them)."""
+    overrides = overrides or {}
+    mode = overrides.get('mode', defaults['mode'])
+    return {**defaults, **MODE_SWITCH.presets[mode], **overrides}
+
+
 def feature_filter(values: dict[str, Any], config: ControllerConfig) -> FeatureFilter:
     """The node's feature filter from parameter values; ValueError on a bad gain."""
     gain = tuple(float(g) for g in values['filter_gain'])
     if len(gain) != 3:
-        raise ValueError(f'filter_gain = {list(gain)}: must be 3 numbers in (0, 1]')
+        raise ValueError(f'filter_gain = {plain(gain)}: must be 3 numbers in (0, 1]')
     return FeatureFilter(gain, config.T, config.h, bool(values['filter_predict']))
 
 
@@ -259,12 +348,23 @@ def goal_tolerance(values: dict[str, Any]) -> GoalTolerance:
     )
 
 
+def check_input_bounds(values: dict[str, Any]) -> None:
+    """ValueError with the reason when u_min / u_max could not stop the robot or exceed the
+    base's hardware limits (v_limit, w_limit)."""
+    problem = input_bounds_problem(
+        values['u_min'], values['u_max'], (values['v_limit'], values['w_limit'])
+    )
+    if problem is not None:
+        raise ValueError(problem)
+
+
 @dataclass(frozen=True)
 class _Feature:
     stamp: Time
     arrival: float
     a: float  # px or normalised x, as received
     b: float
+    wall: float = 0.0  # time.monotonic() at arrival: timeouts also run on wall time
 
 
 @dataclass(frozen=True)
@@ -275,6 +375,7 @@ class _Odom:
     y: float
     yaw: float
     frame: str  # the odometry's frame, odom by convention: the predicted path is drawn in it
+    wall: float = 0.0  # time.monotonic() at arrival
 
 
 class ControllerNode(Node):
@@ -282,16 +383,18 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
-        declare(self, PARAMS, self._defaults)
+        defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
+        declare(self, PARAMS, defaults, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
-        config = build_config(self._values, self._defaults)
+        check_input_bounds(self._values)
+        config = build_config(self._values)
         self._policy = ControlPolicy(config, policy_settings(self._values))
         self._hold = HoldLatch()
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
         self._odom: _Odom | None = None
         self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
+        self._warnings = WarnThrottle(lambda: self.get_logger(), WARN_PERIOD_S)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
         self._config_error: str | None = None
         self._want_solve = False
@@ -304,6 +407,12 @@ class ControllerNode(Node):
         # features replaced by a newer one before their solve began: one answer for both
         self.superseded_features = 0
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
+        # impossible input (input_checks), by input: the node holds (zero) while any is set
+        self._faults: dict[str, str] = {}
+        self.refused_inputs = 0
+        self._fault_warned: dict[str, float] = {}
+        self._answer_wall = -math.inf  # time.monotonic() of the last answer to a feature
+        self._hold_key_sent: str | None = None  # the hold whose zero was sent last
 
         latest = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
         topic = (
@@ -316,22 +425,30 @@ class ControllerNode(Node):
         self.create_subscription(Odometry, conventions.ODOM, self._on_odom, latest)
         self.create_subscription(CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, latest)
         self.create_subscription(PointStamped, topic, self._on_feature, latest)
-        self._cmd_pub = self.create_publisher(Twist, conventions.CMD_VEL, 10)
+        self._stamped = bool(self._values['cmd_vel_stamped'])
+        self._answering: Time | None = None  # stamp of the feature the worker answers
+        cmd_type = TwistStamped if self._stamped else Twist
+        self._cmd_pub = self.create_publisher(cmd_type, conventions.CMD_VEL, 10)
         self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         if self._values['trigger'] == 'timer':
             self.create_timer(1.0 / self._values['rate'], self._on_tick)
-        else:  # features drive the solves; this notices when they stop coming
-            timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
-            self.create_timer(min(max(timeout / 4.0, 0.01), 0.25), self._on_watchdog)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        # notices when the inputs stop coming; on the steady clock, so that it also runs when a
+        # simulated /clock stops (use_sim_time): a stopped clock is itself a lost input
+        timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
+        self.create_timer(
+            min(max(timeout / 4.0, 0.01), 0.25),
+            self._on_watchdog,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
+        watch_parameters(self, _SPECS, self._current_values, self._check_change, self._take_change)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
         self.get_logger().info(
             f'controller ready: input {topic}, trigger {self._values["trigger"]}, '
-            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}, '
-            f'constraints {config.constraints}'
+            f'mode {config.mode}, N={config.N}, T={config.T}, cost {config.cost}'
+            + ''.join(f', {k} {getattr(config, k)}' for k in PRESET_FIELDS)
         )
 
     # --- ROS callbacks: store the latest input and wake the worker, nothing slow ---
@@ -339,9 +456,17 @@ class ControllerNode(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     def _on_feature(self, msg: PointStamped) -> None:
-        f = _Feature(Time.from_msg(msg.header.stamp), self._now(), msg.point.x, msg.point.y)
+        f = _Feature(
+            Time.from_msg(msg.header.stamp),
+            self._now(),
+            msg.point.x,
+            msg.point.y,
+            time.monotonic(),
+        )
         superseded = False
         with self._lock:
+            problem = self._feature_fault(f)
+            self._set_fault('feature', problem)
             self._feature = f
             if self._values['trigger'] == 'on_feature':
                 # a pending feature is answered by this newer one's solve (never a queue of
@@ -361,25 +486,77 @@ class ControllerNode(Node):
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         yaw = conventions.yaw_from_quaternion(q.x, q.y, q.z, q.w)
         frame = msg.header.frame_id or conventions.ODOM_FRAME
-        o = _Odom(Time.from_msg(msg.header.stamp), self._now(), p.x, p.y, yaw, frame)
-        if not all(math.isfinite(v) for v in (o.x, o.y, o.yaw)):
-            self._warn(f'ignoring odometry with non-finite pose ({o.x}, {o.y}, yaw {o.yaw})')
-            return
+        now = self._now()
+        o = _Odom(Time.from_msg(msg.header.stamp), now, p.x, p.y, yaw, frame, time.monotonic())
+        problem = (
+            planar_odometry_problem(q.x, q.y, q.z, q.w)
+            or stamp_problem(
+                'odometry', o.stamp.nanoseconds * 1e-9, now, self._values['stamp_tolerance']
+            )
+            or (
+                None
+                if all(math.isfinite(v) for v in (o.x, o.y))
+                else f'odometry position ({plain(o.x)}, {plain(o.y)}) is not finite'
+            )
+        )
         with self._lock:
-            self._odom = o
+            self._set_fault('odometry', problem)
+            if problem is None:  # a refused message never replaces the last good one
+                self._odom = o
             self._lock.notify_all()
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
-        try:
-            camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
-        except ValueError as exc:
-            self._warn(f'ignoring camera_info: {exc}')
-            return
+        problem = camera_info_problem(list(msg.k), int(msg.width), int(msg.height))
+        with self._lock:
+            self._set_fault('camera_info', problem)
+            if problem is not None:  # the last plausible camera stays; the node holds meanwhile
+                self._lock.notify_all()
+                return
+        camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
         with self._lock:
             if camera != self._camera:
                 self._camera = camera
                 self._config_dirty = True
             self._lock.notify_all()
+
+    # --- impossible input (core/input_checks.py): refused, zero, a warning per input ---
+    def _feature_fault(self, f: _Feature) -> str | None:
+        """Why a feature cannot be true (outside the camera_info image, stamp far from the
+        clock), or None. Called with the lock held."""
+        problem = stamp_problem(
+            'feature', f.stamp.nanoseconds * 1e-9, f.arrival, self._values['stamp_tolerance']
+        )
+        camera = self._camera
+        if problem is not None or camera is None or camera.size is None:
+            return problem  # before camera_info the node holds anyway (no camera_info yet)
+        if self._values['input'] == 'pixels':
+            px, py = f.a, f.b
+        else:  # normalised input: back to pixels through the camera to compare with the image
+            px, py = camera.project(f.a, f.b)
+        return feature_problem(
+            float(px), float(py), *camera.size, self._values['feature_tolerance_px']
+        )
+
+    def _set_fault(self, kind: str, problem: str | None) -> None:
+        """Record (or clear) the refusal of one input; warns at most every 2 s per input."""
+        if problem is None:
+            if self._faults.pop(kind, None) is not None:
+                self.get_logger().info(f'{kind}: plausible again')
+            return
+        self._faults[kind] = problem
+        self.refused_inputs += 1
+        now = time.monotonic()
+        if now - self._fault_warned.get(kind, -math.inf) >= 2.0:
+            self._fault_warned[kind] = now
+            self.get_logger().warning(f'refused {kind}: {problem}; sending zero cmd_vel')
+        self._want_check = True  # the worker holds at once, even between solves
+
+    def _fault(self) -> tuple[str, str] | None:
+        """(input, reason) of the first refused input, in a fixed order; lock held."""
+        for kind in ('camera_info', 'feature', 'odometry'):
+            if kind in self._faults:
+                return kind, self._faults[kind]
+        return None
 
     def _on_tick(self) -> None:
         with self._lock:
@@ -391,20 +568,24 @@ class ControllerNode(Node):
             self._want_check = True
             self._lock.notify_all()
 
-    def _on_set_parameters(self, params: list[rclpy.Parameter]) -> SetParametersResult:
-        """Validate a change as a whole (ranges, then the core config); reject with the reason."""
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    def _current_values(self) -> dict[str, Any]:
         with self._lock:
-            values, camera = dict(self._values), self._camera
-        try:
-            values.update(checked_changes(_SPECS, params))
-            build_config(values, self._defaults, camera)
-            policy_settings(values)
-        except ValueError as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
+            return dict(self._values)
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """A change as a whole: the core config, the filter and the goal test it builds."""
+        with self._lock:
+            camera = self._camera
+        check_input_bounds(values)
+        build_config(values, camera)
+        policy_settings(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """The worker rebuilds the config before its next solve."""
         with self._lock:
             self._values = values
             self._config_dirty = True
-        return SetParametersResult(successful=True)
 
     # --- the worker: one cycle per wake-up, always on the latest input ---
     def _run(self) -> None:
@@ -427,11 +608,38 @@ class ControllerNode(Node):
             self._await_step_inputs()
         with self._lock:
             feature, odom, camera = self._feature, self._odom, self._camera
+            # a stamped cmd_vel of this cycle carries the stamp of the image it answers
+            self._answering = feature.stamp if solve and feature is not None else None
             values = self._values
             dirty, self._config_dirty = self._config_dirty, False
+            fault = self._fault()
         if dirty:
             self._apply_config(values, camera)
+        try:
+            self._decide(solve, feature, odom, camera, values, fault)
+        finally:
+            if solve:  # answered (a command or a hold's zero): wall timeouts count from here
+                self._answer_wall = time.monotonic()
+
+    def _decide(
+        self,
+        solve: bool,
+        feature: _Feature | None,
+        odom: _Odom | None,
+        camera: PinholeCamera | None,
+        values: dict[str, Any],
+        fault: tuple[str, str] | None,
+    ) -> None:
         now = self._now()
+        if fault is not None:  # impossible input: zero and ERROR until plausible input returns
+            self._enter_hold(
+                f'refused {fault[0]}: {fault[1]}',
+                answer=solve,
+                values=values,
+                level=DiagnosticStatus.ERROR,
+                message=f'holding: refused {fault[0]}',
+            )
+            return
         # an arrival at time 0 came before the first /clock (use_sim_time): it is fresh now
         problem = self._config_error or input_problem(
             now,
@@ -441,8 +649,20 @@ class ControllerNode(Node):
             values['feature_timeout'],
             values['odom_timeout'],
         )
+        if problem is None and feature is not None and odom is not None:
+            # the same timeouts on wall time: with use_sim_time a /clock that stops (a killed
+            # simulator) freezes the ages above; the age counts from the last answer, since
+            # in lock-step the next input only comes after it
+            problem = wall_input_problem(
+                time.monotonic(),
+                feature.wall,
+                odom.wall,
+                self._answer_wall,
+                values['feature_timeout'],
+                values['odom_timeout'],
+            )
         if problem is not None:
-            if solve or problem == STALE_FEATURE:
+            if solve or problem in (STALE_FEATURE, WALL_STALE_FEATURE):
                 self._enter_hold(problem, answer=solve, values=values)
             else:  # watchdog: nothing was commanded yet, or each feature gets its own answer
                 self._diagnose(DiagnosticStatus.WARN, f'waiting: {problem}', {'mode': self._mode()})
@@ -450,13 +670,14 @@ class ControllerNode(Node):
         if not solve:
             return
         if self._hold.release():  # fresh input after a hold: the old plan is for another state
+            self._hold_key_sent = None
             self._policy.reset(keep_divergence=True)
             self.get_logger().info('input fresh again, controlling')
         self._control(feature, odom, camera, values, now)
 
     def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
-            config = build_config(values, self._defaults, camera)
+            config = build_config(values, camera)
             # a new T, h or gain: the filter starts afresh; a diverged run may start again
             self._policy.set_config(config, policy_settings(values))
             self._config_error = None
@@ -482,15 +703,28 @@ class ControllerNode(Node):
                     return
                 self._lock.wait(left)
 
-    def _enter_hold(self, reason: str, answer: bool, values: dict[str, Any]) -> None:
-        """Zero once when a hold starts; in on_feature mode answer every feature (lock-step)."""
+    def _enter_hold(
+        self,
+        reason: str,
+        answer: bool,
+        values: dict[str, Any],
+        level: bytes = DiagnosticStatus.WARN,
+        message: str | None = None,
+    ) -> None:
+        """Zero once when a hold starts; in on_feature mode answer every feature (lock-step).
+
+        A new reason (another input refused, a timeout after a refusal) sends zero again.
+        """
         first = self._hold.enter(reason)
+        key = message or reason
         self._policy.forget_estimate()  # stale or lost input: it no longer describes the robot
-        if first or (answer and values['trigger'] == 'on_feature'):
+        if first or key != self._hold_key_sent or (answer and values['trigger'] == 'on_feature'):
+            self._hold_key_sent = key
             self._publish_cmd(np.zeros(2))
         if first:
             self._warn(f'holding (zero cmd_vel): {reason}')
-        self._diagnose(DiagnosticStatus.WARN, f'holding: {reason}', {'mode': self._mode()})
+        info = {'mode': self._mode(), 'reason': reason, 'refused_inputs': str(self.refused_inputs)}
+        self._diagnose(level, message or f'holding: {reason}', info)
 
     def _control(
         self, f: _Feature, odom: _Odom, camera: PinholeCamera, values: dict[str, Any], now: float
@@ -508,7 +742,10 @@ class ControllerNode(Node):
         sent = now if 0.0 <= now - stamp <= 1.0 else stamp
         step = self._policy.step(np.array([x, y, theta], dtype=float), stamp, sent)
         if step.status == BAD_MEASUREMENT:
-            reason = f'bad feature ({f.a}, {f.b}) -> (x, y) = ({x}, {y}): needs finite y > 0'
+            reason = (
+                f'bad feature ({plain(f.a)}, {plain(f.b)}) -> (x, y) = ({plain(x)}, {plain(y)}): '
+                'needs finite y > 0'
+            )
             self._warn(reason + ', sent zero')
             self._publish_cmd(step.u)
             self._diagnose(DiagnosticStatus.WARN, reason, {'mode': self._mode()})
@@ -563,11 +800,25 @@ class ControllerNode(Node):
         excess = float(getattr(result, 'pixel_bound_excess', math.nan))
         if math.isfinite(excess):
             info['pixel_bound_excess_px'] = f'{excess:.3f}'
+        # the real-time budget: a step longer than the period is a WARN, several in a row an
+        # ERROR (the robot acts on stale commands); a budget cut is reported with the count
+        info.update(
+            overruns=str(getattr(result, 'overruns', 0)),
+            overruns_in_a_row=str(getattr(result, 'overruns_in_a_row', 0)),
+            budget_exhausted=str(getattr(result, 'budget_exhausted', False)),
+        )
         if not getattr(result, 'feasible', True):
             if not step.repeated:
                 self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
             self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
+        in_a_row = int(getattr(result, 'overruns_in_a_row', 0))
+        if in_a_row >= OVERRUNS_ERROR:
+            self._warn(f'{in_a_row} control steps in a row overran T = {cfg.T} s')
+            self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
+        elif getattr(result, 'overrun', False):
+            self._diagnose(DiagnosticStatus.WARN, 'controlling, step overran the period', info)
+        elif not getattr(result, 'feasible', True):
             self._diagnose(DiagnosticStatus.WARN, 'controlling, plan infeasible', info)
         elif step.at_goal:
             self._diagnose(DiagnosticStatus.OK, 'goal reached, regulating', info)
@@ -592,16 +843,27 @@ class ControllerNode(Node):
         cfg = self._mpc.config
         return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
-    def _warn(self, text: str) -> None:
-        self.get_logger().warning(text, throttle_duration_sec=2.0)
+    def _warn(self, text: str, kind: object = None) -> None:
+        """A warning throttled to one per WARN_PERIOD_S for each call site (or ``kind``)."""
+        self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
         cfg = self._mpc.config
-        u = safe_command(u, np.array(cfg.u_min), np.array(cfg.u_max))
+        limit = np.array([self._values['v_limit'], self._values['w_limit']])
+        lo = np.maximum(np.array(cfg.u_min), -limit)
+        hi = np.minimum(np.array(cfg.u_max), limit)
+        u = safe_command(u, lo, hi)
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
-        msg = Twist()
-        msg.linear.x, msg.angular.z = conventions.twist_from_u(u[0], u[1])
+        twist = Twist()
+        twist.linear.x, twist.angular.z = conventions.twist_from_u(u[0], u[1])
+        if not self._stamped:
+            self._send(self._cmd_pub, twist)
+            return
+        msg = TwistStamped(twist=twist)
+        stamp = self._answering or self.get_clock().now()  # the watchdog's zero: now
+        msg.header.stamp = stamp.to_msg()
+        msg.header.frame_id = conventions.BASE_FRAME
         self._send(self._cmd_pub, msg)
 
     def _publish_path(self, stamp: Time, odom: _Odom, inputs: np.ndarray, T: float) -> None:
@@ -680,14 +942,10 @@ class ControllerNode(Node):
         super().destroy_node()
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run controller_node until SIGINT or SIGTERM; a bad parameter stops it with the reason."""
-    try:
-        run(ControllerNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:
-        print(f'{NODE_NAME}: {exc}', flush=True)
-        raise SystemExit(2) from None
+def main(args: list[str] | None = None) -> int:
+    """Run controller_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(ControllerNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

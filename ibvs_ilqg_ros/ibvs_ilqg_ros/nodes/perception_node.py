@@ -12,21 +12,24 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
+from typing import Any
 
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import SetParametersResult
-from rclpy.exceptions import ParameterException
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
-from rclpy.qos import qos_profile_sensor_data
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run
-from ibvs_ilqg_ros.node_support.ros_params import Param, checked_changes, declare, load_defaults
+from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
+from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -59,7 +62,30 @@ NODE_PARAMS = [
         'diagnostic_period_s', 's, period of the /diagnostics status', 0.05, 60.0, read_only=True
     ),
     Param('image_timeout_s', 's without an image before the status says so', 0.1, 3600.0),
+    Param(
+        'camera_info_grace_s',
+        's after the first image in which a missing CameraInfo is start-up, not a warning',
+        0.0,
+        3600.0,
+    ),
+    Param(
+        'image_reliability',
+        'QoS reliability of the image subscription: auto (reliable when every image publisher '
+        'is, else best_effort), reliable (large images arrive whole) or best_effort (a lost '
+        'fragment drops the whole frame)',
+        choices=('auto', 'reliable', 'best_effort'),
+        read_only=True,
+    ),
+    Param(
+        'image_depth',
+        'QoS keep-last depth of the image subscription (1: always the newest frame)',
+        1,
+        1000,
+        read_only=True,
+    ),
 ]
+RATE_WINDOW_S = 5.0  # s of wall time over which the received image rate is measured
+QOS_POLL_S = 0.5  # s of wall time between checks of the image publishers' QoS (auto)
 _SPECS = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
@@ -77,10 +103,20 @@ class PerceptionNode(Node):
             self.destroy_node()
             raise
         self.tracker = FeatureTracker(config)
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        watch_parameters(
+            self,
+            _SPECS,
+            lambda: self._values(DETECTOR_PARAMS + NODE_PARAMS),
+            self._check_change,
+            self._take_change,
+        )
         self.camera: PinholeCamera | None = None  # from CameraInfo; its size 0 x 0 = any
         self.info_problem = f'no CameraInfo received on {conventions.CAMERA_INFO}'
-        self.warned: dict[str, float] = {}
+        self._warnings = WarnThrottle(
+            lambda: self.get_logger(), lambda: self._param('warn_period_s')
+        )
+        self._warned: set[str] = set()  # kinds warned about and not yet recovered
+        self.first_image_s: float | None = None  # monotonic time of the first image
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
@@ -96,12 +132,109 @@ class PerceptionNode(Node):
             Image, conventions.FEATURE_DEBUG_IMAGE, qos_profile_sensor_data
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
-        self.create_subscription(Image, conventions.IMAGE, self._on_image, qos_profile_sensor_data)
+        self.lost_frames = 0  # the middleware's count of images lost before this node
+        self._lost_reported = 0
+        self._lost_events: deque[tuple[float, int]] = deque()  # (time.monotonic(), frames)
+        self._arrivals: deque[float] = deque()  # time.monotonic() of recent images
+        self._last_stamp: float | None = None
+        self._gaps: deque[float] = deque(maxlen=21)  # s between recent image stamps
+        self._info_stamps: deque[float] = deque(maxlen=256)  # stamps of recent CameraInfo
+        self._image_sub = None
+        self._image_reliable = False
+        self._subscribe_images()
+        if self._param('image_reliability') == 'auto':  # follow the publishers' QoS
+            self.create_timer(
+                QOS_POLL_S, self._subscribe_images, clock=Clock(clock_type=ClockType.STEADY_TIME)
+            )
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
         )
-        self.create_timer(self._param('diagnostic_period_s'), self._on_timer)
+        # steady clock: with use_sim_time a /clock that stops must not silence the status
+        self.create_timer(
+            self._param('diagnostic_period_s'),
+            self._on_timer,
+            clock=Clock(clock_type=ClockType.STEADY_TIME),
+        )
         self._publish_status()
+
+    def image_qos(self, reliable: bool) -> QoSProfile:
+        """The image subscription's QoS: keep-last ``image_depth``, reliable or best-effort."""
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=int(self._param('image_depth')),
+            reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        )
+
+    def _want_reliable(self) -> bool:
+        """image_reliability; auto: reliable when every image publisher offers it.
+
+        A best-effort reader drops a whole frame when one of its UDP fragments is lost, which
+        for 1080p and larger images is most frames; a reliable reader does not match a
+        best-effort publisher (camera drivers with the sensor-data QoS), so auto follows them.
+        """
+        choice = self._param('image_reliability')
+        if choice != 'auto':
+            return choice == 'reliable'
+        infos = self.get_publishers_info_by_topic(self.resolve_topic_name(conventions.IMAGE))
+        if not infos:  # nobody yet: best-effort matches any publisher that comes
+            return False
+        return all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+
+    def _subscribe_images(self) -> None:
+        """(Re)create the image subscription when the wanted reliability changed."""
+        reliable = self._want_reliable()
+        if self._image_sub is not None:
+            if reliable == self._image_reliable:
+                return
+            self.destroy_subscription(self._image_sub)
+        self._image_reliable = reliable
+        qos = self.image_qos(reliable)
+        try:
+            events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
+            self._image_sub = self.create_subscription(
+                Image, conventions.IMAGE, self._on_image, qos, event_callbacks=events
+            )
+        except Exception:  # noqa: BLE001 - an rmw without the message-lost event
+            self._image_sub = self.create_subscription(
+                Image, conventions.IMAGE, self._on_image, qos
+            )
+
+    def _on_message_lost(self, info) -> None:
+        self.lost_frames += int(info.total_count_change)
+
+    def _count_skipped(self, msg: Image) -> None:
+        """Frames that never reached this node, from the gaps between image stamps.
+
+        A keep-last reader replaces a frame it has not taken yet by the newer one (this node
+        slower than the camera, or starved of CPU) without a message-lost event. A camera
+        publishes a CameraInfo with each frame's stamp, small enough to arrive: every such
+        stamp between two frames received is a frame dropped. Without CameraInfo stamps,
+        a stamp gap of k camera periods means k - 1 dropped (the period: the 10th percentile
+        of the last 21 gaps).
+        """
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        last, self._last_stamp = self._last_stamp, stamp
+        if last is None or stamp <= last:
+            return
+        between = sum(1 for s in self._info_stamps if last < s < stamp)
+        if between or any(s >= stamp for s in self._info_stamps):
+            self.lost_frames += between
+            return
+        gap = stamp - last
+        period = float(np.percentile(self._gaps, 10)) if len(self._gaps) >= 5 else None
+        self._gaps.append(gap)
+        if period and gap > 1.5 * period:
+            self.lost_frames += round(gap / period) - 1
+
+    def received_rate(self) -> float:
+        """Images per second received over the last RATE_WINDOW_S of wall time (0: none)."""
+        now = time.monotonic()
+        while self._arrivals and now - self._arrivals[0] > RATE_WINDOW_S:
+            self._arrivals.popleft()
+        if len(self._arrivals) < 2:
+            return 0.0
+        span = max(now - self._arrivals[0], self._arrivals[-1] - self._arrivals[0])
+        return (len(self._arrivals) - 1) / span if span > 0 else 0.0
 
     def _param(self, name: str):
         return self.get_parameter(name).value
@@ -109,29 +242,36 @@ class PerceptionNode(Node):
     def _values(self, params: list[Param]) -> dict:
         return {p.name: self._param(p.name) for p in params}
 
-    def _on_set_parameters(self, params) -> SetParametersResult:
-        """Runtime changes: each value checked, then the detector settings as a whole."""
-        values = self._values(DETECTOR_PARAMS)
-        try:
-            values.update(checked_changes(_SPECS, params))
-            config = DetectorConfig.from_dict(values)
-        except (ValueError, KeyError, TypeError) as exc:
-            return SetParametersResult(successful=False, reason=str(exc))
-        self.tracker.config = config
+    # --- runtime parameter changes (ros_params.watch_parameters) ---
+    @staticmethod
+    def _detector_config(values: dict[str, Any]) -> DetectorConfig:
+        return DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+
+    def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        """Each value was checked; here the detector settings as a whole."""
+        self._detector_config(values)
+
+    def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
+        self.tracker.config = self._detector_config(values)
         self.tracker.reset()
-        return SetParametersResult(successful=True)
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
-        now = time.monotonic()
-        if now - self.warned.get(kind, -math.inf) >= self._param('warn_period_s'):
-            self.warned[kind] = now
-            self.get_logger().warning(text)
+        self._warnings.warn(text, kind)
+        self._warned.add(kind)
+
+    def _recovered(self, kind: str, text: str) -> None:
+        """Log that a problem warned about is gone (once per warning)."""
+        if kind in self._warned:
+            self._warned.discard(kind)
+            self.get_logger().info(text)
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
             self.info_problem = ''
+            self._recovered('camera_info', 'CameraInfo received: normalised coordinates published')
         except ValueError as exc:
             self.camera = None
             self.info_problem = f'unusable CameraInfo: {exc}'
@@ -139,7 +279,11 @@ class PerceptionNode(Node):
 
     def _on_image(self, msg: Image) -> None:
         self.frames += 1
+        self._arrivals.append(time.monotonic())
+        self._count_skipped(msg)
         self.last_image_ns = self.get_clock().now().nanoseconds
+        if self.first_image_s is None:
+            self.first_image_s = time.monotonic()
         try:
             image = image_from_fields(msg.encoding, msg.height, msg.width, msg.step, msg.data)
             if self.size != (msg.height, msg.width):
@@ -159,6 +303,7 @@ class PerceptionNode(Node):
             self._set_status(WARN, 'feature not found')
         else:
             self.detections += 1
+            self._recovered('not_found', 'feature found again')
             self._publish_feature(msg, blob)
         if self._param('publish_debug_image'):
             self._publish_debug(msg, gray, blob)
@@ -167,18 +312,28 @@ class PerceptionNode(Node):
         if not all(math.isfinite(c) for c in (blob.u, blob.v, blob.area)):
             self._bad_input('non-finite centroid, nothing published')
             return
+        cam = self.camera
+        size = None if cam is None else cam.size
+        if size is not None and size != (msg.width, msg.height):
+            # the camera_info describes another camera: its pixels and K would place the
+            # feature wrongly for the controller (which checks features against that size)
+            problem = (
+                f'refused camera_info: it is for {size[0]} x {size[1]}, the image is '
+                f'{msg.width} x {msg.height}; no feature published'
+            )
+            self._warn('camera_info_size', problem)
+            self._set_status(ERROR, problem)
+            return
         out = PointStamped(header=msg.header)
         out.point.x, out.point.y, out.point.z = blob.u, blob.v, blob.area
         self.pub_feature.publish(out)
         problem = self.info_problem
-        cam = self.camera
-        size = None if cam is None else cam.size
-        if not problem and size is not None and size != (msg.width, msg.height):
-            problem = (
-                f'CameraInfo is for {size[0]} x {size[1]}, the image is {msg.width} x {msg.height}'
-            )
         if cam is None or problem:
-            self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
+            # CameraInfo may follow the first images by a moment (its publisher's first
+            # message, DDS matching): within the grace that is start-up, shown in the status
+            waited = time.monotonic() - (self.first_image_s or time.monotonic())
+            if cam is not None or waited >= self._param('camera_info_grace_s'):
+                self._warn('camera_info', f'{problem}: publishing pixel coordinates only')
             self._set_status(WARN, f'{problem}: pixel coordinates only')
             return
         x, y = cam.normalize(blob.u, blob.v)
@@ -213,14 +368,29 @@ class PerceptionNode(Node):
             self._publish_status()
 
     def _on_timer(self) -> None:
-        now = self.get_clock().now().nanoseconds
         timeout = self._param('image_timeout_s')
-        if self.last_image_ns is not None and (now - self.last_image_ns) * 1e-9 > timeout:
+        last = self._arrivals[-1] if self._arrivals else None
+        if self.frames and (last is None or time.monotonic() - last > timeout):
+            # wall time: with use_sim_time a frozen /clock must not hide (or fake) a gap
             self._set_status(WARN, f'no image on {conventions.IMAGE} for more than {timeout:g} s')
         self._publish_status()
 
     def _publish_status(self) -> None:
         level, message = self.status
+        now = time.monotonic()
+        if self.lost_frames > self._lost_reported:
+            self._lost_events.append((now, self.lost_frames - self._lost_reported))
+            self._lost_reported = self.lost_frames
+        while self._lost_events and now - self._lost_events[0][0] > RATE_WINDOW_S:
+            self._lost_events.popleft()
+        lost = sum(n for _, n in self._lost_events)
+        rate = self.received_rate()
+        if lost > 0:  # frames dropped before this node: say so, with the rate that arrives
+            level = max(level, WARN)
+            message = (
+                f'{message}; {lost} frames dropped in the last {RATE_WINDOW_S:g} s, '
+                f'receiving {rate:.1f} Hz'
+            )
         blob = self.last_blob
         values = {
             'frames': str(self.frames),
@@ -229,22 +399,15 @@ class PerceptionNode(Node):
             'u_px': f'{blob.u:.3f}' if blob else '',
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',
+            'received_hz': f'{rate:.2f}',
+            'frames_lost': str(self.lost_frames),
         }
-        self.pub_diag.publish(
-            diagnostic_array(
-                self, level, 'feature', message, values, self.get_fully_qualified_name()
-            )
-        )
+        self.pub_diag.publish(diagnostic_array(self, level, 'feature', message, values))
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run perception_node until SIGINT or SIGTERM (exit 0); 2 on a bad parameter, named."""
-    try:
-        run(PerceptionNode, args)
-    except (ValueError, KeyError, ParameterException) as exc:  # bad parameters: say which, stop
-        print(f'{NODE_NAME}: {exc}', file=sys.stderr)
-        return 2
-    return 0
+    """Run perception_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
+    return run_executable(PerceptionNode, NODE_NAME, args)
 
 
 if __name__ == '__main__':

@@ -276,10 +276,14 @@ def deployed_policy(values: dict[str, Any], K: np.ndarray, size: tuple[int, int]
     from ibvs_ilqg_ros.common.camera import PinholeCamera
     from ibvs_ilqg_ros.core.policy import ControlPolicy
     from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-    from ibvs_ilqg_ros.nodes.controller_node import build_config, policy_settings
+    from ibvs_ilqg_ros.nodes.controller_node import (
+        build_config,
+        parameter_values,
+        policy_settings,
+    )
 
     defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    merged = {**defaults, **values}
+    merged = parameter_values(defaults, values)
     camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], size[0], size[1])
-    config = build_config(merged, defaults, camera)
+    config = build_config(merged, camera)
     return ControlPolicy(config, policy_settings(merged))
