@@ -62,6 +62,8 @@ def failing(solve, calls: dict):
 )
 def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
     ctx = rclpy_context
+    # a wall-time budget would make both answers depend on the machine's load: iterations only
+    overrides = {**overrides, 'step_time_budget': 0.0}
     params = [Parameter('use_sim_time', value=True)]
     params += [Parameter(k, value=v) for k, v in overrides.items()]
     node = ControllerNode(context=ctx, parameter_overrides=params)
