@@ -77,6 +77,10 @@ def main(argv: list[str] | None = None) -> int:
             sim = {
                 'mode': 'lockstep',
                 'lockstep_timeout': 5.0,
+                # the sim's command watchdog also runs on wall time: with a solve slower than
+                # it on a loaded machine the robot would stop for a step the ROS-free loop
+                # does not have (lock-step must not depend on the machine's speed)
+                'cmd_timeout': 30.0,
                 'initial_state': [float(v) for v in s],
                 'cmd_delay': effects.delay_steps * T,
                 'a_max': effects.a_max,
