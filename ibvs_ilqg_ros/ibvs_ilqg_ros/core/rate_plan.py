@@ -41,7 +41,7 @@ from ibvs_ilqg_ros.core.mpc import (
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
 RATE_WEIGHT = 1e-3  # weight of |du|^2: small beside Rw = 0.05 on |u|^2, enough to settle du
-# iLQG iterations per control step when the configuration sets no cap (step_iterations 0): the
+# at most this many iLQG iterations per control step (fewer if step_iterations says so): the
 # general 5-state passes cost about 3x the 3-state ones, and a warm step rarely needs more
 STEP_ITERATIONS = 25
 # row units per m/s (rad/s) of the velocity rows: the solver's tolerances are in row units
@@ -188,8 +188,8 @@ class RateMpc:
             velocity_constraints(c.u_min, c.u_max),
         )
         settings = make_constrained_settings(c)
-        if settings.max_iterations is None:
-            settings = replace(settings, max_iterations=STEP_ITERATIONS)
+        cap = settings.max_iterations or STEP_ITERATIONS
+        settings = replace(settings, max_iterations=min(cap, STEP_ITERATIONS))
         self._settings = settings
         span = np.asarray(c.u_max) - np.asarray(c.u_min)
         rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
