@@ -402,7 +402,7 @@ def failing_result(N: int = 20) -> MpcResult:
 def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     rig.camera_info()
     rig.step(START)
-    plan = rig.node._fallback._inputs.copy()
+    plan = rig.node.policy.fallback._inputs.copy()
     assert np.all(np.isfinite(plan))
     rig.node._mpc.solve = lambda state: failing_result()
     cmd = rig.step(START)
@@ -416,7 +416,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
         raise RuntimeError('solver exploded')
 
     rig.node._mpc.solve = boom
-    rig.node._fallback.clear()  # no valid plan left: zero
+    rig.node.policy.fallback.clear()  # no valid plan left: zero
     cmd = rig.step(START)
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
     assert 'zero' in rig.last_status().message
@@ -523,9 +523,11 @@ def test_goal_reached_holds_and_reports(rig):
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
     status = rig.last_status()
     assert status.level == DiagnosticStatus.OK and 'goal reached' in status.message
-    near = (TARGET[0] + 2.0 / 542.5, TARGET[1], TARGET[2])  # 2 px: inside the resume band
+    near = (TARGET[0] + 0.7 / 542.5, TARGET[1], TARGET[2])  # 0.7 px: inside the resume band
     assert (rig.step(near).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
-    far = (TARGET[0] + 10.0 / 542.5, TARGET[1], TARGET[2])  # 10 px: resumes
+    far = (TARGET[0] + 10.0 / 542.5, TARGET[1], TARGET[2])  # 10 px: resumes once it lasts
+    for _ in range(4):  # resume_steps = 5 (config/controller.yaml): a lasting error
+        assert (rig.step(far).linear.x, rig.cmds[-1].angular.z) == (0.0, 0.0)
     assert rig.step(far).angular.z != 0.0
     # 'controlling' (or, on a loaded machine, 'controlling, step overran the period')
     assert rig.last_status().message.startswith('controlling')
@@ -657,4 +659,5 @@ def test_feature_filter_parameters_are_validated(rig):
     assert rig.node.set_parameters([Parameter('filter_predict', value=False)])[0].successful
     rig.camera_info()
     rig.step(START)
-    assert tuple(rig.node._filter.gain) == (0.2, 0.3, 1.0) and not rig.node._filter.predict
+    filt = rig.node.policy.filter
+    assert tuple(filt.gain) == (0.2, 0.3, 1.0) and not filt.predict

@@ -1,0 +1,294 @@
+"""Plans that respect the base's acceleration limits: the last applied input joins the state.
+
+State ``z = (e_x, e_y, e_theta, v_prev, w_prev)`` (the error of docs/spec.md §2 and the input
+applied in the previous period), decision ``du = (dv, dw)``, the change of the input:
+``u_k = u_prev_k + du_k``, ``z_{k+1} = (f(e_k, u_k), u_k)`` with ``f`` eq (9). The acceleration
+limits are the input box ``|dv| <= a_max T``, ``|dw| <= alpha_max T``; the velocity bounds
+``u_min <= u_k <= u_max`` are linear rows on the velocity components of ``z_1..z_N``, beside
+the pixel and depth rows of ``visibility.pixel_constraints`` (zero columns for the velocities),
+all solved exactly by ``constrained.solve_constrained`` (augmented-Lagrangian iLQG of any state
+size, then a Newton polish on the active rows). State 0 holds the velocity the base executes
+when the plan's first input acts (``policy.ControlPolicy`` predicts it), so the first input is
+reachable. The cost is the base cost of ``(e_k, u_k)`` plus ``rate_weight |du|^2``. No rclpy
+import.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.constrained import (
+    ConstrainedResult,
+    ConstrainedWarm,
+    LinearStateConstraints,
+    solve_constrained,
+)
+from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives
+from ibvs_ilqg_ros.core.model import ErrorModel, check_state
+from ibvs_ilqg_ros.core.mpc import (
+    MpcResult,
+    input_bound_excess,
+    make_constrained_settings,
+    make_cost,
+)
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
+
+RATE_WEIGHT = 1e-3  # weight of |du|^2: small beside Rw = 0.05 on |u|^2, enough to settle du
+# at most this many iLQG iterations per control step (fewer if step_iterations says so): the
+# general 5-state passes cost about 3x the 3-state ones, and a warm step rarely needs more
+STEP_ITERATIONS = 25
+# row units per m/s (rad/s) of the velocity rows: the solver's tolerances are in row units
+# (px for the pixel rows), so al_tol_px = 0.5 hands a plan 5 mm/s beyond a bound to the polish
+VELOCITY_ROW_SCALE = 100.0
+
+
+class RateModel:
+    """Eq (9) with the last applied input as state and its change as input (n = 5, m = 2)."""
+
+    def __init__(self, base: ErrorModel) -> None:
+        self.base = base
+        self.T = base.T
+
+    @staticmethod
+    def applied(z: np.ndarray, du: np.ndarray) -> np.ndarray:
+        """The input ``u = u_prev + du`` the step applies."""
+        return z[..., 3:5] + du
+
+    def step(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
+        if np.ndim(z) == 1:  # the forward pass: one state at a time, on plain floats
+            v = float(z[3]) + float(du[0])
+            w = float(z[4]) + float(du[1])
+            e0, e1, e2 = self.base.step_scalar(float(z[0]), float(z[1]), float(z[2]), v, w)
+            return np.array((e0, e1, e2, v, w))
+        u = self.applied(z, du)
+        out = np.empty(np.shape(z))
+        out[..., :3] = self.base.step(z[..., :3], u)
+        out[..., 3:5] = u
+        return out
+
+    def valid(self, z: np.ndarray) -> bool:
+        return self.base.valid(z[..., :3])
+
+    def jacobians(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fe, fu = self.base.jacobians(z[:, :3], self.applied(z, du))
+        n = len(z)
+        fz = np.zeros((n, 5, 5))
+        fd = np.zeros((n, 5, 2))
+        fz[:, :3, :3] = fe
+        fz[:, :3, 3:5] = fu  # d u / d u_prev = d u / d du = I
+        fz[:, 3, 3] = fz[:, 4, 4] = 1.0
+        fd[:, :3, :] = fu
+        fd[:, 3, 0] = fd[:, 4, 1] = 1.0
+        return fz, fd
+
+    def hessians(self, z: np.ndarray, du: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        fee, fue = self.base.hessians(z[:, :3], self.applied(z, du))  # f_uu = 0: linear in u
+        n = len(z)
+        fzz = np.zeros((n, 5, 5, 5))
+        fdz = np.zeros((n, 5, 2, 5))
+        fzz[:, :3, :3, :3] = fee  # fue: [k, i, a(u), b(e)]
+        fzz[:, :3, 3:5, :3] = fue
+        fzz[:, :3, :3, 3:5] = np.swapaxes(fue, 2, 3)
+        fdz[:, :3, :, :3] = fue
+        return fzz, fdz
+
+
+def velocity_constraints(
+    u_min: ArrayLike, u_max: ArrayLike, scale: float = VELOCITY_ROW_SCALE
+) -> LinearStateConstraints:
+    """``u_min <= (v, w) <= u_max`` as rows on the velocity columns 3, 4 of ``z_1..z_N``
+    (``scale`` row units per m/s, rad/s)."""
+    lo = np.asarray(u_min, dtype=float)
+    hi = np.asarray(u_max, dtype=float)
+    C = np.zeros((4, 5))
+    C[0, 3] = C[1, 4] = scale
+    C[2, 3] = C[3, 4] = -scale
+    return LinearStateConstraints(C, scale * np.concatenate((hi, -lo)))
+
+
+class RateCost:
+    """The base cost of ``(e_k, u_k)`` plus ``rate_weight |du_k|^2`` over ``(z, du)``."""
+
+    def __init__(self, base, model: RateModel, rate_weight: float = RATE_WEIGHT) -> None:
+        self.base, self.model, self.r = base, model, float(rate_weight)
+
+    def stage_value(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
+        u = self.model.applied(z, du)
+        return self.base.stage_value(z[:, :3], u) + self.r * np.sum(du * du, axis=1)
+
+    def terminal_value(self, z: np.ndarray) -> float:
+        return float(self.base.terminal_value(z[:3]))
+
+    def stage(self, z: np.ndarray, du: np.ndarray) -> StageDerivatives:
+        b = self.base.stage(z[:, :3], self.model.applied(z, du))
+        n = len(z)
+        le = np.zeros((n, 5))
+        le[:, :3], le[:, 3:5] = b.le, b.lu  # d u / d u_prev = I
+        lee = np.zeros((n, 5, 5))
+        lee[:, :3, :3] = b.lee
+        lee[:, 3:5, :3] = b.lue
+        lee[:, :3, 3:5] = np.swapaxes(b.lue, 1, 2)
+        lee[:, 3:5, 3:5] = b.luu
+        ldz = np.zeros((n, 2, 5))
+        ldz[:, :, :3], ldz[:, :, 3:5] = b.lue, b.luu
+        value = b.value + self.r * np.sum(du * du, axis=1)
+        return StageDerivatives(
+            value, le, b.lu + 2.0 * self.r * du, lee, b.luu + 2.0 * self.r * np.eye(2), ldz
+        )
+
+    def terminal(self, z: np.ndarray) -> TerminalDerivatives:
+        t = self.base.terminal(z[:3])
+        le = np.zeros(5)
+        le[:3] = t.le
+        lee = np.zeros((5, 5))
+        lee[:3, :3] = t.lee
+        return TerminalDerivatives(t.value, le, lee)
+
+
+class RateMpc:
+    """Robust mode's receding-horizon solve on the rate model (acceleration limits in the plan).
+
+    ``solve(state, u_prev)``: ``u_prev`` is the velocity the base executes when the first
+    input acts. Same configuration, cost, pixel and depth rows and constrained solver
+    (``constrained.solve_constrained`` with ``mpc.make_constrained_settings``) as
+    ``mpc.MpcController`` in robust mode; warm started from the previous plan and multipliers
+    shifted by one step; a failed warm solve is retried from braking to a stop.
+    """
+
+    takes_applied_input = True  # ControlPolicy passes the base's velocity to solve()
+
+    def __init__(self, config: ControllerConfig) -> None:
+        self._config = config
+        self._pending: ControllerConfig | None = None
+        self._overruns = self._overruns_in_a_row = 0
+        self._build()
+
+    @property
+    def config(self) -> ControllerConfig:
+        return self._config if self._pending is None else self._pending
+
+    def set_config(self, config: ControllerConfig) -> None:
+        self._pending = config
+
+    def _build(self) -> None:
+        c = self._config
+        self._model = RateModel(ErrorModel(c.T, c.h, c.target))
+        self._cost = RateCost(make_cost(c), self._model)
+        self._target = np.asarray(c.target, dtype=float)
+        self._bounds = c.image_bounds()
+        self._cons = LinearStateConstraints.stack(
+            pixel_constraints(self._bounds, self._target, n=5),
+            velocity_constraints(c.u_min, c.u_max),
+        )
+        settings = make_constrained_settings(c)
+        cap = settings.max_iterations or STEP_ITERATIONS
+        settings = replace(settings, max_iterations=min(cap, STEP_ITERATIONS))
+        self._settings = settings
+        span = np.asarray(c.u_max) - np.asarray(c.u_min)
+        rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
+        self._du_max = np.where(rate > 0.0, np.minimum(rate, span), span)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the warm start (planned changes, multipliers, regularisation)."""
+        self._dus = np.zeros((self._config.N, 2))
+        self._mu, self._delta = self._config.mu_init, 1.0
+        self._warm: ConstrainedWarm | None = None
+
+    def _apply_pending(self) -> None:
+        if self._pending is None:
+            return
+        old, old_warm, old_N = self._dus, self._warm, self._config.N
+        self._config, self._pending = self._pending, None
+        self._build()
+        if old_N == self._config.N and self._config.warm_start:
+            self._dus, self._warm = old, old_warm
+
+    def solve(self, state: ArrayLike, u_prev: ArrayLike | None = None) -> MpcResult:
+        t0 = time.perf_counter()
+        self._apply_pending()
+        c = self._config
+        s = check_state(state)
+        e = s - self._target
+        e[2] = wrap_angle(float(e[2]))
+        up = np.zeros(2) if u_prev is None else np.clip(np.asarray(u_prev, float), c.u_min, c.u_max)
+        z0 = np.concatenate((e, up))
+        res = self._solve(z0)
+        it = res.iterations
+        if not res.success:
+            self.reset()
+            self._dus = self._braking(up)
+            res = self._solve(z0)
+            it += res.iterations
+        us = res.states[1:, 3:5] if len(res.states) > 1 else np.zeros((0, 2))
+        ok = bool(res.success and us.shape[0] and np.all(np.isfinite(us)))
+        if ok:
+            u = np.clip(us[0], c.u_min, c.u_max)
+            if c.warm_start:
+                self._dus = np.vstack((res.inputs[1:], np.zeros((1, 2))))
+                self._warm = res.warm.shifted()
+            else:
+                self.reset()
+            self._mu, self._delta = res.mu, res.delta
+        else:
+            u = np.zeros(2)
+            self.reset()
+        states = res.states[:, :3] + self._target
+        excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        elapsed = time.perf_counter() - t0
+        overrun = elapsed > c.T
+        self._overruns += int(overrun)
+        self._overruns_in_a_row = self._overruns_in_a_row + 1 if overrun else 0
+        return MpcResult(
+            u=u,
+            u_unclamped=us[0].copy() if us.shape[0] else np.zeros(2),
+            states=states,
+            inputs=us.copy(),
+            cost=float(res.cost),
+            iterations=int(it),
+            regularization=float(res.mu),
+            input_bound_excess=input_bound_excess(us, c.u_min, c.u_max),
+            converged=bool(res.converged),
+            success=ok,
+            solve_time_s=elapsed,
+            message=res.message,
+            pixel_bound_excess=excess,
+            # every row holds: pixels, depth and the velocity bounds
+            feasible=bool(res.feasible),
+            budget_exhausted=bool(res.budget_exhausted),
+            overrun=overrun,
+            overruns_in_a_row=self._overruns_in_a_row,
+            overruns=self._overruns,
+        )
+
+    def _braking(self, u_prev: np.ndarray) -> np.ndarray:
+        """Changes that stop the base as fast as the limits allow: a rollout that holds a
+        fast velocity may lose the feature (y <= 0), one that stops soon rarely does."""
+        u = np.array(u_prev, dtype=float)
+        out = np.zeros((self._config.N, 2))
+        for k in range(self._config.N):
+            out[k] = np.clip(-u, -self._du_max, self._du_max)
+            u = u + out[k]
+        return out
+
+    def _solve(self, z0: np.ndarray) -> ConstrainedResult:
+        return solve_constrained(
+            self._model,
+            self._cost,
+            z0,
+            self._dus,
+            self._settings,
+            -self._du_max,
+            self._du_max,
+            self._cons,
+            self._warm,
+            self._mu,
+            self._delta,
+        )
