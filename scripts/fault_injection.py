@@ -78,6 +78,12 @@ How to read it:
   then never starts (the sim waits for an image subscriber for 180 s; perception runs, silent).
   In one full run of tests/test_fault_injection.py (01:12 UTC) 2 of its 3 lock-step kill cases
   failed so, 23 of 25 tests passed; each passes when run alone.
+  tests/test_fault_injection.py starts such a loop once more (a run that never started
+  exercises no fault); a second start failure fails the test.
+- Open problem: in lock-step, the node restarted after a SIGKILL does not always bring the loop
+  back (seen for sim_node and controller_node in full runs of the slow tier; the zero after the
+  kill came in time every time). The tests assert recovery in real time only; the lock-step rows'
+  recovery column is what one run measured.
 """
 
 

@@ -268,6 +268,15 @@ def not_running(procs: dict[str, Proc]) -> str:
     return 'the loop never ran (' + '; '.join(parts) + ')'
 
 
+def _holds(p: Proc) -> list[str]:
+    """The hold / stop messages a node logged so far (its reason for a zero)."""
+    return [
+        line.split(']: ', 1)[-1]
+        for line in p.log().splitlines()
+        if 'holding (zero cmd_vel)' in line or 'robot stopped' in line
+    ]
+
+
 def stop_all(procs: dict[str, Proc]) -> None:
     for p in procs.values():
         p.stop()
@@ -284,6 +293,8 @@ def case_kill_node(context, out: Path, victim: str, mode: str) -> Row:
             row.reason = not_running(procs)
             return row
         probe.spin_for(1.0)
+        witness = procs['sim_node' if victim == 'controller_node' else 'controller_node']
+        n_before = len(_holds(witness))  # a hold said before the kill is not its reason
         t_kill = time.monotonic()
         procs[victim].kill()
         if victim == 'controller_node':  # the base stops: odometry twist zero
@@ -298,13 +309,11 @@ def case_kill_node(context, out: Path, victim: str, mode: str) -> Row:
             probe.spin_until(lambda: probe.first_zero_after(t_kill) is not None, 10.0)
             t_safe = probe.first_zero_after(t_kill)
         row.time_to_safe_ms = _ms(t_kill, t_safe)
-        probe.spin_for(0.3)
-        witness = procs['sim_node' if victim == 'controller_node' else 'controller_node']
-        said = [
-            line.split(']: ', 1)[-1]
-            for line in witness.log().splitlines()
-            if 'holding (zero cmd_vel)' in line or 'robot stopped' in line
-        ]
+        # the witness names the cause once its own timeout expired (up to the timeout plus its
+        # watchdog period after the last input); the first zero may come earlier, e.g. a hold
+        # already in force
+        probe.spin_until(lambda: len(_holds(witness)) > n_before, FEATURE_TIMEOUT + 2.0)
+        said = _holds(witness)
         row.reason = said[-1] if said else ''
         t_restart = time.monotonic()
         procs[victim].stop()
