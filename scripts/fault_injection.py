@@ -44,7 +44,8 @@ How to read it:
   `cmd_timeout`, 0.5 s, or in lock-step at its next step, after `lockstep_timeout`, 2 s, of
   wall time). The promise: zero within `feature_timeout` + 0.5 s (1 s; controller in
   lock-step: 2.5 s), and control again after a restart of the node (recovery: from the
-  restart to the first non-zero command, including the new process's start-up).
+  restart to the first non-zero command, including the new process's start-up; for the
+  controller, to the first odometry with a non-zero twist). Lock-step runs at `speed` 1.
 - **Impossible input** (`impossible_*`): a controller process fed at 10 Hz with the paper's
   camera, odometry and the feature of the paper's start; the input is corrupted for 1.5 s,
   then good again. The promise: zero within 0.5 s and no moving command while it lasts, an
@@ -74,16 +75,14 @@ How to read it:
   and the two best_effort lock-step rows, re-run at 00:57: in the first run the recorder case's
   loop did not start within 90 s (the machine was loaded; no kill happened) and the best_effort
   rows were judged by the >= 90 % rule meant for the reliable subscription.
-- Known flake, not understood yet: a lock-step loop started right after another case now and
-  then never starts (the sim waits for an image subscriber for 180 s; perception runs, silent).
-  In one full run of tests/test_fault_injection.py (01:12 UTC) 2 of its 3 lock-step kill cases
-  failed so, 23 of 25 tests passed; each passes when run alone.
-  tests/test_fault_injection.py starts such a loop once more (a run that never started
-  exercises no fault); a second start failure fails the test.
-- Open problem: in lock-step, the node restarted after a SIGKILL does not always bring the loop
-  back (seen for sim_node and controller_node in full runs of the slow tier; the zero after the
-  kill came in time every time). The tests assert recovery in real time only; the lock-step rows'
-  recovery column is what one run measured.
+- Lock-step and late observers: an unpaced lock-step run of the paper's start is over (the
+  robot parked at the goal, zero commands) about a second after its first step. Earlier
+  versions of these cases started the sim at once, and under load a probe (or a restarted
+  node's new publisher) matched after that second saw a parked robot: "the loop never ran",
+  or "not recovered" after a restart. The cases now start the sim only once the probe sees the
+  controller's `cmd_vel` publisher, run the lock-step kill cases at `speed` 1 (real time, so
+  the kill falls mid-run), and witness a restarted controller's commands by the base's
+  odometry (the sim's publisher, long matched).
 """
 
 

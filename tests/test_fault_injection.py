@@ -37,6 +37,7 @@ def _run(rclpy_context, tmp_path, name: str) -> list:
         assert rows
         if not rows[0].reason.startswith(NEVER_RAN):
             break
+    assert not rows[0].reason.startswith(NEVER_RAN), rows[0]
     for row in rows:
         assert row.bad_commands == 0, row
     return rows
@@ -46,17 +47,12 @@ def _run(rclpy_context, tmp_path, name: str) -> list:
     'name', [n for n in fi.CASES if n.startswith('kill_') and 'recorder' not in n]
 )
 def test_killed_node(rclpy_context, tmp_path, name):
-    """Zero in time after the kill; after a restart, control again (real time).
-
-    In lock-step the restarted node does not always bring the loop back (an open problem,
-    stated in docs/reliability.md), so there only the safety half is asserted.
-    """
+    """Zero in time after the kill; after a restart, control again."""
     (row,) = _run(rclpy_context, tmp_path, name)
     assert row.time_to_safe_ms is not None, row
     assert row.time_to_safe_ms <= row.extra['bound_ms'], row
-    if name.endswith('_realtime'):
-        assert row.recovered, row
-        assert row.ok, row
+    assert row.recovered, row
+    assert row.ok, row
 
 
 def test_lockstep_sim_killed_gives_zero_within_timeout_plus_half_a_second(rclpy_context, tmp_path):

@@ -4,6 +4,7 @@ command timeout, invalid parameters at start-up and at run time."""
 import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -163,6 +164,21 @@ def test_lockstep_is_reproducible_bit_for_bit(rclpy_context):
         u = conventions.u_from_twist(odom1[n][5], odom1[n][6])
         k = n - 1
         assert u == pytest.approx((0.6 * math.cos(0.2 * k), 0.8 * math.sin(0.3 * k)))
+
+
+def test_lockstep_speed_paces_the_steps_and_leaves_the_run_unchanged(rclpy_context):
+    """speed > 0: no faster than rate * speed steps per wall second (a lower bound, which load
+    cannot break); the paced run is the unpaced one, bit for bit."""
+    steps = 12
+    _, fast, _ = run_lockstep(rclpy_context, steps)
+    t0 = time.monotonic()
+    _, paced, counts = run_lockstep(rclpy_context, steps, speed=2.0)
+    elapsed = time.monotonic() - t0
+    assert paced == fast
+    assert counts['lockstep_timeouts'] == 0
+    # step n is published no sooner than n periods of 0.15 / 2 s after step 0 (unpaced, the
+    # whole run, node start included, takes about a third of that here)
+    assert elapsed >= (steps - 1) * 0.15 / 2.0
 
 
 def test_bad_commands_ignored_or_clamped(rclpy_context):

@@ -7,7 +7,8 @@ sim_node:
     rate: 6.666666666666667   # Hz, 1/T with the controller's T = 0.15 s: one sim period per control step
     frame_prefix: ''          # prefix of every frame id: 'r1/' gives r1/odom, r1/base_link, ...
     cmd_vel_type: auto        # auto (the type of the first cmd_vel publisher) | twist | stamped
-    speed: 0.0                # simtime: multiple of real time (0 = as fast as possible)
+    speed: 0.0                # simtime: multiple of real time (0 = as fast as possible);
+                              # lockstep: at most this multiple (0 = as fast as answered)
     lockstep_timeout: 2.0     # lockstep: wall s to wait for the answer to an image, then use the last command
     cmd_timeout: 0.5          # s (stepping clock and wall time): no command for longer stops the robot
     # initial state

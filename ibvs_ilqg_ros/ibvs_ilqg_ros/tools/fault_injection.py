@@ -48,6 +48,7 @@ from ibvs_ilqg_ros.tools.orchestration import LOOP_TOPICS, write_params
 RECORD_SCRIPT = Path('scripts') / 'record.py'
 LIMITS = (1.0, 1.0)  # the hardware limits |v|, |w| every command must respect
 FEATURE_TIMEOUT = 0.5  # controller default (config/controller.yaml)
+KILL_SPEED = 1.0  # lock-step kill cases at real time: the kill falls mid-run
 MODULES = {
     'sim_node': 'ibvs_sim_ros.nodes.sim_node',
     'perception_node': 'ibvs_ilqg_ros.nodes.perception_node',
@@ -130,7 +131,9 @@ class Probe:
         self.diags: list[tuple[float, DiagnosticStatus]] = []
         self.raw: dict[str, list[tuple[float, bytes]]] = {}
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
-        self.node.create_subscription(Twist, conventions.CMD_VEL, self._on_cmd, reliable)
+        self.sub_cmd = self.node.create_subscription(
+            Twist, conventions.CMD_VEL, self._on_cmd, reliable
+        )
         self.node.create_subscription(Odometry, conventions.ODOM, self._on_odom, reliable)
         self.node.create_subscription(
             DiagnosticArray,
@@ -197,8 +200,10 @@ class Probe:
     def first_zero_after(self, t: float) -> float | None:
         return next((c[0] for c in self.cmds if c[0] >= t and c[1] == 0.0 and c[2] == 0.0), None)
 
-    def first_moving_after(self, t: float) -> float | None:
-        return next((c[0] for c in self.cmds if c[0] >= t and (c[1], c[2]) != (0.0, 0.0)), None)
+    def first_moving_after(self, t: float, source: str = 'cmds') -> float | None:
+        """The first non-zero command (``cmds``) or base twist (``odoms``) after ``t``."""
+        rows = self.odoms if source == 'odoms' else self.cmds
+        return next((c[0] for c in rows if c[0] >= t and (c[1], c[2]) != (0.0, 0.0)), None)
 
     def set_parameter(self, node: str, name: str, value: list[float]) -> tuple[bool, str]:
         client = self.node.create_client(SetParameters, f'/{node}/set_parameters')
@@ -228,17 +233,23 @@ def _ms(t0: float | None, t1: float | None) -> float | None:
 
 
 def _running(probe: Probe, n: int = 10, timeout: float = 180.0) -> bool:
-    """The loop answers: n non-zero commands arrived."""
-    return probe.spin_until(
-        lambda: sum(1 for c in probe.cmds if (c[1], c[2]) != (0.0, 0.0)) >= n, timeout
-    )
+    """The loop answers: n non-zero commands arrived, or (when the probe records /clock) the
+    simulated clock took n steps, each one the answer to an image in lock-step."""
+    clock = probe.raw.get('/' + conventions.CLOCK.lstrip('/'))
+
+    def answered() -> bool:
+        moving = sum(1 for c in probe.cmds if (c[1], c[2]) != (0.0, 0.0))
+        return moving >= n or (clock is not None and len({d for _, d in clock}) > n)
+
+    return probe.spin_until(answered, timeout)
 
 
 # --- the closed loop as processes --------------------------------------------------------
-def loop_params(mode: str) -> dict[str, dict[str, Any]]:
+def loop_params(mode: str, speed: float = 0.0) -> dict[str, dict[str, Any]]:
+    """The three nodes' parameters; ``speed`` paces a lock-step sim (0: as fast as answered)."""
     sim_time = mode != 'realtime'
     return {
-        'sim_node': {'mode': mode},
+        'sim_node': {'mode': mode, 'speed': speed} if mode == 'lockstep' else {'mode': mode},
         'perception_node': {'use_sim_time': sim_time},
         'controller_node': {'use_sim_time': sim_time, 'sync_timeout': 1.0 if sim_time else 0.1},
     }
@@ -250,10 +261,19 @@ def start_loop(
     tag: str = '',
     extra: dict[str, dict[str, Any]] | None = None,
     nodes: tuple[str, ...] = ('perception_node', 'controller_node', 'sim_node'),
+    probe: Probe | None = None,
+    speed: float = 0.0,
 ) -> dict[str, Proc]:
-    params = loop_params(mode)
+    """Start ``nodes``; the sim last, once ``probe`` sees the controller's cmd_vel publisher.
+
+    An unpaced lock-step run can end in a second of wall time (msg_conventions.md, pace): an
+    observer matched later than that sees a parked robot and no run.
+    """
+    params = loop_params(mode, speed)
     procs = {}
     for name in nodes:
+        if name == 'sim_node' and probe is not None and 'controller_node' in nodes:
+            probe.spin_until(lambda: probe.sub_cmd.get_publisher_count() > 0, 60.0)
         procs[name] = node_proc(name, {**params[name], **(extra or {}).get(name, {})}, out, tag)
     return procs
 
@@ -286,7 +306,8 @@ def case_kill_node(context, out: Path, victim: str, mode: str) -> Row:
     """SIGKILL one node of the running loop; zero (or the base stopped) within how long;
     restart it and see control come back."""
     probe = Probe(context)
-    procs = start_loop(out, mode, f'_{victim}_{mode}')
+    # lock-step at real time: unpaced, the run would be over before the kill
+    procs = start_loop(out, mode, f'_{victim}_{mode}', probe=probe, speed=KILL_SPEED)
     row = Row(f'kill_{victim}_{mode}', f'SIGKILL of {victim} mid-run ({mode})')
     try:
         if not _running(probe):
@@ -317,9 +338,14 @@ def case_kill_node(context, out: Path, victim: str, mode: str) -> Row:
         row.reason = said[-1] if said else ''
         t_restart = time.monotonic()
         procs[victim].stop()
-        procs[victim] = node_proc(victim, loop_params(mode)[victim], out, f'_{victim}_{mode}_2')
-        probe.spin_until(lambda: probe.first_moving_after(t_restart) is not None, 60.0)
-        t_back = probe.first_moving_after(t_restart)
+        procs[victim] = node_proc(
+            victim, loop_params(mode, KILL_SPEED)[victim], out, f'_{victim}_{mode}_2'
+        )
+        # a restarted controller is a new publisher the probe may match late: the base's
+        # odometry (the sim's long-matched one) witnesses its commands
+        source = 'odoms' if victim == 'controller_node' else 'cmds'
+        probe.spin_until(lambda: probe.first_moving_after(t_restart, source) is not None, 60.0)
+        t_back = probe.first_moving_after(t_restart, source)
         row.recovered = t_back is not None
         row.recovery_ms = _ms(t_restart, t_back)
         row.bad_commands = probe.bad_commands()
@@ -628,7 +654,7 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
     procs: dict[str, Proc] = {}
     try:
         probe.spin_until(lambda: 'recording /cmd_vel' in recorder.log(), 30.0)
-        procs = start_loop(out, mode, f'_rec_{mode}_{storage}')
+        procs = start_loop(out, mode, f'_rec_{mode}_{storage}', probe=probe)
         if not _running(probe, 3):
             row.reason = not_running(procs)
             return row
@@ -703,7 +729,9 @@ def case_large_images(
     nodes = ('perception_node', 'sim_node')
     if mode == 'lockstep':  # the closed loop: each image waits for its answer
         nodes = ('perception_node', 'controller_node', 'sim_node')
-    procs = start_loop(out, mode, f'_{width}x{height}_{reliability}_{mode}', extra, nodes)
+    procs = start_loop(
+        out, mode, f'_{width}x{height}_{reliability}_{mode}', extra, nodes, probe=probe
+    )
     row = Row(
         f'images_{width}x{height}_{reliability}_{mode}',
         f'{width} x {height} images, image_reliability {reliability}, {mode}',

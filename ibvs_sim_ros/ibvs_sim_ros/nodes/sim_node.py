@@ -5,7 +5,8 @@ A thin ROS wrapper around :class:`ibvs_sim_ros.core.simulator.Simulator`: ``cmd_
 in simulated time, ``/clock`` out. Modes: ``realtime`` steps on a wall timer at ``rate`` Hz;
 ``simtime`` publishes ``/clock`` and steps on a steady timer at ``rate * speed`` (``speed`` 0:
 as fast as possible); ``lockstep`` steps once per answered image (or after
-``lockstep_timeout`` wall seconds with the last command), after the image publisher and the
+``lockstep_timeout`` wall seconds with the last command; with ``speed`` > 0 at most
+``rate * speed`` steps per wall second), after the image publisher and the
 ``cmd_vel`` subscription have both found a peer. Every message of one step has the same stamp.
 Lock-step start gate: until the first command arrives, step 0 is published again every
 ``lockstep_timeout`` instead of stepping, so a pipeline whose links are still being matched
@@ -68,7 +69,13 @@ PARAMS = [
         choices=CMD_VEL_TYPES,
         read_only=True,
     ),
-    Param('speed', 'simtime: multiple of real time, 0 = as fast as possible', 0.0, 1000.0),
+    Param(
+        'speed',
+        'simtime: multiple of real time, 0 = as fast as possible; lockstep: at most this '
+        'multiple of real time, 0 = as fast as the answers come',
+        0.0,
+        1000.0,
+    ),
     Param(
         'lockstep_timeout',
         'lockstep: wall seconds to wait for the answer to an image',
@@ -185,6 +192,8 @@ class SimNode(Node):
         self.filter = CommandFilter(self.sim.limits, self.cfg['cmd_timeout'], self.cfg['cmd_delay'])
         self.cmd_wall: float | None = None  # time.monotonic() of the last valid command
         self.started = False
+        self.next_step_wall = 0.0  # lock-step pacing: time.monotonic() of the earliest next step
+        self.pace_timer = None
         self.counts = {
             'steps': 0,
             'rejected': 0,
@@ -344,11 +353,32 @@ class SimNode(Node):
         self.lockstep_step()
 
     def lockstep_step(self, advance: bool = True) -> None:
-        """Advance (unless told not to), publish, and restart the answer timeout."""
+        """Advance (unless told not to), publish, and restart the answer timeout.
+
+        With ``speed`` > 0 a step comes no sooner than ``1 / (rate * speed)`` wall seconds after
+        the last publication: an answer that comes earlier waits for its step (one pending step,
+        whatever else arrives), so a run can be watched, or faults injected mid-run, at a known
+        pace. Simulated time, and so the run, is the same at any pace.
+        """
         if advance:
+            if self.pace_timer is not None:
+                return
+            wait = self.next_step_wall - time.monotonic()
+            if wait > 0.0:
+                self.timeout_timer.cancel()
+                self.pace_timer = self.create_timer(wait, self.paced_step, clock=self.steady)
+                return
             self.advance()
         self.publish_step()
+        speed = self.cfg['speed']
+        self.next_step_wall = time.monotonic() + (self.dt / speed if speed > 0.0 else 0.0)
         self.timeout_timer.reset()
+
+    def paced_step(self) -> None:
+        """The step an early answer waited for (lock-step with ``speed`` > 0)."""
+        self.destroy_timer(self.pace_timer)
+        self.pace_timer = None
+        self.lockstep_step()
 
     def advance(self) -> None:
         """Integrate one period with the filtered command (zero after cmd_timeout).
