@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
+from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.tools.bag_io import Run, latencies_ms
 from ibvs_ilqg_ros.tools.orchestration import DEMO_NODES, node_params, parse_sets, ros_args
 from ibvs_ilqg_ros.tools.run_summary import Goal, GoalWatch
 
@@ -120,3 +124,20 @@ def test_goal_held_names_the_same_step_whatever_follows():
     assert first_held(short, goal) == first_held(long, goal) == 9 + 7  # 7 steps >= 1.0 s
     assert short.column('ex_px')[-1] != long.column('ex_px')[-1]
     assert first_held(run(12, 0.0), goal) is None
+
+
+def test_latency_pairs_each_image_with_a_command_received_after_it():
+    """Across processes the previous step's command can reach the recorder after this step's
+    image and nearer to this step's error than its own answer: it is not the answer."""
+    n = 1 + len(conventions.ERROR_FIELDS)
+    run = Run(Path('.'), 'mcap', {}, {})
+    run.error = np.zeros((2, n))
+    run.error[:, 0] = [1.010, 1.153]  # reception of the two steps' errors
+    run.error[:, 1 + conventions.ERROR_FIELDS.index('stamp_s')] = [1.0, 1.15]  # their images
+    run.image = np.array([[1.002, 1.0], [1.145, 1.15]])  # reception, stamp
+    # a command at 1.140, before image 1 and nearer to error 1 than step 1's answer (1.170)
+    run.cmd = np.array([[1.012, 0.1, 0.0], [1.140, 0.1, 0.0], [1.170, 0.2, 0.0]])
+    lat = latencies_ms(run)
+    assert lat == pytest.approx([10.0, 25.0])  # not the 1.140 command, received before image 1
+    run.cmd = run.cmd[:2]  # step 1 never answered: no sample for it
+    assert latencies_ms(run) == pytest.approx([10.0])

@@ -18,8 +18,11 @@ SPEC = NodeSpec('fake_node', 'ibvs_ilqg_ros', 'none.yaml')
 
 
 def _program(ignore: str) -> list[str]:
+    # SIGINT's default first: a shell's background job (`cmd &`) starts its children with
+    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler
     code = (
         'import signal, sys, time\n'
+        'signal.signal(signal.SIGINT, signal.default_int_handler)\n'
         f'for s in {ignore!r}.split():\n'
         '    signal.signal(getattr(signal, s), signal.SIG_IGN)\n'
         'print("ready", flush=True)\n'

@@ -120,9 +120,8 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
     for s in (s_p, s_i):
         assert s['steps'] >= 10  # 1.5 s at T = 0.15 s
         assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
-        # a step's latency pairs its image with the cmd_vel the recorder received nearest to its
-        # ibvs/error (bag_io.latencies_ms); across processes that can be the previous step's
-        # command (received before the image), and the step has no sample: 9 of 11 once in CI
+        # a step's latency pairs its image with the cmd_vel received after it nearest to its
+        # ibvs/error (bag_io.latencies_ms): one sample per answered step
         assert s['latency_ms']['samples'] >= s['steps'] - 2 and s['latency_ms']['median'] > 0
         assert max(s['max_abs_cmd']) <= 1.0
     # Lock-step: the same error at every step, to the last bit. Only the start may differ:

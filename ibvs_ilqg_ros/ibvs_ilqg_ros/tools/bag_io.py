@@ -167,9 +167,11 @@ def latencies_ms(run: Run) -> np.ndarray:
     """Image-to-command latency (ms) of every control step the bag shows.
 
     A step is an ``ibvs/error`` message: its ``stamp_s`` names the image (same header stamp)
-    whose feature it answers, and the ``cmd_vel`` received nearest to it (not before the image)
-    is the command it sent. Both ends are reception times at the recorder, on one clock, so
-    the transport to the recorder counts once on each end and mostly cancels.
+    whose feature it answers, and of the ``cmd_vel`` received after that image, the one received
+    nearest to it is the command it sent (the previous step's command can reach the recorder
+    between the two, when both come from other processes). Both ends are reception times at the
+    recorder, on one clock, so the transport to the recorder counts once on each end and mostly
+    cancels.
     """
     if not len(run.error) or not len(run.image) or not len(run.cmd):
         return np.zeros(0)
@@ -180,7 +182,9 @@ def latencies_ms(run: Run) -> np.ndarray:
         t_img = img_recv.get(round(stamp, 6))
         if t_img is None:
             continue
-        i = int(np.argmin(np.abs(cmd_t - recv)))
-        if cmd_t[i] >= t_img:
-            out.append(1e3 * (cmd_t[i] - t_img))
+        after = cmd_t >= t_img  # a command received before its image cannot answer it
+        if not np.any(after):
+            continue
+        i = int(np.argmin(np.where(after, np.abs(cmd_t - recv), np.inf)))
+        out.append(1e3 * (cmd_t[i] - t_img))
     return np.asarray(out)
