@@ -202,9 +202,10 @@ def test_robust_plans_satisfy_the_pixel_bounds_exactly_at_a_kkt_point(start) -> 
 def test_the_same_measurement_gives_the_same_command_whatever_was_solved_before(start) -> None:
     """A warm re-solve of a converged plan returns the same first input (1e-6), and so does a
     fresh controller and one that solved other states before."""
-    # margin 10 px: with the deployed 25 px the first start ends in the flat valley of the
-    # terminal cost (feasible, not converged within al_iterations), where a re-solve may move
-    cfg = ROBUST.replace(margin=10.0)
+    # margin 10 px, fixed: with the deployed 25 px (or a margin growing with the sweep) the
+    # first start ends in the flat valley of the terminal cost (feasible, not converged within
+    # al_iterations), where a re-solve may move
+    cfg = ROBUST.replace(margin=10.0, margin_growth=0.0)
     fresh = MpcController(cfg).solve(start)
     assert fresh.converged and fresh.feasible
     ctl = MpcController(cfg)

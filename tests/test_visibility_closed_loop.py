@@ -46,6 +46,35 @@ def test_filter_without_noise_tracks_exactly_and_averages_noise():
         ff.FeatureFilter((0.0, 1.0, 1.0), 0.15, 1.0)
 
 
+def test_tracking_bound_keeps_a_biased_prediction_near_the_measurement():
+    """A prediction 5 % short each step leaves a gain-0.1 estimate about ten steps' bias behind;
+    with the bound it stays within it. Noise far inside the bound is still averaged."""
+    T, h = 0.15, 1.0
+    track = np.array([3.0 / 542.5, 3.0 / 542.5, math.radians(1.0)])
+    free = ff.FeatureFilter((0.1, 0.1, 0.1), T, h)
+    bound = ff.FeatureFilter((0.1, 0.1, 0.1), T, h, track=tuple(track))
+    s = np.array([-0.5, 0.3, 0.0])
+    u = np.array([0.0, 0.8])  # turning: the feature sweeps ~70 px per step
+    free.update(s, None)
+    bound.update(s, None)
+    for _ in range(8):
+        s = ff.predict_state(s, 1.05 * u, T, h)  # the plant turns 5 % faster than predicted
+        lagged = free.update(s, u)
+        held = bound.update(s, u)
+    assert np.all(np.abs(held - s) <= track + 1e-12)
+    assert abs(lagged[0] - s[0]) > 3.0 * track[0]  # without the bound the bias accumulates
+    rng = np.random.default_rng(3)
+    bound.reset()
+    s = np.array([0.0, 0.35, 0.5])
+    noise = 0.5 / 542.5  # 0.5 px
+    errs = [
+        bound.update(s + rng.normal(0.0, noise, 3) * [1, 1, 0], np.zeros(2)) - s for _ in range(400)
+    ]
+    assert np.std(np.array(errs[100:])[:, 0]) < 0.4 * noise
+    with pytest.raises(ValueError, match='track'):
+        ff.FeatureFilter((0.1, 0.1, 0.1), T, h, track=(-1.0, 1.0, 1.0))
+
+
 def test_proportional_ibvs_reaches_the_pixel_target_but_not_the_heading():
     ctl = ClassicIbvs()
     res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=30.0))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.common.conventions import normalized_to_pixel
+from ibvs_ilqg_ros.common.conventions import normalized_to_pixel, pixel_to_normalized
 from ibvs_ilqg_ros.core import visibility as vis
 
 PAPER = vis.ImageBounds()  # fx = fy = -542.5, 640 x 480, margin 10
@@ -144,3 +144,33 @@ def test_invalid_bounds_name_the_field():
         vis.ImageBounds(cx=float('nan'))
     with pytest.raises(ValueError, match='delta'):
         vis.barrier_penalty(np.zeros((1, 3)), 1.0, 0.0, PAPER)
+
+
+@pytest.mark.parametrize('bounds', [PAPER, OPENCV], ids=['negative_f', 'positive_f'])
+def test_growing_margin_is_margin_plus_growth_times_the_sweep(bounds):
+    """On a tightened row the feature keeps margin + g |p - p0| from the border (p0: the
+    current pixel), tighter than the fixed margin; p0 stays feasible; no growth, no change."""
+    g = 0.1
+    target = np.array([0.0, 0.2, 0.0])
+    origin = np.array([0.1, 0.25, 0.3])
+    p0 = vis.pixels(origin, bounds)
+    fixed = vis.pixel_constraints(bounds, target)
+    grown = vis.pixel_constraints(bounds, target, origin=origin, growth=g)
+    assert np.array_equal(vis.pixel_constraints(bounds, target, origin=origin).d, fixed.d)
+
+    def rows(cons, pixel):
+        x, y = pixel_to_normalized(pixel[0], pixel[1], bounds.K)
+        return cons.C @ (np.array([x, y, 0.0]) - target) - cons.d  # feasible: all <= 0
+
+    assert np.all(rows(grown, p0) <= 1e-9)
+    hi = np.array([bounds.width, bounds.height]) - bounds.margin
+    lo = np.array([bounds.margin, bounds.margin])
+    for axis in (0, 1):
+        for side, edge in ((1, hi), (0, lo)):
+            p = p0.copy()
+            p[axis] = (edge[axis] + g * p0[axis]) / (1.0 + g)  # on the tightened row
+            row = 2 * axis + side
+            assert rows(grown, p)[row] == pytest.approx(0.0, abs=1e-7)
+            sweep = abs(p[axis] - p0[axis])
+            assert abs(edge[axis] - p[axis]) == pytest.approx(g * sweep)
+            assert rows(fixed, p)[row] == pytest.approx(-g * sweep, abs=1e-7)

@@ -39,6 +39,8 @@ controller_node:
     warm_start: true           # start each solve from the previous plan shifted by one step
     margin: 25.0               # robust: px kept between the feature and the image border (the
                                # plan's Euler model, eq 9, errs by up to ~10 px per fast step)
+    margin_growth: 0.1         # robust: the margin grows by this share of the planned pixel
+                               # distance from the current feature (calibration error scales)
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
@@ -99,3 +101,6 @@ controller_node:
                                    # that WN = 2000 would turn into ~20 px of jitter; [1, 1, 1]
                                    # feeds the raw measurement (the paper's controller)
     filter_predict: true       # predict with the last cmd_vel along the exact arc (no lag)
+    filter_track_px: 5.0       # the estimate stays within 5 px of the measured feature: noise
+                               # is averaged, a prediction's bias (calibration) is not kept
+    filter_track_deg: 2.0      # and within 2 deg of the measured heading

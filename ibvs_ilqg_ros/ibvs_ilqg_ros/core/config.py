@@ -72,6 +72,9 @@ class ControllerConfig:
     # robust: px kept between the feature and the border; wider than ImageBounds' 10 px: the
     # plan's Euler model (eq 9) errs by up to ~10 px per fast step near the border
     margin: float = 25.0
+    # robust: the margin grows by this share of the plan's pixel distance from the current
+    # feature (visibility.tube_offsets): calibration error scales with the sweep
+    margin_growth: float = 0.1
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
@@ -275,6 +278,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'width', 0.0, math.inf, open_low=True)
     _check_float(cfg, 'height', 0.0, math.inf, open_low=True)
     _check_float(cfg, 'margin', 0.0, 0.5 * min(cfg.width, cfg.height), open_high=True)
+    _check_float(cfg, 'margin_growth', 0.0, 1.0)
     _check_float(cfg, 'y_min', 0.0, math.inf, open_low=True)
     _check_float(cfg, 'al_mu', 0.0, math.inf, open_low=True)
     _check_float(cfg, 'al_phi', 1.0, math.inf)

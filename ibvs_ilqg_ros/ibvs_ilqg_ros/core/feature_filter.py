@@ -36,13 +36,26 @@ class FeatureFilter:
     theta)``.
     """
 
-    def __init__(self, gain: tuple[float, float, float], T: float, h: float, predict: bool = True):
+    def __init__(
+        self,
+        gain: tuple[float, float, float],
+        T: float,
+        h: float,
+        predict: bool = True,
+        track: tuple[float, float, float] | None = None,
+    ):
         g = np.asarray(gain, dtype=float)
         if g.shape != (3,) or not np.all((g > 0.0) & (g <= 1.0)):
             raise ValueError(f'filter gain must be 3 numbers in (0, 1], got {gain!r}')
         if not (T > 0.0 and h > 0.0):
             raise ValueError(f'filter needs T > 0 and h > 0, got T = {T}, h = {h}')
+        t = np.full(3, np.inf) if track is None else np.asarray(track, dtype=float)
+        if t.shape != (3,) or not np.all(t >= 0.0):
+            raise ValueError(f'filter track must be 3 numbers >= 0 (inf: off), got {track!r}')
         self.gain, self.T, self.h, self.predict = g, float(T), float(h), bool(predict)
+        # the estimate stays within this of the measurement, per (x, y, theta): a prediction
+        # that errs by b per step (calibration, model) would leave it b / gain behind
+        self.track = np.where(t > 0.0, t, np.inf)
         self.estimate: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -64,7 +77,12 @@ class FeatureFilter:
         return self.fuse(z, prior)
 
     def fuse(self, z: np.ndarray, prior: np.ndarray | None) -> np.ndarray:
-        """``s <- prior + gain (z - prior)``; no (or no usable) prior starts from ``z``.
+        """``s <- prior + gain (z - prior)``, then within ``track`` of ``z``; no (or no usable)
+        prior starts from ``z``.
+
+        The averaging is for noise, which stays far inside ``track``; a residual beyond it is
+        the prediction's bias (a focal length 5 % off errs by 4 px on an 80 px step, which a
+        gain of 0.1 alone would let grow to 40 px), and the measurement wins.
 
         The caller moves the previous estimate to the measurement's time (``policy.py`` does,
         with the commands the base executed: delay and acceleration limits included).
@@ -75,5 +93,6 @@ class FeatureFilter:
         else:
             innovation = z - prior
             innovation[2] = wrap_angle(innovation[2])
-            self.estimate = prior + self.gain * innovation
+            residual = (1.0 - self.gain) * innovation  # z - (prior + gain innovation)
+            self.estimate = z - np.clip(residual, -self.track, self.track)
         return self.estimate.copy()

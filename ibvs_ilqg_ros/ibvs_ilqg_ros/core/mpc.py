@@ -187,6 +187,10 @@ class MpcController:
         self._apply_pending()
         c = self._config
         e0 = self.error(state)
+        if self._cons is not None and c.margin_growth > 0.0:
+            self._cons = pixel_constraints(
+                self._bounds, self._target, origin=e0 + self._target, growth=c.margin_growth
+            )
         solve_step = self._solve_box if c.constraints == 'box' else self._solve_dual
         self._step_info = {'budget_exhausted': False, 'second_guess': False}
         res, iterations = solve_step(e0)

@@ -85,6 +85,9 @@ class PolicySettings:
     filter_predict: bool = True
     goal: GoalTolerance | None = None  # None: never hold at the goal
     stop_at_goal: bool = True  # False: keep regulating inside the tolerance
+    # the estimate stays within this of the measurement (px in the image, deg; 0: no bound)
+    filter_track_px: float = 0.0
+    filter_track_deg: float = 0.0
 
 
 @dataclass
@@ -134,8 +137,10 @@ class ControlPolicy:
     # --- configuration ---
     def _configure(self, config: ControllerConfig, settings: PolicySettings) -> None:
         self.config, self.settings = config, settings
+        px, deg = settings.filter_track_px, settings.filter_track_deg
+        track = (px / abs(config.fx), px / abs(config.fy), math.radians(deg))
         self.filter = FeatureFilter(
-            settings.filter_gain, config.T, config.h, settings.filter_predict
+            settings.filter_gain, config.T, config.h, settings.filter_predict, track
         )
         self.goal = GoalLatch(settings.goal) if settings.goal is not None else None
         self.actuation = Actuation(config.actuation_delay, config.a_max, config.alpha_max)

@@ -183,10 +183,8 @@ class RateMpc:
         self._cost = RateCost(make_cost(c), self._model)
         self._target = np.asarray(c.target, dtype=float)
         self._bounds = c.image_bounds()
-        self._cons = LinearStateConstraints.stack(
-            pixel_constraints(self._bounds, self._target, n=5),
-            velocity_constraints(c.u_min, c.u_max),
-        )
+        self._velocity_rows = velocity_constraints(c.u_min, c.u_max)
+        self._cons = self._constraints(s=self._target)
         settings = make_constrained_settings(c)
         cap = settings.max_iterations or STEP_ITERATIONS
         settings = replace(settings, max_iterations=min(cap, STEP_ITERATIONS))
@@ -195,6 +193,15 @@ class RateMpc:
         rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
         self._du_max = np.where(rate > 0.0, np.minimum(rate, span), span)
         self.reset()
+
+    def _constraints(self, s: np.ndarray) -> LinearStateConstraints:
+        """Pixel and depth rows (margin growing from the pixel of state ``s``), then the
+        velocity rows."""
+        c = self._config
+        return LinearStateConstraints.stack(
+            pixel_constraints(self._bounds, self._target, 5, origin=s, growth=c.margin_growth),
+            self._velocity_rows,
+        )
 
     def reset(self) -> None:
         """Forget the warm start (planned changes, multipliers, regularisation)."""
@@ -220,6 +227,8 @@ class RateMpc:
         e[2] = wrap_angle(float(e[2]))
         up = np.zeros(2) if u_prev is None else np.clip(np.asarray(u_prev, float), c.u_min, c.u_max)
         z0 = np.concatenate((e, up))
+        if c.margin_growth > 0.0:
+            self._cons = self._constraints(s)
         res = self._solve(z0)
         it = res.iterations
         if not res.success:

@@ -117,19 +117,51 @@ def jacobian(bounds: ImageBounds) -> np.ndarray:
     )
 
 
+def tube_offsets(bounds: ImageBounds, origin: ArrayLike, growth: float) -> np.ndarray:
+    """How far (px) each pixel row tightens so the margin grows with the predicted sweep.
+
+    A plan's pixel error is about proportional to how far it moves the feature: a focal length
+    5 % off predicts a 200 px sweep 10 px short, a camera height 10 % off errs on the
+    translational part alike. Asking ``margin + growth |p - p0|`` between the feature and the
+    border, with ``p0`` the pixel of ``origin`` (the current state), keeps that error inside
+    the image. On the side the feature moves towards, the row stays linear:
+    ``p <= (hi + growth p0) / (1 + growth)`` (and alike for the low side); the other side's
+    row cannot bind beyond ``p0``. Returns the offsets ``(5,)`` to add to ``c(X)`` (>= 0 where
+    ``p0`` lies inside the margin; the depth row is untouched).
+    """
+    g = float(growth)
+    if g <= 0.0:
+        return np.zeros(N_CONSTRAINTS)
+    p0 = pixels(np.asarray(origin, dtype=float)[:3], bounds)
+    m = bounds.margin
+    lo = np.array([m, m])
+    hi = np.array([bounds.width - m, bounds.height - m])
+    lo_t = (lo + g * p0) / (1.0 + g)
+    hi_t = (hi + g * p0) / (1.0 + g)
+    return np.array([lo_t[0] - lo[0], hi[0] - hi_t[0], lo_t[1] - lo[1], hi[1] - hi_t[1], 0.0])
+
+
 def pixel_constraints(
-    bounds: ImageBounds, target: ArrayLike, n: int = 3, first: int = 1
+    bounds: ImageBounds,
+    target: ArrayLike,
+    n: int = 3,
+    first: int = 1,
+    origin: ArrayLike | None = None,
+    growth: float = 0.0,
 ) -> LinearStateConstraints:
     """The pixel and depth bounds as rows ``C e <= d`` on the error ``e = X - X*`` (px).
 
     ``n > 3``: a model whose state starts with ``(x, y, theta)`` and carries more rows (the last
-    applied input, ...); those columns of ``C`` are zero.
+    applied input, ...); those columns of ``C`` are zero. ``origin`` (a state) and ``growth``:
+    the margin grows with the distance from the origin's pixel (:func:`tube_offsets`).
     """
     if n < 3:
         raise ValueError(f'pixel_constraints: the state must start with (x, y, theta), n = {n}')
     C3 = jacobian(bounds)
     tgt = np.asarray(target, dtype=float)
     c0 = constraints(np.zeros(3), bounds)  # c(X) = C X + c0
+    if origin is not None:
+        c0 = c0 + tube_offsets(bounds, origin, growth)
     C = np.zeros((N_CONSTRAINTS, n))
     C[:, :3] = C3
     return LinearStateConstraints(C, -(c0 + C3 @ tgt), first)

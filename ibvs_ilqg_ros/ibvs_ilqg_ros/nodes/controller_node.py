@@ -135,6 +135,13 @@ CORE_PARAMS = [
     Param('second_order', 'iLQG with the second derivatives of the model'),
     Param('warm_start', 'start from the previous plan shifted by one step'),
     Param('margin', 'robust: px kept between the feature and the image border', 0.0, 1e4),
+    Param(
+        'margin_growth',
+        'robust: the margin grows by this share of the planned pixel distance from the '
+        'current feature (model and calibration error scale with the sweep)',
+        0.0,
+        1.0,
+    ),
     Param('y_min', 'robust: smallest normalised y of a predicted state', 1e-9, 100.0),
     Param('al_mu', 'robust: augmented-Lagrangian penalty at the first outer iteration', 1e-12, BIG),
     Param('al_phi', 'robust: penalty growth per outer iteration, >= 1', 1.0, BIG),
@@ -235,6 +242,20 @@ NODE_PARAMS = [
     ),
     Param('filter_predict', 'feature filter predicts with the last cmd_vel along the exact arc'),
     Param(
+        'filter_track_px',
+        'feature filter: the estimate stays within this many px of the measured feature '
+        '(0: no bound)',
+        0.0,
+        1e4,
+    ),
+    Param(
+        'filter_track_deg',
+        'feature filter: the estimate stays within this many deg of the measured heading '
+        '(0: no bound)',
+        0.0,
+        360.0,
+    ),
+    Param(
         'v_limit',
         "the base's hardware limit |v| (m/s): u_min and u_max stay within it",
         1e-6,
@@ -331,6 +352,8 @@ def policy_settings(values: dict[str, Any]) -> PolicySettings:
     return PolicySettings(
         filter_gain=gain,  # type: ignore[arg-type]
         filter_predict=bool(values['filter_predict']),
+        filter_track_px=float(values['filter_track_px']),
+        filter_track_deg=float(values['filter_track_deg']),
         goal=goal_tolerance(values),
         stop_at_goal=bool(values['stop_at_goal']),
     )
