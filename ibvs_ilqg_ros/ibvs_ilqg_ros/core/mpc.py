@@ -70,6 +70,21 @@ class MpcResult:
     second_guess: bool = False  # the second guess ran at this step (robust mode)
 
 
+@dataclass
+class Overruns:
+    """Steps that took longer than the period T: since the start, and in a row."""
+
+    total: int = 0
+    in_a_row: int = 0
+
+    def count(self, elapsed_s: float, T: float) -> bool:
+        """Record one step's wall time; True when it overran."""
+        overrun = elapsed_s > T
+        self.total += int(overrun)
+        self.in_a_row = self.in_a_row + 1 if overrun else 0
+        return overrun
+
+
 def make_cost(config: ControllerConfig) -> Cost:
     """The configured performance index (docs/spec.md §3)."""
     if config.cost == 'quadratic':
@@ -155,7 +170,7 @@ class MpcController:
         self._bounds = c.image_bounds()
         self._cons = pixel_constraints(self._bounds, self._target) if c.mode == 'robust' else None
         self._csettings = make_constrained_settings(c)
-        self._overruns = self._overruns_in_a_row = 0
+        self._overruns = Overruns()
         self.reset()
 
     def _apply_pending(self) -> None:
@@ -163,10 +178,10 @@ class MpcController:
             return
         old_us, old_N = self._us, self._config.N
         old_lam, old_eta, old_cwarm = self._lam, self._eta, self._cwarm
-        overruns = self._overruns, self._overruns_in_a_row
+        overruns = self._overruns
         self._config, self._pending = self._pending, None
         self._build()
-        self._overruns, self._overruns_in_a_row = overruns
+        self._overruns = overruns
         if old_N == self._config.N and self._config.warm_start:
             self._us, self._lam, self._eta = old_us, old_lam, old_eta
             self._cwarm = old_cwarm
@@ -219,9 +234,7 @@ class MpcController:
         states = res.states + self._target
         vis_excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         elapsed = time.perf_counter() - t0
-        overrun = elapsed > c.T
-        self._overruns += int(overrun)
-        self._overruns_in_a_row = self._overruns_in_a_row + 1 if overrun else 0
+        overrun = self._overruns.count(elapsed, c.T)
         return MpcResult(
             u=u,
             u_unclamped=u_plan,
@@ -239,8 +252,8 @@ class MpcController:
             feasible=bool(vis_excess <= c.feasibility_tol_px),
             budget_exhausted=bool(self._step_info['budget_exhausted']),
             overrun=overrun,
-            overruns_in_a_row=self._overruns_in_a_row,
-            overruns=self._overruns,
+            overruns_in_a_row=self._overruns.in_a_row,
+            overruns=self._overruns.total,
             second_guess=bool(self._step_info['second_guess']),
         )
 

@@ -34,6 +34,7 @@ from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.mpc import (
     MpcResult,
+    Overruns,
     input_bound_excess,
     make_constrained_settings,
     make_cost,
@@ -167,7 +168,7 @@ class RateMpc:
     def __init__(self, config: ControllerConfig) -> None:
         self._config = config
         self._pending: ControllerConfig | None = None
-        self._overruns = self._overruns_in_a_row = 0
+        self._overruns = Overruns()
         self._build()
 
     @property
@@ -252,9 +253,7 @@ class RateMpc:
         states = res.states[:, :3] + self._target
         excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         elapsed = time.perf_counter() - t0
-        overrun = elapsed > c.T
-        self._overruns += int(overrun)
-        self._overruns_in_a_row = self._overruns_in_a_row + 1 if overrun else 0
+        overrun = self._overruns.count(elapsed, c.T)
         return MpcResult(
             u=u,
             u_unclamped=us[0].copy() if us.shape[0] else np.zeros(2),
@@ -273,8 +272,8 @@ class RateMpc:
             feasible=bool(res.feasible),
             budget_exhausted=bool(res.budget_exhausted),
             overrun=overrun,
-            overruns_in_a_row=self._overruns_in_a_row,
-            overruns=self._overruns,
+            overruns_in_a_row=self._overruns.in_a_row,
+            overruns=self._overruns.total,
         )
 
     def _braking(self, u_prev: np.ndarray) -> np.ndarray:
