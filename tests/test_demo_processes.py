@@ -46,9 +46,12 @@ def test_stop_escalates(monkeypatch, tmp_path, ignore, rc):
     monkeypatch.setattr(orchestration, 'node_command', lambda spec: _program(ignore))
     p = NodeProcess(SPEC, [], tmp_path, Console())
     wait_ready(p)
+    # a signal that is obeyed ends the program at once; the long grace only covers a loaded
+    # machine's scheduling (seen: over 2 s once), the short ones are waited out in full
+    grace = 10.0 if rc == -2 else 0.3
     t0 = time.monotonic()
-    assert p.wait_stopped(grace_s=0.3, term_s=0.3) == rc
-    assert time.monotonic() - t0 < 5
+    assert p.wait_stopped(grace_s=grace, term_s=0.3 if rc != -15 else 10.0) == rc
+    assert time.monotonic() - t0 < 15
     assert not p.crashed()  # asked to stop: not a crash
 
 
@@ -72,7 +75,7 @@ def test_paused_process_still_stops(monkeypatch, tmp_path):
     p = NodeProcess(SPEC, [], tmp_path, Console())
     wait_ready(p)  # its signal handlers are set: the SIGINT after SIGCONT is the one that stops it
     p.pause()
-    assert p.wait_stopped(grace_s=2.0, term_s=1.0) == -2  # SIGCONT before the SIGINT
+    assert p.wait_stopped(grace_s=10.0, term_s=1.0) == -2  # SIGCONT before the SIGINT
 
 
 def test_in_process_exception_names_its_node(rclpy_context, monkeypatch):
