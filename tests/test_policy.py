@@ -157,3 +157,22 @@ def test_a_plan_that_leaves_the_image_gives_way_to_the_previous_plan():
     out = pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.15)
     assert out.status == FALLBACK_PLAN and 'leaves the image' in out.failure
     np.testing.assert_allclose(out.u, [0.2, -0.05])  # input 1 of the first plan
+
+
+def test_heading_weight_fades_with_depth_beyond_heading_fade_times_the_target_depth():
+    """Full weight within heading_fade x the target depth, (k Z* / Z)^2 beyond; 0 turns it
+    off; the MPC's W1 carries the faded heading weight."""
+    cfg = ControllerConfig.for_mode('robust').replace(heading_fade=2.0)
+    policy = ControlPolicy(cfg)
+    y_t = cfg.target[1]  # depth Z* = h / y*
+    assert policy.heading_weight(np.array([0.0, y_t, 0.0])) == 1.0
+    assert policy.heading_weight(np.array([0.0, y_t / 2.0, 0.0])) == 1.0  # Z = 2 Z*
+    assert policy.heading_weight(np.array([0.0, y_t / 4.0, 0.0])) == pytest.approx(0.25)
+    assert policy.heading_weight(np.array([0.0, y_t / 20.0, 0.0])) == pytest.approx(0.01)
+    off = ControlPolicy(cfg.replace(heading_fade=0.0))
+    assert off.heading_weight(np.array([0.0, y_t / 10.0, 0.0])) == 1.0
+    # a far measurement: the plan solves with the faded weight, the base config keeps its own
+    far = np.array([0.0, y_t / 4.0, cfg.target[2]])
+    policy.step(far, 0.0, 0.0)
+    assert policy.controller.config.W1[2] == pytest.approx(0.25 * cfg.W1[2])
+    assert policy.config.W1 == cfg.W1

@@ -61,6 +61,8 @@ controller_node:
     depth_ratio: 1.5           # the approach's start depth + depth_slack and x depth_ratio; half
                                # that allowance again: diverged, the robot stops (ERROR)
     max_depth: 0.0             # m: absolute cap on the plan's feature depth (0 = none)
+    heading_fade: 2.0          # robust: beyond 2 x the target depth the heading weight fades as
+                               # (2 Z* / Z)^2: far away, approach first, turn when close
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0

@@ -97,6 +97,9 @@ class ControllerConfig:
     depth_ratio: float = 1.5  # approach's start depth plus depth_slack and times depth_ratio
     # (a tighter y_min); half that allowance again stops the robot (diverged, policy.py)
     max_depth: float = 0.0  # m: absolute cap on the plan's depth (0: none but depth_slack)
+    # robust: the heading weight fades beyond heading_fade times the target's depth (policy.py;
+    # 0: off)
+    heading_fade: float = 2.0
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, N_MAX)
@@ -299,6 +302,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'depth_slack', 0.0, math.inf)
     _check_float(cfg, 'depth_ratio', 0.0, math.inf)
     _check_float(cfg, 'max_depth', 0.0, math.inf)
+    _check_float(cfg, 'heading_fade', 0.0, 100.0)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(
             'constraints',

@@ -264,7 +264,7 @@ class ControlPolicy:
             step = PolicyStep(np.zeros(2), AT_GOAL, stamp, plan_start=None, at_goal=True, **report)
             return self._finish(step, now)
         start, applied = self._plan_start(est, stamp, now)
-        self._bound_depth()
+        self._shape_plan(start)
         t0 = time.perf_counter()
         result, failure = None, None
         try:
@@ -329,15 +329,31 @@ class ControlPolicy:
         moved[2] = est[2] + wrap_angle(float(moved[2]) - float(est[2]))
         return moved, applied
 
-    def _bound_depth(self) -> None:
-        """The plan's depth bound as the MPC's y_min (a linear state constraint y >= h / Z)."""
+    def heading_weight(self, state: np.ndarray) -> float:
+        """The share of the heading weight in effect at ``state`` (robust mode): 1 within
+        ``heading_fade`` times the target's depth, ``(heading_fade Z* / Z)^2`` beyond (0: always 1;
+        paper mode: always 1).
+
+        Turning the heading by ``d`` while the feature stays in view means driving about
+        ``Z d`` around it: far away the heading is cheapest fixed later, close. A full weight
+        there makes a far start reverse and turn on the spot of its horizon (a stall)."""
+        fade = self.config.heading_fade
+        if fade <= 0.0 or self.config.mode != 'robust' or not state[1] > 0.0:
+            return 1.0
+        ratio = fade * float(state[1]) / self._target[1]  # fade Z* / Z, with Z = h / y
+        return round(min(1.0, ratio * ratio), 2) or 0.01
+
+    def _shape_plan(self, start: np.ndarray) -> None:
+        """The plan's depth bound as the MPC's y_min (a linear state constraint y >= h / Z),
+        and its heading weight (:meth:`heading_weight`)."""
         if not self._own_mpc:
             return
         c, bound = self.config, self.depth_bound()
         y_min = max(c.y_min, c.h / bound) if math.isfinite(bound) else c.y_min
+        W1 = (c.W1[0], c.W1[1], c.W1[2] * self.heading_weight(start))
         current = self.controller.config
-        if abs(current.y_min - y_min) > 1e-12:
-            self.controller.set_config(current.replace(y_min=y_min))
+        if abs(current.y_min - y_min) > 1e-12 or tuple(current.W1) != W1:
+            self.controller.set_config(current.replace(y_min=y_min, W1=W1))
 
     def _reachable(self, u: np.ndarray, applied: np.ndarray) -> np.ndarray:
         """``u`` limited to what the base reaches in one period from ``applied``."""

@@ -197,6 +197,13 @@ CORE_PARAMS = [
     ),
     Param('depth_ratio', 'see depth_slack (both 0: no depth bound)', 0.0, BIG),
     Param('max_depth', "absolute cap on the plan's feature depth (m), 0 = none", 0.0, BIG),
+    Param(
+        'heading_fade',
+        'robust: beyond this many times the target depth the heading weight fades as '
+        '(k Z* / Z)^2 (0 = full weight everywhere)',
+        0.0,
+        100.0,
+    ),
 ]
 # this many control steps in a row longer than the period T make /diagnostics an ERROR
 OVERRUNS_ERROR = 3
