@@ -28,9 +28,9 @@ NEVER_RAN = 'the loop never ran'
 def _run(rclpy_context, tmp_path, name: str) -> list:
     """Run a case; a loop that never started (the case's precondition) is started once more.
 
-    The lock-step loop of processes sometimes does not start when it follows another case on a
-    loaded machine (docs/reliability.md): such a run exercises no fault, so it is repeated once;
-    a second start failure fails the test.
+    Such a run exercises no fault. The cases start the sim only once the probe listens
+    (docs/reliability.md: an unpaced lock-step run can end before a late observer matches), so
+    this should not happen; if it does, a second start failure fails the test with the reason.
     """
     for attempt in range(2):
         rows = fi.CASES[name](rclpy_context, tmp_path / f'attempt{attempt}')
