@@ -28,6 +28,7 @@ from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 from ibvs_ilqg_ros.tools.bench_report import (
     finite_or_null,
+    log,
     machine_info,
     section_head,
     stats,
@@ -37,15 +38,6 @@ from ibvs_ilqg_ros.tools.start_states import random_starts
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / 'docs' / 'benchmarks.md'
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
-def random_states(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """The evaluation's starts (``tools.start_states.random_starts``) as an ``(n, 3)`` array."""
-    return random_starts(n, seed, bounds).reshape(-1, 3)
 
 
 def closed_loop_controllers(include_robust: bool) -> dict[str, Callable[[], object]]:
@@ -69,7 +61,7 @@ def run_closed_loop(args: argparse.Namespace) -> dict:
     machine = machine_info(ROOT)
     bounds = ImageBounds()
     include_robust = not args.no_robust
-    starts = np.vstack((np.array([cl.PAPER_START]), random_states(args.starts, args.seed, bounds)))
+    starts = np.vstack((np.array([cl.PAPER_START]), random_starts(args.starts, args.seed, bounds)))
     loop = cl.LoopConfig(
         time_limit_s=args.time_limit, success_px=args.success_px, success_deg=args.success_deg
     )

@@ -37,6 +37,7 @@ from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess
 from ibvs_ilqg_ros.tools.bench_report import (
     finite_or_null,
+    log,
     machine_info,
     section_head,
     stats,
@@ -50,10 +51,6 @@ DOC = ROOT / 'docs' / 'benchmarks.md'
 LOCAL_GAP_TOL = 1e-4  # our threshold on the relative improvement IPOPT finds
 HORIZONS = (5, 10, 20, 30, 50)
 PAPER_ITERATIONS = 10  # the paper's iLQG iterations per control step, L1 L2
-
-
-def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 # --- modes ---------------------------------------------------------------------------------
@@ -97,11 +94,6 @@ def problems(include_robust: bool) -> list[dict]:
 
 
 # --- states --------------------------------------------------------------------------------
-
-
-def random_states(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """The seeded random starts (``tools.start_states.random_starts``) as an ``(n, 3)`` array."""
-    return random_starts(n, seed, bounds).reshape(-1, 3)
 
 
 def trajectory_states(time_limit_s: float, config: ControllerConfig) -> np.ndarray:
@@ -322,7 +314,7 @@ def run_solver_bench(args: argparse.Namespace) -> dict:
     include_robust = not args.no_robust
     if not include_robust:
         log('[bench] robust mode not available in the core (or --no-robust): skipped')
-    rand = random_states(args.random_states, args.seed, bounds)
+    rand = random_starts(args.random_states, args.seed, bounds)
     out: dict = {
         'machine': machine,
         'horizons': list(args.horizons),

@@ -14,7 +14,8 @@ from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view
 
 
 def random_starts(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
-    """``n`` starts: x in [-0.5, 0.5], y in [0.08, 0.4], theta in [-pi/3, pi/3], in view."""
+    """``n`` starts ``(n, 3)`` (``n = 0`` too): x in [-0.5, 0.5], y in [0.08, 0.4], theta in
+    [-pi/3, pi/3], in view."""
     rng = np.random.default_rng(seed)
     out: list[np.ndarray] = []
     while len(out) < n:
@@ -23,4 +24,4 @@ def random_starts(n: int, seed: int, bounds: ImageBounds) -> np.ndarray:
         )
         if in_view(s, bounds, bounds.margin):
             out.append(s)
-    return np.array(out)
+    return np.array(out).reshape(-1, 3)
