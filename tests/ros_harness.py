@@ -11,13 +11,29 @@ from __future__ import annotations
 import queue
 import re
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_script(name: str, *args: str, timeout: float) -> subprocess.CompletedProcess[str]:
+    """``scripts/<name>`` run to its end by this interpreter from the repository root, its
+    output captured (the environment, ROS domain included, is the test's)."""
+    return subprocess.run(
+        [sys.executable, str(REPO / 'scripts' / name), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
 
 
 def spin_until(

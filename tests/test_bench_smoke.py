@@ -7,39 +7,30 @@ the reference is at least as good as what it is compared with.
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from ros_harness import run_script
 
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.slow
 def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
     pytest.importorskip('casadi', reason='bench_solver.py compares with IPOPT via CasADi (extra)')
     out, md = tmp_path / 'bench.json', tmp_path / 'bench.md'
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / 'scripts' / 'bench_solver.py'),
-            '--quick',
-            '--no-robust',
-            '--per-state',
-            '--json',
-            str(out),
-            '--markdown',
-            str(md),
-        ],
-        capture_output=True,
-        text=True,
+    proc = run_script(
+        'bench_solver.py',
+        '--quick',
+        '--no-robust',
+        '--per-state',
+        '--json',
+        str(out),
+        '--markdown',
+        str(md),
         timeout=120,
-        cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(out.read_text())
@@ -81,21 +72,15 @@ def test_bench_solver_quick_json_schema_and_polish(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_bench_closed_loop_quick_json(tmp_path: Path) -> None:
     out = tmp_path / 'cl.json'
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / 'scripts' / 'bench_closed_loop.py'),
-            '--quick',
-            '--no-robust',
-            '--json',
-            str(out),
-            '--markdown',
-            '-',
-        ],
-        capture_output=True,
-        text=True,
+    proc = run_script(
+        'bench_closed_loop.py',
+        '--quick',
+        '--no-robust',
+        '--json',
+        str(out),
+        '--markdown',
+        '-',
         timeout=300,
-        cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     res = json.loads(out.read_text())

@@ -5,36 +5,27 @@ Checks the figures' shape and consistency, never their speed (no timing assertio
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from ros_harness import run_script
 
 pytestmark = pytest.mark.slow  # a process: the latency benchmark
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_bench_controller_latency_quick_run(tmp_path: Path) -> None:
     out = tmp_path / 'lat.json'
-    proc = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / 'scripts' / 'bench_controller_latency.py'),
-            '--steps',
-            '8',
-            '--warmup',
-            '2',
-            '--json',
-            str(out),
-            '--plot',
-            '',
-        ],
-        capture_output=True,
-        text=True,
+    proc = run_script(
+        'bench_controller_latency.py',
+        '--steps',
+        '8',
+        '--warmup',
+        '2',
+        '--json',
+        str(out),
+        '--plot',
+        '',
         timeout=120,
-        cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert 'median' in proc.stdout and 'p99' in proc.stdout
