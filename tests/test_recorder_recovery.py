@@ -16,8 +16,7 @@ import sys
 import pytest
 import yaml
 from conftest import REPO
-from rclpy.executors import SingleThreadedExecutor
-from ros_harness import spin_until
+from ros_harness import Rig, spin_until
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from std_msgs.msg import Float64MultiArray, String
@@ -62,11 +61,12 @@ def mcap_topics(bag) -> dict[str, int]:
 def test_flushed_messages_survive_and_recover(rclpy_context, tmp_path, storage):
     import rclpy
 
-    pub_node = rclpy.create_node('rec_publisher', context=rclpy_context)
-    rec_node = rclpy.create_node('rec_recorder', context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(pub_node)
-    executor.add_node(rec_node)
+    rig = Rig(
+        rclpy_context,
+        rclpy.create_node('rec_publisher', context=rclpy_context),
+        rclpy.create_node('rec_recorder', context=rclpy_context),
+    )
+    (pub_node, rec_node), executor = rig.nodes, rig.executor
     seq = pub_node.create_publisher(Float64MultiArray, '/rec/seq', 100)
     text = pub_node.create_publisher(String, '/rec/text', 100)
     bag, snapshot = tmp_path / 'bag', tmp_path / 'snapshot'
@@ -92,9 +92,7 @@ def test_flushed_messages_survive_and_recover(rclpy_context, tmp_path, storage):
         shutil.copytree(bag, snapshot)  # the folder as a kill at this moment leaves it
         rec.close()
     finally:
-        executor.shutdown()
-        pub_node.destroy_node()
-        rec_node.destroy_node()
+        rig.close()  # every node destroyed, the executor shut down
 
     assert not (snapshot / 'metadata.yaml').exists()
     assert not is_complete(snapshot)
@@ -141,11 +139,12 @@ def test_a_torn_last_record_loses_only_that_chunk(rclpy_context, tmp_path):
     """A kill in the middle of writing a chunk: the chunks before it are recovered."""
     import rclpy
 
-    pub_node = rclpy.create_node('torn_publisher', context=rclpy_context)
-    rec_node = rclpy.create_node('torn_recorder', context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(pub_node)
-    executor.add_node(rec_node)
+    rig = Rig(
+        rclpy_context,
+        rclpy.create_node('torn_publisher', context=rclpy_context),
+        rclpy.create_node('torn_recorder', context=rclpy_context),
+    )
+    (pub_node, rec_node), executor = rig.nodes, rig.executor
     pub = pub_node.create_publisher(Float64MultiArray, '/torn/seq', 100)
     bag = tmp_path / 'bag'
     try:
@@ -161,9 +160,7 @@ def test_a_torn_last_record_loses_only_that_chunk(rclpy_context, tmp_path):
         shutil.copytree(bag, tmp_path / 'torn')
         rec.close()
     finally:
-        executor.shutdown()
-        pub_node.destroy_node()
-        rec_node.destroy_node()
+        rig.close()  # every node destroyed, the executor shut down
     (file,) = (tmp_path / 'torn').glob('*.mcap')
     data = file.read_bytes()
     # cut inside the second chunk (N records of ~70 bytes, then ~500 bytes of its index)

@@ -9,10 +9,9 @@ from __future__ import annotations
 import pytest
 import yaml
 from geometry_msgs.msg import PointStamped, Twist
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from ros_harness import spin_until
+from ros_harness import Rig, spin_until
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 from sensor_msgs.msg import Image
@@ -53,11 +52,12 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
     import rclpy
 
     msgs = _messages()
-    pub_node = rclpy.create_node('rt_publisher', context=rclpy_context)
-    rec_node = rclpy.create_node('rt_recorder', context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(pub_node)
-    executor.add_node(rec_node)
+    rig = Rig(
+        rclpy_context,
+        rclpy.create_node('rt_publisher', context=rclpy_context),
+        rclpy.create_node('rt_recorder', context=rclpy_context),
+    )
+    (pub_node, rec_node), executor = rig.nodes, rig.executor
     best_effort = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
     pubs = {
         '/rt/point': pub_node.create_publisher(PointStamped, '/rt/point', 50),
@@ -81,9 +81,7 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
         rec.close()
         rec.close()  # idempotent
     finally:
-        executor.shutdown()
-        pub_node.destroy_node()
-        rec_node.destroy_node()
+        rig.close()  # every node destroyed, the executor shut down
 
     expected_types = {
         '/rt/point': 'geometry_msgs/msg/PointStamped',
@@ -141,11 +139,12 @@ def test_roundtrip_counts_types_payloads(rclpy_context, tmp_path, storage):
 def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
     import rclpy
 
-    pub_node = rclpy.create_node('disc_publisher', context=rclpy_context)
-    rec_node = rclpy.create_node('disc_recorder', context=rclpy_context)
-    executor = SingleThreadedExecutor(context=rclpy_context)
-    executor.add_node(pub_node)
-    executor.add_node(rec_node)
+    rig = Rig(
+        rclpy_context,
+        rclpy.create_node('disc_publisher', context=rclpy_context),
+        rclpy.create_node('disc_recorder', context=rclpy_context),
+    )
+    (pub_node, rec_node), executor = rig.nodes, rig.executor
     try:
         rec = BagRecorder(
             rec_node,
@@ -175,9 +174,7 @@ def test_discovers_all_topics_and_skips_excluded(rclpy_context, tmp_path):
         assert _spin_until(executor, lambda: rec.counts['/disc/lossy'] == 1)
         rec.close()
     finally:
-        executor.shutdown()
-        pub_node.destroy_node()
-        rec_node.destroy_node()
+        rig.close()  # every node destroyed, the executor shut down
     with Reader(tmp_path / 'bag') as reader:
         assert '/disc/a' in reader.topics and '/disc/b' not in reader.topics
         (conn,) = [c for c in reader.connections if c.topic == '/disc/early']
