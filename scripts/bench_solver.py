@@ -34,7 +34,7 @@ import numpy as np
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
-from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_bound_excess
+from ibvs_ilqg_ros.core.visibility import ImageBounds
 from ibvs_ilqg_ros.tools.bench_report import (
     finite_or_null,
     log,
@@ -201,10 +201,9 @@ def bench_problem(
 
 
 def _pix(ref: IpoptReference, cfg: ControllerConfig, s: np.ndarray, errors: np.ndarray) -> float:
-    """Largest pixel-bound excess (px) of a plan's states 1..N; nan without pixel bounds."""
-    if ref.image_bounds is None:
-        return math.nan
-    return pixel_bound_excess(np.asarray(errors)[1:] + np.asarray(cfg.target), ref.image_bounds)
+    """Largest pixel-bound excess (px) of a plan's states 1..N over the rows of the solve at
+    ``s`` (the controller's grown margin included); nan without pixel bounds."""
+    return ref.pixel_excess(s, errors)
 
 
 def _append(

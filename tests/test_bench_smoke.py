@@ -105,3 +105,23 @@ def test_ipopt_reference_scores_plans_with_our_cost_and_keeps_pixel_bounds() -> 
     assert vis.success, vis.status
     assert pixel_bound_excess(vis.errors[1:] + np.asarray(cfg.target), bounds) <= 1e-6
     assert np.all(np.abs(vis.inputs) <= 1.0) and vis.input_bound_excess <= 1e-6
+
+
+def test_ipopt_reference_grows_the_margin_as_the_controller_does() -> None:
+    """With ``margin_growth`` the reference's pixel box shrinks from the state's pixel as the
+    controller's rows do (``visibility.tube_offsets``), and IPOPT's plan keeps the grown one."""
+    pytest.importorskip('casadi', reason='the IPOPT reference needs CasADi (benchmark extra)')
+    from ibvs_ilqg_ros.tools.ipopt_reference import IpoptReference
+
+    start = np.array([0.5, 0.1, 0.0])
+    fixed = ControllerConfig.for_mode('robust', N=10, margin_growth=0.0)
+    grown = fixed.replace(margin_growth=0.1)
+    lo0, hi0 = IpoptReference(fixed, fixed.image_bounds()).bounds_at(start)
+    ref = IpoptReference(grown, grown.image_bounds())
+    lo1, hi1 = ref.bounds_at(start)
+    assert np.all(lo1 >= lo0) and np.all(hi1 <= hi0)
+    assert np.any(lo1 > lo0 + 1e-6) or np.any(hi1 < hi0 - 1e-6)
+    sol = ref.solve(start)
+    assert sol.success, sol.status
+    assert ref.pixel_excess(start, sol.errors) <= 1e-6
+    assert ref.feasible(start, sol.inputs)

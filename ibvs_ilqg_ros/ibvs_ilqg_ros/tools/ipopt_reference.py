@@ -5,8 +5,10 @@ shooting: decision variables ``e_0..e_N`` and ``u_0..u_{N-1}``, ``e_0`` fixed to
 error, the Euler model eq (9) ``e_{k+1} = e_k + T Lcob(e_k + X*) u_k`` (depth ``zc = h / y``)
 as equality constraints, the input box of eq (11) and, optionally, the pixel bounds of
 ``visibility.py`` (``margin <= px <= width - margin``, ``margin <= py <= height - margin``, ``y >=
-y_min``, through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``. Cost: docs/spec.md §3
-exactly, the stage sum over ``k = 0..N-1`` plus the terminal term.
+y_min``, through the intrinsics of :class:`ImageBounds`) on ``e_1..e_N``, tightened at each
+state by the controller's growing margin (``margin_growth``, ``visibility.tube_offsets``) so
+both solve the same rows. Cost: docs/spec.md §3 exactly, the stage sum over ``k = 0..N-1`` plus
+the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
 eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of ``mpc.make_cost``), and
@@ -29,7 +31,7 @@ from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.cost import trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.mpc import input_bound_excess, make_cost
-from ibvs_ilqg_ros.core.visibility import ImageBounds
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels, tube_offsets
 
 # Receding-horizon warm start: primal and dual values of the previous solution shifted by one
 # step, with IPOPT told to start near them (small barrier parameter and bound push).
@@ -170,20 +172,57 @@ class IpoptReference:
         lbu = np.tile(np.asarray(cfg.u_min), N)
         ubu = np.tile(np.asarray(cfg.u_max), N)
         lbx[self._nE :], ubx[self._nE :] = lbu, ubu
-        if self.image_bounds is not None:
-            (xl, xu), (yl, yu) = self._pixel_box(self.image_bounds)
-            for k in range(1, N + 1):  # e_0 is the measurement, not a decision
-                lbx[3 * k], ubx[3 * k] = xl - xs, xu - xs
-                lbx[3 * k + 1], ubx[3 * k + 1] = yl - ys, yu - ys
         self._lbx, self._ubx = lbx, ubx
         self._ng = 3 * (N + 1)
 
+    def bounds_at(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bounds of the decision vector for a solve at paper ``state``: the
+        input box and, with image bounds, the pixel box of ``e_1..e_N`` with the margin grown
+        from the state's pixel as the controller grows it (``visibility.tube_offsets``)."""
+        lbx, ubx = self._lbx.copy(), self._ubx.copy()
+        if self.image_bounds is None:
+            return lbx, ubx
+        xs, ys, _ = self.config.target
+        (xl, xu), (yl, yu) = self._pixel_box(
+            self.image_bounds, tube_offsets(self.image_bounds, state, self.config.margin_growth)
+        )
+        for k in range(1, self.N + 1):  # e_0 is the measurement, not a decision
+            lbx[3 * k], ubx[3 * k] = xl - xs, xu - xs
+            lbx[3 * k + 1], ubx[3 * k + 1] = yl - ys, yu - ys
+        return lbx, ubx
+
     @staticmethod
-    def _pixel_box(b: ImageBounds) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Normalised ``(x, y)`` intervals of the pixel bounds (eq 1, either focal sign)."""
-        xa, xb = (b.margin - b.cx) / b.fx, (b.width - b.margin - b.cx) / b.fx
-        ya, yb = (b.margin - b.cy) / b.fy, (b.height - b.margin - b.cy) / b.fy
+    def _pixel_box(
+        b: ImageBounds, offsets: np.ndarray
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Normalised ``(x, y)`` intervals of the pixel bounds (eq 1, either focal sign), each
+        pixel row tightened by its ``offsets`` entry (``visibility.tube_offsets`` order)."""
+        x_lo, x_hi = b.margin + offsets[0], b.width - b.margin - offsets[1]
+        y_lo, y_hi = b.margin + offsets[2], b.height - b.margin - offsets[3]
+        xa, xb = (x_lo - b.cx) / b.fx, (x_hi - b.cx) / b.fx
+        ya, yb = (y_lo - b.cy) / b.fy, (y_hi - b.cy) / b.fy
         return (min(xa, xb), max(xa, xb)), (max(min(ya, yb), b.y_min), max(ya, yb))
+
+    def pixel_excess(self, state: np.ndarray, errors: np.ndarray) -> float:
+        """Largest excess (px) of a plan's states ``e_1..e_N`` over the pixel rows of a solve at
+        ``state`` (the grown margin included); nan without image bounds."""
+        b = self.image_bounds
+        if b is None:
+            return math.nan
+        off = tube_offsets(b, state, self.config.margin_growth)
+        p = pixels(np.asarray(errors, dtype=float)[1:] + np.asarray(self.config.target), b)
+        y = np.asarray(errors, dtype=float)[1:, 1] + self.config.target[1]
+        rows = np.stack(
+            (
+                b.margin + off[0] - p[:, 0],
+                p[:, 0] - (b.width - b.margin - off[1]),
+                b.margin + off[2] - p[:, 1],
+                p[:, 1] - (b.height - b.margin - off[3]),
+                abs(b.fy) * (b.y_min - y),
+            ),
+            axis=1,
+        )
+        return float(np.max(rows))
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -217,11 +256,12 @@ class IpoptReference:
     def _run(self, s: np.ndarray, init: dict, solver: ca.Function, start: str) -> IpoptSolution:
         cfg, N = self.config, self.N
         p = initial_error(cfg, s)
+        lbx, ubx = self.bounds_at(s)
         t0 = time.perf_counter()
         out = solver(
             p=p,
-            lbx=self._lbx,
-            ubx=self._ubx,
+            lbx=lbx,
+            ubx=ubx,
             lbg=np.zeros(self._ng),
             ubg=np.zeros(self._ng),
             **init,
@@ -296,7 +336,8 @@ class IpoptReference:
         if np.any(u > np.asarray(self.config.u_max) + tol):
             return False
         e = rollout(self.config, state, u)
-        lo, hi = self._lbx[3 : self._nE], self._ubx[3 : self._nE]
+        lbx, ubx = self.bounds_at(state)
+        lo, hi = lbx[3 : self._nE], ubx[3 : self._nE]
         flat = e[1:].reshape(-1)
         return bool(np.all(flat >= lo - tol) and np.all(flat <= hi + tol))
 
