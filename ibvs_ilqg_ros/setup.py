@@ -51,7 +51,7 @@ setup(
     data_files=data_files,
     # What the package imports at runtime, besides rclpy and the ROS message packages (those
     # come from ROS, not from PyPI: package.xml lists them). rosbags only for the tools/ modules.
-    install_requires=['setuptools', 'numpy', 'opencv-python-headless', 'PyYAML'],
+    install_requires=['setuptools', 'numpy', 'numba', 'opencv-python-headless', 'PyYAML'],
     extras_require={'tools': ['rosbags', 'mcap']},  # mcap: bag_recovery reads damaged MCAP
     zip_safe=True,
     maintainer='ibvs_ilqg_ros maintainers',

@@ -191,7 +191,12 @@ def requirement_names(dist: str) -> set[str]:
 
 
 # top-level import name -> distribution name on PyPI
-DISTRIBUTION = {'cv2': 'opencv-python-headless', 'yaml': 'pyyaml', 'numpy': 'numpy'}
+DISTRIBUTION = {
+    'cv2': 'opencv-python-headless',
+    'yaml': 'pyyaml',
+    'numpy': 'numpy',
+    'numba': 'numba',
+}
 
 
 def test_install_requires_covers_the_runtime_imports():

@@ -70,6 +70,7 @@ def test_package_xml_is_format_3_ament_python_with_its_real_dependencies(pkg):
     assert ros <= declared, f'{pkg} imports {sorted(ros - declared)} without declaring them'
     for module, key in (
         ('numpy', 'python3-numpy'),
+        ('numba', 'python3-numba'),
         ('cv2', 'python3-opencv'),
         ('yaml', 'python3-yaml'),
     ):

@@ -18,6 +18,9 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+# ``(C, d, lam, rho, first)`` of a cost with no state rows, in the packed form of ``packed()``
+NO_ROWS = (np.zeros((0, 3)), np.zeros(0), np.zeros((1, 0)), 0.0, 0)
+
 
 @dataclass
 class StageDerivatives:
@@ -119,6 +122,11 @@ class LorentzianCost:
         if not (np.isfinite(WN) and WN >= 0.0):
             raise ValueError(f'WN = {WN} must be a finite number >= 0')
         self.W2, self.r, self.WN = float(W2), float(r), float(WN)
+
+    def packed(self) -> tuple:
+        """The cost as the compiled passes take it (``ibvs_kernels.py``): ``(W1, Rw, W2, r, WN,
+        C, d, lam, rho, first)``, here without state rows (``C`` has none)."""
+        return (self.W1, self.Rw, self.W2, self.r, self.WN, *NO_ROWS)
 
     def _rho(self, e: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Value, gradient and Hessian of ``q + c log(q + r)`` for rows of e (n, 3)."""

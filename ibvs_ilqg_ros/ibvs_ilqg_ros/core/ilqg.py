@@ -6,22 +6,26 @@ with a line-search step ``alpha``, Levenberg-Marquardt regularisation of ``Q_uu`
 tolerances. What is not sequential (model Jacobians, cost derivatives) is evaluated over the
 whole horizon at once by the model and cost objects.
 
-Two implementations of the sequential passes share one contract: a general one with small numpy
-operations for any ``n`` and ``m`` (the box QP on ``Q_uu`` by projected Newton, Tassa 2014's
-``boxQP``, exact enumeration of the active sets for ``m = 2``), and the IBVS model's case
-``n = 3``, ``m = 2`` unrolled into plain-float arithmetic, because numpy calls on 3x3 arrays cost
-more than the arithmetic itself (about 2x per iteration; ``tests/test_core_ilqg.py`` checks that
-both give the same gains).
+Three implementations of the passes share one contract and one solver loop (``_solve``): a
+general one with small numpy operations for any ``n`` and ``m`` (the box QP on ``Q_uu`` by
+projected Newton, Tassa 2014's ``boxQP``, exact enumeration of the active sets for ``m = 2``),
+the case ``n = 3``, ``m = 2`` unrolled into plain-float arithmetic (numpy calls on 3x3 arrays
+cost more than the arithmetic itself; ``tests/test_core_ilqg.py`` checks that both give the same
+gains), and, for the IBVS model with the Lorentzian cost (and linear state rows), the unrolled
+passes compiled with numba with the derivatives evaluated inline (``ibvs_kernels.py``, about 8x
+faster per iteration; ``tests/test_core_ibvs_kernels.py`` checks them against the Python
+passes). ``IlqgSettings.compiled = False`` or a missing numba selects the Python passes.
 
 Contract for a model (``ErrorModel``): ``step(e (..., n), u (..., m))``, ``valid(e)``,
 ``jacobians(e (N, n), u (N, m)) -> (N, n, n), (N, n, m)``, ``hessians -> (N, n, n, n),
 (N, n, m, n)`` (index [k, i, a, b]); optional ``step_scalar`` (plain floats, n = 3, m = 2 only).
 For a cost (``cost.Cost``): ``stage`` with shapes (N,), (N, n), (N, m), (N, n, n), (N, m, m),
-(N, m, n) and ``terminal`` with (), (n,), (n, n).
+(N, m, n) and ``terminal`` with (), (n,), (n, n); optional ``packed()`` (the numbers the
+compiled passes take: ``ErrorModel.packed``, ``LorentzianCost.packed``).
 
 The solver knows the model and the cost only through their interfaces (``ErrorModel``,
-``cost.Cost``), so extra cost terms or constraint penalties join without changing the passes.
-No rclpy import.
+``cost.Cost``), so extra cost terms or constraint penalties join without changing the passes
+(a term without a packed form selects the Python passes). No rclpy import.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ibvs_ilqg_ros.core import ibvs_kernels
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel
 
@@ -53,6 +58,7 @@ class IlqgSettings:
     line_search_steps: int
     accept_ratio: float
     second_order: bool
+    compiled: bool = True  # the compiled passes where they apply (ibvs_kernels.py)
 
 
 @dataclass
@@ -659,6 +665,96 @@ def solve(
         return _solve(model, cost, e0, us, settings, mu, delta, u_min, u_max, deadline)
 
 
+class _PythonPasses:
+    """The passes over the model's and the cost's interfaces: derivatives over the whole horizon
+    (numpy), then the sequential pass (unrolled for n = 3, m = 2, general otherwise)."""
+
+    def __init__(self, model: ErrorModel, cost: Cost, second_order: bool, n: int, m: int):
+        self.model, self.cost, self.second = model, cost, second_order
+        self.fast = _fast(model, n, m)
+        self._at: tuple[np.ndarray, np.ndarray] | None = None
+
+    def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        """Rollout from ``e0``, its cost and whether every state is valid."""
+        es = rollout(self.model, e0, us)
+        if not self.model.valid(es):
+            return es, INF, False
+        return es, trajectory_cost(self.cost, es, us), True
+
+    def backward(self, es, us, mu, u_min, u_max) -> BackwardResult | NotPositiveDefinite:
+        if self._at is None or self._at[0] is not es or self._at[1] is not us:
+            # derivatives once per trajectory: a pass redone with more mu reuses them
+            ex = es[:-1]
+            fe, fu = self.model.jacobians(ex, us)
+            fee = fue = None
+            if self.second:
+                fee, fue = self.model.hessians(ex, us)
+            self._d = (fe, fu, self.cost.stage(ex, us), self.cost.terminal(es[-1]), fee, fue)
+            self._lists = (es.tolist(), us.tolist()) if self.fast else (es, us)
+            self._at = (es, us)
+        fe, fu, st, tm, fee, fue = self._d
+        return backward_pass(fe, fu, st, tm, mu, us, u_min, u_max, fee, fue)
+
+    def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
+        """The trial of step ``alpha`` from the trajectory of the last backward pass; its cost
+        (inf when a state is not valid)."""
+        es_n, us_n = forward_pass(self.model, e0, *self._lists, bp, alpha, u_min, u_max)
+        if not self.model.valid(es_n):
+            return es_n, us_n, INF
+        return es_n, us_n, trajectory_cost(self.cost, es_n, us_n)
+
+
+class _CompiledPasses:
+    """The same passes compiled for the IBVS problem (``ibvs_kernels.py``): derivatives inline."""
+
+    def __init__(self, packed: tuple, second_order: bool) -> None:
+        self.p, self.second = packed, second_order
+        self._at: tuple[np.ndarray, np.ndarray] | None = None
+
+    def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        e0 = np.ascontiguousarray(e0, dtype=float)
+        return ibvs_kernels.rollout_cost(e0, np.ascontiguousarray(us, dtype=float), *self.p)
+
+    def backward(self, es, us, mu, u_min, u_max) -> BackwardResult | NotPositiveDefinite:
+        self._at = (es, us)
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward(
+            es, us, float(mu), boxed, lo, hi, self.second, *self.p
+        )
+        if failed >= 0:
+            return NotPositiveDefinite(int(failed), float(min_eig))
+        return BackwardResult(k, K, (dV1, dV2), Vx, Vxx, int(n_clamped), float(gmax))
+
+    def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
+        es, us = self._at  # type: ignore[misc]
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        e0 = np.ascontiguousarray(e0, dtype=float)
+        es_n, us_n, J, _ = ibvs_kernels.forward(
+            e0, es, us, bp.k, bp.K, float(alpha), boxed, lo, hi, *self.p
+        )
+        return es_n, us_n, J
+
+
+_NO_BOUND = np.zeros(2)
+
+
+def _bound(b: ArrayLike) -> np.ndarray:
+    return np.ascontiguousarray(b, dtype=float)
+
+
+def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
+    """The compiled passes when numba is installed and the model and cost offer their packed
+    form (the IBVS model with the Lorentzian cost, with or without linear rows); else Python."""
+    if ibvs_kernels.AVAILABLE and s.compiled and n == 3 and m == 2:
+        mp, cp = getattr(model, 'packed', None), getattr(cost, 'packed', None)
+        c = cp() if mp is not None and cp is not None else None
+        if c is not None:
+            return _CompiledPasses((*mp(), *c), s.second_order)
+    return _PythonPasses(model, cost, s.second_order, n, m)
+
+
 def _solve(
     model: ErrorModel,
     cost: Cost,
@@ -677,8 +773,9 @@ def _solve(
     if bounded:
         us = np.clip(us, u_min, u_max)
     e0 = np.asarray(e0, dtype=float)
-    es = rollout(model, e0, us)
-    if not model.valid(es):
+    passes = _passes(model, cost, s, e0.shape[0], us.shape[1])
+    es, J, valid = passes.start(e0, us)
+    if not valid:
         return IlqgResult(
             es,
             us,
@@ -691,7 +788,6 @@ def _solve(
             False,
             'initial rollout is not finite or reaches y <= 0',
         )
-    J = trajectory_cost(cost, es, us)
     if not math.isfinite(J):
         return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
     reg = _Regularization(s, mu, delta)
@@ -700,29 +796,17 @@ def _solve(
     iterations = accepted = 0
     converged = False
     message = 'maximum iterations'
-    fresh = True
     while iterations < s.max_iterations:
         if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
             message = 'time budget exhausted'
             break
-        if fresh:
-            ex = es[:-1]
-            fe, fu = model.jacobians(ex, us)
-            st = cost.stage(ex, us)
-            tm = cost.terminal(es[-1])
-            fee = fue = None
-            if s.second_order:
-                fee, fue = model.hessians(ex, us)
-            fast = _fast(model, es.shape[1], us.shape[1])
-            es_l, us_l = (es.tolist(), us.tolist()) if fast else (es, us)
-            fresh = False
         iterations += 1
-        bp = backward_pass(fe, fu, st, tm, reg.mu, us, u_min, u_max, fee, fue)
+        bp = passes.backward(es, us, reg.mu, u_min, u_max)
         while isinstance(bp, NotPositiveDefinite):
             # Tassa: grow mu and redo the pass; jump at once past the failing step's deficit
             if not (reg.increase(floor=-bp.min_eig) and math.isfinite(bp.min_eig)):
                 break
-            bp = backward_pass(fe, fu, st, tm, reg.mu, us, u_min, u_max, fee, fue)
+            bp = passes.backward(es, us, reg.mu, u_min, u_max)
         if isinstance(bp, NotPositiveDefinite):
             message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
             break
@@ -736,10 +820,8 @@ def _solve(
             break
         ok = False
         for alpha in alphas:
-            es_n, us_n = forward_pass(model, e0, es_l, us_l, bp, alpha, u_min, u_max)
-            if not model.valid(es_n):
-                continue
-            J_n = trajectory_cost(cost, es_n, us_n)
+            # an invalid trial (not finite, y <= 0) costs inf: rejected
+            es_n, us_n, J_n = passes.forward(e0, bp, alpha, u_min, u_max)
             expected = -(alpha * dV1 + alpha * alpha * dV2)
             actual = J - J_n
             if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
@@ -751,7 +833,6 @@ def _solve(
             rel = (J - J_n) / max(abs(J), 1e-12)
             es, us, J = es_n, us_n, J_n
             costs.append(J)
-            fresh = True
             if rel < s.tol_cost:
                 converged = True
                 message = 'converged (relative cost reduction below tol_cost)'

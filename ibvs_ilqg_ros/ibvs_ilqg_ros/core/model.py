@@ -72,6 +72,10 @@ class ErrorModel:
         self.target = tgt
         self._xs, self._ys = float(tgt[0]), float(tgt[1])
 
+    def packed(self) -> tuple[float, float, float, float]:
+        """``(T, h, x*, y*)``: the model as the compiled passes take it (``ibvs_kernels.py``)."""
+        return self.T, self.h, self._xs, self._ys
+
     def step(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Eq (9) for arrays ``e`` (..., 3) and ``u`` (..., 2)."""
         x = e[..., 0] + self._xs

@@ -33,6 +33,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
+from ibvs_ilqg_ros.core import ibvs_kernels
 from ibvs_ilqg_ros.core.config import (
     CONSTRAINTS,
     COSTS,
@@ -421,6 +422,11 @@ class ControllerNode(Node):
         check_input_bounds(self._values)
         config = build_config(self._values)
         self._policy = ControlPolicy(config, policy_settings(self._values))
+        # the compiled solver passes load (compile, the first time after an install) before
+        # the first feature arrives, not during its control step
+        took = ibvs_kernels.warm_up()
+        if took > 1.0:
+            self.get_logger().info(f'compiled the solver passes in {took:.1f} s (cached now)')
         self._hold = HoldLatch()
         self._lock = threading.Condition()
         self._feature: _Feature | None = None

@@ -1,0 +1,139 @@
+"""The compiled passes of the IBVS problem (core/ibvs_kernels.py) against the Python passes over
+the model's and the cost's interfaces: the same cost, gains, value expansion and trials, with
+and without the augmented-Lagrangian rows, the input box and the second-order terms."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ibvs_ilqg_ros.core import ibvs_kernels
+from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.constrained import _AlCost
+from ibvs_ilqg_ros.core.ilqg import (
+    BackwardResult,
+    NotPositiveDefinite,
+    _CompiledPasses,
+    _passes,
+    _PythonPasses,
+    solve,
+)
+from ibvs_ilqg_ros.core.model import ErrorModel
+from ibvs_ilqg_ros.core.mpc import make_cost, make_settings
+from ibvs_ilqg_ros.core.visibility import pixel_constraints
+
+pytestmark = pytest.mark.skipif(not ibvs_kernels.AVAILABLE, reason='numba is not installed')
+
+CFG = ControllerConfig.for_mode('robust', N=15)
+LO, HI = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+
+
+def problem(seed: int, rows: bool):
+    """A random valid trajectory of the robust problem; the AL cost with multipliers on some
+    rows (and rows beyond their bound) when ``rows``."""
+    rng = np.random.default_rng(seed)
+    model = ErrorModel(CFG.T, CFG.h, CFG.target)
+    base = make_cost(CFG)
+    e0 = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-0.25, 0.05), rng.uniform(-1.0, 1.0)])
+    us = rng.uniform(-1.0, 1.0, size=(CFG.N, 2))
+    us[rng.random(CFG.N) < 0.3, 0] = 1.0  # some inputs on their bound
+    cost = base
+    if rows:
+        target = np.asarray(CFG.target)
+        cons = pixel_constraints(CFG.image_bounds(), target, origin=e0 + target, growth=0.1)
+        some = rng.random((CFG.N + 1, cons.rows)) < 0.3
+        lam = np.where(some, rng.uniform(0.0, 5.0, (CFG.N + 1, cons.rows)), 0.0)
+        lam[0] = 0.0
+        # rows with a large margin so that some are beyond their bound on the trajectory
+        cons = replace(cons, d=cons.d - 150.0 * np.abs(cons.C).sum(axis=1) * 0.002)
+        cost = _AlCost(base, cons, lam, 3.0)
+    return model, cost, e0, us
+
+
+@pytest.mark.parametrize('rows', [False, True])
+@pytest.mark.parametrize('second', [False, True])
+@pytest.mark.parametrize('seed', range(4))
+def test_compiled_passes_equal_the_python_passes(seed: int, second: bool, rows: bool) -> None:
+    model, cost, e0, us = problem(seed, rows)
+    settings = replace(make_settings(CFG), second_order=second)
+    fast = _passes(model, cost, settings, 3, 2)
+    slow = _PythonPasses(model, cost, second, 3, 2)
+    assert isinstance(fast, _CompiledPasses)
+    es_f, J_f, ok_f = fast.start(e0, us)
+    es_s, J_s, ok_s = slow.start(e0, us)
+    assert ok_f and ok_s
+    np.testing.assert_allclose(es_f, es_s, rtol=0, atol=1e-14)
+    assert J_f == pytest.approx(J_s, rel=1e-12, abs=1e-12)
+    checked = 0
+    for mu in (0.0, 1e-3, 1.0, 100.0, 1e4, 1e6):
+        for bounds in ((None, None), (LO, HI)):
+            bf = fast.backward(es_s, us, mu, *bounds)
+            bs = slow.backward(es_s, us, mu, *bounds)
+            assert type(bf) is type(bs)
+            if isinstance(bs, NotPositiveDefinite):
+                assert bf.step == bs.step
+                assert bf.min_eig == pytest.approx(bs.min_eig, rel=1e-9, abs=1e-9)
+                continue
+            assert isinstance(bf, BackwardResult)
+            checked += 1
+            kf, Kf = bf.gains()
+            ks, Ks = bs.gains()
+            scale = 1.0 + np.max(np.abs(ks))
+            np.testing.assert_allclose(kf, ks, rtol=1e-9, atol=1e-9 * scale)
+            np.testing.assert_allclose(Kf, Ks, rtol=1e-9, atol=1e-9 * (1.0 + np.max(np.abs(Ks))))
+            np.testing.assert_allclose(bf.dV, bs.dV, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(bf.Vx, bs.Vx, rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(bf.Vxx, bs.Vxx, rtol=1e-9, atol=1e-6)
+            assert bf.n_clamped == bs.n_clamped
+            assert bf.step_norm == pytest.approx(bs.step_norm, rel=1e-9, abs=1e-12)
+            for alpha in (1.0, 0.25):
+                xf, uf, Jf = fast.forward(e0, bf, alpha, *bounds)
+                xs, us_s, Js = slow.forward(e0, bs, alpha, *bounds)
+                if np.isfinite(Js):  # a valid trial: the same one
+                    np.testing.assert_allclose(uf, us_s, rtol=1e-9, atol=1e-9 * scale)
+                    np.testing.assert_allclose(xf, xs, rtol=1e-9, atol=1e-9 * scale)
+                    assert Jf == pytest.approx(Js, rel=1e-8, abs=1e-8)
+                else:  # rejected by both
+                    assert not np.isfinite(Jf)
+    assert checked > 0
+
+
+def test_the_compiled_passes_run_only_where_they_apply() -> None:
+    """The IBVS model with the Lorentzian cost (with or without rows) gets them; the quadratic
+    cost, a per-step row set and ``compiled = False`` get the Python passes."""
+    model, cost, e0, us = problem(0, True)
+    s = make_settings(CFG)
+    assert isinstance(_passes(model, make_cost(CFG), s, 3, 2), _CompiledPasses)
+    assert isinstance(_passes(model, cost, s, 3, 2), _CompiledPasses)
+    assert isinstance(_passes(model, cost, replace(s, compiled=False), 3, 2), _PythonPasses)
+    quad = make_cost(CFG.replace(cost='quadratic'))
+    assert isinstance(_passes(model, quad, s, 3, 2), _PythonPasses)
+    per_step = replace(
+        cost.cons,
+        C=np.broadcast_to(cost.cons.C, (CFG.N + 1, 5, 3)).copy(),
+        d=np.broadcast_to(cost.cons.d, (CFG.N + 1, 5)).copy(),
+    )
+    stepwise = _AlCost(cost.base, per_step, cost.lam, 3.0)
+    assert isinstance(_passes(model, stepwise, s, 3, 2), _PythonPasses)
+
+
+@pytest.mark.parametrize('seed', range(3))
+def test_a_solve_gives_the_same_plan_either_way(seed: int) -> None:
+    """Whole box-constrained solves from the same guess: the same plan (to the tolerance the
+    solver converges to) and the same first input."""
+    model, cost, e0, us = problem(seed, True)
+    s = make_settings(CFG)
+    a = solve(model, cost, e0, us, s, 0.0, 1.0, LO, HI)
+    b = solve(model, cost, e0, us, replace(s, compiled=False), 0.0, 1.0, LO, HI)
+    assert a.success and b.success
+    assert a.cost == pytest.approx(b.cost, rel=1e-7, abs=1e-7)
+    np.testing.assert_allclose(a.inputs[0], b.inputs[0], atol=1e-4)
+
+
+def test_warm_up_runs_every_kernel() -> None:
+    """The node's start-up call leaves every kernel compiled (loaded) for float64 arrays."""
+    assert ibvs_kernels.warm_up() >= 0.0
+    for kernel in (ibvs_kernels.rollout_cost, ibvs_kernels.backward, ibvs_kernels.forward):
+        assert kernel.signatures, kernel
+    model, cost, e0, us = problem(1, True)
+    assert _passes(model, cost, make_settings(CFG), 3, 2).start(e0, us)[2]
