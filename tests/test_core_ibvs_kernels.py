@@ -57,7 +57,7 @@ def test_compiled_passes_equal_the_python_passes(seed: int, second: bool, rows: 
     model, cost, e0, us = problem(seed, rows)
     settings = replace(make_settings(CFG), second_order=second)
     fast = _passes(model, cost, settings, 3, 2)
-    slow = _PythonPasses(model, cost, second, 3, 2)
+    slow = _PythonPasses(model, cost, second, 3, 2, False)
     assert isinstance(fast, _CompiledPasses)
     es_f, J_f, ok_f = fast.start(e0, us)
     es_s, J_s, ok_s = slow.start(e0, us)
@@ -137,3 +137,54 @@ def test_warm_up_runs_every_kernel() -> None:
         assert kernel.signatures, kernel
     model, cost, e0, us = problem(1, True)
     assert _passes(model, cost, make_settings(CFG), 3, 2).start(e0, us)[2]
+
+
+@pytest.mark.parametrize('second', [False, True])
+@pytest.mark.parametrize('seed', range(4))
+def test_compiled_dense_pass_equals_the_general_pass_on_the_rate_model(
+    seed: int, second: bool
+) -> None:
+    """Five states (the last input joins the state, core/rate_plan.py), boxed rates, the AL rows
+    on pixels and velocities: the compiled general recursion gives the numpy one's gains."""
+    from ibvs_ilqg_ros.core.constrained import LinearStateConstraints
+    from ibvs_ilqg_ros.core.ilqg import _backward_dense, backward_pass, rollout
+    from ibvs_ilqg_ros.core.rate_plan import RateCost, RateModel, velocity_constraints
+
+    rng = np.random.default_rng(seed)
+    model = RateModel(ErrorModel(CFG.T, CFG.h, CFG.target))
+    cost0 = RateCost(make_cost(CFG), model)
+    target = np.asarray(CFG.target)
+    rows = LinearStateConstraints.stack(
+        pixel_constraints(CFG.image_bounds(), target, n=5), velocity_constraints(LO, HI)
+    )
+    lam = np.where(rng.random((CFG.N + 1, rows.rows)) < 0.3, 2.0, 0.0)
+    lam[0] = 0.0
+    cost = _AlCost(cost0, rows, lam, 5.0)
+    z0 = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.05), rng.uniform(-1, 1), 0.4, -0.2])
+    dus = rng.uniform(-0.15, 0.15, size=(CFG.N, 2))
+    dus[rng.random(CFG.N) < 0.3, 1] = 0.15  # some rates on their bound
+    zs = rollout(model, z0, dus)
+    fe, fu = model.jacobians(zs[:-1], dus)
+    fee, fue = model.hessians(zs[:-1], dus) if second else (None, None)
+    st, tm = cost.stage(zs[:-1], dus), cost.terminal(zs[-1])
+    rlo, rhi = np.array([-0.15, -0.3]), np.array([0.15, 0.3])
+    compared = 0
+    for mu in (0.0, 1e-2, 1.0, 1e2, 1e4, 1e6, 1e8):
+        for bounds in ((None, None), (rlo, rhi)):
+            a = _backward_dense(fe, fu, st, tm, mu, dus, *bounds, fee, fue)
+            b = backward_pass(fe, fu, st, tm, mu, dus, *bounds, fee, fue, general=True)
+            assert type(a) is type(b)
+            if isinstance(b, NotPositiveDefinite):
+                assert a.step == b.step
+                assert a.min_eig == pytest.approx(b.min_eig, rel=1e-9, abs=1e-9)
+                continue
+            compared += 1
+            ka, Ka = a.gains()
+            kb, Kb = b.gains()
+            np.testing.assert_allclose(ka, kb, rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(Ka, Kb, rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(Kb))))
+            np.testing.assert_allclose(a.Vx, b.Vx, rtol=1e-8, atol=1e-8)
+            np.testing.assert_allclose(a.Vxx, b.Vxx, rtol=1e-8, atol=1e-6)
+            np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
+            assert a.n_clamped == b.n_clamped
+    assert compared > 0

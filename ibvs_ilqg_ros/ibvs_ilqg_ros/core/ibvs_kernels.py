@@ -347,6 +347,183 @@ def backward(
     return ks, Ks, dV1, dV2, Vx, Vxx, n_clamped, gmax, -1, 0.0
 
 
+@_jit
+def backward_dense(
+    fe, fu, lx, lu, lxx, luu, lux, VxN, VxxN, second, fee, fue, mu, boxed, lo, hi, us
+):
+    """The backward pass of any model with ``n`` states and 2 inputs from its derivative
+    arrays (``ilqg._backward_general``'s recursion, the 2-input box QP of ``_box_qp``).
+
+    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, 2), ``lx`` (N, n), ``lu`` (N, 2), ``lxx`` (N, n, n),
+    ``luu`` (N, 2, 2), ``lux`` (N, 2, n), ``fee`` (N, n, n, n), ``fue`` (N, n, 2, n) (index
+    [k, i, a, b]; ignored unless ``second``). Returns ``(k (N, 2), K (N, 2, n), dV1, dV2, Vx,
+    Vxx, n_clamped, step_norm, failed_step, min_eig)`` as :func:`backward`.
+    """
+    N, n = fe.shape[0], fe.shape[1]
+    ks = np.zeros((N, 2))
+    Ks = np.zeros((N, 2, n))
+    Vx = VxN.copy()
+    Vxx = VxxN.copy()
+    Qx = np.empty(n)
+    Qxx = np.empty((n, n))
+    Qux = np.empty((2, n))
+    VA = np.empty((n, n))
+    VB = np.empty((n, 2))
+    K = np.zeros((2, n))
+    dV1 = dV2 = gmax = 0.0
+    n_clamped = 0
+    for j in range(N - 1, -1, -1):
+        A = fe[j]
+        B = fu[j]
+        for a in range(n):
+            for b in range(n):
+                acc = 0.0
+                for c in range(n):
+                    acc += Vxx[a, c] * A[c, b]
+                VA[a, b] = acc
+            for b in range(2):
+                acc = 0.0
+                for c in range(n):
+                    acc += Vxx[a, c] * B[c, b]
+                VB[a, b] = acc
+        for a in range(n):
+            acc = lx[j, a]
+            for c in range(n):
+                acc += A[c, a] * Vx[c]
+            Qx[a] = acc
+            for b in range(a, n):
+                acc = lxx[j, a, b]
+                for c in range(n):
+                    acc += A[c, a] * VA[c, b]
+                if second:
+                    for i in range(n):
+                        acc += Vx[i] * fee[j, i, a, b]
+                Qxx[a, b] = acc
+                Qxx[b, a] = acc
+        qu0 = lu[j, 0]
+        qu1 = lu[j, 1]
+        u00 = luu[j, 0, 0]
+        u01 = luu[j, 0, 1]
+        u11 = luu[j, 1, 1]
+        for c in range(n):
+            qu0 += B[c, 0] * Vx[c]
+            qu1 += B[c, 1] * Vx[c]
+            u00 += B[c, 0] * VB[c, 0]
+            u01 += B[c, 0] * VB[c, 1]
+            u11 += B[c, 1] * VB[c, 1]
+        for a in range(2):
+            for b in range(n):
+                acc = lux[j, a, b]
+                for c in range(n):
+                    acc += B[c, a] * VA[c, b]
+                if second:
+                    for i in range(n):
+                        acc += Vx[i] * fue[j, i, a, b]
+                Qux[a, b] = acc
+        uj0, uj1 = us[j, 0], us[j, 1]
+        h00 = u00 + mu
+        h11 = u11 + mu
+        det = h00 * h11 - u01 * u01
+        pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
+        k0 = k1 = 0.0
+        free0 = free1 = False
+        if pd:
+            k0 = (u01 * qu1 - h11 * qu0) / det
+            k1 = (u01 * qu0 - h00 * qu1) / det
+            free0 = free1 = True
+        if boxed and not (pd and lo[0] <= uj0 + k0 <= hi[0] and lo[1] <= uj1 + k1 <= hi[1]):
+            if pd:
+                k0, k1, free0, free1 = _box_qp(
+                    h00, u01, h11, qu0, qu1, lo[0] - uj0, hi[0] - uj0, lo[1] - uj1, hi[1] - uj1
+                )
+            else:
+                hold0 = (uj0 <= lo[0] and qu0 > 0.0) or (uj0 >= hi[0] and qu0 < 0.0)
+                hold1 = (uj1 <= lo[1] and qu1 > 0.0) or (uj1 >= hi[1] and qu1 < 0.0)
+                if hold0 and hold1:
+                    pd = True
+                elif hold0 and h11 > 0.0:
+                    k1 = min(max(-qu1 / h11, lo[1] - uj1), hi[1] - uj1)
+                    free1 = lo[1] - uj1 < k1 < hi[1] - uj1
+                    pd = True
+                elif hold1 and h00 > 0.0:
+                    k0 = min(max(-qu0 / h00, lo[0] - uj0), hi[0] - uj0)
+                    free0 = lo[0] - uj0 < k0 < hi[0] - uj0
+                    pd = True
+        if not pd:
+            half = 0.5 * (u00 + u11)
+            min_eig = half - math.hypot(0.5 * (u00 - u11), u01)
+            return ks, Ks, dV1, dV2, Vx, Vxx, n_clamped, gmax, j, min_eig
+        g = max(abs(k0) / (1.0 + abs(uj0)), abs(k1) / (1.0 + abs(uj1)))
+        if g > gmax:
+            gmax = g
+        for b in range(n):
+            if free0 and free1:
+                i00, i01, i11 = h11 / det, -u01 / det, h00 / det
+                K[0, b] = -(i00 * Qux[0, b] + i01 * Qux[1, b])
+                K[1, b] = -(i01 * Qux[0, b] + i11 * Qux[1, b])
+            else:
+                K[0, b] = -Qux[0, b] / h00 if free0 else 0.0
+                K[1, b] = -Qux[1, b] / h11 if free1 else 0.0
+        if not (free0 and free1):
+            n_clamped += 1
+        ks[j, 0], ks[j, 1] = k0, k1
+        Ks[j] = K
+        t0 = u00 * k0 + u01 * k1
+        t1 = u01 * k0 + u11 * k1
+        dV1 += k0 * qu0 + k1 * qu1
+        dV2 += 0.5 * (k0 * t0 + k1 * t1)
+        # V_e = Q_e + K'Q_u + Q_ue'k + K'Q_uu k, V_ee = Q_ee + K'Q_ue + Q_ue'K + K'Q_uu K
+        z0, z1 = qu0 + t0, qu1 + t1
+        for a in range(n):
+            Vx[a] = Qx[a] + K[0, a] * z0 + K[1, a] * z1 + Qux[0, a] * k0 + Qux[1, a] * k1
+        for a in range(n):
+            w0 = u00 * K[0, a] + u01 * K[1, a] + Qux[0, a]
+            w1 = u01 * K[0, a] + u11 * K[1, a] + Qux[1, a]
+            for b in range(a, n):
+                v = Qxx[a, b] + K[0, b] * w0 + K[1, b] * w1 + Qux[0, b] * K[0, a]
+                v += Qux[1, b] * K[1, a]
+                Vxx[a, b] = v
+                Vxx[b, a] = v
+    return ks, Ks, dV1, dV2, Vx, Vxx, n_clamped, gmax, -1, 0.0
+
+
+@_jit
+def forward_rate(z0, zs, dus, k, K, alpha, boxed, lo, hi, T, h, xs, ys):
+    """Eq (23) on the rate model of ``rate_plan.py`` (``z = (e, u_prev)``, decision ``du``,
+    applied ``u = u_prev + du``): ``(states (N+1, 5), decisions (N, 2), valid)``; ``K`` is
+    (N, 2, 5)."""
+    N = dus.shape[0]
+    zn = np.empty((N + 1, 5))
+    dn = np.empty((N, 2))
+    x = np.empty(5)
+    for i in range(5):
+        x[i] = z0[i]
+        zn[0, i] = z0[i]
+    ok = True
+    for j in range(N):
+        a = dus[j, 0] + alpha * k[j, 0]
+        b = dus[j, 1] + alpha * k[j, 1]
+        for i in range(5):
+            dz = x[i] - zs[j, i]
+            a += K[j, 0, i] * dz
+            b += K[j, 1, i] * dz
+        if boxed:
+            a = lo[0] if a < lo[0] else (hi[0] if a > hi[0] else a)
+            b = lo[1] if b < lo[1] else (hi[1] if b > hi[1] else b)
+        dn[j, 0], dn[j, 1] = a, b
+        v = x[3] + a
+        w = x[4] + b
+        x[0], x[1], x[2] = _step(x[0], x[1], x[2], v, w, T, h, xs, ys)
+        x[3], x[4] = v, w
+        for i in range(5):
+            zn[j + 1, i] = x[i]
+        if not (math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2])):
+            ok = False
+        elif not x[1] + ys > 0.0:
+            ok = False
+    return zn, dn, ok
+
+
 def warm_up() -> float:
     """Load (or, the first time on a machine, compile and cache) every kernel with a one-step
     problem, so that a node's first control step does not pay for it. Returns the seconds it
@@ -363,4 +540,6 @@ def warm_up() -> float:
     es, _, _ = rollout_cost(e0, us, *p)
     k, K, *_ = backward(es, us, 0.0, True, lo, hi, True, *p)
     forward(e0, es, us, k, K, 1.0, True, lo, hi, *p)
+    z0, K5 = np.array([0.1, -0.1, 0.2, 0.3, 0.0]), np.zeros((1, 2, 5))
+    forward_rate(z0, np.vstack((z0, z0)), us, k, K5, 1.0, True, lo, hi, *p[:4])
     return time.perf_counter() - t0

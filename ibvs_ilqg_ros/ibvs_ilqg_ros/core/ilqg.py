@@ -669,9 +669,16 @@ class _PythonPasses:
     """The passes over the model's and the cost's interfaces: derivatives over the whole horizon
     (numpy), then the sequential pass (unrolled for n = 3, m = 2, general otherwise)."""
 
-    def __init__(self, model: ErrorModel, cost: Cost, second_order: bool, n: int, m: int):
+    def __init__(
+        self, model: ErrorModel, cost: Cost, second_order: bool, n: int, m: int, dense: bool
+    ):
         self.model, self.cost, self.second = model, cost, second_order
         self.fast = _fast(model, n, m)
+        # the general recursion compiled (ibvs_kernels.backward_dense) for two inputs
+        self.dense = dense and not self.fast and m == 2 and ibvs_kernels.AVAILABLE
+        # the rate model's forward pass compiled (ibvs_kernels.forward_rate)
+        rate = getattr(model, 'packed_rate', None) if self.dense and n == 5 else None
+        self.rate = rate() if rate is not None else None
         self._at: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
@@ -693,11 +700,24 @@ class _PythonPasses:
             self._lists = (es.tolist(), us.tolist()) if self.fast else (es, us)
             self._at = (es, us)
         fe, fu, st, tm, fee, fue = self._d
+        if self.dense:
+            return _backward_dense(fe, fu, st, tm, mu, us, u_min, u_max, fee, fue)
         return backward_pass(fe, fu, st, tm, mu, us, u_min, u_max, fee, fue)
 
     def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
         """The trial of step ``alpha`` from the trajectory of the last backward pass; its cost
         (inf when a state is not valid)."""
+        if self.rate is not None:
+            boxed = u_min is not None and u_max is not None
+            lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+            k, K = bp.gains()
+            es, us = self._at  # type: ignore[misc]
+            es_n, us_n, valid = ibvs_kernels.forward_rate(
+                _bound(e0), es, us, k, K, float(alpha), boxed, lo, hi, *self.rate
+            )
+            if not valid:
+                return es_n, us_n, INF
+            return es_n, us_n, trajectory_cost(self.cost, es_n, us_n)
         es_n, us_n = forward_pass(self.model, e0, *self._lists, bp, alpha, u_min, u_max)
         if not self.model.valid(es_n):
             return es_n, us_n, INF
@@ -738,6 +758,37 @@ class _CompiledPasses:
 
 
 _NO_BOUND = np.zeros(2)
+_NO_SECOND = np.zeros((1, 1, 1, 1))
+
+
+def _backward_dense(fe, fu, st, tm, mu, us, u_min, u_max, fee, fue):
+    """:func:`backward_pass`'s general recursion for two inputs, compiled."""
+    boxed = u_min is not None and u_max is not None
+    lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+    second = fee is not None and fue is not None
+    c = np.ascontiguousarray
+    k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward_dense(
+        c(fe, dtype=float),
+        c(fu, dtype=float),
+        c(st.le, dtype=float),
+        c(st.lu, dtype=float),
+        c(st.lee, dtype=float),
+        c(st.luu, dtype=float),
+        c(st.lue, dtype=float),
+        c(tm.le, dtype=float),
+        c(tm.lee, dtype=float),
+        second,
+        c(fee, dtype=float) if second else _NO_SECOND,
+        c(fue, dtype=float) if second else _NO_SECOND,
+        float(mu),
+        boxed,
+        lo,
+        hi,
+        c(us, dtype=float),
+    )
+    if failed >= 0:
+        return NotPositiveDefinite(int(failed), float(min_eig))
+    return BackwardResult(k, K, (dV1, dV2), Vx, Vxx, int(n_clamped), float(gmax))
 
 
 def _bound(b: ArrayLike) -> np.ndarray:
@@ -752,7 +803,7 @@ def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
         c = cp() if mp is not None and cp is not None else None
         if c is not None:
             return _CompiledPasses((*mp(), *c), s.second_order)
-    return _PythonPasses(model, cost, s.second_order, n, m)
+    return _PythonPasses(model, cost, s.second_order, n, m, s.compiled)
 
 
 def _solve(

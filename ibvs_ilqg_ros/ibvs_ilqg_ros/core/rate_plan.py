@@ -57,6 +57,11 @@ class RateModel:
         self.base = base
         self.T = base.T
 
+    def packed_rate(self) -> tuple[float, float, float, float]:
+        """The base model's packed form: the compiled forward pass of the rate model
+        (``ibvs_kernels.forward_rate``) takes it."""
+        return self.base.packed()
+
     @staticmethod
     def applied(z: np.ndarray, du: np.ndarray) -> np.ndarray:
         """The input ``u = u_prev + du`` the step applies."""
