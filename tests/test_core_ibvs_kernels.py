@@ -188,3 +188,61 @@ def test_compiled_dense_pass_equals_the_general_pass_on_the_rate_model(
             np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
             assert a.n_clamped == b.n_clamped
     assert compared > 0
+
+
+@pytest.mark.parametrize('second', [False, True])
+@pytest.mark.parametrize('seed', range(3))
+def test_compiled_rate_passes_equal_the_python_passes(seed: int, second: bool) -> None:
+    """The rate model's compiled passes (derivatives inline) against the numpy ones: cost,
+    gains, value expansion and trials."""
+    from ibvs_ilqg_ros.core.constrained import LinearStateConstraints
+    from ibvs_ilqg_ros.core.ilqg import _CompiledRatePasses
+    from ibvs_ilqg_ros.core.rate_plan import RateCost, RateModel, velocity_constraints
+
+    rng = np.random.default_rng(10 + seed)
+    model = RateModel(ErrorModel(CFG.T, CFG.h, CFG.target))
+    target = np.asarray(CFG.target)
+    rows = LinearStateConstraints.stack(
+        pixel_constraints(CFG.image_bounds(), target, n=5), velocity_constraints(LO, HI)
+    )
+    lam = np.where(rng.random((CFG.N + 1, rows.rows)) < 0.3, 2.0, 0.0)
+    lam[0] = 0.0
+    cost = _AlCost(RateCost(make_cost(CFG), model), rows, lam, 5.0)
+    z0 = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.05), rng.uniform(-1, 1), 0.9, -0.2])
+    dus = rng.uniform(-0.15, 0.15, size=(CFG.N, 2))
+    s = replace(make_settings(CFG), second_order=second)
+    fast = _passes(model, cost, s, 5, 2)
+    slow = _PythonPasses(model, cost, second, 5, 2, False)
+    assert isinstance(fast, _CompiledRatePasses)
+    zf, Jf, okf = fast.start(z0, dus)
+    zs, Js, oks = slow.start(z0, dus)
+    assert okf and oks
+    np.testing.assert_allclose(zf, zs, rtol=1e-14, atol=1e-14)
+    assert Jf == pytest.approx(Js, rel=1e-12, abs=1e-12)
+    rlo, rhi = np.array([-0.15, -0.3]), np.array([0.15, 0.3])
+    compared = 0
+    for mu in (0.0, 1e-2, 1.0, 1e2, 1e4, 1e6, 1e8, 1e10, 1e12):
+        for bounds in ((None, None), (rlo, rhi)):
+            a = fast.backward(zs, dus, mu, *bounds)
+            b = slow.backward(zs, dus, mu, *bounds)
+            assert type(a) is type(b)
+            if isinstance(b, NotPositiveDefinite):
+                assert a.step == b.step
+                continue
+            compared += 1
+            ka, Ka = a.gains()
+            kb, Kb = b.gains()
+            np.testing.assert_allclose(ka, kb, rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(Ka, Kb, rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(Kb))))
+            np.testing.assert_allclose(a.Vx, b.Vx, rtol=1e-8, atol=1e-8)
+            np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
+            for alpha in (1.0, 0.3):
+                xa, ua, Ja = fast.forward(z0, a, alpha, *bounds)
+                xb, ub, Jb = slow.forward(z0, b, alpha, *bounds)
+                if np.isfinite(Jb):
+                    np.testing.assert_allclose(ua, ub, rtol=1e-8, atol=1e-10)
+                    np.testing.assert_allclose(xa, xb, rtol=1e-8, atol=1e-10)
+                    assert Ja == pytest.approx(Jb, rel=1e-9, abs=1e-9)
+                else:
+                    assert not np.isfinite(Ja)
+    assert compared > 0

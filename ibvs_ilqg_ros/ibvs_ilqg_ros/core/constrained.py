@@ -168,14 +168,17 @@ class _AlCost:
             self.CC = np.einsum('ri,rj->rij', cons.C, cons.C).reshape(r, n * n)
 
     def packed(self) -> tuple | None:
-        """The base cost's packed form (``LorentzianCost.packed``) with these rows, multipliers
-        and penalty; None when the base has none or the rows differ per step."""
+        """The base cost's packed form (``LorentzianCost.packed``, ``RateCost.packed``) with
+        these rows, multipliers and penalty in place of its own (none); None when the base has
+        no packed form or the rows differ per step."""
         base = getattr(self.base, 'packed', None)
         p = base() if base is not None else None
-        if p is None or self.cons.C.ndim != 2 or self.cons.C.shape[1] != 3:
+        C = self.cons.C
+        if p is None or C.ndim != 2 or C.shape[1] != p[-5].shape[1]:
             return None
         lam = np.ascontiguousarray(self.lam, dtype=float)
-        return (*p[:5], self.cons.C, self.cons.d, lam, float(self.rho), int(self.cons.first))
+        C, d = np.ascontiguousarray(C), np.ascontiguousarray(self.cons.d)
+        return (*p[:-5], C, d, lam, float(self.rho), int(self.cons.first))
 
     def _value(self, c: np.ndarray, lam: np.ndarray) -> np.ndarray:
         ok = np.isfinite(c)

@@ -524,6 +524,149 @@ def forward_rate(z0, zs, dus, k, K, alpha, boxed, lo, hi, T, h, xs, ys):
     return zn, dn, ok
 
 
+# --- the rate model (core/rate_plan.py): z = (e, u_prev), decision du, u = u_prev + du -------
+
+
+@_jit
+def rate_value(zs, dus, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first):
+    """``J`` of a rate-model trajectory: the Lorentzian cost of ``(e_k, u_k)``,
+    ``rw |du_k|^2`` and the AL rows on ``z`` (``C`` (r, 5))."""
+    N = dus.shape[0]
+    J = 0.0
+    for k in range(N + 1):
+        e0, e1, e2 = zs[k, 0], zs[k, 1], zs[k, 2]
+        q = e0 * e0 * W1[0] + e1 * e1 * W1[1] + e2 * e2 * W1[2]
+        if k < N:
+            a, b = dus[k, 0], dus[k, 1]
+            v, w = zs[k, 3] + a, zs[k, 4] + b
+            J += q + W2 * math.log(q + r) + (v * v * Rw[0] + w * w * Rw[1])
+            J += rw * (a * a + b * b)
+        else:
+            J += q + WN * math.log(q + r)
+        if k >= first:
+            for i in range(C.shape[0]):
+                c = -d[i]
+                for j in range(5):
+                    c += C[i, j] * zs[k, j]
+                J += lam[k, i] * c
+                if c > 0.0 or lam[k, i] > 0.0:
+                    J += 0.5 * rho * c * c
+    return J
+
+
+@_jit
+def rollout_rate(z0, dus, T, h, xs, ys, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first):
+    """States ``(N+1, 5)`` of the rate model from ``z0`` and their cost (inf if not valid)."""
+    N = dus.shape[0]
+    zs = np.empty((N + 1, 5))
+    for i in range(5):
+        zs[0, i] = z0[i]
+    ok = math.isfinite(z0[0]) and math.isfinite(z0[1]) and math.isfinite(z0[2])
+    ok = ok and z0[1] + ys > 0.0
+    for k in range(N):
+        v = zs[k, 3] + dus[k, 0]
+        w = zs[k, 4] + dus[k, 1]
+        x0, x1, x2 = _step(zs[k, 0], zs[k, 1], zs[k, 2], v, w, T, h, xs, ys)
+        zs[k + 1, 0], zs[k + 1, 1], zs[k + 1, 2], zs[k + 1, 3], zs[k + 1, 4] = x0, x1, x2, v, w
+        if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and x1 + ys > 0.0):
+            ok = False
+    if not ok:
+        return zs, math.inf, False
+    return zs, rate_value(zs, dus, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first), True
+
+
+@_jit
+def _rows_terms(k, z, C, d, lam, rho, first, g, H):
+    """The AL rows' gradient and Hessian at state ``k`` added into ``g`` (5,), ``H`` (5, 5)."""
+    if k < first:
+        return
+    for i in range(C.shape[0]):
+        c = -d[i]
+        for j in range(5):
+            c += C[i, j] * z[j]
+        li = lam[k, i]
+        wi = rho if (c > 0.0 or li > 0.0) else 0.0
+        m = li + wi * c
+        for a in range(5):
+            g[a] += m * C[i, a]
+            if wi > 0.0:
+                for b in range(5):
+                    H[a, b] += wi * C[i, a] * C[i, b]
+
+
+@_jit
+def backward_rate(
+    zs, dus, mu, boxed, lo, hi, second, T, h, xs, ys, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first
+):
+    """The derivatives of the rate problem (``RateModel``, ``RateCost``, the AL rows) over the
+    horizon, then :func:`backward_dense` on them. Returns as :func:`backward_dense`."""
+    N = dus.shape[0]
+    fe = np.zeros((N, 5, 5))
+    fu = np.zeros((N, 5, 2))
+    lx = np.zeros((N, 5))
+    lu = np.zeros((N, 2))
+    lxx = np.zeros((N, 5, 5))
+    luu = np.zeros((N, 2, 2))
+    lux = np.zeros((N, 2, 5))
+    fee = np.zeros((N, 5, 5, 5) if second else (1, 1, 1, 1))
+    fue = np.zeros((N, 5, 2, 5) if second else (1, 1, 1, 1))
+    t = np.empty(9)
+    ih = 1.0 / h
+    for k in range(N):
+        e0, e1, e2 = zs[k, 0], zs[k, 1], zs[k, 2]
+        v, w = zs[k, 3] + dus[k, 0], zs[k, 4] + dus[k, 1]
+        x, y = e0 + xs, e1 + ys
+        fe[k, 0, 0] = 1.0 + T * (y * v * ih - 2.0 * x * w)
+        fe[k, 0, 1] = T * (x * v * ih)
+        fe[k, 1, 0] = -T * (y * w)
+        fe[k, 1, 1] = 1.0 + T * (2.0 * y * v * ih - x * w)
+        fe[k, 2, 2] = 1.0
+        b00, b01, b10, b11 = T * x * y * ih, -T * (1.0 + x * x), T * y * y * ih, -T * x * y
+        fe[k, 0, 3], fe[k, 0, 4], fe[k, 1, 3], fe[k, 1, 4], fe[k, 2, 4] = b00, b01, b10, b11, T
+        fe[k, 3, 3] = fe[k, 4, 4] = 1.0
+        fu[k, 0, 0], fu[k, 0, 1], fu[k, 1, 0], fu[k, 1, 1], fu[k, 2, 1] = b00, b01, b10, b11, T
+        fu[k, 3, 0] = fu[k, 4, 1] = 1.0
+        # the Lorentzian part only (k = 0 < first = 1): the rows on z follow
+        _cost_terms(0, e0, e1, e2, W2, W1, r, C, d, lam, rho, 1, t)
+        lx[k, 0], lx[k, 1], lx[k, 2] = t[0], t[1], t[2]
+        lx[k, 3], lx[k, 4] = 2.0 * Rw[0] * v, 2.0 * Rw[1] * w
+        lxx[k, 0, 0], lxx[k, 0, 1], lxx[k, 0, 2] = t[3], t[4], t[5]
+        lxx[k, 1, 0], lxx[k, 1, 1], lxx[k, 1, 2] = t[4], t[6], t[7]
+        lxx[k, 2, 0], lxx[k, 2, 1], lxx[k, 2, 2] = t[5], t[7], t[8]
+        lxx[k, 3, 3], lxx[k, 4, 4] = 2.0 * Rw[0], 2.0 * Rw[1]
+        lu[k, 0] = 2.0 * Rw[0] * v + 2.0 * rw * dus[k, 0]
+        lu[k, 1] = 2.0 * Rw[1] * w + 2.0 * rw * dus[k, 1]
+        luu[k, 0, 0], luu[k, 1, 1] = 2.0 * Rw[0] + 2.0 * rw, 2.0 * Rw[1] + 2.0 * rw
+        lux[k, 0, 3], lux[k, 1, 4] = 2.0 * Rw[0], 2.0 * Rw[1]
+        _rows_terms(k, zs[k], C, d, lam, rho, first, lx[k], lxx[k])
+        if second:
+            # f_ee of eq (9) and f_ue at the applied input; f_uu = 0 (ErrorModel.hessians)
+            fee[k, 0, 0, 0] = -2.0 * T * w
+            fee[k, 0, 0, 1] = fee[k, 0, 1, 0] = T * v * ih
+            fee[k, 1, 0, 1] = fee[k, 1, 1, 0] = -T * w
+            fee[k, 1, 1, 1] = 2.0 * T * v * ih
+            g = np.zeros((3, 2, 3))
+            g[0, 0, 0], g[0, 0, 1], g[0, 1, 0] = T * y * ih, T * x * ih, -2.0 * T * x
+            g[1, 0, 1], g[1, 1, 0], g[1, 1, 1] = 2.0 * T * y * ih, -T * y, -T * x
+            for i in range(3):
+                for a in range(2):
+                    for b in range(3):
+                        fee[k, i, 3 + a, b] = g[i, a, b]
+                        fee[k, i, b, 3 + a] = g[i, a, b]
+                        fue[k, i, a, b] = g[i, a, b]
+    VxN = np.zeros(5)
+    VxxN = np.zeros((5, 5))
+    _cost_terms(0, zs[N, 0], zs[N, 1], zs[N, 2], WN, W1, r, C, d, lam, rho, 1, t)
+    VxN[0], VxN[1], VxN[2] = t[0], t[1], t[2]
+    VxxN[0, 0], VxxN[0, 1], VxxN[0, 2] = t[3], t[4], t[5]
+    VxxN[1, 0], VxxN[1, 1], VxxN[1, 2] = t[4], t[6], t[7]
+    VxxN[2, 0], VxxN[2, 1], VxxN[2, 2] = t[5], t[7], t[8]
+    _rows_terms(N, zs[N], C, d, lam, rho, first, VxN, VxxN)
+    return backward_dense(
+        fe, fu, lx, lu, lxx, luu, lux, VxN, VxxN, second, fee, fue, mu, boxed, lo, hi, dus
+    )
+
+
 def warm_up() -> float:
     """Load (or, the first time on a machine, compile and cache) every kernel with a one-step
     problem, so that a node's first control step does not pay for it. Returns the seconds it

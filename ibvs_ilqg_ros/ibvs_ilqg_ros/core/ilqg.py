@@ -676,9 +676,6 @@ class _PythonPasses:
         self.fast = _fast(model, n, m)
         # the general recursion compiled (ibvs_kernels.backward_dense) for two inputs
         self.dense = dense and not self.fast and m == 2 and ibvs_kernels.AVAILABLE
-        # the rate model's forward pass compiled (ibvs_kernels.forward_rate)
-        rate = getattr(model, 'packed_rate', None) if self.dense and n == 5 else None
-        self.rate = rate() if rate is not None else None
         self._at: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
@@ -707,17 +704,6 @@ class _PythonPasses:
     def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
         """The trial of step ``alpha`` from the trajectory of the last backward pass; its cost
         (inf when a state is not valid)."""
-        if self.rate is not None:
-            boxed = u_min is not None and u_max is not None
-            lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
-            k, K = bp.gains()
-            es, us = self._at  # type: ignore[misc]
-            es_n, us_n, valid = ibvs_kernels.forward_rate(
-                _bound(e0), es, us, k, K, float(alpha), boxed, lo, hi, *self.rate
-            )
-            if not valid:
-                return es_n, us_n, INF
-            return es_n, us_n, trajectory_cost(self.cost, es_n, us_n)
         es_n, us_n = forward_pass(self.model, e0, *self._lists, bp, alpha, u_min, u_max)
         if not self.model.valid(es_n):
             return es_n, us_n, INF
@@ -755,6 +741,41 @@ class _CompiledPasses:
             e0, es, us, bp.k, bp.K, float(alpha), boxed, lo, hi, *self.p
         )
         return es_n, us_n, J
+
+
+class _CompiledRatePasses:
+    """The passes of the rate model (``rate_plan.RateModel``, ``RateCost``, linear rows on
+    ``z``) compiled: derivatives over the horizon and the recursion in ``ibvs_kernels``."""
+
+    def __init__(self, model_p: tuple, cost_p: tuple, second_order: bool) -> None:
+        self.mp, self.cp, self.second = model_p, cost_p, second_order
+        self._at: tuple[np.ndarray, np.ndarray] | None = None
+
+    def start(self, z0: np.ndarray, dus: np.ndarray) -> tuple[np.ndarray, float, bool]:
+        z0, dus = _bound(z0), _bound(dus)
+        return ibvs_kernels.rollout_rate(z0, dus, *self.mp, *self.cp)
+
+    def backward(self, zs, dus, mu, u_min, u_max) -> BackwardResult | NotPositiveDefinite:
+        self._at = (zs, dus)
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward_rate(
+            zs, dus, float(mu), boxed, lo, hi, self.second, *self.mp, *self.cp
+        )
+        if failed >= 0:
+            return NotPositiveDefinite(int(failed), float(min_eig))
+        return BackwardResult(k, K, (dV1, dV2), Vx, Vxx, int(n_clamped), float(gmax))
+
+    def forward(self, z0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
+        zs, dus = self._at  # type: ignore[misc]
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        zn, dn, ok = ibvs_kernels.forward_rate(
+            _bound(z0), zs, dus, bp.k, bp.K, float(alpha), boxed, lo, hi, *self.mp
+        )
+        if not ok:
+            return zn, dn, INF
+        return zn, dn, ibvs_kernels.rate_value(zn, dn, *self.cp)
 
 
 _NO_BOUND = np.zeros(2)
@@ -797,12 +818,16 @@ def _bound(b: ArrayLike) -> np.ndarray:
 
 def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
     """The compiled passes when numba is installed and the model and cost offer their packed
-    form (the IBVS model with the Lorentzian cost, with or without linear rows); else Python."""
-    if ibvs_kernels.AVAILABLE and s.compiled and n == 3 and m == 2:
-        mp, cp = getattr(model, 'packed', None), getattr(cost, 'packed', None)
+    form (the IBVS model, or its rate model, with the Lorentzian cost, with or without linear
+    rows); else the Python passes (their general recursion compiled for two inputs)."""
+    if ibvs_kernels.AVAILABLE and s.compiled and m == 2 and n in (3, 5):
+        mp = getattr(model, 'packed' if n == 3 else 'packed_rate', None)
+        cp = getattr(cost, 'packed', None)
         c = cp() if mp is not None and cp is not None else None
-        if c is not None:
+        if c is not None and n == 3 and len(c) == 10:
             return _CompiledPasses((*mp(), *c), s.second_order)
+        if c is not None and n == 5 and len(c) == 11:
+            return _CompiledRatePasses(mp(), c, s.second_order)
     return _PythonPasses(model, cost, s.second_order, n, m, s.compiled)
 
 

@@ -125,6 +125,15 @@ class RateCost:
     def __init__(self, base, model: RateModel, rate_weight: float = RATE_WEIGHT) -> None:
         self.base, self.model, self.r = base, model, float(rate_weight)
 
+    def packed(self) -> tuple | None:
+        """The compiled rate passes' form (``ibvs_kernels.backward_rate``): the base cost's
+        ``(W1, Rw, W2, r, WN)``, the rate weight, no state rows; None if the base has none."""
+        base = getattr(self.base, 'packed', None)
+        p = base() if base is not None else None
+        if p is None:
+            return None
+        return (*p[:5], self.r, np.zeros((0, 5)), np.zeros(0), np.zeros((1, 0)), 0.0, 0)
+
     def stage_value(self, z: np.ndarray, du: np.ndarray) -> np.ndarray:
         u = self.model.applied(z, du)
         return self.base.stage_value(z[:, :3], u) + self.r * np.sum(du * du, axis=1)
