@@ -244,3 +244,29 @@ def test_the_second_guess_fires_on_a_stall_not_on_a_long_approach() -> None:
     approach = MpcController(ROBUST).solve((0.1, 0.07, 0.5))
     assert stalled.second_guess and not approach.second_guess
     assert approach.converged and approach.feasible
+
+
+def test_an_inner_solve_with_no_row_active_runs_on_within_the_step_budget() -> None:
+    """With no row near its bound there is no multiplier to update: an inner solve stopped by
+    its cap continues without spending outer iterations, until it converges or the step's
+    iteration budget ends (one outer iteration and three-iteration inner caps here)."""
+    model = ErrorModel(ROBUST.T, ROBUST.h, ROBUST.target)
+    cost = make_cost(ROBUST)
+    target = np.asarray(ROBUST.target)
+    # bounds far outside the image: never active
+    cons = pixel_constraints(ROBUST.image_bounds(), target)
+    cons = LinearStateConstraints(cons.C, cons.d + 1e4, cons.first)
+    e0 = np.array([0.5, 0.1, 0.0]) - target
+    s = make_constrained_settings(ROBUST)
+    few = s.inner.__class__(**{**s.inner.__dict__, 'max_iterations': 3})
+    base = ConstrainedSettings(inner=few, later=few, outer_iterations=1)
+    us = np.zeros((ROBUST.N, 2))
+    capped = solve_constrained(model, cost, e0, us, base, ROBUST.u_min, ROBUST.u_max, cons)
+    assert not capped.converged and capped.iterations == 3
+    budget = ConstrainedSettings(inner=few, later=few, outer_iterations=1, max_iterations=400)
+    res = solve_constrained(model, cost, e0, us, budget, ROBUST.u_min, ROBUST.u_max, cons)
+    assert res.converged and res.outer == 1
+    assert 3 < res.iterations <= 400
+    tight = ConstrainedSettings(inner=few, later=few, outer_iterations=1, max_iterations=4)
+    cut = solve_constrained(model, cost, e0, us, tight, ROBUST.u_min, ROBUST.u_max, cons)
+    assert cut.iterations == 4 < res.iterations  # the budget, not the carry-on, ends it

@@ -44,7 +44,9 @@ controller_node:
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration
-    al_iterations: 20          # robust: outer (multiplier) iterations per control step
+    al_iterations: 150         # robust: outer (multiplier) iterations per control step, a cap:
+                               # the step's budget is step_iterations (robust preset: 1000, a
+                               # cold start near the goal can need several hundred; ~60 ms)
     al_tol_px: 0.5             # robust: excess (px) below which the exact projection takes over
     # robust only (paper mode never reads them):
     al_inner_iterations: 10    # robust: iLQG iterations of each outer iteration after the 1st

@@ -78,7 +78,7 @@ class ControllerConfig:
     y_min: float = ImageBounds.y_min  # robust: smallest normalised y (depth at most h / y_min)
     al_mu: float = 0.1  # robust: augmented-Lagrangian penalty at the first outer iteration
     al_phi: float = 10.0  # robust: penalty growth per outer iteration
-    al_iterations: int = 20  # robust: outer (multiplier) iterations per control step
+    al_iterations: int = 150  # robust: outer (multiplier) iterations per control step (a cap)
     al_tol_px: float = 0.5  # robust: excess (px) below which the exact projection takes over
     al_inner_iterations: int = 10  # robust: iLQG iterations of each outer iteration after the 1st
     second_guess: bool = False  # robust: also solve from the IBVS law's rollout on a stall
@@ -200,7 +200,7 @@ MODE_PRESETS: dict[str, dict[str, object]] = {
         'WN': 2000.0,
         'max_iterations': 30,
         'second_guess': True,
-        'step_iterations': 150,
+        'step_iterations': 1000,
         # no wall-time budget by default: it makes the result depend on the machine's load
         # (a robot sets one, e.g. 0.1 s)
         'step_time_budget': 0.0,

@@ -10,7 +10,9 @@ bounds on any state rows). Any state size ``n`` and input size ``m`` (``ilqg.py`
    ``J + sum lam'c + 1/2 rho sum_active c^2`` (``c = C x - d``; a row is active where
    ``c > 0`` or ``lam > 0``), then ``lam <- max(0, lam + rho c)`` and ``rho <- phi rho`` while the
    excess does not shrink fast enough. The multipliers and the penalty are kept between control
-   steps (shifted by one step), so a warm step usually needs one outer iteration.
+   steps (shifted by one step), so a warm step usually needs one outer iteration. An inner solve
+   that stopped at its iteration cap with no row active has nothing to update: it continues,
+   without counting as an outer iteration, until it converges or the step's budget ends.
 2. Projection: once the excess is below ``project_tol``, Newton steps on the active rows
    (``lam + rho c > 0`` or ``c > 0``), minimum-norm in the inputs that are not on a bound:
    ``dU = -J'(J J')^-1 c_A`` with ``J = C_k dx_k/dU`` from the linearised model. It converges
@@ -533,8 +535,16 @@ def solve_constrained(
         out[: cons.first] = 0.0
         return out
 
-    for outer in range(1, s.outer_iterations + 1):
-        inner = s.inner if outer == 1 else s.later
+    outer = 0
+    carry_on = False  # the last inner solve stopped at its cap with no row active
+    while True:
+        if not carry_on:
+            if outer == s.outer_iterations:
+                break
+            outer += 1
+        # a solve that only continues the last one (no multiplier to update) is not an outer
+        # iteration: it runs on, with the first solve's cap, until the step's budget ends
+        inner = s.inner if outer == 1 or carry_on else s.later
         if s.max_iterations is not None:
             left = s.max_iterations - iterations
             if left < 1:
@@ -583,6 +593,13 @@ def solve_constrained(
         ):
             exhausted, message = True, 'time budget exhausted'
             break
+        idle = excess < -s.feasibility_tol and not np.any(nu > 0.0)
+        carry_on = (
+            s.max_iterations is not None
+            and idle
+            and not res.converged
+            and res.message == 'maximum iterations'
+        )
         lam = nu
         if excess > s.shrink * last_excess and excess > s.project_tol:
             rho = min(rho * s.phi, s.rho_max)
