@@ -7,7 +7,7 @@ import pytest
 
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.mpc import MpcController, heading_branch
 
 START = np.array([0.5, 0.1, 0.0])
 FEATURE = np.zeros(2)
@@ -52,6 +52,35 @@ def test_heading_error_is_wrapped() -> None:
     ctl = MpcController()
     e = ctl.error([0.0, 0.35, math.pi / 4 + 2 * math.pi + 0.1])
     assert e[2] == pytest.approx(0.1)
+
+
+def test_heading_branch_keeps_the_side_of_the_previous_solve() -> None:
+    deg = math.radians
+    assert heading_branch(deg(-178.0), deg(179.0), 30.0) == pytest.approx(deg(182.0))
+    assert heading_branch(deg(178.0), deg(-179.0), 30.0) == pytest.approx(deg(-182.0))
+    assert heading_branch(deg(-145.0), deg(209.0), 30.0) == pytest.approx(deg(-145.0))  # 215
+    assert heading_branch(deg(-178.0), deg(179.0), 0.0) == pytest.approx(deg(-178.0))  # off
+    assert heading_branch(deg(-178.0), None, 30.0) == pytest.approx(deg(-178.0))
+    assert heading_branch(deg(10.0), deg(20.0), 30.0) == pytest.approx(deg(10.0))
+
+
+def test_robust_plans_keep_the_heading_branch_past_180_degrees() -> None:
+    """Dithering across 180 deg off used to turn each plan the other way round: the robust
+    plan keeps the previous solve's side (up to 180 + heading_hysteresis_deg), paper wraps."""
+    cfg = ControllerConfig.for_mode('robust')
+    target = np.array(cfg.target)
+    near = target + np.array([0.0, -0.1, math.radians(179.0)])
+    past = near + np.array([0.0, 0.0, math.radians(3.0)])  # 182 deg off: wrapped, -178
+    ctl = MpcController(cfg)
+    first = ctl.solve(near)
+    kept = ctl.solve(past)
+    assert math.degrees(first.states[0, 2] - target[2]) == pytest.approx(179.0)
+    assert math.degrees(kept.states[0, 2] - target[2]) == pytest.approx(182.0)
+    ctl.reset()
+    assert math.degrees(ctl.solve(past).states[0, 2] - target[2]) == pytest.approx(-178.0)
+    paper = MpcController(ControllerConfig.for_mode('paper'))
+    paper.solve(near)
+    assert math.degrees(paper.solve(past).states[0, 2] - target[2]) == pytest.approx(-178.0)
 
 
 @pytest.mark.parametrize(

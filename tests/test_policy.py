@@ -176,3 +176,19 @@ def test_heading_weight_fades_with_depth_beyond_heading_fade_times_the_target_de
     policy.step(far, 0.0, 0.0)
     assert policy.controller.config.W1[2] == pytest.approx(0.25 * cfg.W1[2])
     assert policy.config.W1 == cfg.W1
+
+
+def test_a_far_start_180_degrees_off_takes_the_cheaper_way_round():
+    """Hard start 11 of seed 7 (23 m, feature at the right border, 169 deg off): on the wrapped
+    heading branch the plan reversed 4 s before turning (centring the feature turns the heading
+    past 180 deg, which that branch counts as farther); the first solve tries both branches and
+    the cheaper one approaches at once."""
+    start = np.array([-0.5473, 0.04371, -2.16822])
+    cfg = ControllerConfig.for_mode('robust', step_time_budget=0.0)
+    both = ControlPolicy(cfg).step(start, 0.0)
+    wrapped = ControlPolicy(cfg.replace(heading_hysteresis_deg=0.0)).step(start, 0.0)
+    assert both.result.success and both.result.feasible and wrapped.result.success
+    off = math.degrees(both.result.states[0, 2] - cfg.target[2])
+    assert off == pytest.approx(360.0 - 169.23, abs=0.1)  # the other way round
+    assert both.result.cost < wrapped.result.cost
+    assert both.u[0] > 0.5 and wrapped.u[0] < -0.5  # forward, not backing away

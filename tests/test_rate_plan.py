@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.config import ControllerConfig
@@ -99,3 +100,34 @@ def test_a_failed_solve_is_retried_from_braking():
     assert res.success
     assert abs(res.u[0] - u_prev[0]) <= CFG.a_max * CFG.T + 1e-9
     assert abs(res.u[1] - u_prev[1]) <= CFG.alpha_max * CFG.T + 1e-9
+
+
+def test_rate_plans_keep_the_heading_branch_past_180_degrees():
+    """Past the wrap the heading error stays on the previous solve's side (heading_branch)."""
+    target = np.array(CFG.target)
+    near = target + np.array([0.0, 0.0, np.radians(179.0)]) - np.array([0.0, 0.1, 0.0])
+    past = near + np.array([0.0, 0.0, np.radians(3.0)])  # 182 deg: wrapped, -178
+    mpc = RateMpc(CFG)
+    mpc.solve(near, np.zeros(2))
+    kept = mpc.solve(past, np.zeros(2))
+    assert np.degrees(kept.states[0, 2] - target[2]) == pytest.approx(182.0)
+    mpc.reset()
+    assert np.degrees(mpc.solve(past, np.zeros(2)).states[0, 2] - target[2]) == pytest.approx(
+        -178.0
+    )
+    off = RateMpc(CFG.replace(heading_hysteresis_deg=0.0))
+    off.solve(near, np.zeros(2))
+    assert np.degrees(off.solve(past, np.zeros(2)).states[0, 2] - target[2]) == pytest.approx(
+        -178.0
+    )
+
+
+def test_a_first_rate_solve_near_180_degrees_tries_both_branches():
+    start = np.array([-0.5473, 0.04371, -2.16822])  # hard start 11 of seed 7: 169 deg off
+    cfg = ControllerConfig.for_mode('robust', a_max=0.5, alpha_max=1.0, step_time_budget=0.0)
+    both = RateMpc(cfg).solve(start, np.zeros(2))
+    wrapped = RateMpc(cfg.replace(heading_hysteresis_deg=0.0)).solve(start, np.zeros(2))
+    assert both.success and both.feasible and wrapped.success
+    off = np.degrees(both.states[0, 2] - cfg.target[2])
+    assert off == pytest.approx(360.0 - 169.23, abs=0.1)
+    assert both.cost < wrapped.cost

@@ -65,6 +65,8 @@ controller_node:
     max_depth: 0.0             # m: absolute cap on the plan's feature depth (0 = none)
     heading_fade: 2.0          # robust: beyond 2 x the target depth the heading weight fades as
                                # (2 Z* / Z)^2: far away, approach first, turn when close
+    heading_hysteresis_deg: 30.0 # robust: a heading error past 180 deg keeps the way round of the
+                               # previous solve up to 180 + this (deg; 0: wrapped each solve)
     # --- target posture (paper: (x*, y*, theta*) = (0, 0.35, pi/4)) ---
     target_type: normalized    # normalized: target_x, target_y | pixel: target_px, target_py
     target_x: 0.0

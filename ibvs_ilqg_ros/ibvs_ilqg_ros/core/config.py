@@ -100,6 +100,9 @@ class ControllerConfig:
     # robust: the heading weight fades beyond heading_fade times the target's depth (policy.py;
     # 0: off)
     heading_fade: float = 2.0
+    # robust: a heading error past 180 deg stays on the branch of the previous solve up to this
+    # many degrees beyond 180 (mpc.heading_branch; 0: always wrapped to [-180, 180))
+    heading_hysteresis_deg: float = 30.0
 
     def __post_init__(self) -> None:
         _check_int(self, 'N', 1, N_MAX)
@@ -303,6 +306,7 @@ def _check_robust(cfg: ControllerConfig) -> None:
     _check_float(cfg, 'depth_ratio', 0.0, math.inf)
     _check_float(cfg, 'max_depth', 0.0, math.inf)
     _check_float(cfg, 'heading_fade', 0.0, 100.0)
+    _check_float(cfg, 'heading_hysteresis_deg', 0.0, 180.0)
     if cfg.mode == 'robust' and cfg.constraints != 'box':
         raise _value_error(
             'constraints',

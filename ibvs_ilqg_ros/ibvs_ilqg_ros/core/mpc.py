@@ -124,6 +124,45 @@ def make_constrained_settings(config: ControllerConfig) -> ConstrainedSettings:
     )
 
 
+def heading_branch(e2: float, previous: float | None, hysteresis_deg: float) -> float:
+    """The heading error ``e2`` (wrapped to [-pi, pi)) moved by whole turns to the branch of
+    ``previous`` (the last solve's) while that stays within 180 + ``hysteresis_deg`` degrees.
+
+    Near 180 deg off, the wrapped error jumps between +pi and -pi as the heading dithers, and
+    each jump turns the plan the other way round (a warm start on the other branch): the robot
+    rocks on the spot of the wrap. Kept on one branch, it turns one way until past it.
+    """
+    if previous is None or hysteresis_deg <= 0.0 or not math.isfinite(previous):
+        return e2
+    turns = round((previous - e2) / (2.0 * math.pi))
+    moved = e2 + 2.0 * math.pi * turns
+    return moved if abs(moved) <= math.pi + math.radians(hysteresis_deg) else e2
+
+
+def other_branch(e2: float, hysteresis_deg: float) -> float | None:
+    """The heading error ``e2`` one turn the other way round when that is within 180 +
+    ``hysteresis_deg`` degrees too (None: it is not, or the hysteresis is 0).
+
+    Near 180 deg off both ways round are about as far, but the plan's cost is not periodic:
+    on one branch, a turn that centres the feature crosses 180 deg and costs heading although
+    it brings the true heading closer. A first solve tries both branches (the solve of lower
+    cost keeps its branch, ``heading_branch``); from 12 to 23 m away and 170 deg off, the
+    wrapped branch alone reversed for 4 s before it turned and approached.
+    """
+    if hysteresis_deg <= 0.0:
+        return None
+    moved = e2 - 2.0 * math.pi if e2 > 0.0 else e2 + 2.0 * math.pi
+    return moved if abs(moved) <= math.pi + math.radians(hysteresis_deg) else None
+
+
+def better_plan(alt, res) -> bool:
+    """``alt`` succeeds, keeps the bounds and costs less than ``res`` (or ``res`` failed or
+    does not keep them)."""
+    if not (alt.success and alt.feasible):
+        return False
+    return not (res.success and res.feasible) or alt.cost < res.cost
+
+
 def input_bound_excess(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
     """Largest excess of any planned input over its bounds (0 when all are inside)."""
     lo = np.asarray(u_min, dtype=float)
@@ -161,6 +200,7 @@ class MpcController:
         self._mu = self._config.mu_init
         self._delta = 1.0
         self._cwarm: ConstrainedWarm | None = None
+        self._heading: float | None = None  # the last solve's heading error (heading_branch)
 
     def _build(self) -> None:
         c = self._config
@@ -178,10 +218,10 @@ class MpcController:
             return
         old_us, old_N = self._us, self._config.N
         old_lam, old_eta, old_cwarm = self._lam, self._eta, self._cwarm
-        overruns = self._overruns
+        overruns, heading = self._overruns, self._heading
         self._config, self._pending = self._pending, None
         self._build()
-        self._overruns = overruns
+        self._overruns, self._heading = overruns, heading
         if old_N == self._config.N and self._config.warm_start:
             self._us, self._lam, self._eta = old_us, old_lam, old_eta
             self._cwarm = old_cwarm
@@ -202,18 +242,29 @@ class MpcController:
         self._apply_pending()
         c = self._config
         e0 = self.error(state)
+        if c.mode == 'robust':
+            e0[2] = heading_branch(float(e0[2]), self._heading, c.heading_hysteresis_deg)
         if self._cons is not None and c.margin_growth > 0.0:
             self._cons = pixel_constraints(
                 self._bounds, self._target, origin=e0 + self._target, growth=c.margin_growth
             )
         solve_step = self._solve_box if c.constraints == 'box' else self._solve_dual
-        self._step_info = {'budget_exhausted': False, 'second_guess': False}
-        res, iterations = solve_step(e0)
-        if not res.success:
-            # a cold start from zero inputs is always a valid rollout (e stays put)
-            self.reset()
-            res, more = solve_step(e0)
+        fresh = c.mode == 'robust' and self._heading is None  # no branch yet: try both
+        turn = other_branch(float(e0[2]), c.heading_hysteresis_deg) if fresh else None
+        before = self._warm_state()
+        res, iterations = self._attempt(solve_step, e0)
+        if turn is not None:
+            kept, info = self._warm_state(), self._step_info
+            self._set_warm(before)
+            e1 = e0.copy()
+            e1[2] = turn
+            alt, more = self._attempt(solve_step, e1)
             iterations += more
+            if better_plan(alt, res):
+                e0, res = e1, alt
+            else:
+                self._set_warm(kept)
+                self._step_info = info
         u_plan = res.inputs[0].copy() if res.inputs.shape[0] else np.zeros(2)
         if res.success and np.all(np.isfinite(u_plan)):
             u = np.clip(u_plan, c.u_min, c.u_max)
@@ -231,6 +282,7 @@ class MpcController:
         else:
             u = np.zeros(2)
             self.reset()
+        self._heading = float(e0[2])
         states = res.states + self._target
         vis_excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         elapsed = time.perf_counter() - t0
@@ -256,6 +308,25 @@ class MpcController:
             overruns=self._overruns.total,
             second_guess=bool(self._step_info['second_guess']),
         )
+
+    def _attempt(self, solve_step, e0: np.ndarray):
+        """One solve from ``e0``; a failed one again from a cold start."""
+        self._step_info = {'budget_exhausted': False, 'second_guess': False}
+        res, iterations = solve_step(e0)
+        if not res.success:
+            # a cold start from zero inputs is always a valid rollout (e stays put)
+            self.reset()
+            res, more = solve_step(e0)
+            iterations += more
+        return res, iterations
+
+    def _warm_state(self) -> tuple:
+        return (self._us.copy(), self._lam.copy(), self._eta.copy(), self._mu, self._delta,
+                self._cwarm)  # fmt: skip
+
+    def _set_warm(self, warm: tuple) -> None:
+        us, lam, eta, self._mu, self._delta, self._cwarm = warm
+        self._us, self._lam, self._eta = us.copy(), lam.copy(), eta.copy()
 
     def _solve_box(self, e0: np.ndarray) -> tuple[IlqgResult | ConstrainedResult, int]:
         """Box-constrained iLQG; in robust mode with the pixel bounds (constrained.py)."""

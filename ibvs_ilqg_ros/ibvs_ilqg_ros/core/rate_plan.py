@@ -35,9 +35,12 @@ from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.mpc import (
     MpcResult,
     Overruns,
+    better_plan,
+    heading_branch,
     input_bound_excess,
     make_constrained_settings,
     make_cost,
+    other_branch,
 )
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
@@ -223,13 +226,16 @@ class RateMpc:
         self._dus = np.zeros((self._config.N, 2))
         self._mu, self._delta = self._config.mu_init, 1.0
         self._warm: ConstrainedWarm | None = None
+        self._heading: float | None = None  # the last solve's heading error (heading_branch)
 
     def _apply_pending(self) -> None:
         if self._pending is None:
             return
         old, old_warm, old_N = self._dus, self._warm, self._config.N
+        heading = self._heading
         self._config, self._pending = self._pending, None
         self._build()
+        self._heading = heading
         if old_N == self._config.N and self._config.warm_start:
             self._dus, self._warm = old, old_warm
 
@@ -239,18 +245,27 @@ class RateMpc:
         c = self._config
         s = check_state(state)
         e = s - self._target
-        e[2] = wrap_angle(float(e[2]))
+        e[2] = heading_branch(wrap_angle(float(e[2])), self._heading, c.heading_hysteresis_deg)
         up = np.zeros(2) if u_prev is None else np.clip(np.asarray(u_prev, float), c.u_min, c.u_max)
         z0 = np.concatenate((e, up))
         if c.margin_growth > 0.0:
             self._cons = self._constraints(s)
-        res = self._solve(z0)
-        it = res.iterations
-        if not res.success:
-            self.reset()
-            self._dus = self._braking(up)
-            res = self._solve(z0)
-            it += res.iterations
+        turn = (
+            other_branch(float(e[2]), c.heading_hysteresis_deg) if self._heading is None else None
+        )
+        before = (self._dus.copy(), self._mu, self._delta, self._warm)
+        res, it, second = self._attempt(z0, up)
+        if turn is not None:  # no branch yet: try both (mpc.other_branch)
+            kept = (self._dus, self._mu, self._delta, self._warm)
+            self._dus, self._mu, self._delta, self._warm = before
+            z1 = z0.copy()
+            z1[2] = turn
+            alt, more, second1 = self._attempt(z1, up)
+            it += more
+            if better_plan(alt, res):
+                e[2], z0, res, second = turn, z1, alt, second1
+            else:
+                self._dus, self._mu, self._delta, self._warm = kept
         us = res.states[1:, 3:5] if len(res.states) > 1 else np.zeros((0, 2))
         ok = bool(res.success and us.shape[0] and np.all(np.isfinite(us)))
         if ok:
@@ -264,6 +279,7 @@ class RateMpc:
         else:
             u = np.zeros(2)
             self.reset()
+        self._heading = float(e[2])
         states = res.states[:, :3] + self._target
         excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
         elapsed = time.perf_counter() - t0
@@ -288,7 +304,20 @@ class RateMpc:
             overrun=overrun,
             overruns_in_a_row=self._overruns.in_a_row,
             overruns=self._overruns.total,
+            second_guess=second,
         )
+
+    def _attempt(self, z0: np.ndarray, up: np.ndarray) -> tuple[ConstrainedResult, int, bool]:
+        """One solve from ``z0``, a failed one again from braking; (result, iterations, whether
+        a second guess ran)."""
+        res = self._solve(z0)
+        it = res.iterations
+        if not res.success:
+            self.reset()
+            self._dus = self._braking(up)
+            res = self._solve(z0)
+            it += res.iterations
+        return res, it, False
 
     def _braking(self, u_prev: np.ndarray) -> np.ndarray:
         """Changes that stop the base as fast as the limits allow: a rollout that holds a

@@ -205,6 +205,13 @@ CORE_PARAMS = [
         0.0,
         100.0,
     ),
+    Param(
+        'heading_hysteresis_deg',
+        'robust: a heading error past 180 deg keeps the branch of the previous solve up to '
+        'this many degrees beyond 180 (0 = always wrapped)',
+        0.0,
+        180.0,
+    ),
 ]
 # this many control steps in a row longer than the period T make /diagnostics an ERROR
 OVERRUNS_ERROR = 3
