@@ -102,6 +102,22 @@ def test_a_failed_solve_is_retried_from_braking():
     assert abs(res.u[1] - u_prev[1]) <= CFG.alpha_max * CFG.T + 1e-9
 
 
+def test_the_second_guess_turns_a_rocking_plan_round():
+    """A close start 88 deg off, the feature 160 px right of the target and the base moving
+    forward (a state of the rocking of docs/robust_mode.md under 0.5 / 1.0 limits): the warm-free
+    plan brakes and heads back to the border; the IBVS rollout within the limits finds a plan of
+    less than half its cost that keeps every row, reachable from the applied velocity."""
+    cfg = ControllerConfig.for_mode('robust', a_max=0.5, alpha_max=1.0, step_time_budget=0.0)
+    start, u_prev = np.array([-0.224, 0.157, -0.748]), np.array([0.38, 0.11])
+    single = RateMpc(cfg.replace(second_guess=False)).solve(start, u_prev)
+    double = RateMpc(cfg).solve(start, u_prev)
+    assert single.success and double.success and single.feasible and double.feasible
+    assert double.second_guess and not single.second_guess
+    assert double.cost < 0.5 * single.cost
+    steps = np.abs(np.diff(np.vstack((u_prev, double.inputs)), axis=0))
+    assert np.all(steps <= np.array([cfg.a_max, cfg.alpha_max]) * cfg.T + 1e-9)
+
+
 def test_rate_plans_keep_the_heading_branch_past_180_degrees():
     """Past the wrap the heading error stays on the previous solve's side (heading_branch)."""
     target = np.array(CFG.target)

@@ -163,6 +163,44 @@ def better_plan(alt, res) -> bool:
     return not (res.success and res.feasible) or alt.cost < res.cost
 
 
+def plan_stalled(config: ControllerConfig, bounds, e0: np.ndarray, e_end: np.ndarray) -> bool:
+    """``MpcController._stalled`` for the errors ``e0`` now and ``e_end`` at the plan's end."""
+    target = np.asarray(config.target, dtype=float)
+    now = pixel_distance(np.asarray(e0[:3]) + target, target, bounds)
+    end = pixel_distance(np.asarray(e_end[:3]) + target, target, bounds)
+    return end >= config.stall_px and end > (1.0 - config.stall_progress) * now
+
+
+def ibvs_rollout(
+    config: ControllerConfig, model: ErrorModel, e0: np.ndarray, u_prev=None, du_max=None
+) -> np.ndarray:
+    """The classic IBVS law (interaction at the current features) rolled out over the horizon
+    on the plan's model from the error ``e0``: the second guess's inputs. With ``u_prev`` and
+    ``du_max`` each input is within ``du_max`` of the one before (acceleration limits)."""
+    c = config
+    target = np.asarray(c.target, dtype=float)
+    law = ClassicIbvs(
+        ClassicIbvsConfig(
+            h=c.h, target=c.target, u_min=c.u_min, u_max=c.u_max, interaction='current'
+        )
+    )
+    e = np.array(e0[:3], dtype=float)
+    u = None if u_prev is None else np.array(u_prev, dtype=float)
+    guess = np.zeros((c.N, 2))
+    for k in range(c.N):
+        if not e[1] + target[1] > 0.0:
+            if u is not None:  # hold the last input: the rate guess stays a valid rollout
+                guess[k:] = u
+            break
+        want = law.solve(e + target).u
+        if u is not None and du_max is not None:
+            want = u + np.clip(want - u, -du_max, du_max)
+            u = want
+        guess[k] = want
+        e = model.step(e, guess[k])
+    return guess
+
+
 def input_bound_excess(inputs: np.ndarray, u_min: ArrayLike, u_max: ArrayLike) -> float:
     """Largest excess of any planned input over its bounds (0 when all are inside)."""
     lo = np.asarray(u_min, dtype=float)
@@ -370,10 +408,7 @@ class MpcController:
         less than the share ``stall_progress`` of the current pixel error (0: it ends no closer
         than the feature is now): a long approach that makes progress is no stall
         (docs/robust_mode.md)."""
-        c = self._config
-        now = pixel_distance(e0 + self._target, self._target, self._bounds)
-        end = pixel_distance(res.states[-1] + self._target, self._target, self._bounds)
-        return end >= c.stall_px and end > (1.0 - c.stall_progress) * now
+        return plan_stalled(self._config, self._bounds, e0, res.states[-1])
 
     def _second_guess(
         self, e0: np.ndarray, res: ConstrainedResult, it: int, spent_s: float
@@ -392,18 +427,7 @@ class MpcController:
         if s.max_time_s is not None and s.max_time_s - spent_s <= 0.0:
             return res, it
         self._step_info['second_guess'] = True
-        law = ClassicIbvs(
-            ClassicIbvsConfig(
-                h=c.h, target=c.target, u_min=c.u_min, u_max=c.u_max, interaction='current'
-            )
-        )
-        e = e0.copy()
-        guess = np.zeros((c.N, 2))
-        for k in range(c.N):
-            if not e[1] + self._target[1] > 0.0:
-                break
-            guess[k] = law.solve(e + self._target).u
-            e = self._model.step(e, guess[k])
+        guess = ibvs_rollout(c, self._model, e0)
         settings = make_settings(c, c.guess_iterations)  # first and later inner solves alike
         budget_it = None if s.max_iterations is None else s.max_iterations - it
         budget_t = None if s.max_time_s is None else s.max_time_s - spent_s

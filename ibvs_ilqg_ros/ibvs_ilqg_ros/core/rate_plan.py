@@ -37,10 +37,13 @@ from ibvs_ilqg_ros.core.mpc import (
     Overruns,
     better_plan,
     heading_branch,
+    ibvs_rollout,
     input_bound_excess,
     make_constrained_settings,
     make_cost,
+    make_settings,
     other_branch,
+    plan_stalled,
 )
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
@@ -308,8 +311,9 @@ class RateMpc:
         )
 
     def _attempt(self, z0: np.ndarray, up: np.ndarray) -> tuple[ConstrainedResult, int, bool]:
-        """One solve from ``z0``, a failed one again from braking; (result, iterations, whether
-        a second guess ran)."""
+        """One solve from ``z0``: a failed one again from braking, a stalled one also from the
+        second guess; (result, iterations, whether the second guess ran)."""
+        c = self._config
         res = self._solve(z0)
         it = res.iterations
         if not res.success:
@@ -317,7 +321,47 @@ class RateMpc:
             self._dus = self._braking(up)
             res = self._solve(z0)
             it += res.iterations
+        e = z0[:3]
+        if c.second_guess and res.success and plan_stalled(c, self._bounds, e, res.states[-1]):
+            res, it = self._second_guess(z0, res, it)
+            return res, it, True
         return res, it, False
+
+    def _second_guess(
+        self, z0: np.ndarray, res: ConstrainedResult, it: int
+    ) -> tuple[ConstrainedResult, int]:
+        """On a stall, as ``MpcController._second_guess``: solve again from the classic IBVS
+        law rolled out on the model within the acceleration limits (fresh multipliers, its own
+        ``STEP_ITERATIONS`` budget) and keep the plan of lower cost that satisfies every row.
+
+        Close to the target with a large heading error, the manoeuvre that works sweeps the
+        feature across the image and circles it; a warm start that holds the feature on one
+        border rocks there at the depth bound instead (docs/robust_mode.md).
+        """
+        c = self._config
+        if not all(lo <= 0.0 <= hi for lo, hi in zip(c.u_min, c.u_max, strict=True)):
+            return res, it
+        us = ibvs_rollout(c, self._model.base, z0[:3], z0[3:5], self._du_max)
+        dus = np.diff(np.vstack((z0[3:5], us)), axis=0)
+        inner = make_settings(c, c.guess_iterations)
+        settings = replace(self._settings, inner=inner, later=inner)
+        alt = solve_constrained(
+            self._model,
+            self._cost,
+            z0,
+            np.clip(dus, -self._du_max, self._du_max),
+            settings,
+            -self._du_max,
+            self._du_max,
+            self._cons,
+            None,
+            c.mu_init,
+            1.0,
+        )
+        it += alt.iterations
+        if alt.success and alt.feasible and (not res.feasible or alt.cost < res.cost):
+            return alt, it
+        return res, it
 
     def _braking(self, u_prev: np.ndarray) -> np.ndarray:
         """Changes that stop the base as fast as the limits allow: a rollout that holds a
