@@ -133,7 +133,16 @@ def test_a_solve_gives_the_same_plan_either_way(seed: int) -> None:
 def test_warm_up_runs_every_kernel() -> None:
     """The node's start-up call leaves every kernel compiled (loaded) for float64 arrays."""
     assert ibvs_kernels.warm_up() >= 0.0
-    for kernel in (ibvs_kernels.rollout_cost, ibvs_kernels.backward, ibvs_kernels.forward):
+    kernels = (
+        ibvs_kernels.rollout_cost,
+        ibvs_kernels.backward,
+        ibvs_kernels.forward,
+        ibvs_kernels.forward_rate,
+        ibvs_kernels.rollout_rate,
+        ibvs_kernels.rate_value,
+        ibvs_kernels.backward_rate,
+    )
+    for kernel in kernels:
         assert kernel.signatures, kernel
     model, cost, e0, us = problem(1, True)
     assert _passes(model, cost, make_settings(CFG), 3, 2).start(e0, us)[2]

@@ -685,4 +685,10 @@ def warm_up() -> float:
     forward(e0, es, us, k, K, 1.0, True, lo, hi, *p)
     z0, K5 = np.array([0.1, -0.1, 0.2, 0.3, 0.0]), np.zeros((1, 2, 5))
     forward_rate(z0, np.vstack((z0, z0)), us, k, K5, 1.0, True, lo, hi, *p[:4])
+    # the rate model's passes (acceleration limits, core/rate_plan.py): rows on 5 states
+    C5, lam5 = np.array([[1.0, 0.0, 0.0, 0.0, 0.0]]), np.zeros((2, 1))
+    rp = (*p[4:9], 1e-3, C5, d, lam5, 1.0, 1)
+    zs, _, _ = rollout_rate(z0, us, *p[:4], *rp)
+    rate_value(zs, us, *rp)
+    backward_rate(zs, us, 0.0, True, lo, hi, True, *p[:4], *rp)
     return time.perf_counter() - t0

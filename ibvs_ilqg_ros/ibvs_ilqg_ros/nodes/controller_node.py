@@ -422,18 +422,20 @@ class ControllerNode(Node):
     """Subscribes feature, camera_info and odom; publishes cmd_vel, the plan, error, diagnostics."""
 
     def __init__(self, **kwargs: Any) -> None:
+        # the compiled solver passes load (compile, the first time after an install) before
+        # the node joins the graph: whoever waits for the node to appear (run_demo, a launch
+        # file's event) then finds its subscriptions there at once, and no first control
+        # step pays for the compilation
+        took = ibvs_kernels.warm_up()
         super().__init__(NODE_NAME, **kwargs)
+        if took > 1.0:
+            self.get_logger().info(f'compiled the solver passes in {took:.1f} s (cached now)')
         defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', NODE_NAME)
         declare(self, PARAMS, defaults, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         check_input_bounds(self._values)
         config = build_config(self._values)
         self._policy = ControlPolicy(config, policy_settings(self._values))
-        # the compiled solver passes load (compile, the first time after an install) before
-        # the first feature arrives, not during its control step
-        took = ibvs_kernels.warm_up()
-        if took > 1.0:
-            self.get_logger().info(f'compiled the solver passes in {took:.1f} s (cached now)')
         self._hold = HoldLatch()
         self._lock = threading.Condition()
         self._feature: _Feature | None = None
