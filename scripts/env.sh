@@ -90,6 +90,10 @@ if [ "$(cat "$pkg_stamp" 2>/dev/null)" != "$pkg_hash" ]; then
   pipq wheel --no-deps --no-build-isolation -w "$wheels" "$root/ibvs_ilqg_ros" "$root/ibvs_sim_ros"
   pipq install --no-deps --force-reinstall "$wheels"/*.whl
   rm -rf "$wheels" "$root"/ibvs_*/build "$root"/ibvs_*/*.egg-info
+  # compile the solver's numba passes into their cache now (10 to 20 s on 2 cores), not at
+  # the first start of a controller node
+  echo "[env] compiling the solver passes (core/ibvs_kernels.py)" >&2
+  "$venv/bin/python" -c 'from ibvs_ilqg_ros.core import ibvs_kernels; ibvs_kernels.warm_up()'
   echo "$pkg_hash" > "$pkg_stamp"
   echo "[env] ready after $((SECONDS - t0)) s" >&2
 fi
