@@ -143,6 +143,46 @@ def _box_qp(h00, h01, h11, g0, g1, lo0, hi0, lo1, hi1):
 
 
 @_jit
+def _input_step(u00, u01, u11, qu0, qu1, mu, boxed, uj0, uj1, lo0, hi0, lo1, hi1):
+    """The step ``k`` of one stage's two inputs from ``Q_uu`` (``u00, u01, u11``) regularised by
+    ``mu`` and ``Q_u``: Newton, else the box QP within ``[lo - u, hi - u]``; where ``Q_uu + mu I``
+    is not positive definite, an input held at its bound by the gradient leaves the other a
+    1-D problem. Returns ``(k0, k1, free0, free1, pd, det, h00, h11)`` (``pd`` false: raise
+    ``mu``)."""
+    h00 = u00 + mu
+    h11 = u11 + mu
+    det = h00 * h11 - u01 * u01
+    pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
+    k0 = k1 = 0.0
+    free0 = free1 = False
+    if pd:
+        k0 = (u01 * qu1 - h11 * qu0) / det
+        k1 = (u01 * qu0 - h00 * qu1) / det
+        free0 = free1 = True
+    if boxed and not (pd and lo0 <= uj0 + k0 <= hi0 and lo1 <= uj1 + k1 <= hi1):
+        if pd:
+            k0, k1, free0, free1 = _box_qp(
+                h00, u01, h11, qu0, qu1, lo0 - uj0, hi0 - uj0, lo1 - uj1, hi1 - uj1
+            )
+        else:
+            hold0 = (uj0 <= lo0 and qu0 > 0.0) or (uj0 >= hi0 and qu0 < 0.0)
+            hold1 = (uj1 <= lo1 and qu1 > 0.0) or (uj1 >= hi1 and qu1 < 0.0)
+            if hold0 and hold1:
+                k0 = k1 = 0.0
+                free0 = free1 = False
+                pd = True
+            elif hold0 and h11 > 0.0:
+                k0, k1 = 0.0, min(max(-qu1 / h11, lo1 - uj1), hi1 - uj1)
+                free0, free1 = False, lo1 - uj1 < k1 < hi1 - uj1
+                pd = True
+            elif hold1 and h00 > 0.0:
+                k0, k1 = min(max(-qu0 / h00, lo0 - uj0), hi0 - uj0), 0.0
+                free0, free1 = lo0 - uj0 < k0 < hi0 - uj0, False
+                pd = True
+    return k0, k1, free0, free1, pd, det, h00, h11
+
+
+@_jit
 def _cost_terms(k, e0, e1, e2, c, W1, r, C, d, lam, rho, first, out):
     """Gradient and Hessian (upper triangle) of ``q + c log(q + r)`` plus the AL rows at one
     state into ``out[0:3]``, ``out[3:9]`` (00, 01, 02, 11, 12, 22)."""
@@ -265,36 +305,9 @@ def backward(
             s01 += v0 * (T * x * ih) + v1 * (2.0 * T * y * ih)
             s10 += v0 * (-2.0 * T * x) + v1 * (-T * y)
             s11 += v1 * (-T * x)
-        h00 = u00 + mu
-        h11 = u11 + mu
-        det = h00 * h11 - u01 * u01
-        pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
-        k0 = k1 = 0.0
-        free0 = free1 = False
-        if pd:
-            k0 = (u01 * qu1 - h11 * qu0) / det
-            k1 = (u01 * qu0 - h00 * qu1) / det
-            free0 = free1 = True
-        if boxed and not (pd and umin0 <= uj0 + k0 <= umax0 and umin1 <= uj1 + k1 <= umax1):
-            if pd:
-                k0, k1, free0, free1 = _box_qp(
-                    h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
-                )
-            else:
-                hold0 = (uj0 <= umin0 and qu0 > 0.0) or (uj0 >= umax0 and qu0 < 0.0)
-                hold1 = (uj1 <= umin1 and qu1 > 0.0) or (uj1 >= umax1 and qu1 < 0.0)
-                if hold0 and hold1:
-                    k0 = k1 = 0.0
-                    free0 = free1 = False
-                    pd = True
-                elif hold0 and h11 > 0.0:
-                    k0, k1 = 0.0, min(max(-qu1 / h11, umin1 - uj1), umax1 - uj1)
-                    free0, free1 = False, umin1 - uj1 < k1 < umax1 - uj1
-                    pd = True
-                elif hold1 and h00 > 0.0:
-                    k0, k1 = min(max(-qu0 / h00, umin0 - uj0), umax0 - uj0), 0.0
-                    free0, free1 = umin0 - uj0 < k0 < umax0 - uj0, False
-                    pd = True
+        k0, k1, free0, free1, pd, det, h00, h11 = _input_step(
+            u00, u01, u11, qu0, qu1, mu, boxed, uj0, uj1, umin0, umax0, umin1, umax1
+        )
         if not pd:
             half = 0.5 * (u00 + u11)
             min_eig = half - math.hypot(0.5 * (u00 - u11), u01)
@@ -421,34 +434,9 @@ def backward_dense(
                         acc += Vx[i] * fue[j, i, a, b]
                 Qux[a, b] = acc
         uj0, uj1 = us[j, 0], us[j, 1]
-        h00 = u00 + mu
-        h11 = u11 + mu
-        det = h00 * h11 - u01 * u01
-        pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
-        k0 = k1 = 0.0
-        free0 = free1 = False
-        if pd:
-            k0 = (u01 * qu1 - h11 * qu0) / det
-            k1 = (u01 * qu0 - h00 * qu1) / det
-            free0 = free1 = True
-        if boxed and not (pd and lo[0] <= uj0 + k0 <= hi[0] and lo[1] <= uj1 + k1 <= hi[1]):
-            if pd:
-                k0, k1, free0, free1 = _box_qp(
-                    h00, u01, h11, qu0, qu1, lo[0] - uj0, hi[0] - uj0, lo[1] - uj1, hi[1] - uj1
-                )
-            else:
-                hold0 = (uj0 <= lo[0] and qu0 > 0.0) or (uj0 >= hi[0] and qu0 < 0.0)
-                hold1 = (uj1 <= lo[1] and qu1 > 0.0) or (uj1 >= hi[1] and qu1 < 0.0)
-                if hold0 and hold1:
-                    pd = True
-                elif hold0 and h11 > 0.0:
-                    k1 = min(max(-qu1 / h11, lo[1] - uj1), hi[1] - uj1)
-                    free1 = lo[1] - uj1 < k1 < hi[1] - uj1
-                    pd = True
-                elif hold1 and h00 > 0.0:
-                    k0 = min(max(-qu0 / h00, lo[0] - uj0), hi[0] - uj0)
-                    free0 = lo[0] - uj0 < k0 < hi[0] - uj0
-                    pd = True
+        k0, k1, free0, free1, pd, det, h00, h11 = _input_step(
+            u00, u01, u11, qu0, qu1, mu, boxed, uj0, uj1, lo[0], hi[0], lo[1], hi[1]
+        )
         if not pd:
             half = 0.5 * (u00 + u11)
             min_eig = half - math.hypot(0.5 * (u00 - u11), u01)
