@@ -118,7 +118,9 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
 
     (s_p, r_p), (s_i, r_i) = runs['processes'], runs['in-process']
     for s in (s_p, s_i):
-        assert s['steps'] >= 10  # 1.5 s at T = 0.15 s
+        # 1.5 s at T = 0.15 s: 10 steps; one fewer recorded when the first image or the last
+        # error is in flight as the run starts or stops (the alignment below allows for it)
+        assert s['steps'] >= 9
         assert LOOP_TOPICS <= {t for t, n in s['message_counts'].items() if n > 0}
         # a step's latency pairs its image with the cmd_vel received after it nearest to its
         # ibvs/error (bag_io.latencies_ms): one sample per answered step
