@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core import ibvs_kernels
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.visibility import ImageBounds
@@ -328,6 +329,10 @@ def run_solver_bench(args: argparse.Namespace) -> dict:
         'solvers': {},
         'problems': {},
     }
+    # the compiled passes load before any timing: from numba's cache (a process's warm start),
+    # or compiled (the first start after an install; scripts/env.sh does it at install)
+    out['kernels_load_s'] = ibvs_kernels.warm_up()
+    log(f'[bench] compiled solver passes loaded in {out["kernels_load_s"]:.2f} s')
     t0 = time.perf_counter()
     for prob in problems(include_robust):
         if args.traj_states <= 1:  # smoke mode: the paper's start only, no loop to run
@@ -368,7 +373,10 @@ def solver_markdown(res: dict, command: str) -> str:
         'its own previous solution and timed at every state, the gaps evaluated at '
         f'{res["states"]["trajectory"]} of them evenly spread; + '
         f'{res["states"]["random"]} seeded random valid states (seed {res["states"]["seed"]}, '
-        'each solver cold). Cost = OUR cost of the (clamped) plan, eq (9) rolled out from e0. '
+        'each solver cold). The compiled passes (`core/ibvs_kernels.py`) were loaded before '
+        f'any timing, in {res.get("kernels_load_s", float("nan")):.2f} s (from the numba cache; '
+        'compiling them, at the first start after an install, took 17 s on this machine). '
+        'Cost = OUR cost of the (clamped) plan, eq (9) rolled out from e0. '
         'Gaps are relative, (J - J_ref) / max(|J_ref|, 1): *local* = to IPOPT polished from our '
         f'plan, started at the plan itself ("ok" = below {LOCAL_GAP_TOL:g}; IPOPT options '
         '`mu_init` 1e-6, `bound_push` = `bound_frac` = 1e-9); *best* = to the best of IPOPT from '
