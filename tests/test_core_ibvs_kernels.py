@@ -50,6 +50,18 @@ def problem(seed: int, rows: bool):
     return model, cost, e0, us
 
 
+def assert_same_pass(a, b, vxx: bool) -> None:
+    """Two backward-pass results agree: gains, value expansion (``Vxx`` too if ``vxx``)."""
+    ka, Ka = a.gains()
+    kb, Kb = b.gains()
+    np.testing.assert_allclose(ka, kb, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(Ka, Kb, rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(Kb))))
+    np.testing.assert_allclose(a.Vx, b.Vx, rtol=1e-8, atol=1e-8)
+    if vxx:
+        np.testing.assert_allclose(a.Vxx, b.Vxx, rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
+
+
 @pytest.mark.parametrize('rows', [False, True])
 @pytest.mark.parametrize('second', [False, True])
 @pytest.mark.parametrize('seed', range(4))
@@ -188,13 +200,7 @@ def test_compiled_dense_pass_equals_the_general_pass_on_the_rate_model(
                 assert a.min_eig == pytest.approx(b.min_eig, rel=1e-9, abs=1e-9)
                 continue
             compared += 1
-            ka, Ka = a.gains()
-            kb, Kb = b.gains()
-            np.testing.assert_allclose(ka, kb, rtol=1e-8, atol=1e-10)
-            np.testing.assert_allclose(Ka, Kb, rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(Kb))))
-            np.testing.assert_allclose(a.Vx, b.Vx, rtol=1e-8, atol=1e-8)
-            np.testing.assert_allclose(a.Vxx, b.Vxx, rtol=1e-8, atol=1e-6)
-            np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
+            assert_same_pass(a, b, vxx=True)
             assert a.n_clamped == b.n_clamped
     assert compared > 0
 
@@ -239,12 +245,7 @@ def test_compiled_rate_passes_equal_the_python_passes(seed: int, second: bool) -
                 assert a.step == b.step
                 continue
             compared += 1
-            ka, Ka = a.gains()
-            kb, Kb = b.gains()
-            np.testing.assert_allclose(ka, kb, rtol=1e-8, atol=1e-10)
-            np.testing.assert_allclose(Ka, Kb, rtol=1e-8, atol=1e-8 * (1 + np.max(np.abs(Kb))))
-            np.testing.assert_allclose(a.Vx, b.Vx, rtol=1e-8, atol=1e-8)
-            np.testing.assert_allclose(a.dV, b.dV, rtol=1e-8, atol=1e-10)
+            assert_same_pass(a, b, vxx=False)
             for alpha in (1.0, 0.3):
                 xa, ua, Ja = fast.forward(z0, a, alpha, *bounds)
                 xb, ub, Jb = slow.forward(z0, b, alpha, *bounds)
