@@ -163,6 +163,31 @@ def better_plan(alt, res) -> bool:
     return not (res.success and res.feasible) or alt.cost < res.cost
 
 
+def solve_both_branches(attempt, x0: np.ndarray, turn: float | None, save, restore):
+    """``attempt(x0)``, an outcome led by its result and its iterations; with ``turn``
+    (``other_branch``) also ``attempt`` from ``x0`` with the heading error ``turn``, from the
+    warm start of before the first (``save()`` takes it, ``restore`` puts it back). The better
+    plan (``better_plan``) wins and keeps the warm start it left.
+
+    Returns ``(start, outcome, iterations)``: the start kept, its attempt's outcome and the
+    iterations of both attempts.
+    """
+    if turn is None:
+        first = attempt(x0)
+        return x0, first, first[1]
+    before = save()
+    first = attempt(x0)
+    kept = save()
+    restore(before)
+    x1 = x0.copy()
+    x1[2] = turn
+    alt = attempt(x1)
+    if better_plan(alt[0], first[0]):
+        return x1, alt, first[1] + alt[1]
+    restore(kept)
+    return x0, first, first[1] + alt[1]
+
+
 def plan_stalled(config: ControllerConfig, bounds, e0: np.ndarray, e_end: np.ndarray) -> bool:
     """``MpcController._stalled`` for the errors ``e0`` now and ``e_end`` at the plan's end."""
     target = np.asarray(config.target, dtype=float)
@@ -216,6 +241,8 @@ class MpcController:
     def __init__(self, config: ControllerConfig | None = None) -> None:
         self._config = ControllerConfig() if config is None else config
         self._pending: ControllerConfig | None = None
+        # what the last control step reports beside its plan (budget, second guess)
+        self._step_info = {'budget_exhausted': False, 'second_guess': False}
         self._build()
 
     @property
@@ -289,20 +316,9 @@ class MpcController:
         solve_step = self._solve_box if c.constraints == 'box' else self._solve_dual
         fresh = c.mode == 'robust' and self._heading is None  # no branch yet: try both
         turn = other_branch(float(e0[2]), c.heading_hysteresis_deg) if fresh else None
-        before = self._warm_state()
-        res, iterations = self._attempt(solve_step, e0)
-        if turn is not None:
-            kept, info = self._warm_state(), self._step_info
-            self._set_warm(before)
-            e1 = e0.copy()
-            e1[2] = turn
-            alt, more = self._attempt(solve_step, e1)
-            iterations += more
-            if better_plan(alt, res):
-                e0, res = e1, alt
-            else:
-                self._set_warm(kept)
-                self._step_info = info
+        e0, (res, _), iterations = solve_both_branches(
+            lambda e: self._attempt(solve_step, e), e0, turn, self._warm_state, self._set_warm
+        )
         u_plan = res.inputs[0].copy() if res.inputs.shape[0] else np.zeros(2)
         if res.success and np.all(np.isfinite(u_plan)):
             u = np.clip(u_plan, c.u_min, c.u_max)
@@ -359,11 +375,12 @@ class MpcController:
         return res, iterations
 
     def _warm_state(self) -> tuple:
+        """What the next solve starts from, with the step's report (``solve_both_branches``)."""
         return (self._us.copy(), self._lam.copy(), self._eta.copy(), self._mu, self._delta,
-                self._cwarm)  # fmt: skip
+                self._cwarm, self._step_info)  # fmt: skip
 
     def _set_warm(self, warm: tuple) -> None:
-        us, lam, eta, self._mu, self._delta, self._cwarm = warm
+        us, lam, eta, self._mu, self._delta, self._cwarm, self._step_info = warm
         self._us, self._lam, self._eta = us.copy(), lam.copy(), eta.copy()
 
     def _solve_box(self, e0: np.ndarray) -> tuple[IlqgResult | ConstrainedResult, int]:
@@ -448,9 +465,7 @@ class MpcController:
         )
         it += alt.iterations
         self._step_info['budget_exhausted'] |= alt.budget_exhausted
-        if alt.success and alt.feasible and (not res.feasible or alt.cost < res.cost):
-            return alt, it
-        return res, it
+        return (alt, it) if better_plan(alt, res) else (res, it)  # res.success: see caller
 
     def _solve_dual(self, e0: np.ndarray) -> tuple[IlqgResult, int]:
         """The paper's scheme (docs/spec.md §5): L2 dual updates, each after up to L1 iLQG

@@ -44,6 +44,7 @@ from ibvs_ilqg_ros.core.mpc import (
     make_settings,
     other_branch,
     plan_stalled,
+    solve_both_branches,
 )
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
@@ -256,19 +257,10 @@ class RateMpc:
         turn = (
             other_branch(float(e[2]), c.heading_hysteresis_deg) if self._heading is None else None
         )
-        before = (self._dus.copy(), self._mu, self._delta, self._warm)
-        res, it, second = self._attempt(z0, up)
-        if turn is not None:  # no branch yet: try both (mpc.other_branch)
-            kept = (self._dus, self._mu, self._delta, self._warm)
-            self._dus, self._mu, self._delta, self._warm = before
-            z1 = z0.copy()
-            z1[2] = turn
-            alt, more, second1 = self._attempt(z1, up)
-            it += more
-            if better_plan(alt, res):
-                e[2], z0, res, second = turn, z1, alt, second1
-            else:
-                self._dus, self._mu, self._delta, self._warm = kept
+        z0, (res, _, second), it = solve_both_branches(  # no branch yet: try both
+            lambda z: self._attempt(z, up), z0, turn, self._warm_state, self._set_warm
+        )
+        e[2] = z0[2]
         us = res.states[1:, 3:5] if len(res.states) > 1 else np.zeros((0, 2))
         ok = bool(res.success and us.shape[0] and np.all(np.isfinite(us)))
         if ok:
@@ -309,6 +301,13 @@ class RateMpc:
             overruns=self._overruns.total,
             second_guess=second,
         )
+
+    def _warm_state(self) -> tuple:
+        """What the next solve starts from (``mpc.solve_both_branches``)."""
+        return self._dus.copy(), self._mu, self._delta, self._warm
+
+    def _set_warm(self, warm: tuple) -> None:
+        self._dus, self._mu, self._delta, self._warm = warm
 
     def _attempt(self, z0: np.ndarray, up: np.ndarray) -> tuple[ConstrainedResult, int, bool]:
         """One solve from ``z0``: a failed one again from braking, a stalled one also from the
@@ -359,9 +358,7 @@ class RateMpc:
             1.0,
         )
         it += alt.iterations
-        if alt.success and alt.feasible and (not res.feasible or alt.cost < res.cost):
-            return alt, it
-        return res, it
+        return (alt, it) if better_plan(alt, res) else (res, it)  # res.success: see _attempt
 
     def _braking(self, u_prev: np.ndarray) -> np.ndarray:
         """Changes that stop the base as fast as the limits allow: a rollout that holds a
