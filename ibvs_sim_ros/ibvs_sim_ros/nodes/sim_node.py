@@ -458,14 +458,15 @@ class SimNode(Node):
 
     # --- publishing ---------------------------------------------------------------------
     def publish_step(self) -> None:
-        """Clock, camera info, image, odometry and ground truth, all with one stamp."""
+        """Clock, image, camera info, odometry and ground truth, all with one stamp (the image
+        first after the clock: it is what the pipeline waits for)."""
         ns = self.now_ns()
         stamp = to_time_msg(ns)
         if self.pub_clock is not None:
             self.pub_clock.publish(ClockMsg(clock=stamp))
+        self.pub_image.publish(self.image_msg(stamp))
         self.info_msg.header.stamp = stamp
         self.pub_info.publish(self.info_msg)
-        self.pub_image.publish(self.image_msg(stamp))
         self.pub_odom.publish(self.odom_msg(stamp))
         truth = self.sim.ground_truth()
         if truth is None:
