@@ -67,6 +67,7 @@ DOC = ROOT / 'docs' / 'benchmarks.md'
 CLK_TCK = os.sysconf('SC_CLK_TCK')
 WARMUP_FRAMES = 30  # frames after the first answer left out (start-up transients)
 APPROACH_S = 30.0  # the first seconds of the window, reported apart (the robot still moving)
+LATENCY_MARGIN_MS = 5.0  # target: latency p99 at most the solve p99 plus this
 
 
 def stamp_ns(msg_stamp) -> int:
@@ -80,7 +81,7 @@ class Probe:
         self.node = node
         self.lock = threading.Lock()
         self.frames: dict[int, int] = {}  # frame stamp -> wall arrival (ns)
-        self.features: set[int] = set()
+        self.features: dict[int, int] = {}  # feature stamp -> wall arrival (ns)
         # answers: (stamp_s as sent, a float, cmd_vel arrival ns, solve ms); matched to frames
         # afterwards (a float of seconds since 1970 keeps the stamp to ~0.2 us, not to 1 ns)
         self.answers: list[tuple[float, int, float]] = []
@@ -100,8 +101,9 @@ class Probe:
             self.frames[stamp_ns(msg.header.stamp)] = t
 
     def _on_feature(self, msg: PointStamped) -> None:
+        t = time.time_ns()
         with self.lock:
-            self.features.add(stamp_ns(msg.header.stamp))
+            self.features[stamp_ns(msg.header.stamp)] = t
 
     def _on_cmd(self, msg: Twist) -> None:
         t = time.time_ns()
@@ -297,6 +299,7 @@ def stream_run(
         featured = [s for s in window if s in pr.features]
         lat = [(answers[s][0] - s) * 1e-6 for s in answered]
         probe_delay = [(pr.frames[s] - s) * 1e-6 for s in window]
+        to_feature = [(pr.features[s] - s) * 1e-6 for s in featured]
         solve = [answers[s][1] for s in answered]
     steps = max(len(answered), 1)
     cpu = {n: 1e3 * (cpu1[n] - cpu0[n]) / steps for n in cpu0}
@@ -312,6 +315,7 @@ def stream_run(
         'window_wall_s': w1 - w0,
         'latency_ms': _lat_stats(lat),
         'frame_to_probe_ms': _lat_stats(probe_delay),
+        'frame_to_feature_ms': _lat_stats(to_feature),
         'solve_ms': _lat_stats(solve),
         'cpu_ms_per_step': cpu,
         'approach': _approach(window, answers, APPROACH_S),
@@ -395,20 +399,27 @@ def markdown(res: dict, command: str) -> str:
         'per answered frame (processes: each node; in-process: the whole process, probe '
         'included). Controller parameters changed from its config: '
         f'`{res["controller_overrides"]}` (it keeps solving at the goal). A frame whose '
-        'feature is outside the image gets no feature and no answer: counted as lost.',
+        'feature is outside the image gets no feature and no answer: counted as lost. '
+        'Every node, the probe and the in-process run spin on SingleThreadedExecutors. '
+        "Feature = arrival of the frame's "
+        '`feature` at the probe minus its stamp (rendering, image transport, perception and '
+        "the feature's transport); latency - solve = latency p99 minus solve p99.",
         '',
-        '| run | latency median ms | latency p99 ms | latency max ms | frames | lost at '
-        'perception | lost in total | solve median ms | CPU ms per step |',
-        '|---|---|---|---|---|---|---|---|---|',
+        '| run | latency median ms | latency p99 ms | latency max ms | solve median / p99 ms '
+        '| latency - solve p99 ms | feature median / p99 ms | frames | lost at perception '
+        '| lost in total | CPU ms per step |',
+        '|---|---|---|---|---|---|---|---|---|---|---|',
     ]
     for r in res['stream']:
         cpu = ', '.join(f'{n} {v:.2f}' for n, v in r['cpu_ms_per_step'].items())
-        lat = r['latency_ms']
+        lat, solve = r['latency_ms'], r['solve_ms']
+        feat = r.get('frame_to_feature_ms', {'median': math.nan, 'p99': math.nan})
         lines.append(
             f'| {r["mode"]}, {r["rate_hz"]:g} Hz | {lat["median"]:.2f} | {lat["p99"]:.2f} '
-            f'| {lat["max"]:.2f} | {r["frames"]} | {r["lost_at_perception"]} '
-            f'| {r["lost_total"]} ({100 * r["lost_rate"]:.2f} %) '
-            f'| {r["solve_ms"]["median"]:.2f} | {cpu} |'
+            f'| {lat["max"]:.2f} | {solve["median"]:.2f} / {solve["p99"]:.2f} '
+            f'| {lat["p99"] - solve["p99"]:.2f} | {feat["median"]:.2f} / {feat["p99"]:.2f} '
+            f'| {r["frames"]} | {r["lost_at_perception"]} '
+            f'| {r["lost_total"]} ({100 * r["lost_rate"]:.2f} %) | {cpu} |'
         )
     lines += [
         '',
@@ -440,6 +451,14 @@ def markdown(res: dict, command: str) -> str:
         lines.append(
             f'| {r["mode"]} | {r["real_time_factor"]:.2f} '
             f'| {r["wall_ms_per_step"]:.2f} | {r["steps"]} | {cpu} |'
+        )
+    lines.append('')
+    for r in res['stream']:
+        gap = r['latency_ms']['p99'] - r['solve_ms']['p99']
+        lines.append(
+            f'- {r["mode"]}: latency p99 {r["latency_ms"]["p99"]:.2f} ms against a solve p99 of '
+            f'{r["solve_ms"]["p99"]:.2f} ms + {LATENCY_MARGIN_MS:g} ms '
+            f'(target: {"met" if gap <= LATENCY_MARGIN_MS else "NOT met"}).'
         )
     return '\n'.join(lines) + '\n'
 
