@@ -193,7 +193,7 @@ def test_compiled_dense_pass_equals_the_general_pass_on_the_rate_model(
     for mu in (0.0, 1e-2, 1.0, 1e2, 1e4, 1e6, 1e8):
         for bounds in ((None, None), (rlo, rhi)):
             a = _backward_dense(fe, fu, st, tm, mu, dus, *bounds, fee, fue)
-            b = backward_pass(fe, fu, st, tm, mu, dus, *bounds, fee, fue, general=True)
+            b = backward_pass(fe, fu, st, tm, mu, dus, *bounds, fee, fue)
             assert type(a) is type(b)
             if isinstance(b, NotPositiveDefinite):
                 assert a.step == b.step

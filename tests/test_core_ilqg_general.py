@@ -1,5 +1,6 @@
-"""The general (any n states, m inputs) iLQG passes: against the unrolled 3-state, 2-input pass,
-against the LQ problem's exact solution, and the projected-Newton box QP against brute force."""
+"""The general (any n states, m inputs) iLQG passes: against the LQ problem's exact solution, and
+the projected-Newton box QP against brute force (tests/test_core_ibvs_kernels.py compares them
+with the compiled 3-state passes)."""
 
 import itertools
 
@@ -9,11 +10,7 @@ import pytest
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.ilqg import (
-    BackwardResult,
-    NotPositiveDefinite,
-    backward_pass,
     box_qp,
-    forward_pass,
     rollout,
     solve,
 )
@@ -24,7 +21,7 @@ CFG = ControllerConfig()
 
 
 class LinearModel:
-    """x' = A x + B u of any size (no ``step_scalar``: the general passes run)."""
+    """x' = A x + B u of any size (no ``step_scalar``: the vectorised rollout runs)."""
 
     def __init__(self, A: np.ndarray, B: np.ndarray) -> None:
         self.A, self.B = A, B
@@ -83,76 +80,6 @@ class Quadratic:
 
     def terminal(self, e):
         return TerminalDerivatives(self.terminal_value(e), self.P @ e + self.p, self.P.copy())
-
-
-def paper_derivatives(seed: int, N: int = 20):
-    model = ErrorModel(CFG.T, CFG.h, CFG.target)
-    cost = make_cost(CFG)
-    rng = np.random.default_rng(seed)
-    e0 = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.2, 0.2), rng.uniform(-1, 1)])
-    us = rng.uniform(-1.0, 1.0, (N, 2))
-    es = rollout(model, e0, us)
-    ex = es[:-1]
-    return (
-        model,
-        cost,
-        e0,
-        es,
-        us,
-        (
-            *model.jacobians(ex, us),
-            cost.stage(ex, us),
-            cost.terminal(es[-1]),
-        ),
-        model.hessians(ex, us),
-    )
-
-
-@pytest.mark.parametrize('seed', range(6))
-@pytest.mark.parametrize('boxed', [False, True])
-@pytest.mark.parametrize('second', [False, True])
-def test_general_pass_equals_the_unrolled_pass(seed: int, boxed: bool, second: bool) -> None:
-    """The same gains, expected reduction and value function on the IBVS problem."""
-    _, _, _, _, us, args, (fee, fue) = paper_derivatives(seed)
-    bounds = (us, (-0.8, -0.6), (0.9, 0.7)) if boxed else (None, None, None)
-    extra = (fee, fue) if second else (None, None)
-    for mu in (0.0, 0.3):
-        fast = backward_pass(*args, mu, *bounds, *extra)
-        gen = backward_pass(*args, mu, *bounds, *extra, general=True)
-        assert type(fast) is type(gen)
-        if isinstance(fast, NotPositiveDefinite):
-            assert gen.step == fast.step
-            assert gen.min_eig == pytest.approx(fast.min_eig, rel=1e-9, abs=1e-12)
-            continue
-        kf, Kf = fast.gains()
-        kg, Kg = gen.gains()
-        np.testing.assert_allclose(kg, kf, rtol=1e-9, atol=1e-11)
-        np.testing.assert_allclose(Kg, Kf, rtol=1e-9, atol=1e-11)
-        np.testing.assert_allclose(gen.Vxx, fast.Vxx, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(gen.Vx, fast.Vx, rtol=1e-9, atol=1e-9)
-        np.testing.assert_allclose(gen.dV, fast.dV, rtol=1e-9, atol=1e-11)
-        assert gen.n_clamped == fast.n_clamped
-        assert gen.step_norm == pytest.approx(fast.step_norm, rel=1e-9)
-
-
-def test_general_forward_pass_equals_the_unrolled_one() -> None:
-    model, _, e0, es, us, args, _ = paper_derivatives(3)
-    bp = backward_pass(*args, 0.5, us, (-1, -1), (1, 1), general=True)
-    assert isinstance(bp, BackwardResult)
-    fast_bp = BackwardResult(
-        [tuple(r) for r in bp.k.tolist()],
-        [tuple(r) for r in bp.K.reshape(len(us), 6).tolist()],
-        bp.dV,
-        bp.Vx,
-        bp.Vxx,
-        bp.n_clamped,
-        bp.step_norm,
-    )
-    for alpha in (1.0, 0.25):
-        xf, uf = forward_pass(model, e0, es.tolist(), us.tolist(), fast_bp, alpha, (-1, -1), (1, 1))
-        xg, ug = forward_pass(model, e0, es, us, bp, alpha, (-1, -1), (1, 1))
-        np.testing.assert_allclose(xg, xf, rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(ug, uf, rtol=1e-12, atol=1e-14)
 
 
 def _stacked_lq(model: LinearModel, cost: Quadratic, e0: np.ndarray, N: int):

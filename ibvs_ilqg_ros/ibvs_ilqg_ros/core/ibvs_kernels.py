@@ -4,8 +4,8 @@ state rows under an augmented Lagrangian, for ``n = 3`` states and ``m = 2`` inp
 Why: the passes are sequential over the horizon, and in Python each step of a pass costs
 microseconds of interpreter time for a few hundred flops; robust mode spends most of a control
 step there. These kernels evaluate the model's and the cost's derivatives inline, step by step,
-and run the same recursions as ``ilqg.backward_pass`` / ``ilqg.forward_pass`` (the unrolled
-``n = 3``, ``m = 2`` case, Tassa 2014's box QP included), in machine code.
+and run the same recursions as ``ilqg.backward_pass`` / ``ilqg.forward_pass`` (Tassa 2014's box
+QP included), unrolled for ``n = 3``, ``m = 2``, in machine code.
 
 They know the problem only as packed numbers, produced by the objects that own them
 (``ErrorModel.packed``, ``LorentzianCost.packed``, the augmented-Lagrangian term of
@@ -227,7 +227,7 @@ def backward(
     Returns ``(k (N, 2), K (N, 6), dV1, dV2, Vx (3,), Vxx (3, 3), n_clamped, step_norm,
     failed_step, min_eig)``; ``failed_step >= 0`` where ``Q_uu + mu I`` is not positive definite
     (on the free inputs when boxed), ``min_eig`` the smallest eigenvalue of ``Q_uu`` there.
-    The arithmetic is that of ``ilqg.backward_pass`` (unrolled case).
+    The recursion is that of ``ilqg.backward_pass``, unrolled for 3 states and 2 inputs.
     """
     N = us.shape[0]
     ks = np.zeros((N, 2))
@@ -679,4 +679,9 @@ def warm_up() -> float:
     zs, _, _ = rollout_rate(z0, us, *p[:4], *rp)
     rate_value(zs, us, *rp)
     backward_rate(zs, us, 0.0, True, lo, hi, True, *p[:4], *rp)
+    # the general recursion as ilqg.py calls it for costs without a packed form (3 states)
+    eye, none = np.eye(3)[None], np.zeros((1, 1, 1, 1))
+    d3 = (eye, np.ones((1, 3, 2)), np.ones((1, 3)), np.ones((1, 2)), eye, np.eye(2)[None])
+    backward_dense(*d3, np.zeros((1, 2, 3)), np.ones(3), eye[0], False, none, none, 0.0, True,
+                   lo, hi, us)  # fmt: skip
     return time.perf_counter() - t0

@@ -6,19 +6,19 @@ with a line-search step ``alpha``, Levenberg-Marquardt regularisation of ``Q_uu`
 tolerances. What is not sequential (model Jacobians, cost derivatives) is evaluated over the
 whole horizon at once by the model and cost objects.
 
-Three implementations of the passes share one contract and one solver loop (``_solve``): a
+Two implementations of the passes share one contract and one solver loop (``_solve``): a
 general one with small numpy operations for any ``n`` and ``m`` (the box QP on ``Q_uu`` by
-projected Newton, Tassa 2014's ``boxQP``, exact enumeration of the active sets for ``m = 2``),
-the case ``n = 3``, ``m = 2`` unrolled into plain-float arithmetic (numpy calls on 3x3 arrays
-cost more than the arithmetic itself; ``tests/test_core_ilqg.py`` checks that both give the same
-gains), and, for the IBVS model with the Lorentzian cost (and linear state rows), the unrolled
-passes compiled with numba with the derivatives evaluated inline (``ibvs_kernels.py``, about 8x
-faster per iteration; ``tests/test_core_ibvs_kernels.py`` checks them against the Python
-passes). ``IlqgSettings.compiled = False`` or a missing numba selects the Python passes.
+projected Newton, Tassa 2014's ``boxQP``, exact enumeration of the active sets for ``m = 2``;
+its recursion compiled for two inputs, ``ibvs_kernels.backward_dense``), and, for the IBVS
+model with the Lorentzian cost (and linear state rows) and the rate model, the passes compiled
+with numba with the derivatives evaluated inline (``ibvs_kernels.py``, 3 states unrolled;
+``tests/test_core_ibvs_kernels.py`` checks them against the general pass).
+``IlqgSettings.compiled = False`` or a missing numba selects the numpy passes.
 
 Contract for a model (``ErrorModel``): ``step(e (..., n), u (..., m))``, ``valid(e)``,
 ``jacobians(e (N, n), u (N, m)) -> (N, n, n), (N, n, m)``, ``hessians -> (N, n, n, n),
-(N, n, m, n)`` (index [k, i, a, b]); optional ``step_scalar`` (plain floats, n = 3, m = 2 only).
+(N, n, m, n)`` (index [k, i, a, b]); optional ``step_scalar`` (plain floats, n = 3, m = 2
+only: the rollout).
 For a cost (``cost.Cost``): ``stage`` with shapes (N,), (N, n), (N, m), (N, n, n), (N, m, m),
 (N, m, n) and ``terminal`` with (), (n,), (n, n); optional ``packed()`` (the numbers the
 compiled passes take: ``ErrorModel.packed``, ``LorentzianCost.packed``).
@@ -65,15 +65,14 @@ class IlqgSettings:
 class BackwardResult:
     """Gains and expected reduction of one backward pass.
 
-    The unrolled pass (n = 3, m = 2) gives plain lists for its forward pass: ``k[j] = (k0, k1)``,
-    ``K[j] = (K00, K01, K02, K10, K11, K12)``; the general pass gives arrays ``k`` (N, m) and
-    ``K`` (N, m, n). ``dV = (sum k'Q_u, sum k'Q_uu k / 2)`` gives the expected reduction
-    ``-(alpha dV[0] + alpha^2 dV[1])``. ``Vx``, ``Vxx`` are the value function's gradient and
-    Hessian at the first step.
+    ``k`` (N, m) and ``K`` (N, m, n), or (N, m n) rows from the compiled passes (``gains``
+    gives both as (N, m), (N, m, n)). ``dV = (sum k'Q_u, sum k'Q_uu k / 2)`` gives the
+    expected reduction ``-(alpha dV[0] + alpha^2 dV[1])``. ``Vx``, ``Vxx`` are the value
+    function's gradient and Hessian at the first step.
     """
 
-    k: list[tuple[float, ...]] | np.ndarray
-    K: list[tuple[float, ...]] | np.ndarray
+    k: np.ndarray
+    K: np.ndarray
     dV: tuple[float, float]
     Vx: np.ndarray
     Vxx: np.ndarray
@@ -115,15 +114,15 @@ class NotPositiveDefinite:
     min_eig: float
 
 
-def _fast(model: ErrorModel, n: int, m: int) -> bool:
-    """The unrolled plain-float passes apply: 3 states, 2 inputs and a scalar step."""
+def _scalar_rollout(model: ErrorModel, n: int, m: int) -> bool:
+    """The rollout on plain floats applies: 3 states, 2 inputs and a scalar step."""
     return n == 3 and m == 2 and hasattr(model, 'step_scalar')
 
 
 def rollout(model: ErrorModel, e0: np.ndarray, us: np.ndarray) -> np.ndarray:
     """States (N+1, n) of the model (eq (9) for the IBVS model) from ``e0`` under ``us`` (N, m)."""
     e0 = np.asarray(e0, dtype=float)
-    if not _fast(model, e0.shape[0], us.shape[1]):
+    if not _scalar_rollout(model, e0.shape[0], us.shape[1]):
         out = np.empty((us.shape[0] + 1, e0.shape[0]))
         out[0] = e0
         for j, u in enumerate(us):
@@ -363,7 +362,6 @@ def backward_pass(
     u_max: ArrayLike | None = None,
     fee: np.ndarray | None = None,
     fue: np.ndarray | None = None,
-    general: bool = False,
 ) -> BackwardResult | NotPositiveDefinite:
     """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
 
@@ -374,187 +372,18 @@ def backward_pass(
     update uses the form valid for any gains,
     ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
     ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
-    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, m); the plain-float pass runs for n = 3, m = 2
-    unless ``general``.
+    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, m).
     """
-    if general or fu.shape[1:] != (3, 2):
-        lo = None if u_min is None else np.asarray(u_min, dtype=float)
-        hi = None if u_max is None else np.asarray(u_max, dtype=float)
-        return _backward_general(fe, fu, stage, terminal, mu, us, lo, hi, fee, fue)
-    n = fe.shape[0]
-    A_l = fe.reshape(n, 9).tolist()
-    B_l = fu.reshape(n, 6).tolist()
-    lx_l = stage.le.tolist()
-    lu_l = stage.lu.tolist()
-    lxx_l = stage.lee.reshape(n, 9).tolist()
-    luu_l = stage.luu.reshape(n, 4).tolist()
-    lux_l = stage.lue.reshape(n, 6).tolist()
-    boxed = us is not None and u_min is not None and u_max is not None
-    u_l = us.tolist() if us is not None else [(0.0, 0.0)] * n
-    if boxed:
-        umin0, umin1 = float(u_min[0]), float(u_min[1])
-        umax0, umax1 = float(u_max[0]), float(u_max[1])
-    second = fee is not None and fue is not None
-    if second:
-        F_l = fee.reshape(n, 27).tolist()
-        G_l = fue.reshape(n, 18).tolist()
-    v0, v1, v2 = (float(x) for x in terminal.le)
-    P = terminal.lee
-    V00, V01, V02 = float(P[0, 0]), float(P[0, 1]), float(P[0, 2])
-    V11, V12, V22 = float(P[1, 1]), float(P[1, 2]), float(P[2, 2])
-    ks: list[tuple[float, float]] = [(0.0, 0.0)] * n
-    Ks: list[tuple[float, ...]] = [(0.0,) * 6] * n
-    dV1 = dV2 = gmax = 0.0
-    n_clamped = 0
-    for j in range(n - 1, -1, -1):
-        a00, a01, a02, a10, a11, a12, a20, a21, a22 = A_l[j]
-        b00, b01, b10, b11, b20, b21 = B_l[j]
-        lx0, lx1, lx2 = lx_l[j]
-        lu0, lu1 = lu_l[j]
-        l00, l01, l02, _, l11, l12, _, _, l22 = lxx_l[j]
-        r00, r01, _, r11 = luu_l[j]
-        c00, c01, c02, c10, c11, c12 = lux_l[j]
-        # Q_e, Q_u (eqs 16, 17)
-        qx0 = lx0 + a00 * v0 + a10 * v1 + a20 * v2
-        qx1 = lx1 + a01 * v0 + a11 * v1 + a21 * v2
-        qx2 = lx2 + a02 * v0 + a12 * v1 + a22 * v2
-        qu0 = lu0 + b00 * v0 + b10 * v1 + b20 * v2
-        qu1 = lu1 + b01 * v0 + b11 * v1 + b21 * v2
-        # M = V_ee' f_e
-        m00 = V00 * a00 + V01 * a10 + V02 * a20
-        m01 = V00 * a01 + V01 * a11 + V02 * a21
-        m02 = V00 * a02 + V01 * a12 + V02 * a22
-        m10 = V01 * a00 + V11 * a10 + V12 * a20
-        m11 = V01 * a01 + V11 * a11 + V12 * a21
-        m12 = V01 * a02 + V11 * a12 + V12 * a22
-        m20 = V02 * a00 + V12 * a10 + V22 * a20
-        m21 = V02 * a01 + V12 * a11 + V22 * a21
-        m22 = V02 * a02 + V12 * a12 + V22 * a22
-        # Q_ee = l_ee + f_e' M, Q_ue = l_ue + f_u' M (eqs 18, 20)
-        q00 = l00 + a00 * m00 + a10 * m10 + a20 * m20
-        q01 = l01 + a00 * m01 + a10 * m11 + a20 * m21
-        q02 = l02 + a00 * m02 + a10 * m12 + a20 * m22
-        q11 = l11 + a01 * m01 + a11 * m11 + a21 * m21
-        q12 = l12 + a01 * m02 + a11 * m12 + a21 * m22
-        q22 = l22 + a02 * m02 + a12 * m12 + a22 * m22
-        s00 = c00 + b00 * m00 + b10 * m10 + b20 * m20
-        s01 = c01 + b00 * m01 + b10 * m11 + b20 * m21
-        s02 = c02 + b00 * m02 + b10 * m12 + b20 * m22
-        s10 = c10 + b01 * m00 + b11 * m10 + b21 * m20
-        s11 = c11 + b01 * m01 + b11 * m11 + b21 * m21
-        s12 = c12 + b01 * m02 + b11 * m12 + b21 * m22
-        # Q_uu = l_uu + f_u' V_ee' f_u (eq 19)
-        p00 = V00 * b00 + V01 * b10 + V02 * b20
-        p01 = V00 * b01 + V01 * b11 + V02 * b21
-        p10 = V01 * b00 + V11 * b10 + V12 * b20
-        p11 = V01 * b01 + V11 * b11 + V12 * b21
-        p20 = V02 * b00 + V12 * b10 + V22 * b20
-        p21 = V02 * b01 + V12 * b11 + V22 * b21
-        u00 = r00 + b00 * p00 + b10 * p10 + b20 * p20
-        u01 = r01 + b00 * p01 + b10 * p11 + b20 * p21
-        u11 = r11 + b01 * p01 + b11 * p11 + b21 * p21
-        if second:
-            F = F_l[j]
-            G = G_l[j]
-            q00 += v0 * F[0] + v1 * F[9] + v2 * F[18]
-            q01 += v0 * F[1] + v1 * F[10] + v2 * F[19]
-            q02 += v0 * F[2] + v1 * F[11] + v2 * F[20]
-            q11 += v0 * F[4] + v1 * F[13] + v2 * F[22]
-            q12 += v0 * F[5] + v1 * F[14] + v2 * F[23]
-            q22 += v0 * F[8] + v1 * F[17] + v2 * F[26]
-            s00 += v0 * G[0] + v1 * G[6] + v2 * G[12]
-            s01 += v0 * G[1] + v1 * G[7] + v2 * G[13]
-            s02 += v0 * G[2] + v1 * G[8] + v2 * G[14]
-            s10 += v0 * G[3] + v1 * G[9] + v2 * G[15]
-            s11 += v0 * G[4] + v1 * G[10] + v2 * G[16]
-            s12 += v0 * G[5] + v1 * G[11] + v2 * G[17]
-        # regularised Q_uu must be positive definite, on the free inputs when bounded
-        h00 = u00 + mu
-        h11 = u11 + mu
-        det = h00 * h11 - u01 * u01
-        uj0, uj1 = u_l[j]
-        pd = h00 > 0.0 and det > 1e-14 * (h00 * h11) and math.isfinite(det)
-        if pd:
-            k0 = (u01 * qu1 - h11 * qu0) / det
-            k1 = (u01 * qu0 - h00 * qu1) / det
-            free0 = free1 = True
-        if boxed and not (pd and umin0 <= uj0 + k0 <= umax0 and umin1 <= uj1 + k1 <= umax1):
-            if pd:
-                k0, k1, free0, free1 = _box_qp(
-                    h00, u01, h11, qu0, qu1, umin0 - uj0, umax0 - uj0, umin1 - uj1, umax1 - uj1
-                )
-            else:
-                # Tassa 2014: Q_uu must be positive definite on the free inputs only; an input
-                # on its bound with the gradient pushing outwards stays there
-                hold0 = (uj0 <= umin0 and qu0 > 0.0) or (uj0 >= umax0 and qu0 < 0.0)
-                hold1 = (uj1 <= umin1 and qu1 > 0.0) or (uj1 >= umax1 and qu1 < 0.0)
-                if hold0 and hold1:
-                    k0 = k1 = 0.0
-                    free0 = free1 = False
-                    pd = True
-                elif hold0 and h11 > 0.0:
-                    k0, k1 = 0.0, min(max(-qu1 / h11, umin1 - uj1), umax1 - uj1)
-                    free0, free1 = False, umin1 - uj1 < k1 < umax1 - uj1
-                    pd = True
-                elif hold1 and h00 > 0.0:
-                    k0, k1 = min(max(-qu0 / h00, umin0 - uj0), umax0 - uj0), 0.0
-                    free0, free1 = umin0 - uj0 < k0 < umax0 - uj0, False
-                    pd = True
-        if not pd:
-            half = 0.5 * (u00 + u11)
-            return NotPositiveDefinite(j, half - math.hypot(0.5 * (u00 - u11), u01))
-        g = max(abs(k0) / (1.0 + abs(uj0)), abs(k1) / (1.0 + abs(uj1)))
-        if g > gmax:
-            gmax = g
-        if free0 and free1:
-            i00, i01, i11 = h11 / det, -u01 / det, h00 / det
-            K00 = -(i00 * s00 + i01 * s10)
-            K01 = -(i00 * s01 + i01 * s11)
-            K02 = -(i00 * s02 + i01 * s12)
-            K10 = -(i01 * s00 + i11 * s10)
-            K11 = -(i01 * s01 + i11 * s11)
-            K12 = -(i01 * s02 + i11 * s12)
-        else:
-            n_clamped += 1
-            K00 = K01 = K02 = K10 = K11 = K12 = 0.0
-            if free0:
-                K00, K01, K02 = -s00 / h00, -s01 / h00, -s02 / h00
-            elif free1:
-                K10, K11, K12 = -s10 / h11, -s11 / h11, -s12 / h11
-        ks[j] = (k0, k1)
-        Ks[j] = (K00, K01, K02, K10, K11, K12)
-        # value function update with the unregularised Q_uu (eqs 21, 22 in general form)
-        t0 = u00 * k0 + u01 * k1
-        t1 = u01 * k0 + u11 * k1
-        dV1 += k0 * qu0 + k1 * qu1
-        dV2 += 0.5 * (k0 * t0 + k1 * t1)
-        z0 = t0 + qu0
-        z1 = t1 + qu1
-        v0 = qx0 + K00 * z0 + K10 * z1 + s00 * k0 + s10 * k1
-        v1 = qx1 + K01 * z0 + K11 * z1 + s01 * k0 + s11 * k1
-        v2 = qx2 + K02 * z0 + K12 * z1 + s02 * k0 + s12 * k1
-        # W = Q_uu K + Q_ue; V_ee[a, b] = Q_ee[a, b] + sum_i K[i, a] W[i, b] + Q_ue[i, a] K[i, b]
-        w00 = u00 * K00 + u01 * K10 + s00
-        w01 = u00 * K01 + u01 * K11 + s01
-        w02 = u00 * K02 + u01 * K12 + s02
-        w10 = u01 * K00 + u11 * K10 + s10
-        w11 = u01 * K01 + u11 * K11 + s11
-        w12 = u01 * K02 + u11 * K12 + s12
-        V00 = q00 + K00 * w00 + K10 * w10 + s00 * K00 + s10 * K10
-        V01 = q01 + K00 * w01 + K10 * w11 + s00 * K01 + s10 * K11
-        V02 = q02 + K00 * w02 + K10 * w12 + s00 * K02 + s10 * K12
-        V11 = q11 + K01 * w01 + K11 * w11 + s01 * K01 + s11 * K11
-        V12 = q12 + K01 * w02 + K11 * w12 + s01 * K02 + s11 * K12
-        V22 = q22 + K02 * w02 + K12 * w12 + s02 * K02 + s12 * K12
-    Vxx = np.array([[V00, V01, V02], [V01, V11, V12], [V02, V12, V22]])
-    return BackwardResult(ks, Ks, (dV1, dV2), np.array([v0, v1, v2]), Vxx, n_clamped, gmax)
+    lo = None if u_min is None else np.asarray(u_min, dtype=float)
+    hi = None if u_max is None else np.asarray(u_max, dtype=float)
+    return _backward_general(fe, fu, stage, terminal, mu, us, lo, hi, fee, fue)
 
 
 def forward_pass(
     model: ErrorModel,
     e0: np.ndarray,
-    es: list[list[float]] | np.ndarray,
-    us: list[list[float]] | np.ndarray,
+    es: np.ndarray,
+    us: np.ndarray,
     bp: BackwardResult,
     alpha: float,
     u_min: ArrayLike | None = None,
@@ -562,44 +391,8 @@ def forward_pass(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Eq (23): ``u_k <- u_k + alpha k_k + K_k (e_new_k - e_k)``, clamped when bounded.
 
-    Plain floats for the unrolled pass's gains (lists), numpy for the general pass's (arrays).
+    Shapes: ``es`` (N+1, n), ``us`` (N, m); returns the new states and inputs alike.
     """
-    if isinstance(bp.k, np.ndarray) or not hasattr(model, 'step_scalar'):
-        return _forward_general(model, e0, es, us, bp, alpha, u_min, u_max)
-    step = model.step_scalar
-    x0, x1, x2 = (float(v) for v in e0)
-    xs = [(x0, x1, x2)]
-    uo = []
-    bounded = u_min is not None and u_max is not None
-    if bounded:
-        lo0, lo1 = float(u_min[0]), float(u_min[1])
-        hi0, hi1 = float(u_max[0]), float(u_max[1])
-    for (r0, r1, r2), (w0, w1), (k0, k1), (K00, K01, K02, K10, K11, K12) in zip(
-        es, us, bp.k, bp.K, strict=False
-    ):
-        d0, d1, d2 = x0 - r0, x1 - r1, x2 - r2
-        a = w0 + alpha * k0 + K00 * d0 + K01 * d1 + K02 * d2
-        b = w1 + alpha * k1 + K10 * d0 + K11 * d1 + K12 * d2
-        if bounded:
-            a = lo0 if a < lo0 else (hi0 if a > hi0 else a)
-            b = lo1 if b < lo1 else (hi1 if b > hi1 else b)
-        uo.append((a, b))
-        x0, x1, x2 = step(x0, x1, x2, a, b)
-        xs.append((x0, x1, x2))
-    return np.array(xs), np.array(uo)
-
-
-def _forward_general(
-    model: ErrorModel,
-    e0: np.ndarray,
-    es: list[list[float]] | np.ndarray,
-    us: list[list[float]] | np.ndarray,
-    bp: BackwardResult,
-    alpha: float,
-    u_min: ArrayLike | None,
-    u_max: ArrayLike | None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`forward_pass` for any ``n``, ``m`` (the model's vectorised ``step``)."""
     es = np.asarray(es, dtype=float)
     us = np.asarray(us, dtype=float)
     k, K = bp.gains()
@@ -667,15 +460,14 @@ def solve(
 
 class _PythonPasses:
     """The passes over the model's and the cost's interfaces: derivatives over the whole horizon
-    (numpy), then the sequential pass (unrolled for n = 3, m = 2, general otherwise)."""
+    (numpy), then the sequential pass (compiled for two inputs, numpy otherwise)."""
 
     def __init__(
         self, model: ErrorModel, cost: Cost, second_order: bool, n: int, m: int, dense: bool
     ):
         self.model, self.cost, self.second = model, cost, second_order
-        self.fast = _fast(model, n, m)
         # the general recursion compiled (ibvs_kernels.backward_dense) for two inputs
-        self.dense = dense and not self.fast and m == 2 and ibvs_kernels.AVAILABLE
+        self.dense = dense and m == 2 and ibvs_kernels.AVAILABLE
         self._at: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
@@ -694,7 +486,6 @@ class _PythonPasses:
             if self.second:
                 fee, fue = self.model.hessians(ex, us)
             self._d = (fe, fu, self.cost.stage(ex, us), self.cost.terminal(es[-1]), fee, fue)
-            self._lists = (es.tolist(), us.tolist()) if self.fast else (es, us)
             self._at = (es, us)
         fe, fu, st, tm, fee, fue = self._d
         if self.dense:
@@ -704,7 +495,8 @@ class _PythonPasses:
     def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
         """The trial of step ``alpha`` from the trajectory of the last backward pass; its cost
         (inf when a state is not valid)."""
-        es_n, us_n = forward_pass(self.model, e0, *self._lists, bp, alpha, u_min, u_max)
+        with np.errstate(over='ignore', invalid='ignore'):  # a diverging trial is rejected
+            es_n, us_n = forward_pass(self.model, e0, *self._at, bp, alpha, u_min, u_max)
         if not self.model.valid(es_n):
             return es_n, us_n, INF
         return es_n, us_n, trajectory_cost(self.cost, es_n, us_n)

@@ -91,7 +91,7 @@ class ErrorModel:
     def step_scalar(
         self, e0: float, e1: float, e2: float, v: float, w: float
     ) -> tuple[float, float, float]:
-        """Eq (9) on plain floats: the sequential forward pass calls this N times per trial."""
+        """Eq (9) on plain floats: ``ilqg.rollout`` calls this N times per rollout."""
         x = e0 + self._xs
         y = e1 + self._ys
         T = self.T
