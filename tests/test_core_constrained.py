@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from ibvs_ilqg_ros.core import constrained
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.constrained import (
     ConstrainedSettings,
@@ -270,3 +271,31 @@ def test_an_inner_solve_with_no_row_active_runs_on_within_the_step_budget() -> N
     tight = ConstrainedSettings(inner=few, later=few, outer_iterations=1, max_iterations=4)
     cut = solve_constrained(model, cost, e0, us, tight, ROBUST.u_min, ROBUST.u_max, cons)
     assert cut.iterations == 4 < res.iterations  # the budget, not the carry-on, ends it
+
+
+def test_refused_polishes_back_off_without_changing_the_plan(monkeypatch) -> None:
+    """A cold start whose augmented-Lagrangian iterates sit where the Lagrangian is indefinite
+    on the active rows (the polish refuses them): backing off the polish attempts gives the
+    same plan and first input as attempting at every outer iteration, with fewer attempts."""
+    calls = []
+    original = constrained.polish
+
+    def counted(*args, **kwargs):
+        out = original(*args, **kwargs)
+        calls.append(out[3])
+        return out
+
+    monkeypatch.setattr(constrained, 'polish', counted)
+    state = np.array([-0.142, 0.263, -0.373])  # a cold state needing ~500 iterations
+    runs = {}
+    for backoff in (0, constrained.POLISH_BACKOFF_MAX):
+        monkeypatch.setattr(constrained, 'POLISH_BACKOFF_MAX', backoff)
+        calls.clear()
+        res = MpcController(ROBUST).solve(state)
+        runs[backoff] = (res, list(calls))
+    (every, tried_every), (backed, tried_backed) = runs.values()
+    assert every.converged and backed.converged
+    assert tried_every.count(False) >= 10  # the polish was refused again and again
+    assert len(tried_backed) < len(tried_every) / 2
+    np.testing.assert_allclose(backed.u, every.u, atol=1e-6)
+    assert backed.cost == pytest.approx(every.cost, rel=1e-9, abs=1e-9)

@@ -37,6 +37,8 @@ from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives,
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, rollout, solve
 from ibvs_ilqg_ros.core.model import ErrorModel
 
+POLISH_BACKOFF_MAX = 8  # outer iterations between polish attempts after repeated refusals
+
 
 @dataclass(frozen=True)
 class LinearStateConstraints:
@@ -537,6 +539,7 @@ def solve_constrained(
 
     outer = 0
     carry_on = False  # the last inner solve stopped at its cap with no row active
+    refusals, polish_wait = 0, 0  # polishes refused so far; outer iterations until the next
     while True:
         if not carry_on:
             if outer == s.outer_iterations:
@@ -571,7 +574,12 @@ def solve_constrained(
             # no row near its bound: the converged iLQG plan is the KKT point
             plan, converged, message = (res.states, res.inputs), True, 'converged'
             break
-        if excess <= s.project_tol:
+        # after a refused polish the next 1, then 2, 4 and 8 outer iterations skip it (unless
+        # their inner solve converged): where the Lagrangian is indefinite on the active rows
+        # each refusal costs a condensed Hessian, about a dozen iLQG iterations at N = 20, and
+        # the next outer iteration rarely changes that
+        polish_wait -= 1
+        if excess <= s.project_tol and (polish_wait < 0 or res.converged):
             es_p, us_p, nu_p, ok = polish(
                 model,
                 cost,
@@ -588,6 +596,8 @@ def solve_constrained(
             if ok:
                 plan, nu, converged, message = (es_p, us_p), nu_p, True, 'converged (polished)'
                 break
+            polish_wait = min(2**refusals, POLISH_BACKOFF_MAX)
+            refusals += 1
         if (deadline is not None and time.perf_counter() > deadline) or res.message.startswith(
             'time budget'
         ):
