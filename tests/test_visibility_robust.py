@@ -103,3 +103,15 @@ def test_bounds_without_zero_solve_in_robust_mode():
     res = MpcController(cfg).solve(np.array(cl.PAPER_START))
     assert np.all(np.isfinite(res.u))
     assert 0.05 <= res.u[0] <= 1.0 and -1.0 <= res.u[1] <= 1.0
+
+
+def test_a_plan_from_inside_the_margin_band_is_feasible_and_says_where_it_is():
+    """The feature 5 px inside the 25 px margin band: the rows start where it is
+    (visibility.tube_offsets), so the plan that satisfies them is feasible, and its excess over
+    the margin is reported (below the margin: still inside the image)."""
+    cfg = ControllerConfig.for_mode('robust', step_time_budget=0.0)
+    px = cfg.width - cfg.margin + 5.0
+    state = np.array([(px - cfg.cx) / cfg.fx, 0.2, 0.3])
+    res = MpcController(cfg).solve(state)
+    assert res.success and res.converged and res.feasible
+    assert 0.0 < res.pixel_bound_excess < cfg.margin

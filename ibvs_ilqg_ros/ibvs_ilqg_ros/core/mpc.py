@@ -55,9 +55,10 @@ class MpcResult:
     success: bool  # False on a failed solve: then u is a safe stop, not the plan
     solve_time_s: float
     message: str
-    # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin)
-    # and whether it satisfies the bounds within feasibility_tol_px (robust mode; paper:
-    # reported only)
+    # the plan's largest pixel-bound excess (px, states 1..N; <= 0 inside the margin, above
+    # the margin: outside the image) and whether it satisfies, within feasibility_tol_px, the
+    # rows it was solved under (robust mode: from inside the margin band a plan may start in
+    # it, visibility.tube_offsets) or the margin (paper mode, reported only)
     pixel_bound_excess: float = math.nan
     feasible: bool = True
     # real-time budget (robust mode): the step stopped on its budget (step_iterations or
@@ -339,6 +340,11 @@ class MpcController:
         self._heading = float(e0[2])
         states = res.states + self._target
         vis_excess = pixel_bound_excess(states[1:], self._bounds) if len(states) > 1 else -math.inf
+        # robust mode: feasible = the rows it was solved under hold (a feature already inside
+        # the margin band gets rows that start where it is, visibility.tube_offsets); paper
+        # mode: the plan keeps the margin
+        solved_rows = getattr(res, 'feasible', None)
+        feasible = vis_excess <= c.feasibility_tol_px if solved_rows is None else solved_rows
         elapsed = time.perf_counter() - t0
         overrun = self._overruns.count(elapsed, c.T)
         return MpcResult(
@@ -355,7 +361,7 @@ class MpcController:
             solve_time_s=elapsed,
             message=res.message,
             pixel_bound_excess=vis_excess,
-            feasible=bool(vis_excess <= c.feasibility_tol_px),
+            feasible=bool(feasible),
             budget_exhausted=bool(self._step_info['budget_exhausted']),
             overrun=overrun,
             overruns_in_a_row=self._overruns.in_a_row,

@@ -859,7 +859,12 @@ class ControllerNode(Node):
             if not step.repeated:
                 self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
-            self._warn(f'plan leaves the image by {excess:.2f} px (visibility bounds)')
+            margin = cfg.margin
+            self._warn(
+                f'plan leaves the image by {excess - margin:.2f} px'
+                if excess > margin
+                else f'plan breaks its pixel bounds: {excess:.2f} px into the {margin:g} px margin'
+            )
         if overruns_in_a_row >= OVERRUNS_ERROR:
             self._warn(f'{overruns_in_a_row} control steps in a row overran T = {cfg.T} s')
             self._diagnose(DiagnosticStatus.ERROR, 'controlling, steps overrun the period', info)
