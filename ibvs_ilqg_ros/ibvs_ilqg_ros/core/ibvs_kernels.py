@@ -365,7 +365,7 @@ def backward_dense(
     fe, fu, lx, lu, lxx, luu, lux, VxN, VxxN, second, fee, fue, mu, boxed, lo, hi, us
 ):
     """The backward pass of any model with ``n`` states and 2 inputs from its derivative
-    arrays (``ilqg._backward_general``'s recursion, the 2-input box QP of ``_box_qp``).
+    arrays (``ilqg.backward_pass``'s recursion, the 2-input box QP of ``_box_qp``).
 
     Shapes: ``fe`` (N, n, n), ``fu`` (N, n, 2), ``lx`` (N, n), ``lu`` (N, 2), ``lxx`` (N, n, n),
     ``luu`` (N, 2, 2), ``lux`` (N, 2, n), ``fee`` (N, n, n, n), ``fue`` (N, n, 2, n) (index

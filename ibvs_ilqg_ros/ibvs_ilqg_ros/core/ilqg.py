@@ -269,24 +269,34 @@ def _free_inverse(H: np.ndarray, free: np.ndarray) -> np.ndarray | None:
     return Li.T @ Li
 
 
-def _backward_general(
+def backward_pass(
     fe: np.ndarray,
     fu: np.ndarray,
     stage: StageDerivatives,
     terminal: TerminalDerivatives,
     mu: float,
-    us: np.ndarray | None,
-    u_min: np.ndarray | None,
-    u_max: np.ndarray | None,
-    fee: np.ndarray | None,
-    fue: np.ndarray | None,
+    us: np.ndarray | None = None,
+    u_min: ArrayLike | None = None,
+    u_max: ArrayLike | None = None,
+    fee: np.ndarray | None = None,
+    fue: np.ndarray | None = None,
 ) -> BackwardResult | NotPositiveDefinite:
-    """:func:`backward_pass` for any ``n``, ``m`` with small numpy operations per step.
+    """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
 
-    The expansion is written on the joint variable ``z = (e, u)``:
+    With bounds (``us`` and ``u_min``/``u_max`` given), the step ``k`` solves the box QP on the
+    regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014); there
+    ``Q_uu + mu I`` need only be positive definite on the free inputs, so an input held on its
+    bound (gradient pushing outwards) does not inflate ``mu`` through its curvature. The value
+    update uses the form valid for any gains,
+    ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
+    ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
+    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, m). Small numpy operations per step, the
+    expansion written on the joint variable ``z = (e, u)``:
     ``Q = L + AB' V_ee AB (+ V_e . f_zz)``, ``q = l + AB' V_e`` with ``AB = [f_e f_u]``; the
     value update is ``V = G' Q G``, ``v = G'(q + Q g)`` with ``G = [I; K]``, ``g = [0; k]``.
     """
+    u_min = None if u_min is None else np.asarray(u_min, dtype=float)
+    u_max = None if u_max is None else np.asarray(u_max, dtype=float)
     N, n, m = fu.shape
     nz = n + m
     AB = np.concatenate((fe, fu), axis=2)
@@ -349,34 +359,6 @@ def _backward_general(
         Vxx = 0.5 * (Vxx + Vxx.T)
         Vx = G.T @ q + QG[n:].T @ k
     return BackwardResult(ks, Ks, (dV1, dV2), Vx, Vxx, n_clamped, gmax)
-
-
-def backward_pass(
-    fe: np.ndarray,
-    fu: np.ndarray,
-    stage: StageDerivatives,
-    terminal: TerminalDerivatives,
-    mu: float,
-    us: np.ndarray | None = None,
-    u_min: ArrayLike | None = None,
-    u_max: ArrayLike | None = None,
-    fee: np.ndarray | None = None,
-    fue: np.ndarray | None = None,
-) -> BackwardResult | NotPositiveDefinite:
-    """Eqs (16)-(22) from the last step down, or where ``Q_uu + mu I`` is not positive definite.
-
-    With bounds (``us`` and ``u_min``/``u_max`` given), the step ``k`` solves the box QP on the
-    regularised ``Q_uu`` and the clamped inputs' feedback rows are zero (Tassa 2014); there
-    ``Q_uu + mu I`` need only be positive definite on the free inputs, so an input held on its
-    bound (gradient pushing outwards) does not inflate ``mu`` through its curvature. The value
-    update uses the form valid for any gains,
-    ``V_e = Q_e + K'Q_uu k + K'Q_u + Q_ue'k``, ``V_ee = Q_ee + K'Q_uu K + K'Q_ue + Q_ue'K``.
-    ``fee``/``fue`` (index [k, i, a, b]) add the second-order dynamics terms ``V_e' f_ee``.
-    Shapes: ``fe`` (N, n, n), ``fu`` (N, n, m).
-    """
-    lo = None if u_min is None else np.asarray(u_min, dtype=float)
-    hi = None if u_max is None else np.asarray(u_max, dtype=float)
-    return _backward_general(fe, fu, stage, terminal, mu, us, lo, hi, fee, fue)
 
 
 def forward_pass(
