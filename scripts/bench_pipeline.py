@@ -303,6 +303,7 @@ def stream_run(
         solve = [answers[s][1] for s in answered]
     steps = max(len(answered), 1)
     cpu = {n: 1e3 * (cpu1[n] - cpu0[n]) / steps for n in cpu0}
+    lat_ms, solve_ms = _lat_stats(lat), _lat_stats(solve)
     return {
         'mode': 'in-process' if in_process else 'processes',
         'rate_hz': rate,
@@ -313,10 +314,11 @@ def stream_run(
         'lost_total': len(window) - len(answered),
         'lost_rate': (len(window) - len(answered)) / max(len(window), 1),
         'window_wall_s': w1 - w0,
-        'latency_ms': _lat_stats(lat),
+        'latency_ms': lat_ms,
         'frame_to_probe_ms': _lat_stats(probe_delay),
         'frame_to_feature_ms': _lat_stats(to_feature),
-        'solve_ms': _lat_stats(solve),
+        'solve_ms': solve_ms,
+        'latency_minus_solve_p99_ms': lat_ms['p99'] - solve_ms['p99'],
         'cpu_ms_per_step': cpu,
         'approach': _approach(window, answers, APPROACH_S),
     }
@@ -417,7 +419,8 @@ def markdown(res: dict, command: str) -> str:
         lines.append(
             f'| {r["mode"]}, {r["rate_hz"]:g} Hz | {lat["median"]:.2f} | {lat["p99"]:.2f} '
             f'| {lat["max"]:.2f} | {solve["median"]:.2f} / {solve["p99"]:.2f} '
-            f'| {lat["p99"] - solve["p99"]:.2f} | {feat["median"]:.2f} / {feat["p99"]:.2f} '
+            f'| {r["latency_minus_solve_p99_ms"]:.2f} '
+            f'| {feat["median"]:.2f} / {feat["p99"]:.2f} '
             f'| {r["frames"]} | {r["lost_at_perception"]} '
             f'| {r["lost_total"]} ({100 * r["lost_rate"]:.2f} %) | {cpu} |'
         )
@@ -454,7 +457,7 @@ def markdown(res: dict, command: str) -> str:
         )
     lines.append('')
     for r in res['stream']:
-        gap = r['latency_ms']['p99'] - r['solve_ms']['p99']
+        gap = r['latency_minus_solve_p99_ms']
         lines.append(
             f'- {r["mode"]}: latency p99 {r["latency_ms"]["p99"]:.2f} ms against a solve p99 of '
             f'{r["solve_ms"]["p99"]:.2f} ms + {LATENCY_MARGIN_MS:g} ms '
