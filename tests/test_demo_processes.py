@@ -19,14 +19,20 @@ SPEC = NodeSpec('fake_node', 'ibvs_ilqg_ros', 'none.yaml')
 
 def _program(ignore: str) -> list[str]:
     # SIGINT's default first: a shell's background job (`cmd &`) starts its children with
-    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler
+    # SIGINT ignored, and Python then installs no KeyboardInterrupt handler.
+    # Short sleeps in a loop, not one long one: Python's handler only sets a flag, and a signal
+    # caught after the interpreter's last check but before the sleep's system call (a process
+    # stopped or preempted right there) would wait for the whole sleep; the loop's backward
+    # jump checks the flag every 50 ms.
     code = (
         'import signal, sys, time\n'
         'signal.signal(signal.SIGINT, signal.default_int_handler)\n'
         f'for s in {ignore!r}.split():\n'
         '    signal.signal(getattr(signal, s), signal.SIG_IGN)\n'
         'print("ready", flush=True)\n'
-        'time.sleep(60)\n'
+        'end = time.monotonic() + 60\n'
+        'while time.monotonic() < end:\n'
+        '    time.sleep(0.05)\n'
     )
     return [sys.executable, '-c', code]
 
