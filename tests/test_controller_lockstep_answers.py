@@ -10,11 +10,12 @@ from __future__ import annotations
 import math
 import threading
 
+import numpy as np
 import ros_harness
 from geometry_msgs.msg import PointStamped, Twist
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from test_controller_node import START, Rig
+from test_controller_node import START, Rig, u_of
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
@@ -104,5 +105,69 @@ def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy
         rig.step(START)
         values = {kv.key: kv.value for kv in rig.last_status().values}
         assert values['superseded_features'] == '1'
+    finally:
+        rig.close()
+
+
+def test_the_same_feature_again_gets_the_same_answer_without_a_solve_or_a_hold(rclpy_context):
+    """A lock-step simulator publishes an unanswered step again after its timeout; when the
+    first answer was only late, the controller sees the same feature (stamp and value) twice.
+    It answers the repeat with the command it sent, without solving again and without the
+    wall-time hold that the repeat's late arrival (past ``odom_timeout``) would trigger."""
+    rig = Rig(rclpy_context, {'odom_timeout': 0.2, 'diagnostics_period': 0.01})
+    try:
+        rig.camera_info()
+        rig.step(START)
+        stamp = rig.stamp()
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)
+        rig.feature(*START[:2], stamp)
+        assert rig.spin_until(lambda: len(rig.cmds) >= 2)
+        first = u_of(rig.cmds[-1])
+        solves = []
+        real_solve = rig.node._policy.step
+
+        def counted(*args, **kwargs):
+            solves.append(args)
+            return real_solve(*args, **kwargs)
+
+        rig.node._policy.step = counted
+        rig.spin_for(0.3)  # past odom_timeout on wall time, as a repeat after a timeout
+        n = len(rig.cmds)
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)  # republished with its step
+        rig.feature(*START[:2], stamp)
+        assert rig.spin_until(lambda: len(rig.cmds) > n)
+        rig.spin_for(0.05)
+        assert len(rig.cmds) == n + 1, 'one answer to the repeat'
+        assert np.array_equal(u_of(rig.cmds[-1]), first) and np.any(first != 0.0)
+        assert solves == [] and rig.node.repeated_features == 1
+        assert rig.node._hold.reason is None  # not held: the next step is controlled as usual
+        rig.node._policy.step = real_solve
+        assert rig.step(START) is not None and rig.node.repeated_features == 1
+        values = {kv.key: kv.value for kv in rig.last_status().values}
+        assert values['repeated_features'] == '1'
+    finally:
+        rig.close()
+
+
+def test_odometry_of_the_features_step_is_not_stale_however_long_ago_it_came(rclpy_context):
+    """A first image nobody answered (its feature lost while the links were still being matched)
+    is published again after ``lockstep_timeout``, with the same stamps; its odometry may have
+    arrived with the first copy. Odometry stamped no earlier than the feature is that image's
+    pose: the feature is controlled, not held as if the odometry had stopped on wall time."""
+    rig = Rig(rclpy_context, {'odom_timeout': 0.2})
+    try:
+        rig.camera_info()
+        stamp = rig.stamp()
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)
+        assert rig.spin_until(lambda: rig.node._odom is not None)
+        rig.spin_for(0.3)  # past odom_timeout before the feature of the same stamp comes
+        rig.feature(*START[:2], stamp)
+        assert rig.spin_until(lambda: len(rig.cmds) == 1)
+        assert np.any(u_of(rig.cmds[0]) != 0.0) and rig.node._hold.reason is None
+        # odometry that stopped: the next image's is older than the image, and it is stale
+        rig.spin_for(0.3)
+        rig.feature(*START[:2])
+        assert rig.spin_until(lambda: len(rig.cmds) == 2)
+        assert np.all(u_of(rig.cmds[1]) == 0.0) and rig.node._hold.reason is not None
     finally:
         rig.close()

@@ -87,10 +87,11 @@ def test_crashed_node_is_named_and_the_bag_closed(tmp_path):
 def test_in_process_and_processes_give_the_same_run(tmp_path):
     runs = {}
     for mode, extra in (('processes', ()), ('in-process', ('--in-process',))):
-        # The default 2 s lock-step timeout, plus margin: when the first answer takes longer
-        # than the timeout (once 1.3 s in CI, a fresh process on 2 loaded cores), step 0 is
-        # published again, its late answer (a Twist has no stamp) counts for the next image
-        # and the run differs from the one-process run from then on.
+        # The default 2 s lock-step timeout, plus margin, and stamped commands: when the first
+        # answer takes longer than the timeout (once 1.3 s in CI, over 3 s with three busy
+        # loops on the 2 cores), step 0 is published again; the late answer steps it, and the
+        # controller answers the repeat with the same command, which a Twist (no stamp) would
+        # have the simulator take for the next image: the runs would differ from then on.
         proc, lines = _start(
             tmp_path / mode,
             '--duration',
@@ -98,6 +99,8 @@ def test_in_process_and_processes_give_the_same_run(tmp_path):
             '--timeout',
             '120',
             '--no-plots',
+            '--set',
+            'controller_node.cmd_vel_stamped=true',
             *extra,
             lockstep_timeout=3.0,
         )

@@ -453,6 +453,11 @@ class ControllerNode(Node):
         self.sync_misses = 0  # features answered without the odometry of their step
         # features replaced by a newer one before their solve began: one answer for both
         self.superseded_features = 0
+        # the same feature again (same stamp and value) in on_feature mode: answered with the
+        # last answer, not solved again (a lock-step simulator repeats an unanswered step)
+        self.repeated_features = 0
+        self._last_answer: tuple[_Feature, np.ndarray] | None = None  # feature, command sent
+        self._sent: np.ndarray | None = None  # the command published in this cycle
         self.infeasible_plans = 0  # applied plans that break the visibility bounds (robust)
         # impossible input (input_checks), by input: the node holds (zero) while any is set
         self._faults: dict[str, str] = {}
@@ -633,6 +638,7 @@ class ControllerNode(Node):
         with self._lock:
             self._values = values
             self._config_dirty = True
+            self._last_answer = None  # an answer under other parameters is not repeated
 
     # --- the worker: one cycle per wake-up, always on the latest input ---
     def _run(self) -> None:
@@ -662,11 +668,14 @@ class ControllerNode(Node):
             fault = self._fault()
         if dirty:
             self._apply_config(values, camera)
+        self._sent = None
         try:
             self._decide(solve, feature, odom, camera, values, fault)
         finally:
             if solve:  # answered (a command or a hold's zero): wall timeouts count from here
                 self._answer_wall = time.monotonic()
+                if feature is not None and self._sent is not None:
+                    self._last_answer = (feature, self._sent)
 
     def _decide(
         self,
@@ -687,15 +696,26 @@ class ControllerNode(Node):
                 message=f'holding: refused {fault[0]}',
             )
             return
+        # Odometry stamped no earlier than the feature is that image's (or a later) pose, as
+        # fresh as the image: a lock-step simulator that publishes an unanswered first step
+        # again sends the same stamps, and the odometry that came with the first copy is not
+        # stale. Odometry that stopped falls behind the stamps of the images that still come.
+        with_image = feature is not None and odom is not None and odom.stamp >= feature.stamp
         # an arrival at time 0 came before the first /clock (use_sim_time): it is fresh now
+        f_arrival = None if feature is None else feature.arrival or now
+        o_arrival = None if odom is None else odom.arrival or now
+        if with_image:
+            o_arrival = max(o_arrival, f_arrival)
         problem = self._config_error or input_problem(
             now,
-            None if feature is None else feature.arrival or now,
-            None if odom is None else odom.arrival or now,
+            f_arrival,
+            o_arrival,
             camera is not None,
             values['feature_timeout'],
             values['odom_timeout'],
         )
+        if problem is None and solve and self._repeat_answer(feature, values):
+            return
         if problem is None and feature is not None and odom is not None:
             # the same timeouts on wall time: with use_sim_time a /clock that stops (a killed
             # simulator) freezes the ages above; the age counts from the last answer, since
@@ -703,7 +723,7 @@ class ControllerNode(Node):
             problem = wall_input_problem(
                 time.monotonic(),
                 feature.wall,
-                odom.wall,
+                max(odom.wall, feature.wall) if with_image else odom.wall,
                 self._answer_wall,
                 values['feature_timeout'],
                 values['odom_timeout'],
@@ -721,6 +741,30 @@ class ControllerNode(Node):
             self._policy.reset(keep_divergence=True)
             self.get_logger().info('input fresh again, controlling')
         self._control(feature, odom, camera, values, now)
+
+    def _repeat_answer(self, feature: _Feature | None, values: dict[str, Any]) -> bool:
+        """The feature last answered, again (on_feature mode): send the same answer again.
+
+        A lock-step simulator publishes an unanswered step again after ``lockstep_timeout``, and
+        a camera driver may repeat a frame. The same measurement gets the same command, without
+        a second solve (a warm re-solve would see its own plan) and without the wall-time hold
+        that a late repeat would otherwise trigger (its odometry is the step's, not a new one).
+        """
+        last = self._last_answer
+        if (
+            values['trigger'] != 'on_feature'
+            or feature is None
+            or last is None
+            or (feature.stamp, feature.a, feature.b) != (last[0].stamp, last[0].a, last[0].b)
+        ):
+            return False
+        self.repeated_features += 1
+        self._publish_cmd(last[1])
+        self._warn(
+            f'feature of the image stamped {feature.stamp.nanoseconds * 1e-9:.3f} s received '
+            f'again ({self.repeated_features} so far): its last answer sent again'
+        )
+        return True
 
     def _apply_config(self, values: dict[str, Any], camera: PinholeCamera | None) -> None:
         try:
@@ -806,6 +850,7 @@ class ControllerNode(Node):
             'mode': self._mode(),
             'sync_misses': str(self.sync_misses),
             'superseded_features': str(self.superseded_features),
+            'repeated_features': str(self.repeated_features),
             'depth_m': f'{step.depth:.3f}',
             'depth_bound_m': f'{step.depth_bound:.3f}',
         }
@@ -907,6 +952,7 @@ class ControllerNode(Node):
         u = safe_command(u, lo, hi)
         if u is None:  # unreachable by construction; never let NaN out
             u = np.zeros(2)
+        self._sent = u
         twist = Twist()
         twist.linear.x, twist.angular.z = conventions.twist_from_u(u[0], u[1])
         if not self._stamped:
