@@ -91,6 +91,10 @@ def test_killed_recorder_bag_recovers(rclpy_context, tmp_path, name):
     assert row.extra['published_old'] > 100, row
     assert row.extra['crash_old'] == 0, row
     assert row.ok, row
+    # the report names the bag, not the folder of this machine it was written to
+    (said,) = row.extra['recover']
+    assert said.startswith('recovered ') and f' into bag_{name.split("_", 2)[2]}' in said, said
+    assert str(tmp_path) not in said, said
 
 
 @pytest.mark.parametrize(

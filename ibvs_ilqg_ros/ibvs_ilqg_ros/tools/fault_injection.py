@@ -679,11 +679,12 @@ def case_kill_recorder(context, out: Path, mode: str, storage: str, run_s: float
         stop_all(procs)
         recorder.stop()
         probe.close()
-    rec = subprocess.run(
-        [sys.executable, str(RECORD_SCRIPT), '--recover', str(bag)],
+    rec = subprocess.run(  # from the run folder: the report names the bag, not this machine
+        [sys.executable, str(RECORD_SCRIPT.resolve()), '--recover', bag.name],
         capture_output=True,
         text=True,
         timeout=600,
+        cwd=bag.parent,
     )
     row.extra['recover'] = rec.stderr.strip().splitlines()[-1:] if rec.stderr else []
     got = _bag_hashes(bag)
