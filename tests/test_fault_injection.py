@@ -89,7 +89,8 @@ def test_killed_recorder_bag_recovers(rclpy_context, tmp_path, name):
     (row,) = _run(rclpy_context, tmp_path, name)
     assert all(row.extra['readers'].values()), row
     assert row.extra['published_old'] > 100, row
-    assert row.extra['crash_old'] == 0, row
+    lost = {t: c for t, c in row.extra['per_topic'].items() if c['crash_old']}
+    assert row.extra['crash_old'] == 0, (row.messages_lost, lost)
     assert row.ok, row
     # the report names the bag, not the folder of this machine it was written to
     (said,) = row.extra['recover']
