@@ -171,3 +171,23 @@ def test_odometry_of_the_features_step_is_not_stale_however_long_ago_it_came(rcl
         assert np.all(u_of(rig.cmds[1]) == 0.0) and rig.node._hold.reason is not None
     finally:
         rig.close()
+
+
+def test_a_repeat_after_a_hold_is_fresh_input_not_the_old_answer(rclpy_context):
+    """The watchdog's zero came after the last answer: the same feature again after a hold is
+    controlled afresh (the hold released), never answered with the command from before it."""
+    rig = Rig(rclpy_context, {'feature_timeout': 0.2, 'odom_timeout': 0.2})
+    try:
+        rig.camera_info()
+        stamp = rig.stamp()
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)
+        rig.feature(*START[:2], stamp)
+        assert rig.spin_until(lambda: len(rig.cmds) == 1)
+        assert rig.spin_until(lambda: len(rig.cmds) == 2)  # the watchdog's zero: feature lost
+        assert np.all(u_of(rig.cmds[1]) == 0.0) and rig.node._hold.reason is not None
+        rig.odom(conventions.yaw_from_theta(START[2]), stamp)
+        rig.feature(*START[:2], stamp)
+        assert rig.spin_until(lambda: len(rig.cmds) == 3)
+        assert rig.node.repeated_features == 0 and rig.node._hold.reason is None
+    finally:
+        rig.close()

@@ -807,6 +807,10 @@ class ControllerNode(Node):
         A new reason (another input refused, a timeout after a refusal) sends zero again.
         """
         first = self._hold.enter(reason)
+        # a feature answered before the hold is not repeated after it: the watchdog's zero
+        # came after that answer, and the repeat counts as fresh input like any other (a hold
+        # that answers a feature records its zero as that feature's answer, in _cycle)
+        self._last_answer = None
         key = message or reason
         self._policy.forget_estimate()  # stale or lost input: it no longer describes the robot
         if first or key != self._hold_key_sent or (answer and values['trigger'] == 'on_feature'):
