@@ -112,8 +112,8 @@ def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy
 def test_the_same_feature_again_gets_the_same_answer_without_a_solve_or_a_hold(rclpy_context):
     """A lock-step simulator publishes an unanswered step again after its timeout; when the
     first answer was only late, the controller sees the same feature (stamp and value) twice.
-    It answers the repeat with the command it sent, without solving again and without the
-    wall-time hold that the repeat's late arrival (past ``odom_timeout``) would trigger."""
+    It answers the repeat with the command it sent, without stepping the policy again and
+    without a hold, though the repeat comes later than ``odom_timeout``."""
     rig = Rig(rclpy_context, {'odom_timeout': 0.2, 'diagnostics_period': 0.01})
     try:
         rig.camera_info()
@@ -154,7 +154,7 @@ def test_odometry_of_the_features_step_is_not_stale_however_long_ago_it_came(rcl
     is published again after ``lockstep_timeout``, with the same stamps; its odometry may have
     arrived with the first copy. Odometry stamped no earlier than the feature is that image's
     pose: the feature is controlled, not held as if the odometry had stopped on wall time."""
-    rig = Rig(rclpy_context, {'odom_timeout': 0.2})
+    rig = Rig(rclpy_context, {'odom_timeout': 0.2, 'feature_timeout': 5.0})
     try:
         rig.camera_info()
         stamp = rig.stamp()

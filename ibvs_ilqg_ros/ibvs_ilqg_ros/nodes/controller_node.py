@@ -747,8 +747,8 @@ class ControllerNode(Node):
 
         A lock-step simulator publishes an unanswered step again after ``lockstep_timeout``, and
         a camera driver may repeat a frame. The same measurement gets the same command, without
-        a second solve (a warm re-solve would see its own plan) and without the wall-time hold
-        that a late repeat would otherwise trigger (its odometry is the step's, not a new one).
+        a second solve: a re-solve would start from its own plan and advance the policy's
+        records (filter, command history) as if a new image had come.
         """
         last = self._last_answer
         if (
