@@ -3,11 +3,12 @@ input bounds, satisfied to solver tolerance at a KKT point; determinism and budg
 robust controller that uses it."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.core import constrained
+from ibvs_ilqg_ros.core import condensed_kernels, constrained
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.constrained import (
     ConstrainedSettings,
@@ -78,8 +79,6 @@ class Quadratic:
 
 
 def settings(config: ControllerConfig = ROBUST, **changes) -> ConstrainedSettings:
-    from dataclasses import replace
-
     return replace(make_constrained_settings(config.replace(al_iterations=30)), **changes)
 
 
@@ -264,11 +263,11 @@ def test_an_inner_solve_with_no_row_active_runs_on_within_the_step_budget() -> N
     us = np.zeros((ROBUST.N, 2))
     capped = solve_constrained(model, cost, e0, us, base, ROBUST.u_min, ROBUST.u_max, cons)
     assert not capped.converged and capped.iterations == 3
-    budget = ConstrainedSettings(inner=few, later=few, outer_iterations=1, max_iterations=400)
+    budget = replace(base, max_iterations=400)
     res = solve_constrained(model, cost, e0, us, budget, ROBUST.u_min, ROBUST.u_max, cons)
     assert res.converged and res.outer == 1
     assert 3 < res.iterations <= 400
-    tight = ConstrainedSettings(inner=few, later=few, outer_iterations=1, max_iterations=4)
+    tight = replace(base, max_iterations=4)
     cut = solve_constrained(model, cost, e0, us, tight, ROBUST.u_min, ROBUST.u_max, cons)
     assert cut.iterations == 4 < res.iterations  # the budget, not the carry-on, ends it
 
@@ -282,7 +281,7 @@ def test_refused_polishes_back_off_without_changing_the_plan(monkeypatch) -> Non
 
     def counted(*args, **kwargs):
         out = original(*args, **kwargs)
-        calls.append(out[3])
+        calls.append(out.ok)
         return out
 
     monkeypatch.setattr(constrained, 'polish', counted)
@@ -299,3 +298,79 @@ def test_refused_polishes_back_off_without_changing_the_plan(monkeypatch) -> Non
     assert len(tried_backed) < len(tried_every) / 2
     np.testing.assert_allclose(backed.u, every.u, atol=1e-6)
     assert backed.cost == pytest.approx(every.cost, rel=1e-9, abs=1e-9)
+
+
+def robust_plan_at(start):
+    """The IBVS model, robust cost and pixel rows with a (not optimal) plan at ``start``."""
+    cfg = ROBUST
+    model = ErrorModel(cfg.T, cfg.h, cfg.target)
+    cost = make_cost(cfg)
+    cons = pixel_constraints(cfg.image_bounds(), cfg.target)
+    e0 = np.asarray(start) - np.asarray(cfg.target)
+    us = np.clip(0.3 * np.sin(np.arange(2 * cfg.N).reshape(cfg.N, 2)), cfg.u_min, cfg.u_max)
+    return cfg, model, cost, cons, e0, us
+
+
+@pytest.mark.parametrize('second_order', [False, True])
+def test_compiled_condensed_problem_is_the_numpy_one(second_order: bool) -> None:
+    """``condensed_kernels.condensed`` gives the Hessian, gradient and sensitivities of
+    ``constrained.condensed`` (the formulas in numpy), multipliers included."""
+    cfg, model, cost, cons, e0, us = robust_plan_at(STARTS[0])
+    es = rollout(model, e0, us)
+    nu = np.random.default_rng(3).uniform(0.0, 2.0, (cfg.N + 1, cons.rows))
+    H, g, S = constrained.condensed(model, cost, cons, es, us, nu, second_order)
+    Hc, gc, Sc = constrained._condensed_fast(model, cost, cons, es, us, nu, second_order)
+    scale = np.max(np.abs(H))
+    np.testing.assert_allclose(Hc, H, rtol=1e-10, atol=1e-12 * scale)
+    np.testing.assert_allclose(gc, g, rtol=1e-10, atol=1e-12 * np.max(np.abs(g)))
+    np.testing.assert_allclose(Sc, S, rtol=1e-12, atol=1e-14)
+    Jc = condensed_kernels.row_jacobians(np.ascontiguousarray(cons.matrices(cfg.N)), Sc)
+    np.testing.assert_allclose(Jc, np.einsum('ri,kij->krj', cons.C, S), atol=1e-12)
+
+
+def test_active_set_step_solves_the_kkt_system_of_its_active_set() -> None:
+    """On a convex QP with two active rows and no input on a bound, the compiled step is the
+    solution of the KKT system (numpy's dense solve); an input pushed over its bound is held
+    on it and a row with a negative multiplier is dropped."""
+    rng = np.random.default_rng(5)
+    nv, N1, r = 8, 3, 2
+    A = rng.normal(size=(nv, nv))
+    H = A @ A.T + nv * np.eye(nv)
+    J_all = rng.normal(size=(N1, r, nv))
+    rows = np.zeros((N1, r), dtype=bool)
+    rows[1, 0] = rows[2, 1] = True
+    Ja = np.stack((J_all[1, 0], J_all[2, 1]))
+    # the KKT point chosen first: step dU*, multipliers nu* > 0
+    dU_star, nu_star = rng.normal(size=nv), np.array([0.7, 1.3])
+    g = -(H @ dU_star + Ja.T @ nu_star)
+    c = rng.normal(scale=0.1, size=(N1, r))
+    c[1, 0], c[2, 1] = -Ja @ dU_star
+    U = np.zeros(nv)
+    lo, hi = -10.0 * np.ones(nv), 10.0 * np.ones(nv)
+    trial = rows.copy()
+    status, dU, nu = condensed_kernels.active_set_step(H, g, J_all, c, trial, U, lo, hi, 1e3)
+    assert status == condensed_kernels.SETTLED
+    np.testing.assert_allclose(dU, dU_star, atol=1e-9)
+    np.testing.assert_allclose([nu[1, 0], nu[2, 1]], nu_star, atol=1e-9)
+    assert np.array_equal(trial, rows)
+    sol = np.concatenate((dU_star, nu_star))
+    assert not np.any(nu[~trial])
+    # the same point with a negative multiplier asked of the second row: the row is dropped
+    g2 = -(H @ dU_star + Ja.T @ np.array([0.7, -1.3]))
+    trial = rows.copy()
+    status, dU1, nu1 = condensed_kernels.active_set_step(H, g2, J_all, c, trial, U, lo, hi, 1e3)
+    assert status == condensed_kernels.SETTLED and trial[1, 0] and not trial[2, 1]
+    assert nu1[1, 0] >= 0.0 and abs(Ja[0] @ dU1 + c[1, 0]) < 1e-9
+    # a bound the free step would cross: the input ends on it
+    j = int(np.argmax(np.abs(sol[:nv])))
+    lo2, hi2 = lo.copy(), hi.copy()
+    lim = 0.5 * abs(sol[j])
+    lo2[j], hi2[j] = -lim, lim
+    status, dU2, _ = condensed_kernels.active_set_step(
+        H, g, J_all, c, rows.copy(), U, lo2, hi2, 1e3
+    )
+    assert status == condensed_kernels.SETTLED
+    assert np.all(U + dU2 >= lo2 - 1e-12) and np.all(U + dU2 <= hi2 + 1e-12)
+    # a non-convex Hessian is reported, not stepped on
+    status, _, _ = condensed_kernels.active_set_step(-H, g, J_all, c, rows.copy(), U, lo, hi, 1.0)
+    assert status == condensed_kernels.NOT_CONVEX

@@ -29,10 +29,12 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ibvs_ilqg_ros.core import condensed_kernels as ck
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, rollout, solve
 from ibvs_ilqg_ros.core.model import ErrorModel
@@ -365,6 +367,36 @@ def condensed(
     return 0.5 * (H + H.T), g, S
 
 
+class Polished(NamedTuple):
+    """What :func:`polish` ends with; ``ok`` when the plan is a KKT point."""
+
+    states: np.ndarray
+    inputs: np.ndarray
+    multipliers: np.ndarray  # (N+1, r)
+    ok: bool
+
+
+def _condensed_fast(model, cost, cons, es, us, nu, second_order):
+    """:func:`condensed` through the compiled kernel (``condensed_kernels.py``)."""
+    N, m = us.shape
+    n = es.shape[1]
+    ex = es[:-1]
+    fe, fu = model.jacobians(ex, us)
+    st = cost.stage(ex, us)
+    tm = cost.terminal(es[-1])
+    if second_order:
+        fee, fue = model.hessians(ex, us)
+    else:
+        fee, fue = np.zeros((N, n, n, n)), np.zeros((N, n, m, n))
+    Ck = cons.matrices(N)
+    Cnu = nu @ cons.C if cons.C.ndim == 2 else np.einsum('kri,kr->ki', Ck, nu)
+    a = np.ascontiguousarray
+    return ck.condensed(
+        a(fe), a(fu), a(fee), a(fue), a(st.lee), a(st.luu), a(st.lue), a(st.le), a(st.lu),
+        a(tm.lee), a(tm.le), a(Cnu), bool(second_order),
+    )  # fmt: skip
+
+
 def polish(
     model: ErrorModel,
     cost: Cost,
@@ -377,109 +409,44 @@ def polish(
     tol: float,
     iterations: int,
     second_order: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+) -> Polished:
     """Newton (SQP) steps on the KKT conditions with the active set of the AL plan.
 
     Active: rows with ``c > -tol`` or a positive multiplier, inputs on a bound. Each step solves
-    ``[H_ff J_f'; J_f 0] (dU_f, nu) = (-g_f, -c_A)`` on the free inputs; a row whose multiplier
-    comes out negative leaves the active set, an input on a bound whose multiplier says it wants
-    inside is freed, a row the step violates joins. Stops when the step is below ``tol`` (the
-    plan is a KKT point to about ``tol``) and every row holds to ``tol``. Returns
-    ``(states, inputs, multipliers (N+1, r), ok)``; not ok when the reduced Hessian is not
+    ``[H_ff J_f'; J_f 0] (dU_f, nu) = (-g_f, -c_A)`` on the free inputs
+    (``condensed_kernels.active_set_step``): a row whose multiplier comes out negative leaves
+    the active set, an input on a bound whose multiplier says it wants inside is freed, a row
+    the step violates joins. Stops when the step is below ``tol`` (the plan is a KKT point to
+    about ``tol``) and every row holds to ``tol``. Not ok when the reduced Hessian is not
     positive definite (no local minimum there) or the active set does not settle.
     """
     N, m = us.shape
-    lo_f = np.broadcast_to(u_min, (N, m)).reshape(-1)
-    hi_f = np.broadcast_to(u_max, (N, m)).reshape(-1)
+    lo_f = np.ascontiguousarray(np.broadcast_to(u_min, (N, m)).reshape(-1), dtype=float)
+    hi_f = np.ascontiguousarray(np.broadcast_to(u_max, (N, m)).reshape(-1), dtype=float)
     us = us.copy()
     es = rollout(model, e0, us)
     c = cons.residual(es)
     rows = np.isfinite(c) & ((c > -tol) | (nu > 0.0))
-    Ck = cons.matrices(N)
+    Ck = np.ascontiguousarray(cons.matrices(N), dtype=float)
     for _ in range(iterations):
         U = us.reshape(-1).copy()
-        held = (U <= lo_f) | (U >= hi_f)
-        dU_fixed = np.zeros(N * m)  # step of the held inputs (non-zero once one is clamped)
-        H, g, S = condensed(model, cost, cons, es, us, nu, second_order)
-        if cons.C.ndim == 2:
-            J_all = np.einsum('ri,kij->krj', cons.C, S)  # (N+1, r, N m)
+        if ck.AVAILABLE:
+            H, g, S = _condensed_fast(model, cost, cons, es, us, nu, second_order)
         else:
-            J_all = np.einsum('kri,kij->krj', Ck, S)
-        settled = False
-        for _ in range(2 * N * m + 2):
-            ks, rs = np.nonzero(rows)
-            Ja = J_all[ks, rs]
-            free = ~held
-            Hf = H[np.ix_(free, free)]
-            Jf = Ja[:, free]
-            na, nf = Jf.shape
-            if na > nf:
-                return es, us, nu, False  # more active rows than free inputs: degenerate
-            # the reduced Hessian must be positive definite (a minimum, not a saddle)
-            sigma = 1e3 * max(1.0, float(np.max(np.abs(np.diag(Hf))))) if nf else 1.0
-            try:
-                np.linalg.cholesky(Hf + sigma * Jf.T @ Jf) if nf else None
-            except np.linalg.LinAlgError:
-                return es, us, nu, False
-            K = np.zeros((nf + na, nf + na))
-            K[:nf, :nf] = Hf
-            K[:nf, nf:] = Jf.T
-            K[nf:, :nf] = Jf
-            dh = dU_fixed[held]
-            gf = g[free] + H[np.ix_(free, held)] @ dh
-            rhs = np.concatenate((-gf, -(c[ks, rs] + Ja[:, held] @ dh)))
-            try:
-                sol = np.linalg.solve(K, rhs)
-            except np.linalg.LinAlgError:
-                # dependent rows (e.g. rows that only held inputs move): least squares
-                sol, *_ = np.linalg.lstsq(K, rhs, rcond=1e-12)
-                bad = np.abs(K @ sol - rhs)[nf:] > 1e-8 * max(1.0, np.max(np.abs(rhs)))
-                if bad.any():
-                    # rows only held inputs move: free those inputs (they may move inwards)
-                    cand = held & (np.abs(Ja[bad]).sum(axis=0) > 0.0)
-                    if not cand.any():
-                        return es, us, nu, False
-                    held &= ~cand
-                    dU_fixed[cand] = 0.0
-                    continue
-            dU = dU_fixed.copy()
-            dU[free] = sol[:nf]
-            mult = sol[nf:]
-            # multipliers of the held inputs: grad + H dU + J'nu = -(+/-) eta
-            r_held = (g + H @ dU + Ja.T @ mult)[held]
-            at_hi = (U + dU >= hi_f)[held]
-            wants_in = np.where(at_hi, r_held > 1e-12, r_held < -1e-12)
-            changed = False
-            if np.any(mult < -1e-12):
-                worst = int(np.argmin(mult))
-                rows[ks[worst], rs[worst]] = False
-                changed = True
-            elif wants_in.any():
-                idx = np.flatnonzero(held)[np.argmax(np.abs(r_held) * wants_in)]
-                held[idx] = False
-                dU_fixed[idx] = 0.0
-                changed = True
-            else:
-                # a free input the step takes over its bound joins the held ones
-                new = U + dU
-                over = free & ((new < lo_f - 1e-12) | (new > hi_f + 1e-12))
-                if over.any():
-                    idx = np.flatnonzero(over)[np.argmax(np.maximum(lo_f - new, new - hi_f)[over])]
-                    held[idx] = True
-                    dU_fixed[idx] = (lo_f[idx] if new[idx] < lo_f[idx] else hi_f[idx]) - U[idx]
-                    changed = True
-            if not changed:
-                settled = True
-                break
-        if not settled:
-            return es, us, nu, False
-        nu = np.zeros_like(nu)
-        nu[ks, rs] = mult
-        U = np.clip(U + dU, lo_f, hi_f)
-        us = U.reshape(N, m)
+            H, g, S = condensed(model, cost, cons, es, us, nu, second_order)
+        J_all = ck.row_jacobians(Ck, np.ascontiguousarray(S))
+        # the augmented Hessian's weight: H_ff + sigma J'J is positive definite exactly when H
+        # is on the active rows' null space
+        sigma = 1e3 * max(1.0, float(np.max(np.abs(np.diag(H))))) if H.size else 1.0
+        cz = np.where(np.isfinite(c), c, 0.0)
+        status, dU, nu_new = ck.active_set_step(H, g, J_all, cz, rows, U, lo_f, hi_f, sigma)
+        if status != ck.SETTLED:
+            return Polished(es, us, nu, False)
+        nu = nu_new
+        us = np.clip(U + dU, lo_f, hi_f).reshape(N, m)
         es_new = rollout(model, e0, us)
         if not model.valid(es_new):
-            return es, us, nu, False
+            return Polished(es, us, nu, False)
         es = es_new
         c = cons.residual(es)
         newly = np.isfinite(c) & (c > tol) & ~rows
@@ -487,9 +454,8 @@ def polish(
         step = float(np.max(np.abs(dU))) if dU.size else 0.0
         worst_c = float(np.max(c[cons.first :])) if N >= cons.first else -math.inf
         if step <= tol and worst_c <= tol and not newly.any():
-            return es, us, nu, True
-    c = cons.residual(es)
-    return es, us, nu, False
+            return Polished(es, us, nu, True)
+    return Polished(es, us, nu, False)
 
 
 def solve_constrained(
@@ -580,7 +546,7 @@ def solve_constrained(
         # the next outer iteration rarely changes that
         polish_wait -= 1
         if excess <= s.project_tol and (polish_wait < 0 or res.converged):
-            es_p, us_p, nu_p, ok = polish(
+            p = polish(
                 model,
                 cost,
                 cons,
@@ -593,8 +559,9 @@ def solve_constrained(
                 s.projection_iterations,
                 s.inner.second_order,
             )
-            if ok:
-                plan, nu, converged, message = (es_p, us_p), nu_p, True, 'converged (polished)'
+            if p.ok:
+                plan, nu, converged = (p.states, p.inputs), p.multipliers, True
+                message = 'converged (polished)'
                 break
             polish_wait = min(2**refusals, POLISH_BACKOFF_MAX)
             refusals += 1

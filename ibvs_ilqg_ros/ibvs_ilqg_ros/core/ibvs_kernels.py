@@ -684,4 +684,7 @@ def warm_up() -> float:
     d3 = (eye, np.ones((1, 3, 2)), np.ones((1, 3)), np.ones((1, 2)), eye, np.eye(2)[None])
     backward_dense(*d3, np.zeros((1, 2, 3)), np.ones(3), eye[0], False, none, none, 0.0, True,
                    lo, hi, us)  # fmt: skip
+    from ibvs_ilqg_ros.core import condensed_kernels  # the polish's (constrained.py)
+
+    condensed_kernels.warm_up()
     return time.perf_counter() - t0
