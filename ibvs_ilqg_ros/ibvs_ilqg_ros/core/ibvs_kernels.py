@@ -115,6 +115,28 @@ def forward(
 
 
 @_jit
+def line_search(
+    e0, es, us, k, K, alphas, J, dV1, dV2, accept_ratio, boxed, lo, hi,
+    T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho, first,
+):  # fmt: skip
+    """``ilqg._solve``'s backtracking line search over :func:`forward`: the first step of
+    ``alphas`` that lowers ``J`` by more than ``accept_ratio`` of the expected reduction
+    ``-(alpha dV1 + alpha^2 dV2)`` (any lowering where none is expected). Returns
+    ``(states, inputs, J, index of the step)``, the index -1 when none is accepted. One call
+    instead of one per trial: the slow cold solves try about six steps per iteration."""
+    for i in range(alphas.shape[0]):
+        a = alphas[i]
+        es_n, us_n, J_n, _ = forward(
+            e0, es, us, k, K, a, boxed, lo, hi, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho,
+            first,
+        )  # fmt: skip
+        expected = -(a * dV1 + a * a * dV2)
+        if J_n < J and (expected <= 0.0 or J - J_n > accept_ratio * expected):
+            return es_n, us_n, J_n, i
+    return es, us, J, -1
+
+
+@_jit
 def _box_qp(h00, h01, h11, g0, g1, lo0, hi0, lo1, hi1):
     """``ilqg._box_qp``: exact minimiser of ``d'Hd/2 + g'd`` over a 2-D box."""
     det = h00 * h11 - h01 * h01
@@ -543,6 +565,22 @@ def rate_value(zs, dus, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first):
 
 
 @_jit
+def line_search_rate(
+    z0, zs, dus, k, K, alphas, J, dV1, dV2, accept_ratio, boxed, lo, hi, T, h, xs, ys,
+    W1, Rw, W2, r, WN, rw, C, d, lam, rho, first,
+):  # fmt: skip
+    """:func:`line_search` for the rate model (:func:`forward_rate`, :func:`rate_value`)."""
+    for i in range(alphas.shape[0]):
+        a = alphas[i]
+        zn, dn, ok = forward_rate(z0, zs, dus, k, K, a, boxed, lo, hi, T, h, xs, ys)
+        J_n = rate_value(zn, dn, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first) if ok else math.inf
+        expected = -(a * dV1 + a * a * dV2)
+        if J_n < J and (expected <= 0.0 or J - J_n > accept_ratio * expected):
+            return zn, dn, J_n, i
+    return zs, dus, J, -1
+
+
+@_jit
 def rollout_rate(z0, dus, T, h, xs, ys, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first):
     """States ``(N+1, 5)`` of the rate model from ``z0`` and their cost (inf if not valid)."""
     N = dus.shape[0]
@@ -671,6 +709,7 @@ def warm_up() -> float:
     es, _, _ = rollout_cost(e0, us, *p)
     k, K, *_ = backward(es, us, 0.0, True, lo, hi, True, *p)
     forward(e0, es, us, k, K, 1.0, True, lo, hi, *p)
+    line_search(e0, es, us, k, K, np.array([1.0, 0.5]), 1.0, -1.0, 0.5, 0.1, True, lo, hi, *p)
     z0, K5 = np.array([0.1, -0.1, 0.2, 0.3, 0.0]), np.zeros((1, 2, 5))
     forward_rate(z0, np.vstack((z0, z0)), us, k, K5, 1.0, True, lo, hi, *p[:4])
     # the rate model's passes (acceleration limits, core/rate_plan.py): rows on 5 states
@@ -678,6 +717,9 @@ def warm_up() -> float:
     rp = (*p[4:9], 1e-3, C5, d, lam5, 1.0, 1)
     zs, _, _ = rollout_rate(z0, us, *p[:4], *rp)
     rate_value(zs, us, *rp)
+    k5 = np.zeros((1, 2))
+    line_search_rate(z0, zs, us, k5, K5, np.array([1.0]), 1.0, -1.0, 0.5, 0.1, True, lo, hi,
+                     *p[:4], *rp)  # fmt: skip
     backward_rate(zs, us, 0.0, True, lo, hi, True, *p[:4], *rp)
     # the general recursion as ilqg.py calls it for costs without a packed form (3 states)
     eye, none = np.eye(3)[None], np.zeros((1, 1, 1, 1))

@@ -516,6 +516,17 @@ class _CompiledPasses:
         )
         return es_n, us_n, J
 
+    def line_search(self, e0, bp, alphas, J, s, u_min, u_max) -> tuple:
+        """The whole backtracking line search in one compiled call (``_solve``'s rule)."""
+        es, us = self._at  # type: ignore[misc]
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        dV1, dV2 = bp.dV
+        return ibvs_kernels.line_search(
+            np.ascontiguousarray(e0, dtype=float), es, us, bp.k, bp.K, alphas, float(J),
+            float(dV1), float(dV2), float(s.accept_ratio), boxed, lo, hi, *self.p,
+        )  # fmt: skip
+
 
 class _CompiledRatePasses:
     """The passes of the rate model (``rate_plan.RateModel``, ``RateCost``, linear rows on
@@ -550,6 +561,17 @@ class _CompiledRatePasses:
         if not ok:
             return zn, dn, INF
         return zn, dn, ibvs_kernels.rate_value(zn, dn, *self.cp)
+
+    def line_search(self, z0, bp, alphas, J, s, u_min, u_max) -> tuple:
+        """The whole backtracking line search in one compiled call (``_solve``'s rule)."""
+        zs, dus = self._at  # type: ignore[misc]
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        dV1, dV2 = bp.dV
+        return ibvs_kernels.line_search_rate(
+            _bound(z0), zs, dus, bp.k, bp.K, alphas, float(J), float(dV1), float(dV2),
+            float(s.accept_ratio), boxed, lo, hi, *self.mp, *self.cp,
+        )  # fmt: skip
 
 
 _NO_BOUND = np.zeros(2)
@@ -642,6 +664,8 @@ def _solve(
         return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
     reg = _Regularization(s, mu, delta)
     alphas = [s.line_search_factor**i for i in range(s.line_search_steps)]
+    search = getattr(passes, 'line_search', None)  # the compiled passes: one call
+    alpha_arr = np.array(alphas)
     costs: list[float] = [J]
     iterations = accepted = 0
     converged = False
@@ -669,14 +693,18 @@ def _solve(
             message = 'converged (step below tol_grad or no expected reduction)'
             break
         ok = False
-        for alpha in alphas:
-            # an invalid trial (not finite, y <= 0) costs inf: rejected
-            es_n, us_n, J_n = passes.forward(e0, bp, alpha, u_min, u_max)
-            expected = -(alpha * dV1 + alpha * alpha * dV2)
-            actual = J - J_n
-            if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
-                ok = True
-                break
+        if search is not None:
+            es_n, us_n, J_n, step = search(e0, bp, alpha_arr, J, s, u_min, u_max)
+            ok = step >= 0
+        else:
+            for alpha in alphas:
+                # an invalid trial (not finite, y <= 0) costs inf: rejected
+                es_n, us_n, J_n = passes.forward(e0, bp, alpha, u_min, u_max)
+                expected = -(alpha * dV1 + alpha * alpha * dV2)
+                actual = J - J_n
+                if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
+                    ok = True
+                    break
         if ok:
             reg.decrease()
             accepted += 1
