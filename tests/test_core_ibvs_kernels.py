@@ -142,6 +142,29 @@ def test_a_solve_gives_the_same_plan_either_way(seed: int) -> None:
     np.testing.assert_allclose(a.inputs[0], b.inputs[0], atol=1e-4)
 
 
+@pytest.mark.parametrize('seed', range(3))
+@pytest.mark.parametrize('budget', [None, 'deadline'])
+def test_the_compiled_iterations_are_the_python_loop_bit_for_bit(
+    seed: int, budget, monkeypatch
+) -> None:
+    """``ibvs_kernels.iterate`` (the whole iteration loop in one call) against ``ilqg._iterate``
+    over the same compiled passes: the same plan, cost, iterations, regularisation, message and
+    cost history, exactly; under a deadline too (one compiled call per iteration)."""
+    model, cost, e0, us = problem(seed, True)
+    s = replace(make_settings(CFG), max_iterations=40)
+    deadline = None if budget is None else float('inf')
+    a = solve(model, cost, e0, us, s, 0.0, 1.0, LO, HI, deadline)
+    monkeypatch.delattr(_CompiledPasses, 'iterate')
+    b = solve(model, cost, e0, us, s, 0.0, 1.0, LO, HI, deadline)
+    assert a.iterations > 1
+    np.testing.assert_array_equal(a.inputs, b.inputs)
+    np.testing.assert_array_equal(a.states, b.states)
+    assert (a.cost, a.iterations, a.accepted, a.mu, a.delta, a.message, a.converged) == (
+        b.cost, b.iterations, b.accepted, b.mu, b.delta, b.message, b.converged,
+    )  # fmt: skip
+    assert a.costs == b.costs
+
+
 def test_warm_up_runs_every_kernel() -> None:
     """The node's start-up call leaves every kernel compiled (loaded) for float64 arrays."""
     assert ibvs_kernels.warm_up() >= 0.0

@@ -382,6 +382,84 @@ def backward(
     return ks, Ks, dV1, dV2, Vx, Vxx, n_clamped, gmax, -1, 0.0
 
 
+# how iterate() ended (ilqg._solve maps them to its messages)
+RUNNING, CONVERGED_STEP, CONVERGED_COST, REGULARISATION_EXCEEDED, LINE_SEARCH_FAILED = range(5)
+
+
+@_jit
+def iterate(
+    e0, es, us, J, mu, delta, iterations, tol_grad, tol_cost, mu_min, mu_max, mu_factor, alphas,
+    accept_ratio, boxed, lo, hi, second, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho, first,
+):  # fmt: skip
+    """Up to ``iterations`` iterations of ``ilqg._solve`` (backward pass, Tassa's
+    regularisation schedule, :func:`line_search`, the convergence tests) in one call; the same
+    arithmetic in the same order, so the same plans. Returns ``(states, inputs, J, iterations,
+    accepted, mu, delta, status, costs after each accepted iteration)``."""
+    f = mu_factor
+    costs = np.empty(iterations)
+    n_acc = 0
+    it = 0
+    status = RUNNING
+    while it < iterations:
+        it += 1
+        k, K, dV1, dV2, _, _, _, gmax, failed, min_eig = backward(
+            es, us, mu, boxed, lo, hi, second, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho,
+            first,
+        )  # fmt: skip
+        while failed >= 0:
+            # _Regularization.increase(floor=-min_eig), Python's max order kept
+            delta = f if not delta * f > f else delta * f
+            m = mu_min
+            if mu * delta > m:
+                m = mu * delta
+            t = f * -min_eig + mu_min
+            if t > m:
+                m = t
+            mu = m
+            if not (mu <= mu_max and math.isfinite(min_eig)):
+                break
+            k, K, dV1, dV2, _, _, _, gmax, failed, min_eig = backward(
+                es, us, mu, boxed, lo, hi, second, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam,
+                rho, first,
+            )  # fmt: skip
+        if failed >= 0:
+            status = REGULARISATION_EXCEEDED
+            break
+        whole = -(dV1 + dV2)
+        reduction = whole if whole > -dV1 else -dV1
+        if gmax < tol_grad or reduction < tol_cost * max(abs(J), 1e-12):
+            status = CONVERGED_STEP
+            break
+        es_n, us_n, J_n, step = line_search(
+            e0, es, us, k, K, alphas, J, dV1, dV2, accept_ratio, boxed, lo, hi, T, h, xs, ys,
+            W1, Rw, W2, r, WN, C, d, lam, rho, first,
+        )  # fmt: skip
+        if step >= 0:
+            # _Regularization.decrease()
+            delta = 1.0 / f if not delta / f < 1.0 / f else delta / f
+            mu = mu * delta if mu * delta > mu_min else 0.0
+            rel = (J - J_n) / max(abs(J), 1e-12)
+            es, us, J = es_n, us_n, J_n
+            costs[n_acc] = J
+            n_acc += 1
+            if rel < tol_cost:
+                status = CONVERGED_COST
+                break
+        else:
+            # _Regularization.increase()
+            delta = f if not delta * f > f else delta * f
+            m = mu_min
+            if mu * delta > m:
+                m = mu * delta
+            if mu_min > m:  # f * 0 + mu_min
+                m = mu_min
+            mu = m
+            if not mu <= mu_max:
+                status = LINE_SEARCH_FAILED
+                break
+    return es, us, J, it, n_acc, mu, delta, status, costs[:n_acc]
+
+
 @_jit
 def backward_dense(
     fe, fu, lx, lu, lxx, luu, lux, VxN, VxxN, second, fee, fue, mu, boxed, lo, hi, us
@@ -710,6 +788,8 @@ def warm_up() -> float:
     k, K, *_ = backward(es, us, 0.0, True, lo, hi, True, *p)
     forward(e0, es, us, k, K, 1.0, True, lo, hi, *p)
     line_search(e0, es, us, k, K, np.array([1.0, 0.5]), 1.0, -1.0, 0.5, 0.1, True, lo, hi, *p)
+    iterate(e0, es, us, 1.0, 0.0, 1.0, 2, 1e-6, 1e-9, 1e-6, 1e10, 1.6, np.array([1.0, 0.5]),
+            0.1, True, lo, hi, True, *p)  # fmt: skip
     z0, K5 = np.array([0.1, -0.1, 0.2, 0.3, 0.0]), np.zeros((1, 2, 5))
     forward_rate(z0, np.vstack((z0, z0)), us, k, K5, 1.0, True, lo, hi, *p[:4])
     # the rate model's passes (acceleration limits, core/rate_plan.py): rows on 5 states

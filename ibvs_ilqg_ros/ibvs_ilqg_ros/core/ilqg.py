@@ -516,6 +516,20 @@ class _CompiledPasses:
         )
         return es_n, us_n, J
 
+    def iterate(self, e0, es, us, J, reg, iterations, s, alphas, u_min, u_max) -> tuple:
+        """Up to ``iterations`` of ``_solve``'s iterations in one compiled call
+        (``ibvs_kernels.iterate``); ``reg`` is updated. Returns ``(states, inputs, J,
+        iterations, accepted, status, costs)``."""
+        boxed = u_min is not None and u_max is not None
+        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        es, us, J, it, acc, reg.mu, reg.delta, status, costs = ibvs_kernels.iterate(
+            np.ascontiguousarray(e0, dtype=float), es, us, float(J), float(reg.mu),
+            float(reg.delta), int(iterations), float(s.tol_grad), float(s.tol_cost),
+            float(s.mu_min), float(s.mu_max), float(s.mu_factor), alphas,
+            float(s.accept_ratio), boxed, lo, hi, self.second, *self.p,
+        )  # fmt: skip
+        return es, us, J, int(it), int(acc), int(status), costs
+
     def line_search(self, e0, bp, alphas, J, s, u_min, u_max) -> tuple:
         """The whole backtracking line search in one compiled call (``_solve``'s rule)."""
         es, us = self._at  # type: ignore[misc]
@@ -627,6 +641,93 @@ def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
     return _PythonPasses(model, cost, s.second_order, n, m, s.compiled)
 
 
+_MESSAGES = {
+    ibvs_kernels.CONVERGED_STEP: 'converged (step below tol_grad or no expected reduction)',
+    ibvs_kernels.CONVERGED_COST: 'converged (relative cost reduction below tol_cost)',
+    ibvs_kernels.REGULARISATION_EXCEEDED: (
+        'regularisation exceeded mu_max (Q_uu not positive definite)'
+    ),
+    ibvs_kernels.LINE_SEARCH_FAILED: 'line search failed up to mu_max',
+}
+
+
+def _iterate(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, costs) -> tuple:
+    """The iterations of :func:`solve` over ``passes``: backward pass (redone with more ``mu``
+    where ``Q_uu`` is not positive definite), the convergence tests, the line search and the
+    regularisation schedule. Returns ``(states, inputs, J, iterations, accepted, converged,
+    message)``; ``reg`` and ``costs`` are updated."""
+    search = getattr(passes, 'line_search', None)  # the compiled passes: one call
+    iterations = accepted = 0
+    while iterations < s.max_iterations:
+        if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
+            return es, us, J, iterations, accepted, False, 'time budget exhausted'
+        iterations += 1
+        bp = passes.backward(es, us, reg.mu, u_min, u_max)
+        while isinstance(bp, NotPositiveDefinite):
+            # Tassa: grow mu and redo the pass; jump at once past the failing step's deficit
+            if not (reg.increase(floor=-bp.min_eig) and math.isfinite(bp.min_eig)):
+                break
+            bp = passes.backward(es, us, reg.mu, u_min, u_max)
+        if isinstance(bp, NotPositiveDefinite):
+            end = ibvs_kernels.REGULARISATION_EXCEEDED
+            return es, us, J, iterations, accepted, False, _MESSAGES[end]
+        dV1, dV2 = bp.dV
+        # expected reduction of the full step: the larger of the linear term and the whole
+        # model (a step along negative curvature of a clamped input can have dV1 >= 0)
+        reduction = max(-dV1, -(dV1 + dV2))
+        if bp.step_norm < s.tol_grad or reduction < s.tol_cost * max(abs(J), 1e-12):
+            end = ibvs_kernels.CONVERGED_STEP
+            return es, us, J, iterations, accepted, True, _MESSAGES[end]
+        ok = False
+        if search is not None:
+            es_n, us_n, J_n, step = search(e0, bp, alphas, J, s, u_min, u_max)
+            ok = step >= 0
+        else:
+            for alpha in alphas.tolist():
+                # an invalid trial (not finite, y <= 0) costs inf: rejected
+                es_n, us_n, J_n = passes.forward(e0, bp, alpha, u_min, u_max)
+                expected = -(alpha * dV1 + alpha * alpha * dV2)
+                actual = J - J_n
+                if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
+                    ok = True
+                    break
+        if ok:
+            reg.decrease()
+            accepted += 1
+            rel = (J - J_n) / max(abs(J), 1e-12)
+            es, us, J = es_n, us_n, J_n
+            costs.append(J)
+            if rel < s.tol_cost:
+                end = ibvs_kernels.CONVERGED_COST
+                return es, us, J, iterations, accepted, True, _MESSAGES[end]
+        elif not reg.increase():
+            end = ibvs_kernels.LINE_SEARCH_FAILED
+            return es, us, J, iterations, accepted, False, _MESSAGES[end]
+    return es, us, J, iterations, accepted, False, 'maximum iterations'
+
+
+def _iterate_compiled(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, costs):
+    """:func:`_iterate` as one compiled call (``ibvs_kernels.iterate``, the same arithmetic);
+    under a deadline one call per iteration, the deadline checked between them."""
+    es = np.ascontiguousarray(es, dtype=float)
+    us = np.ascontiguousarray(us, dtype=float)
+    iterations = accepted = 0
+    while iterations < s.max_iterations:
+        if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
+            return es, us, J, iterations, accepted, False, 'time budget exhausted'
+        chunk = 1 if deadline is not None else s.max_iterations - iterations
+        es, us, J, it, acc, end, more = passes.iterate(
+            e0, es, us, J, reg, chunk, s, alphas, u_min, u_max
+        )
+        iterations += it
+        accepted += acc
+        costs.extend(more.tolist())
+        if end != ibvs_kernels.RUNNING:
+            converged = end in (ibvs_kernels.CONVERGED_STEP, ibvs_kernels.CONVERGED_COST)
+            return es, us, J, iterations, accepted, converged, _MESSAGES[end]
+    return es, us, J, iterations, accepted, False, 'maximum iterations'
+
+
 def _solve(
     model: ErrorModel,
     cost: Cost,
@@ -663,61 +764,12 @@ def _solve(
     if not math.isfinite(J):
         return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
     reg = _Regularization(s, mu, delta)
-    alphas = [s.line_search_factor**i for i in range(s.line_search_steps)]
-    search = getattr(passes, 'line_search', None)  # the compiled passes: one call
-    alpha_arr = np.array(alphas)
+    alphas = np.array([s.line_search_factor**i for i in range(s.line_search_steps)])
     costs: list[float] = [J]
-    iterations = accepted = 0
-    converged = False
-    message = 'maximum iterations'
-    while iterations < s.max_iterations:
-        if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
-            message = 'time budget exhausted'
-            break
-        iterations += 1
-        bp = passes.backward(es, us, reg.mu, u_min, u_max)
-        while isinstance(bp, NotPositiveDefinite):
-            # Tassa: grow mu and redo the pass; jump at once past the failing step's deficit
-            if not (reg.increase(floor=-bp.min_eig) and math.isfinite(bp.min_eig)):
-                break
-            bp = passes.backward(es, us, reg.mu, u_min, u_max)
-        if isinstance(bp, NotPositiveDefinite):
-            message = 'regularisation exceeded mu_max (Q_uu not positive definite)'
-            break
-        dV1, dV2 = bp.dV
-        # expected reduction of the full step: the larger of the linear term and the whole
-        # model (a step along negative curvature of a clamped input can have dV1 >= 0)
-        reduction = max(-dV1, -(dV1 + dV2))
-        if bp.step_norm < s.tol_grad or reduction < s.tol_cost * max(abs(J), 1e-12):
-            converged = True
-            message = 'converged (step below tol_grad or no expected reduction)'
-            break
-        ok = False
-        if search is not None:
-            es_n, us_n, J_n, step = search(e0, bp, alpha_arr, J, s, u_min, u_max)
-            ok = step >= 0
-        else:
-            for alpha in alphas:
-                # an invalid trial (not finite, y <= 0) costs inf: rejected
-                es_n, us_n, J_n = passes.forward(e0, bp, alpha, u_min, u_max)
-                expected = -(alpha * dV1 + alpha * alpha * dV2)
-                actual = J - J_n
-                if J_n < J and (expected <= 0.0 or actual > s.accept_ratio * expected):
-                    ok = True
-                    break
-        if ok:
-            reg.decrease()
-            accepted += 1
-            rel = (J - J_n) / max(abs(J), 1e-12)
-            es, us, J = es_n, us_n, J_n
-            costs.append(J)
-            if rel < s.tol_cost:
-                converged = True
-                message = 'converged (relative cost reduction below tol_cost)'
-                break
-        elif not reg.increase():
-            message = 'line search failed up to mu_max'
-            break
+    loop = _iterate_compiled if hasattr(passes, 'iterate') else _iterate
+    es, us, J, iterations, accepted, converged, message = loop(
+        passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, costs
+    )
     finite = bool(np.all(np.isfinite(es)) and np.all(np.isfinite(us)) and math.isfinite(J))
     success = finite and (accepted > 0 or converged)
     if not success and finite and message == 'maximum iterations':
