@@ -465,7 +465,9 @@ def solver_targets(res: dict) -> list[str]:
             f"= {w:.2f} x IPOPT's {ref['solve_ms']['median']:.2f} ms, cold "
             f"{s['solve_ms_cold']['median']:.2f} ms = {c:.2f} x IPOPT's "
             f'{ref["solve_ms_cold"]["median"]:.2f} ms; warm p95 {s["solve_ms"]["p95"]:.2f} ms '
-            f"against IPOPT's {ref['solve_ms']['p95']:.2f} ms; converged at "
+            f"against IPOPT's {ref['solve_ms']['p95']:.2f} ms, cold p95 "
+            f"{s['solve_ms_cold']['p95']:.2f} ms against IPOPT's "
+            f'{ref["solve_ms_cold"]["p95"]:.2f} ms; converged at '
             f'{_pct(s["converged_rate"])} of the cold states; locally optimal at '
             f'{_pct(s["local_gap_ok_rate_warm"])} warm, {_pct(s["local_gap_ok_rate_cold"])} cold'
         )
@@ -476,6 +478,7 @@ def solver_targets(res: dict) -> list[str]:
                 ('warm median <= 0.5 x', w <= 0.5),
                 ('cold median <= 1.0 x', c <= 1.0),
                 ("warm p95 <= IPOPT's", s['solve_ms']['p95'] <= ref['solve_ms']['p95']),
+                ("cold p95 <= IPOPT's", s['solve_ms_cold']['p95'] <= ref['solve_ms_cold']['p95']),
                 ('converged >= 98 % cold', s['converged_rate'] >= 0.98),
                 (
                     'locally optimal >= 95 % warm and cold',
