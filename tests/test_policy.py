@@ -125,6 +125,17 @@ def test_goal_hold_and_the_closed_loop_run_the_same_policy():
     assert [x.status for x in r.records] == [CONTROL] * 4
 
 
+def test_a_reset_forgets_the_goal_the_last_approach_reached():
+    """A new approach (``reset``, as each run of the evaluation and the node after a hold)
+    starts controlling at once: the goal latch of the last approach does not hold it for
+    ``resume_steps`` steps (the evaluation's runs would depend on the run before)."""
+    goal = GoalTolerance(px=0.5, deg=0.15, resume_px=0.9, resume_deg=0.28, resume_steps=5)
+    pol = ControlPolicy(ROBUST, PolicySettings(goal=goal), Scripted())
+    assert pol.step(np.array(cl.PAPER_TARGET), stamp=0.0).status == AT_GOAL
+    r = cl.run(pol, cl.PAPER_START, cl.LoopConfig(time_limit_s=0.6))
+    assert [x.status for x in r.records] == [CONTROL] * 4
+
+
 @pytest.mark.parametrize('delay_steps', [1, 2])
 def test_with_a_known_delay_the_prediction_is_exact(delay_steps):
     """The ROS-free plant with the delay the controller is told: the plan start equals the

@@ -163,9 +163,11 @@ class ControlPolicy:
 
     def reset(self, keep_divergence: bool = False) -> None:
         """A new approach: forget the estimate, the plan, the commands (the base is taken to
-        be at rest) and, unless ``keep_divergence``, a divergence stop."""
+        be at rest), the goal latch and, unless ``keep_divergence``, a divergence stop."""
         self.controller.reset()
         self.actuation.reset()
+        if self.goal is not None:  # else the last approach's goal would hold the next one
+            self.goal.reset()
         self.fallback = PlanFallback()
         self.forget_estimate()
         self._applied = np.zeros(2)  # velocity the base executes at _est_stamp (estimated)

@@ -143,6 +143,10 @@ class GoalLatch:
 
     def __init__(self, tolerance: GoalTolerance) -> None:
         self.tolerance = tolerance
+        self.reset()
+
+    def reset(self) -> None:
+        """Not at the goal, nothing counted (a new approach)."""
         self.at_goal = False
         self._settling = 0  # steps in a row inside the settle tolerance
         self._leaving = 0  # steps in a row beyond the resume tolerance
