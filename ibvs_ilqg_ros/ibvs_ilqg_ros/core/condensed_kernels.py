@@ -85,6 +85,18 @@ def _back_sub(L: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @_jit
+def _curvature(L, p, F, second_order, out):
+    """``out = L + sum_i p_i F_i`` (the model's curvature weighted by the costate) or ``L``."""
+    for a in range(L.shape[0]):
+        for b in range(L.shape[1]):
+            s = L[a, b]
+            if second_order:
+                for i in range(p.shape[0]):
+                    s += p[i] * F[i, a, b]
+            out[a, b] = s
+
+
+@_jit
 def condensed(fe, fu, fee, fue, lee, luu, lue, le, lu, tlee, tle, Cnu, second_order):
     """Hessian of the Lagrangian in the inputs ``H`` (N m, N m), gradient of ``J`` ``g``
     (N m,) and the state sensitivities ``S = dx_k / dU`` (N+1, n, N m) (``constrained.condensed``
@@ -119,20 +131,8 @@ def condensed(fe, fu, fee, fue, lee, luu, lue, le, lu, tlee, tle, Cnu, second_or
     for k in range(N + 1):
         c = k * m if k < N else nv  # S_k's non-zero columns
         if k < N:
-            for a in range(n):
-                for b in range(n):
-                    s = lee[k, a, b]
-                    if second_order:
-                        for i in range(n):
-                            s += P[k + 1, i] * fee[k, i, a, b]
-                    Wxx[a, b] = s
-            for a in range(m):
-                for b in range(n):
-                    s = lue[k, a, b]
-                    if second_order:
-                        for i in range(n):
-                            s += P[k + 1, i] * fue[k, i, a, b]
-                    Wux[a, b] = s
+            _curvature(lee[k], P[k + 1], fee[k], second_order, Wxx)
+            _curvature(lue[k], P[k + 1], fue[k], second_order, Wux)
         else:
             for a in range(n):
                 for b in range(n):

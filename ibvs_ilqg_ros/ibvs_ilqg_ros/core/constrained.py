@@ -314,6 +314,20 @@ def project(
     return es, us, bool(float(np.max(c[cons.first :])) <= tol)
 
 
+def _derivatives(model, cost, es, us, second_order):
+    """The model's and the cost's derivatives along the plan: ``fe, fu, stage, terminal, fee,
+    fue`` (the second derivatives zero without ``second_order``)."""
+    N, m = us.shape
+    n = es.shape[1]
+    ex = es[:-1]
+    fe, fu = model.jacobians(ex, us)
+    if second_order:
+        fee, fue = model.hessians(ex, us)
+    else:
+        fee, fue = np.zeros((N, n, n, n)), np.zeros((N, n, m, n))
+    return fe, fu, cost.stage(ex, us), cost.terminal(es[-1]), fee, fue
+
+
 def condensed(
     model: ErrorModel,
     cost: Cost,
@@ -332,10 +346,7 @@ def condensed(
     """
     N, m = us.shape
     n = es.shape[1]
-    ex = es[:-1]
-    fe, fu = model.jacobians(ex, us)
-    st = cost.stage(ex, us)
-    tm = cost.terminal(es[-1])
+    fe, fu, st, tm, fee, fue = _derivatives(model, cost, es, us, second_order)
     S = sensitivities(fe, fu)
     Ck = cons.matrices(N)
     nz = n + m
@@ -345,7 +356,6 @@ def condensed(
     W[:, n:, :n] = st.lue
     W[:, :n, n:] = np.swapaxes(st.lue, 1, 2)
     if second_order:
-        fee, fue = model.hessians(ex, us)
         P = np.empty((N + 1, n))
         P[N] = tm.le + Ck[N].T @ nu[N]
         Cnu = nu[:N] @ cons.C if cons.C.ndim == 2 else np.einsum('kri,kr->ki', Ck[:N], nu[:N])
@@ -378,16 +388,8 @@ class Polished(NamedTuple):
 
 def _condensed_fast(model, cost, cons, es, us, nu, second_order):
     """:func:`condensed` through the compiled kernel (``condensed_kernels.py``)."""
-    N, m = us.shape
-    n = es.shape[1]
-    ex = es[:-1]
-    fe, fu = model.jacobians(ex, us)
-    st = cost.stage(ex, us)
-    tm = cost.terminal(es[-1])
-    if second_order:
-        fee, fue = model.hessians(ex, us)
-    else:
-        fee, fue = np.zeros((N, n, n, n)), np.zeros((N, n, m, n))
+    N = us.shape[0]
+    fe, fu, st, tm, fee, fue = _derivatives(model, cost, es, us, second_order)
     Ck = cons.matrices(N)
     Cnu = nu @ cons.C if cons.C.ndim == 2 else np.einsum('kri,kr->ki', Ck, nu)
     a = np.ascontiguousarray

@@ -497,8 +497,7 @@ class _CompiledPasses:
 
     def backward(self, es, us, mu, u_min, u_max) -> BackwardResult | NotPositiveDefinite:
         self._at = (es, us)
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward(
             es, us, float(mu), boxed, lo, hi, self.second, *self.p
         )
@@ -508,8 +507,7 @@ class _CompiledPasses:
 
     def forward(self, e0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
         es, us = self._at  # type: ignore[misc]
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         e0 = np.ascontiguousarray(e0, dtype=float)
         es_n, us_n, J, _ = ibvs_kernels.forward(
             e0, es, us, bp.k, bp.K, float(alpha), boxed, lo, hi, *self.p
@@ -520,8 +518,7 @@ class _CompiledPasses:
         """Up to ``iterations`` of ``_solve``'s iterations in one compiled call
         (``ibvs_kernels.iterate``); ``reg`` is updated. Returns ``(states, inputs, J,
         iterations, accepted, status, costs)``."""
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         es, us, J, it, acc, reg.mu, reg.delta, status, costs = ibvs_kernels.iterate(
             np.ascontiguousarray(e0, dtype=float), es, us, float(J), float(reg.mu),
             float(reg.delta), int(iterations), float(s.tol_grad), float(s.tol_cost),
@@ -533,8 +530,7 @@ class _CompiledPasses:
     def line_search(self, e0, bp, alphas, J, s, u_min, u_max) -> tuple:
         """The whole backtracking line search in one compiled call (``_solve``'s rule)."""
         es, us = self._at  # type: ignore[misc]
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         dV1, dV2 = bp.dV
         return ibvs_kernels.line_search(
             np.ascontiguousarray(e0, dtype=float), es, us, bp.k, bp.K, alphas, float(J),
@@ -556,8 +552,7 @@ class _CompiledRatePasses:
 
     def backward(self, zs, dus, mu, u_min, u_max) -> BackwardResult | NotPositiveDefinite:
         self._at = (zs, dus)
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward_rate(
             zs, dus, float(mu), boxed, lo, hi, self.second, *self.mp, *self.cp
         )
@@ -567,8 +562,7 @@ class _CompiledRatePasses:
 
     def forward(self, z0, bp, alpha, u_min, u_max) -> tuple[np.ndarray, np.ndarray, float]:
         zs, dus = self._at  # type: ignore[misc]
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         zn, dn, ok = ibvs_kernels.forward_rate(
             _bound(z0), zs, dus, bp.k, bp.K, float(alpha), boxed, lo, hi, *self.mp
         )
@@ -579,8 +573,7 @@ class _CompiledRatePasses:
     def line_search(self, z0, bp, alphas, J, s, u_min, u_max) -> tuple:
         """The whole backtracking line search in one compiled call (``_solve``'s rule)."""
         zs, dus = self._at  # type: ignore[misc]
-        boxed = u_min is not None and u_max is not None
-        lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+        boxed, lo, hi = _box(u_min, u_max)
         dV1, dV2 = bp.dV
         return ibvs_kernels.line_search_rate(
             _bound(z0), zs, dus, bp.k, bp.K, alphas, float(J), float(dV1), float(dV2),
@@ -589,13 +582,21 @@ class _CompiledRatePasses:
 
 
 _NO_BOUND = np.zeros(2)
+
+
+def _box(u_min: ArrayLike | None, u_max: ArrayLike | None) -> tuple[bool, np.ndarray, np.ndarray]:
+    """The input box as the kernels take it: ``(boxed, lo, hi)``."""
+    if u_min is None or u_max is None:
+        return False, _NO_BOUND, _NO_BOUND
+    return True, _bound(u_min), _bound(u_max)
+
+
 _NO_SECOND = np.zeros((1, 1, 1, 1))
 
 
 def _backward_dense(fe, fu, st, tm, mu, us, u_min, u_max, fee, fue):
     """:func:`backward_pass`'s general recursion for two inputs, compiled."""
-    boxed = u_min is not None and u_max is not None
-    lo, hi = (_bound(u_min), _bound(u_max)) if boxed else (_NO_BOUND, _NO_BOUND)
+    boxed, lo, hi = _box(u_min, u_max)
     second = fee is not None and fue is not None
     c = np.ascontiguousarray
     k, K, dV1, dV2, Vx, Vxx, n_clamped, gmax, failed, min_eig = ibvs_kernels.backward_dense(
