@@ -279,3 +279,48 @@ def test_compiled_rate_passes_equal_the_python_passes(seed: int, second: bool) -
                 else:
                     assert not np.isfinite(Ja)
     assert compared > 0
+
+
+# instances on which the rate solve iterates (at seeds 2 and 3 its Q_uu stays indefinite up to
+# mu_max: one iteration, nothing to compare)
+@pytest.mark.parametrize('seed', [0, 1, 4])
+def test_the_compiled_line_searches_are_the_python_loop_bit_for_bit(seed: int, monkeypatch) -> None:
+    """``line_search`` and ``line_search_rate`` (every trial step in one call) against the loop
+    of ``ilqg._iterate`` over the same compiled forward passes: the same solves, exactly, for
+    the IBVS model and for the rate model."""
+    from ibvs_ilqg_ros.core.constrained import LinearStateConstraints
+    from ibvs_ilqg_ros.core.ilqg import _CompiledRatePasses
+    from ibvs_ilqg_ros.core.rate_plan import RateCost, RateModel, velocity_constraints
+
+    rng = np.random.default_rng(20 + seed)
+    rate = RateModel(ErrorModel(CFG.T, CFG.h, CFG.target))
+    rows = LinearStateConstraints.stack(
+        pixel_constraints(CFG.image_bounds(), np.asarray(CFG.target), n=5),
+        velocity_constraints(LO, HI),
+    )
+    lam = np.where(rng.random((CFG.N + 1, rows.rows)) < 0.3, 2.0, 0.0)
+    lam[0] = 0.0
+    rate_cost = _AlCost(RateCost(make_cost(CFG), rate), rows, lam, 5.0)
+    z0 = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.05), rng.uniform(-1, 1), 0.4, -0.2])
+    dus = rng.uniform(-0.15, 0.15, size=(CFG.N, 2))
+    rlo, rhi = np.array([-0.15, -0.3]), np.array([0.15, 0.3])
+    model, cost, e0, us = problem(seed, True)
+    s = replace(make_settings(CFG), max_iterations=40)
+    cases = [(model, cost, e0, us, LO, HI), (rate, rate_cost, z0, dus, rlo, rhi)]
+
+    def solves():
+        return [solve(m, c, x0, u, s, 0.0, 1.0, lo, hi) for m, c, x0, u, lo, hi in cases]
+
+    compiled = solves()
+    monkeypatch.delattr(_CompiledPasses, 'iterate')  # the Python loop, compiled line search
+    searched = solves()
+    monkeypatch.delattr(_CompiledPasses, 'line_search')
+    monkeypatch.delattr(_CompiledRatePasses, 'line_search')
+    looped = solves()  # one compiled forward pass per trial step
+    for a, b, c in zip(compiled, searched, looped, strict=True):
+        assert b.iterations > 1
+        for x in (a, b):
+            np.testing.assert_array_equal(x.inputs, c.inputs)
+            assert (x.cost, x.iterations, x.mu, x.message, x.costs) == (
+                c.cost, c.iterations, c.mu, c.message, c.costs,
+            )  # fmt: skip
