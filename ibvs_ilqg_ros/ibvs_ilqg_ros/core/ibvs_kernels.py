@@ -5,7 +5,9 @@ Why: the passes are sequential over the horizon, and in Python each step of a pa
 microseconds of interpreter time for a few hundred flops; robust mode spends most of a control
 step there. These kernels evaluate the model's and the cost's derivatives inline, step by step,
 and run the same recursions as ``ilqg.backward_pass`` / ``ilqg.forward_pass`` (Tassa 2014's box
-QP included), unrolled for ``n = 3``, ``m = 2``, in machine code.
+QP included), unrolled for ``n = 3``, ``m = 2``, in machine code; :func:`line_search` and
+:func:`iterate` run ``ilqg._iterate``'s line search and whole loop the same way (a slow cold
+solve spent more time in the Python calls around the kernels than in them).
 
 They know the problem only as packed numbers, produced by the objects that own them
 (``ErrorModel.packed``, ``LorentzianCost.packed``, the augmented-Lagrangian term of
