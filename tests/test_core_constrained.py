@@ -353,7 +353,6 @@ def test_active_set_step_solves_the_kkt_system_of_its_active_set() -> None:
     np.testing.assert_allclose(dU, dU_star, atol=1e-9)
     np.testing.assert_allclose([nu[1, 0], nu[2, 1]], nu_star, atol=1e-9)
     assert np.array_equal(trial, rows)
-    sol = np.concatenate((dU_star, nu_star))
     assert not np.any(nu[~trial])
     # the same point with a negative multiplier asked of the second row: the row is dropped
     g2 = -(H @ dU_star + Ja.T @ np.array([0.7, -1.3]))
@@ -362,9 +361,9 @@ def test_active_set_step_solves_the_kkt_system_of_its_active_set() -> None:
     assert status == condensed_kernels.SETTLED and trial[1, 0] and not trial[2, 1]
     assert nu1[1, 0] >= 0.0 and abs(Ja[0] @ dU1 + c[1, 0]) < 1e-9
     # a bound the free step would cross: the input ends on it
-    j = int(np.argmax(np.abs(sol[:nv])))
+    j = int(np.argmax(np.abs(dU_star)))
     lo2, hi2 = lo.copy(), hi.copy()
-    lim = 0.5 * abs(sol[j])
+    lim = 0.5 * abs(dU_star[j])
     lo2[j], hi2[j] = -lim, lim
     status, dU2, _ = condensed_kernels.active_set_step(
         H, g, J_all, c, rows.copy(), U, lo2, hi2, 1e3

@@ -388,10 +388,8 @@ class Polished(NamedTuple):
 
 def _condensed_fast(model, cost, cons, es, us, nu, second_order):
     """:func:`condensed` through the compiled kernel (``condensed_kernels.py``)."""
-    N = us.shape[0]
     fe, fu, st, tm, fee, fue = _derivatives(model, cost, es, us, second_order)
-    Ck = cons.matrices(N)
-    Cnu = nu @ cons.C if cons.C.ndim == 2 else np.einsum('kri,kr->ki', Ck, nu)
+    Cnu = nu @ cons.C if cons.C.ndim == 2 else np.einsum('kri,kr->ki', cons.C, nu)
     a = np.ascontiguousarray
     return ck.condensed(
         a(fe), a(fu), a(fee), a(fue), a(st.lee), a(st.luu), a(st.lue), a(st.le), a(st.lu),

@@ -25,6 +25,8 @@ import math
 
 import numpy as np
 
+from ibvs_ilqg_ros.core import condensed_kernels
+
 try:
     import numba
 except ImportError:  # the Python passes of ilqg.py serve instead
@@ -117,23 +119,29 @@ def forward(
 
 
 @_jit
+def _accepted(J, J_n, a, dV1, dV2, accept_ratio):
+    """``ilqg._iterate``'s rule for a trial step ``a``: it lowers ``J`` by more than
+    ``accept_ratio`` of the expected reduction ``-(a dV1 + a^2 dV2)`` (any lowering where none
+    is expected)."""
+    expected = -(a * dV1 + a * a * dV2)
+    return J_n < J and (expected <= 0.0 or J - J_n > accept_ratio * expected)
+
+
+@_jit
 def line_search(
     e0, es, us, k, K, alphas, J, dV1, dV2, accept_ratio, boxed, lo, hi,
     T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho, first,
 ):  # fmt: skip
-    """``ilqg._solve``'s backtracking line search over :func:`forward`: the first step of
-    ``alphas`` that lowers ``J`` by more than ``accept_ratio`` of the expected reduction
-    ``-(alpha dV1 + alpha^2 dV2)`` (any lowering where none is expected). Returns
-    ``(states, inputs, J, index of the step)``, the index -1 when none is accepted. One call
-    instead of one per trial: the slow cold solves try about six steps per iteration."""
+    """``ilqg._iterate``'s backtracking line search over :func:`forward`: the first step of
+    ``alphas`` that :func:`_accepted` takes. Returns ``(states, inputs, J, index of the
+    step)``, the index -1 when none is accepted. One call instead of one per trial: the slow
+    cold solves try about six steps per iteration."""
     for i in range(alphas.shape[0]):
-        a = alphas[i]
         es_n, us_n, J_n, _ = forward(
-            e0, es, us, k, K, a, boxed, lo, hi, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho,
-            first,
+            e0, es, us, k, K, alphas[i], boxed, lo, hi, T, h, xs, ys, W1, Rw, W2, r, WN, C, d,
+            lam, rho, first,
         )  # fmt: skip
-        expected = -(a * dV1 + a * a * dV2)
-        if J_n < J and (expected <= 0.0 or J - J_n > accept_ratio * expected):
+        if _accepted(J, J_n, alphas[i], dV1, dV2, accept_ratio):
             return es_n, us_n, J_n, i
     return es, us, J, -1
 
@@ -384,6 +392,20 @@ def backward(
     return ks, Ks, dV1, dV2, Vx, Vxx, n_clamped, gmax, -1, 0.0
 
 
+@_jit
+def _increase(mu, delta, f, mu_min, floor):
+    """``ilqg._Regularization.increase``: ``(mu, delta)`` grown, ``mu`` at least ``f floor``
+    beyond ``mu_min``; the order of Python's ``max`` arguments kept (the same floats)."""
+    delta = f if not delta * f > f else delta * f
+    m = mu_min
+    if mu * delta > m:
+        m = mu * delta
+    t = f * floor + mu_min
+    if t > m:
+        m = t
+    return m, delta
+
+
 # how iterate() ended (ilqg._solve maps them to its messages)
 RUNNING, CONVERGED_STEP, CONVERGED_COST, REGULARISATION_EXCEEDED, LINE_SEARCH_FAILED = range(5)
 
@@ -393,7 +415,7 @@ def iterate(
     e0, es, us, J, mu, delta, iterations, tol_grad, tol_cost, mu_min, mu_max, mu_factor, alphas,
     accept_ratio, boxed, lo, hi, second, T, h, xs, ys, W1, Rw, W2, r, WN, C, d, lam, rho, first,
 ):  # fmt: skip
-    """Up to ``iterations`` iterations of ``ilqg._solve`` (backward pass, Tassa's
+    """Up to ``iterations`` iterations of ``ilqg._iterate`` (backward pass, Tassa's
     regularisation schedule, :func:`line_search`, the convergence tests) in one call; the same
     arithmetic in the same order, so the same plans. Returns ``(states, inputs, J, iterations,
     accepted, mu, delta, status, costs after each accepted iteration)``."""
@@ -409,15 +431,7 @@ def iterate(
             first,
         )  # fmt: skip
         while failed >= 0:
-            # _Regularization.increase(floor=-min_eig), Python's max order kept
-            delta = f if not delta * f > f else delta * f
-            m = mu_min
-            if mu * delta > m:
-                m = mu * delta
-            t = f * -min_eig + mu_min
-            if t > m:
-                m = t
-            mu = m
+            mu, delta = _increase(mu, delta, f, mu_min, -min_eig)
             if not (mu <= mu_max and math.isfinite(min_eig)):
                 break
             k, K, dV1, dV2, _, _, _, gmax, failed, min_eig = backward(
@@ -448,14 +462,7 @@ def iterate(
                 status = CONVERGED_COST
                 break
         else:
-            # _Regularization.increase()
-            delta = f if not delta * f > f else delta * f
-            m = mu_min
-            if mu * delta > m:
-                m = mu * delta
-            if mu_min > m:  # f * 0 + mu_min
-                m = mu_min
-            mu = m
+            mu, delta = _increase(mu, delta, f, mu_min, 0.0)
             if not mu <= mu_max:
                 status = LINE_SEARCH_FAILED
                 break
@@ -651,11 +658,9 @@ def line_search_rate(
 ):  # fmt: skip
     """:func:`line_search` for the rate model (:func:`forward_rate`, :func:`rate_value`)."""
     for i in range(alphas.shape[0]):
-        a = alphas[i]
-        zn, dn, ok = forward_rate(z0, zs, dus, k, K, a, boxed, lo, hi, T, h, xs, ys)
+        zn, dn, ok = forward_rate(z0, zs, dus, k, K, alphas[i], boxed, lo, hi, T, h, xs, ys)
         J_n = rate_value(zn, dn, W1, Rw, W2, r, WN, rw, C, d, lam, rho, first) if ok else math.inf
-        expected = -(a * dV1 + a * a * dV2)
-        if J_n < J and (expected <= 0.0 or J - J_n > accept_ratio * expected):
+        if _accepted(J, J_n, alphas[i], dV1, dV2, accept_ratio):
             return zn, dn, J_n, i
     return zs, dus, J, -1
 
@@ -808,7 +813,5 @@ def warm_up() -> float:
     d3 = (eye, np.ones((1, 3, 2)), np.ones((1, 3)), np.ones((1, 2)), eye, np.eye(2)[None])
     backward_dense(*d3, np.zeros((1, 2, 3)), np.ones(3), eye[0], False, none, none, 0.0, True,
                    lo, hi, us)  # fmt: skip
-    from ibvs_ilqg_ros.core import condensed_kernels  # the polish's (constrained.py)
-
-    condensed_kernels.warm_up()
+    condensed_kernels.warm_up()  # the polish's (constrained.py)
     return time.perf_counter() - t0
