@@ -167,8 +167,8 @@ def run(args: argparse.Namespace) -> dict:
 
 def loop(bench: Bench, args: argparse.Namespace) -> dict:
     bench.camera_info()
-    h = bench.node._mpc.config.h
-    T = bench.node._mpc.config.T
+    h = bench.node.policy.controller.config.h
+    T = bench.node.policy.controller.config.T
     origin = pose = pose_from_paper_state(np.array(START), FEATURE, h)
     latency, solve, overhead, final = [], [], [], None
     for k in range(args.steps + args.warmup):
@@ -192,8 +192,8 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
     err = np.asarray(final) - np.array([0.0, 0.35, math.pi / 4])
     return {
         'N': args.N,
-        'mode': bench.node._mpc.config.mode,
-        'constraints': bench.node._mpc.config.constraints,
+        'mode': bench.node.policy.controller.config.mode,
+        'constraints': bench.node.policy.controller.config.constraints,
         'T': T,
         'steps': len(latency),
         'executor': 'SingleThreadedExecutor, in-process',

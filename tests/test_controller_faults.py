@@ -106,7 +106,7 @@ def _camera_info(rig: Rig, k, width=640, height=480) -> None:
     msg.width, msg.height = width, height
     msg.k = [float(v) for v in k]
     rig.info_pub.publish(msg)
-    assert rig.spin_until(lambda: 'camera_info' in rig.node._faults)
+    assert rig.spin_until(lambda: 'camera_info' in rig.node._faults.problems)
 
 
 @pytest.mark.parametrize(
@@ -129,7 +129,7 @@ def test_implausible_camera_info_is_refused(rig, k, size, fragment):
     _pixel_feature(rig, 320.0, 240.0)
     _refused(rig, 'camera_info', fragment)
     rig.camera_info()  # the plausible one again
-    assert rig.spin_until(lambda: 'camera_info' not in rig.node._faults)
+    assert rig.spin_until(lambda: 'camera_info' not in rig.node._faults.problems)
     _recovers(rig)
 
 
@@ -154,7 +154,7 @@ def test_impossible_odometry_is_refused(rig, q, fragment):
     o.x, o.y, o.z, o.w = q
     rig.odom_pub.publish(msg)
     # zero at once, when the odometry is refused; then the feature is answered with zero
-    assert rig.spin_until(lambda: 'odometry' in rig.node._faults and len(rig.cmds) > n)
+    assert rig.spin_until(lambda: 'odometry' in rig.node._faults.problems and len(rig.cmds) > n)
     n = len(rig.cmds)
     rig.feature(START[0], START[1], stamp)
     assert rig.spin_until(lambda: len(rig.cmds) > n)

@@ -81,21 +81,21 @@ def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy
     try:
         rig.camera_info()
         rig.step(START)
-        real_solve = rig.node._mpc.solve
+        real_solve = rig.node.policy.controller.solve
         release = threading.Event()
 
         def held(state):
             release.wait(5.0)
             return real_solve(state)
 
-        rig.node._mpc.solve = held
+        rig.node.policy.controller.solve = held
         n = len(rig.cmds)
         for _ in range(3):  # the first is being solved, the third replaces the second
             stamp = rig.stamp()
             rig.odom(conventions.yaw_from_theta(START[2]), stamp)
             rig.feature(*START[:2], stamp)
             rig.spin_for(0.1)
-        rig.node._mpc.solve = real_solve
+        rig.node.policy.controller.solve = real_solve
         release.set()
         assert rig.spin_until(lambda: len(rig.cmds) >= n + 2)
         rig.spin_for(0.3)

@@ -318,7 +318,7 @@ def test_feature_to_the_right_turns_the_robot_right(rclpy_context, K, mode):
     try:
         rig.camera_info()
         right = rig.step((0.15, TARGET[1], TARGET[2]))
-        rig.node._mpc.reset()
+        rig.node.policy.controller.reset()
         left = rig.step((-0.15, TARGET[1], TARGET[2]))
         assert right.angular.z < -0.05 and left.angular.z > 0.05
         if K[0] > 0:  # the usual camera: the feature right of the centre column
@@ -404,7 +404,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     rig.step(START)
     plan = rig.node.policy.fallback._inputs.copy()
     assert np.all(np.isfinite(plan))
-    rig.node._mpc.solve = lambda state: failing_result()
+    rig.node.policy.controller.solve = lambda state: failing_result()
     cmd = rig.step(START)
     np.testing.assert_allclose(u_of(cmd), np.clip(plan[1], -1.0, 1.0), atol=1e-12)
     status = rig.last_status()
@@ -415,7 +415,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     def boom(state):
         raise RuntimeError('solver exploded')
 
-    rig.node._mpc.solve = boom
+    rig.node.policy.controller.solve = boom
     rig.node.policy.fallback.clear()  # no valid plan left: zero
     cmd = rig.step(START)
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
@@ -427,7 +427,7 @@ def test_non_finite_success_is_treated_as_failure(rig):
     rig.camera_info()
     bad = failing_result()
     bad.success, bad.u = True, np.array([np.nan, 0.3])
-    rig.node._mpc.solve = lambda state: bad
+    rig.node.policy.controller.solve = lambda state: bad
     cmd = rig.step(START)
     assert_safe(cmd)
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
@@ -436,14 +436,14 @@ def test_non_finite_success_is_treated_as_failure(rig):
 
 def test_infeasible_plan_is_applied_but_reported(rig):
     rig.camera_info()
-    real_solve = rig.node._mpc.solve
+    real_solve = rig.node.policy.controller.solve
 
     def infeasible(state):
         res = real_solve(state)
         res.feasible, res.pixel_bound_excess = False, 42.0
         return res
 
-    rig.node._mpc.solve = infeasible
+    rig.node.policy.controller.solve = infeasible
     cmd = rig.step(START)
     assert_safe(cmd)
     assert cmd.linear.x > 0.0, 'the plan is still the best there is: applied'
@@ -462,7 +462,7 @@ def test_runtime_parameter_changes(rig):
     )
     assert all(r.successful for r in res)
     rig.step(START)
-    assert rig.node._mpc.config.target == pytest.approx((0.1, 0.35, 0.3))
+    assert rig.node.policy.controller.config.target == pytest.approx((0.1, 0.35, 0.3))
     np.testing.assert_allclose(
         rig.errors[-1].data[1:4], np.subtract(START, (0.1, 0.35, 0.3)), atol=1e-12
     )
@@ -480,7 +480,7 @@ def test_runtime_parameter_changes(rig):
     res = rig.node.set_parameters([Parameter('input', value='normalized')])
     assert not res[0].successful  # read-only
     rig.step(START)
-    cfg = rig.node._mpc.config
+    cfg = rig.node.policy.controller.config
     assert (cfg.N, cfg.u_max, cfg.Rw, cfg.cost) == (20, (1.0, 1.0), (0.05, 0.05), 'lorentzian')
     assert rig.node.get_parameter('N').value == 20
     # a horizon change is valid and shows in the plan's length
@@ -488,15 +488,16 @@ def test_runtime_parameter_changes(rig):
     rig.step(START)
     assert len(rig.paths[-1].poses) == 9
     # the mode switch: one parameter, the core's preset follows (robust by default)
-    assert (rig.node._mpc.config.mode, rig.node._mpc.config.constraints) == ('robust', 'box')
+    cfg = rig.node.policy.controller.config
+    assert (cfg.mode, cfg.constraints) == ('robust', 'box')
     assert rig.node.set_parameters([Parameter('mode', value='paper')])[0].successful
     assert_safe(rig.step(START))
-    cfg = rig.node._mpc.config
+    cfg = rig.node.policy.controller.config
     assert (cfg.mode, cfg.constraints, cfg.WN, cfg.N) == ('paper', 'dual', 2.0, 8)
     assert 'paper' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
     assert rig.node.set_parameters([Parameter('mode', value='robust')])[0].successful
     assert_safe(rig.step(START))
-    cfg = rig.node._mpc.config
+    cfg = rig.node.policy.controller.config
     assert (cfg.mode, cfg.constraints, cfg.WN, cfg.N) == ('robust', 'box', 2000.0, 8)
     assert 'robust' in {kv.key: kv.value for kv in rig.last_status().values}['mode']
 
@@ -508,7 +509,7 @@ def test_pixel_target_through_camera_info(rig):
     rig.camera_info()
     rig.step(START)
     x, y = conventions.pixel_to_normalized(300.0, 100.0, rig.K)
-    assert rig.node._mpc.config.target == pytest.approx((x, y, math.pi / 4))
+    assert rig.node.policy.controller.config.target == pytest.approx((x, y, math.pi / 4))
     assert rig.errors[-1].data[4] == pytest.approx(
         conventions.normalized_to_pixel(*START[:2], rig.K)[0] - 300.0
     )
@@ -565,13 +566,13 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
     newest feature, not the backlog."""
     rig.camera_info()
     rig.step(START)
-    real_solve = rig.node._mpc.solve
+    real_solve = rig.node.policy.controller.solve
 
     def slow(state):
         time.sleep(0.2)
         return real_solve(state)
 
-    rig.node._mpc.solve = slow
+    rig.node.policy.controller.solve = slow
     n_cmds, n_errors = len(rig.cmds), len(rig.errors)
     stamps = []
     for _ in range(50):  # 0.5 s of features, each with its odometry
@@ -580,9 +581,9 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
         rig.odom(conventions.yaw_from_theta(START[2]), stamp)
         rig.feature(*START[:2], stamp)
         rig.spin_for(0.01)
-    last_feature = rig.node._feature.stamp.nanoseconds * 1e-9
+    last_feature = rig.node._feature.stamp
     assert last_feature == pytest.approx(stamps[-1], abs=1e-6), 'callbacks ran during solves'
-    rig.node._mpc.solve = real_solve
+    rig.node.policy.controller.solve = real_solve
     rig.spin_for(0.5)
     answered = len(rig.cmds) - n_cmds
     assert 1 <= answered <= 5, f'{answered} commands for 50 features: it queued'

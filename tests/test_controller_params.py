@@ -71,7 +71,7 @@ class ParamRig:
                 node._config_dirty = False
             if dirty:
                 node._apply_config(values, camera)
-            cfg = node._mpc.config
+            cfg = node.policy.controller.config
             if cfg == build_config(values, camera) or time.monotonic() > end:
                 return cfg  # (the worker may be applying it this moment: wait for it)
             time.sleep(0.01)
@@ -113,7 +113,7 @@ def test_robust_defaults_shown_are_the_ones_in_effect(prig):
         2000.0,
         30,
     )
-    assert prig.node._mpc.config.mode == 'robust'
+    assert prig.node.policy.controller.config.mode == 'robust'
 
 
 def test_a_set_takes_effect_or_is_refused_with_a_reason(prig):
@@ -181,7 +181,7 @@ def test_startup_overrides_win_over_the_preset_and_take_loose_numbers(prig):
     shown = assert_shown_is_running(prig)
     assert (shown['mode'], shown['constraints'], shown['WN']) == ('paper', 'dual', 2000.0)
     assert shown['tol_grad'] == 1e-07 and shown['u_min'] == [-1.0, -1.0]
-    assert math.isclose(prig.node._mpc.config.WN, 2000.0)
+    assert math.isclose(prig.node.policy.controller.config.WN, 2000.0)
 
 
 def test_startup_refuses_a_word_for_a_number(rclpy_context):

@@ -93,7 +93,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
     config = build_config(values, PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480))
     policy = ControlPolicy(config, policy_settings(values))  # the MPC the node would pick
     node_calls, ref_calls = {'n': 0}, {'n': 0}
-    node._mpc.solve = failing(node._mpc.solve, node_calls)
+    node.policy.controller.solve = failing(node.policy.controller.solve, node_calls)
     policy.controller.solve = failing(policy.controller.solve, ref_calls)
     try:
         info = CameraInfo()
@@ -133,7 +133,7 @@ def test_node_and_policy_give_the_same_commands(rclpy_context, overrides):
                 np.testing.assert_allclose(got, out.u, atol=1e-9, err_msg=f'step {k}')
             pose = integrate_unicycle(pose, float(out.u[0]), float(out.u[1]), 0.15)
         assert statuses[FAIL_AT + 1] == FALLBACK_PLAN, statuses  # +1: the repeated image
-        assert type(node._mpc) is type(policy.controller)
+        assert type(node.policy.controller) is type(policy.controller)
         assert node_calls['n'] == ref_calls['n'] == STEPS, 'one solve per new measurement'
         assert not math.isnan(float(cmds[-1].linear.x))
     finally:

@@ -17,7 +17,7 @@ float is declared, so a ``ros2 param dump`` loads back.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -33,19 +33,7 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ibvs_ilqg_ros.common.text import plain
-
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter: name, description and, for numbers, an inclusive range."""
-
-    name: str
-    description: str
-    min: float | None = None
-    max: float | None = None
-    choices: tuple[str, ...] | None = None
-    read_only: bool = False
+from ibvs_ilqg_ros.common.parameters import Param, Switch
 
 
 def config_path(package: str, file_name: str) -> Path:
@@ -73,14 +61,6 @@ def descriptor(p: Param) -> ParameterDescriptor:
     return ParameterDescriptor(description=text)
 
 
-@dataclass(frozen=True)
-class Switch:
-    """A parameter whose value selects presets: value -> {parameter name: default}."""
-
-    name: str
-    presets: Mapping[str, Mapping[str, Any]]
-
-
 def declare(
     node: Node, params: list[Param], defaults: dict[str, Any], switch: Switch | None = None
 ) -> None:
@@ -99,6 +79,8 @@ def declare(
     for p in params:
         if p.name not in defaults:
             raise KeyError(f'parameter {p.name!r} has no default in the config file')
+        if p.default is None:  # the config file's default gives the parameter its type
+            p = replace(p, default=defaults[p.name])
         _declare_one(node, p, defaults[p.name])
         if switch is not None and p.name == switch.name:
             defaults.update(switch.presets[node.get_parameter(p.name).value])
@@ -198,21 +180,7 @@ def _pre_set(node: Node, changes: list[Parameter], switch: Switch | None) -> lis
 
 def check(p: Param, value: Any) -> None:
     """Raise ValueError naming the parameter when value is outside its range or choices."""
-    values = value if isinstance(value, (list, tuple)) else [value]
-    for v in values:
-        if p.choices is not None and v not in p.choices:
-            raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be one of {p.choices}')
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
-            if v != v or v in (float('inf'), float('-inf')):
-                raise ValueError(f'parameter {p.name!r} = {plain(value)}: must be finite')
-            if p.min is not None and v < p.min:
-                raise ValueError(
-                    f'parameter {p.name!r} = {plain(value)}: must be >= {plain(p.min)}'
-                )
-            if p.max is not None and v > p.max:
-                raise ValueError(
-                    f'parameter {p.name!r} = {plain(value)}: must be <= {plain(p.max)}'
-                )
+    p.check(value)
 
 
 def checked_changes(

@@ -2,9 +2,9 @@
 
 Shared by ``scripts/evaluate_controller.py`` (the ROS-free loop, ``core.closed_loop``) and
 ``scripts/evaluate_pipeline.py`` (the real nodes in lock-step), so both run the same starts with
-the same effects and report the same JSON. The controller is configured as the node is: the
-defaults of ``config/controller.yaml``, turned into a ``ControllerConfig`` and
-``PolicySettings`` by the node's own ``build_config`` and ``policy_settings``, with the effects
+the same effects and report the same JSON. The controller is configured as the node is
+(``core/controller_params.py`` ``deployed_policy``: the node's defaults and checks, no rclpy),
+with the effects
 a user would declare for their base (``actuation_delay``, ``a_max``, ``alpha_max``) and the
 target given in pixels. Effects the controller cannot know (focal length and camera height
 errors) change only what it is told about the camera.
@@ -21,7 +21,9 @@ import numpy as np
 import yaml
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core import controller_params
 from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixels
 from ibvs_ilqg_ros.tools.start_states import random_starts
 
@@ -259,20 +261,8 @@ def print_summary(name: str, s: dict[str, Any], indent: str = '') -> None:
 
 
 def deployed_policy(values: dict[str, Any], K: np.ndarray, size: tuple[int, int] = (640, 480)):
-    """The ControlPolicy controller_node runs with these parameters (config/controller.yaml
-    defaults, the preset of the mode in effect, ``values`` on top) and this CameraInfo: the
-    node's own build functions."""
-    from ibvs_ilqg_ros.common.camera import PinholeCamera
-    from ibvs_ilqg_ros.core.policy import ControlPolicy
-    from ibvs_ilqg_ros.node_support.ros_params import load_defaults
-    from ibvs_ilqg_ros.nodes.controller_node import (
-        build_config,
-        parameter_values,
-        policy_settings,
-    )
-
-    defaults = load_defaults('ibvs_ilqg_ros', 'controller.yaml', 'controller_node')
-    merged = parameter_values(defaults, values)
+    """The ControlPolicy controller_node runs with these parameters (its defaults, the preset
+    of the mode in effect, ``values`` on top) and this CameraInfo
+    (``core/controller_params.py`` ``deployed_policy``, which the node's build functions are)."""
     camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], size[0], size[1])
-    config = build_config(merged, camera)
-    return ControlPolicy(config, policy_settings(merged))
+    return controller_params.deployed_policy(values, camera=camera)
