@@ -142,7 +142,7 @@ def test_robust_mode_reaches_the_paper_target_in_view(rclpy_context):
         assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
         counts = dict(loop.sim.counts)
         misses = loop.controller.sync_misses
-        at_goal = loop.controller._goal.at_goal
+        at_goal = loop.controller.policy.goal.at_goal
     finally:
         loop.close()
     assert counts['lockstep_timeouts'] == 0 and misses == 0
@@ -174,7 +174,7 @@ def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
     )
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= steps), f'{len(loop.cmds)} commands'
-        at_goal = loop.controller._goal.at_goal
+        at_goal = loop.controller.policy.goal.at_goal
     finally:
         loop.close()
     assert_bounded(loop.cmds)

@@ -311,7 +311,11 @@ def test_no_tracker_vocabulary_nor_outside_paths():
 
 
 # One fast test starts a process on purpose: the rclpy-free import needs a fresh interpreter.
-FAST_PROCESS_TESTS = {('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy')}
+# a fresh interpreter that imports modules and runs no node: seconds, in the fast tier
+FAST_PROCESS_TESTS = {
+    ('test_layout_boundary.py', 'test_ros_free_subpackages_import_without_rclpy'),
+    ('test_parameter_table.py', 'test_the_evaluation_builds_the_deployed_policy_without_ros'),
+}
 
 
 def _is_slow_mark(node: ast.expr) -> bool:
@@ -345,6 +349,19 @@ def test_every_test_that_starts_a_process_is_in_the_slow_tier():
             if not slow and (path.name, fn.name) not in FAST_PROCESS_TESTS:
                 bad.append(f'{path.name}::{fn.name}')
     assert seen > 10  # the check sees the process tests (it can fail)
+    assert bad == []
+
+
+def test_neither_core_nor_tools_import_a_node_module():
+    """The nodes sit on top: ``core/`` and ``tools/`` never import ``nodes/`` (the evaluation
+    builds what the node runs through ``core/controller_params.py``)."""
+    bad = [
+        f'{path.relative_to(REPO)}:{line} imports {name}'
+        for sub in ('core', 'tools')
+        for path in modules_of(PKG_SRC / sub)
+        for line, name in imported_names(path)
+        if name.startswith('ibvs_ilqg_ros.nodes')
+    ]
     assert bad == []
 
 
