@@ -35,7 +35,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.common.geometry import (
     integrate_unicycle,
     odom_pose,
@@ -44,8 +44,8 @@ from ibvs_ilqg_ros.common.geometry import (
 )
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
 
-PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
-START = (0.5, 0.1, 0.0)
+PAPER_K = paper_scenario.K
+START = paper_scenario.START
 FEATURE = np.array([0.0, 0.0])  # world (X, Z) of the ground feature
 
 
@@ -189,7 +189,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         final = state
         if (k + 1) % 50 == 0:
             print(f'  step {k + 1}: median latency so far {statistics.median(latency):.2f} ms')
-    err = np.asarray(final) - np.array([0.0, 0.35, math.pi / 4])
+    err = np.asarray(final) - np.array(paper_scenario.TARGET)
     return {
         'N': args.N,
         'mode': bench.node.policy.controller.config.mode,
@@ -203,7 +203,7 @@ def loop(bench: Bench, args: argparse.Namespace) -> dict:
         'solve': summary(solve) if solve else None,
         'overhead': summary(overhead) if overhead else None,
         'sync_misses': bench.node.sync_misses,
-        'final_error_px': float(np.hypot(542.5 * err[0], 542.5 * err[1])),
+        'final_error_px': float(np.hypot(*paper_scenario.CAMERA.pixel_offset(err[0], err[1]))),
         'final_error_deg': float(math.degrees(abs(conventions.wrap_angle(err[2])))),
         'latency_ms_all': latency,
     }

@@ -29,15 +29,13 @@ import cv2
 import numpy as np
 import yaml
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.perception.feature import DetectorConfig, FeatureTracker, detect, find_feature
 from ibvs_sim_ros.core.render import render
 
 REPO = Path(__file__).resolve().parents[1]
 
-K = conventions.camera_matrix(
-    -542.5, -542.5, 320.0, 240.0
-)  # the paper's intrinsics (docs/spec.md §1)
+K = paper_scenario.K  # the paper's intrinsics (docs/spec.md §1)
 
 
 def default_config(**changes) -> DetectorConfig:

@@ -30,13 +30,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
 from ibvs_sim_ros.core.render import render
 from ibvs_sim_ros.core.simulator import Camera, Simulator
 
 REPO = Path(__file__).resolve().parents[1]
-K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)  # docs/spec.md §1
+K = paper_scenario.K  # docs/spec.md §1
 
 
 def best_ms(fn, number: int = 50, repeat: int = 5) -> float:

@@ -23,12 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 
-START = (0.5, 0.1, 0.0)  # paper section 4: (x, y, theta), initial velocity 0
+START = paper_scenario.START  # paper section 4: (x, y, theta), initial velocity 0
 FEATURE = np.zeros(2)  # the feature at the world origin, on the ground
 
 
@@ -254,12 +255,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--steps', type=int, default=200, help='control steps per run')
     p.add_argument('--T', type=float, default=ControllerConfig.T, help='sampling period (s)')
     p.add_argument('--constraints', nargs='+', default=['box', 'dual'], choices=['box', 'dual'])
-    p.add_argument('--fx', type=float, default=-542.5, help='focal length x (px), paper -542.5')
-    p.add_argument('--fy', type=float, default=-542.5, help='focal length y (px), paper -542.5')
-    p.add_argument('--cx', type=float, default=320.0, help='principal point x (px)')
-    p.add_argument('--cy', type=float, default=240.0, help='principal point y (px)')
-    p.add_argument('--width', type=int, default=640, help='image width (px)')
-    p.add_argument('--height', type=int, default=480, help='image height (px)')
+    cam = paper_scenario.CAMERA
+    p.add_argument('--fx', type=float, default=cam.fx, help=f'focal length x (px), paper {cam.fx}')
+    p.add_argument('--fy', type=float, default=cam.fy, help=f'focal length y (px), paper {cam.fy}')
+    p.add_argument('--cx', type=float, default=cam.cx, help='principal point x (px)')
+    p.add_argument('--cy', type=float, default=cam.cy, help='principal point y (px)')
+    p.add_argument('--width', type=int, default=cam.width, help='image width (px)')
+    p.add_argument('--height', type=int, default=cam.height, help='image height (px)')
     p.add_argument('--settle-px', type=float, default=5.0, help='settling tolerance (px)')
     p.add_argument('--settle-deg', type=float, default=1.0, help='settling tolerance (deg)')
     p.add_argument(

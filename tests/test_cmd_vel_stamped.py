@@ -13,11 +13,11 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.nodes.controller_node import ControllerNode
 from ibvs_sim_ros.nodes.sim_node import SimNode
 
-PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
+PAPER_K = paper_scenario.K
 
 
 def spin_until(ex: SingleThreadedExecutor, done, timeout: float = 10.0) -> bool:

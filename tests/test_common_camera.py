@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from ibvs_ilqg_ros.common.camera import PAPER_CAMERA, PinholeCamera
+from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.paper_scenario import CAMERA as PAPER_CAMERA
 
 REAL = PinholeCamera(525.0, 520.0, 319.5, 239.5, 640, 480)
 CAMERAS = [PAPER_CAMERA, REAL, PinholeCamera(-300.0, 410.0, 100.0, 80.0, 200, 160)]

@@ -22,7 +22,7 @@ from geometry_msgs.msg import PointStamped, Twist
 from rclpy.parameter import Parameter
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.policy import ControlPolicy
@@ -38,8 +38,8 @@ from ibvs_sim_ros.nodes.sim_node import SimNode
 
 pytestmark = pytest.mark.slow  # long closed loops of the three nodes
 
-START = (0.5, 0.1, 0.0)
-TARGET = (0.0, 0.35, math.pi / 4)
+START = paper_scenario.START
+TARGET = paper_scenario.TARGET
 FX = -542.5
 STEPS = 45
 COMPARED = {'mode': 'paper', 'constraints': 'box'}  # the paper's cost, box inputs

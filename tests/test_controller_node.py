@@ -18,7 +18,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo
 from std_msgs.msg import Float64MultiArray
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core.config import MODE_PRESETS, PRESET_FIELDS, ControllerConfig
 from ibvs_ilqg_ros.core.mpc import MpcResult
@@ -30,9 +30,9 @@ from ibvs_ilqg_ros.nodes.controller_node import (
     parameter_values,
 )
 
-PAPER_K = (-542.5, -542.5, 320.0, 240.0)
-TARGET = (0.0, 0.35, math.pi / 4)
-START = (0.5, 0.1, 0.0)
+PAPER_K = tuple(getattr(paper_scenario.CAMERA, k) for k in ('fx', 'fy', 'cx', 'cy'))
+TARGET = paper_scenario.TARGET
+START = paper_scenario.START
 
 
 class Rig(ros_harness.Rig):

@@ -6,10 +6,11 @@ import math
 import numpy as np
 import pytest
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state, continuous, interaction
 
-TARGET = (0.0, 0.35, math.pi / 4)
+TARGET = paper_scenario.TARGET
 
 
 def random_points(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

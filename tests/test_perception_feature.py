@@ -14,6 +14,7 @@ import pytest
 import yaml
 from conftest import REPO
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.conventions import camera_matrix, pixel_to_normalized
 from ibvs_ilqg_ros.perception import feature
 from ibvs_ilqg_ros.perception.feature import (
@@ -27,7 +28,7 @@ from ibvs_ilqg_ros.perception.feature import (
 )
 from ibvs_sim_ros.core.render import project, render
 
-PAPER_K = camera_matrix(-542.5, -542.5, 320.0, 240.0)
+PAPER_K = paper_scenario.K
 REAL_K = camera_matrix(525.0, 520.0, 319.5, 239.5)
 
 

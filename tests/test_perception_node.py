@@ -20,11 +20,11 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.nodes.perception_node import PerceptionNode
 from ibvs_sim_ros.core.render import render
 
-PAPER_K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
+PAPER_K = paper_scenario.K
 REAL_K = conventions.camera_matrix(525.0, 520.0, 319.5, 239.5)
 FRAME = 'test_camera_frame'
 # A namespace of this process's own: a concurrent test run on the same ROS domain cannot cross.

@@ -114,7 +114,3 @@ class PinholeCamera:
         if self.size is None:
             raise ValueError('camera image size unknown (width, height = 0)')
         return bool(margin <= px <= self.width - margin and margin <= py <= self.height - margin)
-
-
-# The paper's camera (docs/spec.md §1): negative focal lengths, 640 x 480.
-PAPER_CAMERA = PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480)

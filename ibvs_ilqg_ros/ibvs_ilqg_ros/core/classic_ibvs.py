@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.core.model import check_state
 
 INTERACTIONS = ('desired', 'current')
@@ -36,7 +37,7 @@ class ClassicIbvsConfig:
 
     gain: float = 0.6  # lambda (1/s)
     h: float = 1.0  # camera height above the feature plane (m)
-    target: tuple[float, float, float] = (0.0, 0.35, math.pi / 4)  # (x*, y*, theta*)
+    target: tuple[float, float, float] = paper_scenario.TARGET  # (x*, y*, theta*)
     u_min: tuple[float, float] = (-1.0, -1.0)
     u_max: tuple[float, float] = (1.0, 1.0)
     interaction: str = 'desired'  # L at s* (ViSP's tutorial) or at the current s

@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
 from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
@@ -36,8 +37,8 @@ from ibvs_ilqg_ros.core.policy import (
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
 
-PAPER_START = (0.5, 0.1, 0.0)
-PAPER_TARGET = (0.0, 0.35, math.pi / 4)
+PAPER_START = paper_scenario.START  # common/paper_scenario.py
+PAPER_TARGET = paper_scenario.TARGET
 
 
 class Controller(Protocol):

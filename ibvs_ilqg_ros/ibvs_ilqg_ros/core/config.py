@@ -9,10 +9,10 @@ No rclpy import.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.parameters import Param
 from ibvs_ilqg_ros.core.visibility import ImageBounds
 
@@ -87,9 +87,7 @@ class ControllerConfig:
     u_max: tuple[float, float] = _p(
         (1.0, 1.0), 'upper bounds of (v, w): 0 <= u_max <= (v_limit, w_limit)', unit='m/s, rad/s'
     )
-    target: tuple[float, float, float] = _p(
-        (0.0, 0.35, math.pi / 4), '(x*, y*, theta*)', node=False
-    )
+    target: tuple[float, float, float] = _p(paper_scenario.TARGET, '(x*, y*, theta*)', node=False)
     # Solver settings (docs/spec.md §4: what the paper leaves out).
     max_iterations: int = _p(
         100, 'iLQG iterations per control step (warm steps stop after 1-2)', 1, 100_000

@@ -22,6 +22,7 @@ from typing import Any
 
 import yaml
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.parameters import Param, Switch
 from ibvs_ilqg_ros.common.text import plain
@@ -34,7 +35,6 @@ from ibvs_ilqg_ros.core.config import (
 from ibvs_ilqg_ros.core.input_checks import input_bounds_problem
 from ibvs_ilqg_ros.core.policy import ControlPolicy, PolicySettings
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
-from ibvs_ilqg_ros.core.visibility import ImageBounds
 
 NODE_NAME = 'controller_node'
 DEPLOYED_MODE = 'robust'  # the node's mode unless told otherwise (docs/robust_mode.md)
@@ -46,19 +46,22 @@ MODE_SWITCH = Switch(
 
 # The node's own parameters: the target, the feature filter and the goal (the policy's
 # settings), the inputs' timeouts and the safety limits (the node's supervision).
+# the paper's target, as a normalised point and as the paper camera's pixel
+_TARGET = paper_scenario.TARGET
+_TARGET_PX = tuple(float(v) for v in paper_scenario.CAMERA.project(_TARGET[0], _TARGET[1]))
 OWN_PARAMS = [
     Param('target_type', 'how the target is given', choices=('normalized', 'pixel'),
           default='normalized'),
     Param('target_x', 'target normalised x* (target_type normalized)', -100.0, 100.0,
-          default=0.0),
+          default=_TARGET[0]),
     Param('target_y', 'target normalised y* > 0 (target_type normalized)', 0.0, 100.0,
-          default=0.35, open_min=True),
+          default=_TARGET[1], open_min=True),
     Param('target_px', 'target pixel column, through CameraInfo K (target_type pixel)', -1e5,
-          1e5, default=320.0, unit='px'),
-    Param('target_py', 'target pixel row (target_type pixel; the paper K maps 50.125 to '
-          'y* = 0.35)', -1e5, 1e5, default=50.125, unit='px'),
+          1e5, default=_TARGET_PX[0], unit='px'),
+    Param('target_py', 'target pixel row (target_type pixel)', -1e5, 1e5,
+          default=_TARGET_PX[1], unit='px'),
     Param('target_theta', 'target heading theta* (paper convention)', -math.pi, math.pi,
-          default=math.pi / 4, unit='rad'),
+          default=_TARGET[2], unit='rad'),
     Param('yaw0', "odometry yaw of the paper's theta = 0", -math.pi, math.pi, default=0.0,
           unit='rad'),
     Param('input', 'feature topic to use: feature (pixels) or feature/normalized',
@@ -235,16 +238,6 @@ def read_params_file(path: str | Path, node_name: str = NODE_NAME) -> dict[str, 
     return dict(section.get('ros__parameters', {}))
 
 
-PAPER_CAMERA = PinholeCamera(
-    ImageBounds.fx,
-    ImageBounds.fy,
-    ImageBounds.cx,
-    ImageBounds.cy,
-    int(ImageBounds.width),
-    int(ImageBounds.height),
-)
-
-
 def deployed_values(
     overrides: Mapping[str, Any] | None = None, params_file: str | Path | None = None
 ) -> dict[str, Any]:
@@ -265,5 +258,5 @@ def deployed_policy(
     CameraInfo; default: the paper's camera), validated as the node validates them."""
     values = deployed_values(overrides, params_file)
     check_values(values, camera)
-    config = build_config(values, PAPER_CAMERA if camera is None else camera)
+    config = build_config(values, paper_scenario.CAMERA if camera is None else camera)
     return ControlPolicy(config, policy_settings(values))

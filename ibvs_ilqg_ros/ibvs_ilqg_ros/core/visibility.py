@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.conventions import camera_matrix, normalized_to_pixel
 from ibvs_ilqg_ros.core.constrained import LinearStateConstraints
 
@@ -46,12 +47,12 @@ class ImageBounds:
     ``y_min`` (normalised) bounds the depth ``zc = h / y <= h / y_min``.
     """
 
-    fx: float = -542.5
-    fy: float = -542.5
-    cx: float = 320.0
-    cy: float = 240.0
-    width: float = 640.0
-    height: float = 480.0
+    fx: float = paper_scenario.CAMERA.fx  # defaults: the paper's camera
+    fy: float = paper_scenario.CAMERA.fy
+    cx: float = paper_scenario.CAMERA.cx
+    cy: float = paper_scenario.CAMERA.cy
+    width: float = float(paper_scenario.CAMERA.width)
+    height: float = float(paper_scenario.CAMERA.height)
     margin: float = 10.0
     y_min: float = 0.02
 

@@ -40,7 +40,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.tools.bag_recorder import message_class
 from ibvs_ilqg_ros.tools.orchestration import LOOP_TOPICS, write_params
 
@@ -54,7 +54,7 @@ MODULES = {
     'perception_node': 'ibvs_ilqg_ros.nodes.perception_node',
     'controller_node': 'ibvs_ilqg_ros.nodes.controller_node',
 }
-PAPER_K = (-542.5, 0.0, 320.0, 0.0, -542.5, 240.0, 0.0, 0.0, 1.0)
+PAPER_K = tuple(float(v) for v in paper_scenario.K.ravel())
 START_PX = (48.75, 185.75)  # the paper's start (x, y) = (0.5, 0.1) through PAPER_K, eq (1)
 
 
@@ -438,12 +438,12 @@ IMPOSSIBLE: dict[str, tuple[str, str, Callable[[Any], None]]] = {
     'camera_info_nan': (
         'camera_info',
         'CameraInfo fx = NaN',
-        _set_k([math.nan, 0.0, 320.0, 0.0, -542.5, 240.0, 0.0, 0.0, 1.0]),
+        _set_k([math.nan, *PAPER_K[1:]]),
     ),
     'camera_info_zero_f': (
         'camera_info',
         'CameraInfo fx = 0 (uncalibrated)',
-        _set_k([0.0, 0.0, 320.0, 0.0, -542.5, 240.0, 0.0, 0.0, 1.0]),
+        _set_k([0.0, *PAPER_K[1:]]),
     ),
     'odom_zero_q': ('odometry', 'odometry quaternion (0, 0, 0, 0)', _set_q((0.0, 0.0, 0.0, 0.0))),
     'odom_x10_q': ('odometry', 'odometry quaternion x10', _set_q((0.0, 0.0, 3.83, 9.24))),
