@@ -84,9 +84,9 @@ def test_a_feature_replaced_before_its_solve_began_is_counted_and_reported(rclpy
         real_solve = rig.node.policy.controller.solve
         release = threading.Event()
 
-        def held(state):
+        def held(*args):
             release.wait(5.0)
-            return real_solve(state)
+            return real_solve(*args)
 
         rig.node.policy.controller.solve = held
         n = len(rig.cmds)

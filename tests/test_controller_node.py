@@ -404,7 +404,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     rig.step(START)
     plan = rig.node.policy.fallback._inputs.copy()
     assert np.all(np.isfinite(plan))
-    rig.node.policy.controller.solve = lambda state: failing_result()
+    rig.node.policy.controller.solve = lambda *args: failing_result()
     cmd = rig.step(START)
     np.testing.assert_allclose(u_of(cmd), np.clip(plan[1], -1.0, 1.0), atol=1e-12)
     status = rig.last_status()
@@ -412,7 +412,7 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     assert 'forced failure' in {kv.key: kv.value for kv in status.values}['fallback']
     assert all(map(math.isfinite, rig.errors[-1].data))
 
-    def boom(state):
+    def boom(*args):
         raise RuntimeError('solver exploded')
 
     rig.node.policy.controller.solve = boom
@@ -427,7 +427,7 @@ def test_non_finite_success_is_treated_as_failure(rig):
     rig.camera_info()
     bad = failing_result()
     bad.success, bad.u = True, np.array([np.nan, 0.3])
-    rig.node.policy.controller.solve = lambda state: bad
+    rig.node.policy.controller.solve = lambda *args: bad
     cmd = rig.step(START)
     assert_safe(cmd)
     assert (cmd.linear.x, cmd.angular.z) == (0.0, 0.0)
@@ -438,8 +438,8 @@ def test_infeasible_plan_is_applied_but_reported(rig):
     rig.camera_info()
     real_solve = rig.node.policy.controller.solve
 
-    def infeasible(state):
-        res = real_solve(state)
+    def infeasible(*args):
+        res = real_solve(*args)
         res.feasible, res.pixel_bound_excess = False, 42.0
         return res
 
@@ -568,9 +568,9 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
     rig.step(START)
     real_solve = rig.node.policy.controller.solve
 
-    def slow(state):
+    def slow(*args):
         time.sleep(0.2)
-        return real_solve(state)
+        return real_solve(*args)
 
     rig.node.policy.controller.solve = slow
     n_cmds, n_errors = len(rig.cmds), len(rig.errors)

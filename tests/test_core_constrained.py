@@ -13,11 +13,12 @@ from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.constrained import (
     ConstrainedSettings,
     LinearStateConstraints,
+    Outcome,
     sensitivities,
     solve_constrained,
 )
 from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
-from ibvs_ilqg_ros.core.ilqg import rollout
+from ibvs_ilqg_ros.core.ilqg import Termination, rollout
 from ibvs_ilqg_ros.core.model import ErrorModel
 from ibvs_ilqg_ros.core.mpc import MpcController, make_constrained_settings, make_cost
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
@@ -270,6 +271,14 @@ def test_an_inner_solve_with_no_row_active_runs_on_within_the_step_budget() -> N
     tight = replace(base, max_iterations=4)
     cut = solve_constrained(model, cost, e0, us, tight, ROBUST.u_min, ROBUST.u_max, cons)
     assert cut.iterations == 4 < res.iterations  # the budget, not the carry-on, ends it
+    # each ending is a typed outcome, read by the solver without its message text
+    assert capped.outcome is Outcome.OUTER_ITERATIONS
+    assert capped.ilqg.termination is Termination.MAX_ITERATIONS
+    assert res.outcome in (Outcome.CONVERGED, Outcome.POLISHED)
+    assert cut.outcome is Outcome.ITERATION_BUDGET and cut.message == 'iteration budget exhausted'
+    timed = replace(base, max_iterations=400, max_time_s=0.0)
+    late = solve_constrained(model, cost, e0, us, timed, ROBUST.u_min, ROBUST.u_max, cons)
+    assert late.outcome is Outcome.TIME_BUDGET and late.budget_exhausted
 
 
 def test_refused_polishes_back_off_without_changing_the_plan(monkeypatch) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ import pytest
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.policy import (
@@ -37,11 +37,12 @@ class Scripted:
     def reset(self) -> None:
         pass
 
-    def solve(self, state):
+    def solve(self, state, u_prev=None):
         self.calls += 1
         self.states.append(np.array(state))
         inputs = np.array([[0.1 * (k + 1), -0.05 * k] for k in range(self.N)])
-        return SimpleNamespace(u=inputs[0], inputs=inputs, success=not self.fail, message='x')
+        u = inputs[0]
+        return ClassicIbvsResult(u, u, np.zeros(2), 0.0, not self.fail, 'x', inputs=inputs)
 
 
 def test_actuation_delays_commands_and_limits_the_acceleration():
@@ -159,8 +160,8 @@ def test_a_plan_that_leaves_the_image_gives_way_to_the_previous_plan():
     assert first.status == CONTROL
     real = ctl.solve
 
-    def leaving(state):
-        res = real(state)
+    def leaving(*args):
+        res = real(*args)
         res.pixel_bound_excess, res.u = ROBUST.margin + 40.0, np.array([-1.0, 1.0])
         return res
 

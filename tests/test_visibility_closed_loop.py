@@ -8,7 +8,7 @@ import pytest
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core import feature_filter as ff
-from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvs, ClassicIbvsResult
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 
 
@@ -96,10 +96,11 @@ class _Failing:
     def reset(self) -> None:
         self.resets += 1
 
-    def solve(self, state):
+    def solve(self, state, u_prev=None):
         self.calls += 1
         ok = self.calls % 2 == 0
-        return type('R', (), {'u': np.array([0.5, math.nan if not ok else 0.1]), 'success': ok})
+        u = np.array([0.5, math.nan if not ok else 0.1])
+        return ClassicIbvsResult(u, u, np.zeros(2), 0.0, ok, 'scripted')
 
 
 def test_failed_solves_without_a_plan_apply_zero():

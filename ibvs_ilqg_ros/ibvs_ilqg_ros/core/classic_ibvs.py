@@ -82,6 +82,12 @@ class ClassicIbvsResult:
     solve_time_s: float
     success: bool
     message: str
+    # what a plan would carry: a law has none (the policy and the loop read these as they
+    # read an MpcResult's)
+    inputs: np.ndarray | None = None
+    cost: float = math.nan
+    iterations: int = 0
+    pixel_bound_excess: float = math.nan
 
 
 def interaction_matrix(x: float, y: float, h: float) -> np.ndarray:
@@ -120,8 +126,9 @@ class ClassicIbvs:
     def reset(self) -> None:
         """Nothing to forget: the law is static (kept so it can stand in for the MPC)."""
 
-    def solve(self, state: ArrayLike) -> ClassicIbvsResult:
-        """The input for paper state ``(x, y, theta)``; ValueError if ``y <= 0`` or not finite."""
+    def solve(self, state: ArrayLike, u_prev: ArrayLike | None = None) -> ClassicIbvsResult:
+        """The input for paper state ``(x, y, theta)``; ValueError if ``y <= 0`` or not finite.
+        ``u_prev`` (the base's velocity) is not used: the law has no model of the base."""
         t0 = time.perf_counter()
         cfg = self._config
         x, y, _ = check_state(state)

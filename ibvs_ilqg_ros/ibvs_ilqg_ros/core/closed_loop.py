@@ -26,6 +26,7 @@ from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
+from ibvs_ilqg_ros.core.mpc import MpcController
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
     DIVERGED,
@@ -34,6 +35,7 @@ from ibvs_ilqg_ros.core.policy import (
     ControlPolicy,
     PolicySettings,
 )
+from ibvs_ilqg_ros.core.rate_plan import RateMpc
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
 from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
 
@@ -182,8 +184,9 @@ def make_policy(
     if isinstance(controller, ControlPolicy):
         return controller
     settings = PolicySettings(cfg.filter_gain, cfg.filter_predict, cfg.goal)
-    config = getattr(controller, 'config', None)
-    if not isinstance(config, ControllerConfig):
+    if isinstance(controller, MpcController | RateMpc):
+        config = controller.config
+    else:  # a control law: the loop's period, height, target and bounds
         config = ControllerConfig(
             T=cfg.T, h=cfg.h, target=tuple(cfg.target), u_min=u_bounds[0], u_max=u_bounds[1]
         )
@@ -245,9 +248,9 @@ def run(
             out.status == AT_GOAL,
             out.solve_ms if res is not None else 0.0,
             solved,
-            int(getattr(res, 'iterations', 0)) if res is not None else 0,
-            float(getattr(res, 'cost', math.nan)) if res is not None else math.nan,
-            float(getattr(res, 'pixel_bound_excess', math.nan)) if res is not None else math.nan,
+            res.iterations if res is not None else 0,
+            float(res.cost) if res is not None else math.nan,
+            float(res.pixel_bound_excess) if res is not None else math.nan,
             out.status,
         )
         records.append(rec)

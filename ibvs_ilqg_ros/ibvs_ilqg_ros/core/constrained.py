@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from enum import Enum
 from typing import NamedTuple
 
 import numpy as np
@@ -36,7 +37,7 @@ from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.core import condensed_kernels as ck
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
-from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, rollout, solve
+from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, Termination, rollout, solve
 from ibvs_ilqg_ros.core.model import ErrorModel
 
 POLISH_BACKOFF_MAX = 8  # outer iterations between polish attempts after repeated refusals
@@ -140,6 +141,17 @@ class ConstrainedWarm:
         return ConstrainedWarm(np.vstack((self.lam[1:], self.lam[-1:])), self.rho)
 
 
+class Outcome(Enum):
+    """How a constrained solve ended (``ConstrainedResult.outcome``); the value is its message."""
+
+    CONVERGED = 'converged'  # the converged iLQG plan is the KKT point (no row near its bound)
+    POLISHED = 'converged (polished)'  # the Newton polish reached the KKT point
+    OUTER_ITERATIONS = 'outer iterations exhausted'
+    ITERATION_BUDGET = 'iteration budget exhausted'
+    TIME_BUDGET = 'time budget exhausted'
+    INNER_FAILED = 'inner solve failed'
+
+
 @dataclass
 class ConstrainedResult:
     """A plan of :func:`solve_constrained`; ``cost`` is the base cost (without the AL terms)."""
@@ -158,8 +170,14 @@ class ConstrainedResult:
     mu: float
     delta: float
     warm: ConstrainedWarm
-    message: str
-    ilqg: IlqgResult | None = field(default=None, repr=False)
+    outcome: Outcome
+    ilqg: IlqgResult | None = field(default=None, repr=False)  # the last inner solve
+
+    @property
+    def message(self) -> str:
+        if self.outcome is Outcome.INNER_FAILED and self.ilqg is not None:
+            return f'{self.outcome.value}: {self.ilqg.message}'
+        return self.outcome.value
 
 
 class _AlCost:
@@ -494,7 +512,7 @@ def solve_constrained(
     res: IlqgResult | None = None
     last_excess = math.inf
     exhausted = converged = False
-    message = 'outer iterations exhausted'
+    outcome = Outcome.OUTER_ITERATIONS
     plan: tuple[np.ndarray, np.ndarray] | None = None
     nu = lam
 
@@ -517,7 +535,7 @@ def solve_constrained(
         if s.max_iterations is not None:
             left = s.max_iterations - iterations
             if left < 1:
-                exhausted, message = True, 'iteration budget exhausted'
+                exhausted, outcome = True, Outcome.ITERATION_BUDGET
                 break
             inner = replace(inner, max_iterations=min(inner.max_iterations, left))
         res = solve(
@@ -525,7 +543,7 @@ def solve_constrained(
         )
         iterations += res.iterations
         if not res.success:
-            message = f'inner solve failed: {res.message}'
+            outcome = Outcome.INNER_FAILED
             break
         last = res
         us, mu, delta = res.inputs, res.mu, res.delta
@@ -538,7 +556,7 @@ def solve_constrained(
         nu = dual(c)
         if excess < -s.feasibility_tol and not np.any(nu > 0.0) and res.converged:
             # no row near its bound: the converged iLQG plan is the KKT point
-            plan, converged, message = (res.states, res.inputs), True, 'converged'
+            plan, converged, outcome = (res.states, res.inputs), True, Outcome.CONVERGED
             break
         # after a refused polish the next 1, then 2, 4 and 8 outer iterations skip it (unless
         # their inner solve converged): where the Lagrangian is indefinite on the active rows
@@ -561,21 +579,20 @@ def solve_constrained(
             )
             if p.ok:
                 plan, nu, converged = (p.states, p.inputs), p.multipliers, True
-                message = 'converged (polished)'
+                outcome = Outcome.POLISHED
                 break
             polish_wait = min(2**refusals, POLISH_BACKOFF_MAX)
             refusals += 1
-        if (deadline is not None and time.perf_counter() > deadline) or res.message.startswith(
-            'time budget'
-        ):
-            exhausted, message = True, 'time budget exhausted'
+        timed_out = deadline is not None and time.perf_counter() > deadline
+        if timed_out or res.termination is Termination.TIME_BUDGET:
+            exhausted, outcome = True, Outcome.TIME_BUDGET
             break
         idle = excess < -s.feasibility_tol and not np.any(nu > 0.0)
         carry_on = (
             s.max_iterations is not None
             and idle
             and not res.converged
-            and res.message == 'maximum iterations'
+            and res.termination is Termination.MAX_ITERATIONS
         )
         lam = nu
         if excess > s.shrink * last_excess and excess > s.project_tol:
@@ -598,7 +615,7 @@ def solve_constrained(
             res.mu,
             res.delta,
             ConstrainedWarm(np.zeros((N + 1, cons.rows)), s.rho_init),
-            message,
+            outcome,
             res,
         )
     projected = plan is not None
@@ -643,6 +660,6 @@ def solve_constrained(
         last.mu,
         last.delta,
         ConstrainedWarm(lam_next, rho),
-        message,
-        last,
+        outcome,
+        res if outcome is Outcome.INNER_FAILED else last,
     )

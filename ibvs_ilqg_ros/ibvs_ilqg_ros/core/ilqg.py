@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -85,6 +86,21 @@ class BackwardResult:
         return k, np.array(self.K, dtype=float).reshape(k.shape[0], k.shape[1], len(self.Vx))
 
 
+class Termination(Enum):
+    """How a solve ended (``IlqgResult.termination``); the value is the human message."""
+
+    CONVERGED_STEP = 'converged (step below tol_grad or no expected reduction)'
+    CONVERGED_COST = 'converged (relative cost reduction below tol_cost)'
+    REGULARISATION_EXCEEDED = 'regularisation exceeded mu_max (Q_uu not positive definite)'
+    LINE_SEARCH_FAILED = 'line search failed up to mu_max'
+    MAX_ITERATIONS = 'maximum iterations'
+    NO_ACCEPTED_STEP = 'no accepted step within max_iterations'
+    TIME_BUDGET = 'time budget exhausted'
+    BAD_ROLLOUT = 'initial rollout is not finite or reaches y <= 0'
+    BAD_COST = 'initial cost is not finite'
+    NO_ACCEPTED_INNER = 'no accepted step in any inner solve'  # the dual scheme (mpc.py)
+
+
 @dataclass
 class IlqgResult:
     """Outcome of :func:`solve`: the optimised trajectory and what happened on the way."""
@@ -98,8 +114,12 @@ class IlqgResult:
     delta: float  # regularisation step at exit
     converged: bool
     success: bool
-    message: str
+    termination: Termination
     costs: list[float] = field(default_factory=list)  # cost after each accepted iteration
+
+    @property
+    def message(self) -> str:
+        return self.termination.value
 
 
 @dataclass
@@ -434,7 +454,7 @@ def solve(
     Stops after ``settings.max_iterations`` iterations or earlier on convergence: relative
     cost reduction below ``tol_cost``, step below ``tol_grad`` or no expected reduction left.
     An accepted iteration never increases the cost. ``deadline`` (``time.perf_counter()``
-    seconds): no iteration starts after it (message 'time budget exhausted').
+    seconds): no iteration starts after it (``Termination.TIME_BUDGET``).
     """
     with np.errstate(over='ignore', invalid='ignore'):  # a diverging trial is just rejected
         return _solve(model, cost, e0, us, settings, mu, delta, u_min, u_max, deadline)
@@ -642,13 +662,12 @@ def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
     return _PythonPasses(model, cost, s.second_order, n, m, s.compiled)
 
 
-_MESSAGES = {
-    ibvs_kernels.CONVERGED_STEP: 'converged (step below tol_grad or no expected reduction)',
-    ibvs_kernels.CONVERGED_COST: 'converged (relative cost reduction below tol_cost)',
-    ibvs_kernels.REGULARISATION_EXCEEDED: (
-        'regularisation exceeded mu_max (Q_uu not positive definite)'
-    ),
-    ibvs_kernels.LINE_SEARCH_FAILED: 'line search failed up to mu_max',
+# how the compiled iteration loop ended (ibvs_kernels.iterate's codes)
+_ENDS = {
+    ibvs_kernels.CONVERGED_STEP: Termination.CONVERGED_STEP,
+    ibvs_kernels.CONVERGED_COST: Termination.CONVERGED_COST,
+    ibvs_kernels.REGULARISATION_EXCEEDED: Termination.REGULARISATION_EXCEEDED,
+    ibvs_kernels.LINE_SEARCH_FAILED: Termination.LINE_SEARCH_FAILED,
 }
 
 
@@ -656,12 +675,12 @@ def _iterate(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, cost
     """The iterations of :func:`solve` over ``passes``: backward pass (redone with more ``mu``
     where ``Q_uu`` is not positive definite), the convergence tests, the line search and the
     regularisation schedule. Returns ``(states, inputs, J, iterations, accepted, converged,
-    message)``; ``reg`` and ``costs`` are updated."""
+    termination)``; ``reg`` and ``costs`` are updated."""
     search = getattr(passes, 'line_search', None)  # the compiled passes: one call
     iterations = accepted = 0
     while iterations < s.max_iterations:
         if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
-            return es, us, J, iterations, accepted, False, 'time budget exhausted'
+            return es, us, J, iterations, accepted, False, Termination.TIME_BUDGET
         iterations += 1
         bp = passes.backward(es, us, reg.mu, u_min, u_max)
         while isinstance(bp, NotPositiveDefinite):
@@ -671,14 +690,14 @@ def _iterate(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, cost
             bp = passes.backward(es, us, reg.mu, u_min, u_max)
         if isinstance(bp, NotPositiveDefinite):
             end = ibvs_kernels.REGULARISATION_EXCEEDED
-            return es, us, J, iterations, accepted, False, _MESSAGES[end]
+            return es, us, J, iterations, accepted, False, _ENDS[end]
         dV1, dV2 = bp.dV
         # expected reduction of the full step: the larger of the linear term and the whole
         # model (a step along negative curvature of a clamped input can have dV1 >= 0)
         reduction = max(-dV1, -(dV1 + dV2))
         if bp.step_norm < s.tol_grad or reduction < s.tol_cost * max(abs(J), 1e-12):
             end = ibvs_kernels.CONVERGED_STEP
-            return es, us, J, iterations, accepted, True, _MESSAGES[end]
+            return es, us, J, iterations, accepted, True, _ENDS[end]
         ok = False
         if search is not None:
             es_n, us_n, J_n, step = search(e0, bp, alphas, J, s, u_min, u_max)
@@ -700,11 +719,11 @@ def _iterate(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, cost
             costs.append(J)
             if rel < s.tol_cost:
                 end = ibvs_kernels.CONVERGED_COST
-                return es, us, J, iterations, accepted, True, _MESSAGES[end]
+                return es, us, J, iterations, accepted, True, _ENDS[end]
         elif not reg.increase():
             end = ibvs_kernels.LINE_SEARCH_FAILED
-            return es, us, J, iterations, accepted, False, _MESSAGES[end]
-    return es, us, J, iterations, accepted, False, 'maximum iterations'
+            return es, us, J, iterations, accepted, False, _ENDS[end]
+    return es, us, J, iterations, accepted, False, Termination.MAX_ITERATIONS
 
 
 def _iterate_compiled(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, costs):
@@ -715,7 +734,7 @@ def _iterate_compiled(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadl
     iterations = accepted = 0
     while iterations < s.max_iterations:
         if deadline is not None and iterations > 0 and time.perf_counter() > deadline:
-            return es, us, J, iterations, accepted, False, 'time budget exhausted'
+            return es, us, J, iterations, accepted, False, Termination.TIME_BUDGET
         chunk = 1 if deadline is not None else s.max_iterations - iterations
         es, us, J, it, acc, end, more = passes.iterate(
             e0, es, us, J, reg, chunk, s, alphas, u_min, u_max
@@ -725,8 +744,8 @@ def _iterate_compiled(passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadl
         costs.extend(more.tolist())
         if end != ibvs_kernels.RUNNING:
             converged = end in (ibvs_kernels.CONVERGED_STEP, ibvs_kernels.CONVERGED_COST)
-            return es, us, J, iterations, accepted, converged, _MESSAGES[end]
-    return es, us, J, iterations, accepted, False, 'maximum iterations'
+            return es, us, J, iterations, accepted, converged, _ENDS[end]
+    return es, us, J, iterations, accepted, False, Termination.MAX_ITERATIONS
 
 
 def _solve(
@@ -760,21 +779,21 @@ def _solve(
             delta,
             False,
             False,
-            'initial rollout is not finite or reaches y <= 0',
+            Termination.BAD_ROLLOUT,
         )
     if not math.isfinite(J):
-        return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, 'initial cost is not finite')
+        return IlqgResult(es, us, J, 0, 0, mu, delta, False, False, Termination.BAD_COST)
     reg = _Regularization(s, mu, delta)
     alphas = np.array([s.line_search_factor**i for i in range(s.line_search_steps)])
     costs: list[float] = [J]
     loop = _iterate_compiled if hasattr(passes, 'iterate') else _iterate
-    es, us, J, iterations, accepted, converged, message = loop(
+    es, us, J, iterations, accepted, converged, end = loop(
         passes, e0, es, us, J, reg, s, alphas, u_min, u_max, deadline, costs
     )
     finite = bool(np.all(np.isfinite(es)) and np.all(np.isfinite(us)) and math.isfinite(J))
     success = finite and (accepted > 0 or converged)
-    if not success and finite and message == 'maximum iterations':
-        message = 'no accepted step within max_iterations'
+    if not success and finite and end is Termination.MAX_ITERATIONS:
+        end = Termination.NO_ACCEPTED_STEP
     return IlqgResult(
-        es, us, J, iterations, accepted, reg.mu, reg.delta, converged, success, message, costs
+        es, us, J, iterations, accepted, reg.mu, reg.delta, converged, success, end, costs
     )

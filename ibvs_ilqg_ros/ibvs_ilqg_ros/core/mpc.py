@@ -34,7 +34,7 @@ from ibvs_ilqg_ros.core.cost import (
     SumCost,
     trajectory_cost,
 )
-from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, solve
+from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, Termination, solve
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints, pixel_distance
 
@@ -299,8 +299,9 @@ class MpcController:
         e[2] = wrap_angle(float(e[2]))
         return e
 
-    def solve(self, state: ArrayLike) -> MpcResult:
-        """One control step from the current paper state ``(x, y, theta)``.
+    def solve(self, state: ArrayLike, u_prev: ArrayLike | None = None) -> MpcResult:
+        """One control step from the current paper state ``(x, y, theta)``; ``u_prev`` (the
+        base's velocity when the input acts) is not used: this plan model has no rate states.
 
         Raises ValueError if the state is not 3 finite numbers with ``y > 0``.
         """
@@ -343,8 +344,10 @@ class MpcController:
         # robust mode: feasible = the rows it was solved under hold (a feature already inside
         # the margin band gets rows that start where it is, visibility.tube_offsets); paper
         # mode: the plan keeps the margin
-        solved_rows = getattr(res, 'feasible', None)
-        feasible = vis_excess <= c.feasibility_tol_px if solved_rows is None else solved_rows
+        if isinstance(res, ConstrainedResult):
+            feasible = res.feasible
+        else:
+            feasible = vis_excess <= c.feasibility_tol_px
         elapsed = time.perf_counter() - t0
         overrun = self._overruns.count(elapsed, c.T)
         return MpcResult(
@@ -510,7 +513,7 @@ class MpcController:
             res.success = bool(accepted > 0 or converged)
             res.converged = converged
             if not res.success:
-                res.message = 'no accepted step in any inner solve'
+                res.termination = Termination.NO_ACCEPTED_INNER
         if res.success:
             # report the base cost of the plan, without the dual term
             res.cost = trajectory_cost(self._cost, res.states, res.inputs)

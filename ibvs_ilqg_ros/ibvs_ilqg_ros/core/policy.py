@@ -32,47 +32,59 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from enum import StrEnum
+from typing import Protocol
 
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
+from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.core.rate_plan import RateMpc
 from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance, PlanFallback, safe_command
 
-# What a step did (PolicyStep.status).
-CONTROL = 'control'  # solved, the plan's first input sent
-AT_GOAL = 'at goal'  # inside the goal tolerance: zero sent
-FALLBACK_PLAN = 'fallback: previous plan'  # solve failed: the previous plan's input sent
-FALLBACK_ZERO = 'fallback: zero'  # solve failed and no valid plan: zero sent
-BAD_MEASUREMENT = 'bad measurement'  # not finite or above the horizon: zero sent
-DIVERGED = 'diverged'  # the depth passed the divergence bound: stopped until reset
+Result = MpcResult | ClassicIbvsResult  # a controller's answer, read by attribute
+
+
+class StepStatus(StrEnum):
+    """What a step did (``PolicyStep.status``); the value is what reports and JSON show."""
+
+    CONTROL = 'control'  # solved, the plan's first input sent
+    AT_GOAL = 'at goal'  # inside the goal tolerance: zero sent
+    FALLBACK_PLAN = 'fallback: previous plan'  # solve failed: the previous plan's input sent
+    FALLBACK_ZERO = 'fallback: zero'  # solve failed and no valid plan: zero sent
+    BAD_MEASUREMENT = 'bad measurement'  # not finite or above the horizon: zero sent
+    DIVERGED = 'diverged'  # the depth passed the divergence bound: stopped until reset
+
+
+CONTROL = StepStatus.CONTROL
+AT_GOAL = StepStatus.AT_GOAL
+FALLBACK_PLAN = StepStatus.FALLBACK_PLAN
+FALLBACK_ZERO = StepStatus.FALLBACK_ZERO
+BAD_MEASUREMENT = StepStatus.BAD_MEASUREMENT
+DIVERGED = StepStatus.DIVERGED
+
+
+def plans_rates(config: ControllerConfig) -> bool:
+    """Whether a configuration plans on the rate model: acceleration limits in robust mode."""
+    return config.mode == 'robust' and (config.a_max > 0.0 or config.alpha_max > 0.0)
 
 
 def make_controller(config: ControllerConfig) -> Controller:
     """The MPC a configuration needs: with acceleration limits in robust mode, the rate model
     (``rate_plan.RateMpc``: the limits are constraints of the plan), else ``MpcController``."""
-    if config.mode == 'robust' and (config.a_max > 0.0 or config.alpha_max > 0.0):
-        from ibvs_ilqg_ros.core.rate_plan import RateMpc
-
-        return RateMpc(config)
-    from ibvs_ilqg_ros.core.mpc import MpcController
-
-    return MpcController(config)
-
-
-def _needs(config: ControllerConfig) -> str:
-    rate = config.mode == 'robust' and (config.a_max > 0.0 or config.alpha_max > 0.0)
-    return 'RateMpc' if rate else 'MpcController'
+    return RateMpc(config) if plans_rates(config) else MpcController(config)
 
 
 class Controller(Protocol):
-    """What the policy needs of a controller (``MpcController`` and ``ClassicIbvs`` have it)."""
+    """What the policy needs of a controller: ``MpcController``, ``rate_plan.RateMpc`` and
+    ``ClassicIbvs`` have it. ``u_prev``: the base's velocity when the new input acts."""
 
-    def solve(self, state: np.ndarray) -> Any: ...
+    def solve(self, state: np.ndarray, u_prev: np.ndarray | None = None) -> Result: ...
 
     def reset(self) -> None: ...
 
@@ -95,7 +107,7 @@ class PolicyStep:
     """One step's command and what led to it."""
 
     u: np.ndarray  # the command sent (clamped, finite)
-    status: str
+    status: StepStatus
     stamp: float
     measured: np.ndarray | None  # measured state (theta within pi of theta*)
     estimate: np.ndarray | None  # filtered state at the image time
@@ -104,7 +116,7 @@ class PolicyStep:
     error_px: float
     error_deg: float
     at_goal: bool
-    result: Any = None  # the controller's answer when it solved
+    result: Result | None = None  # the controller's answer when it solved
     solve_ms: float = 0.0
     failure: str | None = None
     repeated: bool = False  # the same measurement again: nothing solved, same command
@@ -128,9 +140,7 @@ class ControlPolicy:
         self._built = controller is None  # the policy chose the MPC and may replace it
         self.controller = make_controller(config) if controller is None else controller
         # an MPC takes the depth bound and new configurations; another law (ClassicIbvs) not
-        self._own_mpc = hasattr(self.controller, 'set_config') and isinstance(
-            getattr(self.controller, 'config', None), ControllerConfig
-        )
+        self._own_mpc = isinstance(self.controller, MpcController | RateMpc)
         self._configure(config, PolicySettings() if settings is None else settings)
         self.reset()
 
@@ -151,7 +161,7 @@ class ControlPolicy:
         """New parameters: the filter and the command record start afresh, the warm start
         survives in the MPC when N is unchanged (``MpcController.set_config``)."""
         self._configure(config, self.settings if settings is None else settings)
-        if self._built and type(self.controller).__name__ != _needs(config):
+        if self._built and isinstance(self.controller, RateMpc) != plans_rates(config):
             self.controller = make_controller(config)  # acceleration limits switched on or off
             self.controller.reset()
         elif self._own_mpc:
@@ -172,7 +182,7 @@ class ControlPolicy:
         self.forget_estimate()
         self._applied = np.zeros(2)  # velocity the base executes at _est_stamp (estimated)
         self._depth0: float | None = None  # depth at the approach's first measurement
-        if not (keep_divergence and getattr(self, 'diverged', False)):
+        if not keep_divergence:
             self.diverged = False
 
     def forget_estimate(self) -> None:
@@ -270,12 +280,8 @@ class ControlPolicy:
         t0 = time.perf_counter()
         result, failure = None, None
         try:
-            if getattr(self.controller, 'takes_applied_input', False):
-                result = self.controller.solve(start, applied)
-            else:
-                result = self.controller.solve(start)
-            ok = bool(getattr(result, 'success', True))
-            failure = None if ok else f'solve failed: {getattr(result, "message", "")}'
+            result = self.controller.solve(start, applied)
+            failure = None if result.success else f'solve failed: {result.message}'
         except Exception as exc:  # the core refuses a state or breaks: the fallback path
             failure = f'solve raised {type(exc).__name__}: {exc}'
         solve_ms = 1e3 * (time.perf_counter() - t0)
@@ -288,9 +294,10 @@ class ControlPolicy:
             u = np.zeros(2) if u is None else u
         else:
             status = CONTROL
-            inputs = getattr(result, 'inputs', None)
-            excess = float(getattr(result, 'pixel_bound_excess', -math.inf))
-            if excess > self.config.margin:  # the plan itself leaves the image
+            inputs, excess = result.inputs, result.pixel_bound_excess
+            if (
+                excess > self.config.margin
+            ):  # (nan: no pixel bounds, as in paper mode)  # the plan itself leaves the image
                 replay = self.fallback.next_input(stamp, self._u_min, self._u_max)
                 if replay is not None:  # the previous plan kept it inside: keep to that one
                     status, u = FALLBACK_PLAN, replay

@@ -184,8 +184,6 @@ class RateMpc:
     shifted by one step; a failed warm solve is retried from braking to a stop.
     """
 
-    takes_applied_input = True  # ControlPolicy passes the base's velocity to solve()
-
     def __init__(self, config: ControllerConfig) -> None:
         self._config = config
         self._pending: ControllerConfig | None = None

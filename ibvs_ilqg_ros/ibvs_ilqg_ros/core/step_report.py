@@ -17,6 +17,7 @@ import numpy as np
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
 from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.mpc import MpcResult
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
     BAD_MEASUREMENT,
@@ -111,34 +112,32 @@ class StepReporter:
         self, step: PolicyStep, config: ControllerConfig, info: dict[str, str], e_px: np.ndarray
     ) -> StepReport:
         result, u = step.result, step.u
-        inputs = getattr(result, 'inputs', None)
-        path = inputs if inputs is not None and not step.repeated else None
-        cost = float(getattr(result, 'cost', -1.0))
-        cost = cost if math.isfinite(cost) else -1.0
-        iterations = int(getattr(result, 'iterations', 0))
+        path = result.inputs if result.inputs is not None and not step.repeated else None
+        cost = float(result.cost) if math.isfinite(result.cost) else -1.0
         info.update(
             cost=f'{cost:.6g}',
-            iterations=str(iterations),
+            iterations=str(result.iterations),
             solve_ms=f'{step.solve_ms:.3f}',
-            converged=str(getattr(result, 'converged', True)),
             u=f'({u[0]:.4f}, {u[1]:.4f})',
         )
+        error = (step.solve_ms, cost, result.iterations)
+        if not isinstance(result, MpcResult):  # a control law: no plan, no budget
+            return StepReport(Level.OK, 'controlling', info, e_px, [], error, path)
+        info['converged'] = str(result.converged)
         warnings: list[tuple[str, str]] = []
         # a plan that leaves the image is applied (it is the best there is) but never
         # silently: WARN with its excess, and a count for the run's statistics
-        excess = float(getattr(result, 'pixel_bound_excess', math.nan))
+        excess = result.pixel_bound_excess
         if math.isfinite(excess):
             info['pixel_bound_excess_px'] = f'{excess:.3f}'
         # the real-time budget: a step longer than the period is a WARN, several in a row an
         # ERROR (the robot acts on stale commands); a budget cut is reported with the count
-        overruns_in_a_row = int(getattr(result, 'overruns_in_a_row', 0))
         info.update(
-            overruns=str(getattr(result, 'overruns', 0)),
-            overruns_in_a_row=str(overruns_in_a_row),
-            budget_exhausted=str(getattr(result, 'budget_exhausted', False)),
+            overruns=str(result.overruns),
+            overruns_in_a_row=str(result.overruns_in_a_row),
+            budget_exhausted=str(result.budget_exhausted),
         )
-        feasible = bool(getattr(result, 'feasible', True))
-        if not feasible:
+        if not result.feasible:
             if not step.repeated:
                 self.infeasible_plans += 1
             info['infeasible_plans'] = str(self.infeasible_plans)
@@ -152,18 +151,16 @@ class StepReporter:
                     'margin',
                 )
             )
-        if overruns_in_a_row >= OVERRUNS_ERROR:
-            warnings.append(
-                ('overrun', f'{overruns_in_a_row} control steps in a row overran T = {config.T} s')
-            )
+        if result.overruns_in_a_row >= OVERRUNS_ERROR:
+            text = f'{result.overruns_in_a_row} control steps in a row overran T = {config.T} s'
+            warnings.append(('overrun', text))
             level, message = Level.ERROR, 'controlling, steps overrun the period'
-        elif getattr(result, 'overrun', False):
+        elif result.overrun:
             level, message = Level.WARN, 'controlling, step overran the period'
-        elif not feasible:
+        elif not result.feasible:
             level, message = Level.WARN, 'controlling, plan infeasible'
         elif step.at_goal:
             level, message = Level.OK, 'goal reached, regulating'
         else:
             level, message = Level.OK, 'controlling'
-        error = (step.solve_ms, cost, iterations)
         return StepReport(level, message, info, e_px, warnings, error, path)
