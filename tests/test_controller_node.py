@@ -21,7 +21,7 @@ from std_msgs.msg import Float64MultiArray
 from ibvs_ilqg_ros.common import conventions, paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core.config import MODE_PRESETS, PRESET_FIELDS, ControllerConfig
-from ibvs_ilqg_ros.core.mpc import MpcResult
+from ibvs_ilqg_ros.core.planner import MpcResult
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 from ibvs_ilqg_ros.nodes.controller_node import (
     PARAMS,

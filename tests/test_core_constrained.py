@@ -20,7 +20,8 @@ from ibvs_ilqg_ros.core.constrained import (
 from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.ilqg import Termination, rollout
 from ibvs_ilqg_ros.core.model import ErrorModel
-from ibvs_ilqg_ros.core.mpc import MpcController, make_constrained_settings, make_cost
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.planner import make_constrained_settings, make_cost
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
 
 # no wall-time budget: on a loaded machine it would cut solves (budgets: the last test)

@@ -19,7 +19,7 @@ from ibvs_ilqg_ros.core.ilqg import (
     solve,
 )
 from ibvs_ilqg_ros.core.model import ErrorModel
-from ibvs_ilqg_ros.core.mpc import make_cost, make_settings
+from ibvs_ilqg_ros.core.planner import make_cost, make_settings
 from ibvs_ilqg_ros.core.visibility import pixel_constraints
 
 pytestmark = pytest.mark.skipif(not ibvs_kernels.AVAILABLE, reason='numba is not installed')

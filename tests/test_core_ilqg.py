@@ -23,7 +23,7 @@ from ibvs_ilqg_ros.core.ilqg import (
     solve,
 )
 from ibvs_ilqg_ros.core.model import ErrorModel
-from ibvs_ilqg_ros.core.mpc import make_cost, make_settings
+from ibvs_ilqg_ros.core.planner import make_cost, make_settings
 
 CFG = ControllerConfig()
 

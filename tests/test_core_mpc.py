@@ -7,7 +7,8 @@ import pytest
 
 from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.mpc import MpcController, heading_branch
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.planner import heading_branch
 
 START = np.array([0.5, 0.1, 0.0])
 FEATURE = np.zeros(2)

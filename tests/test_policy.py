@@ -115,7 +115,10 @@ def test_a_run_beyond_the_depth_bound_stops_for_good():
 def test_the_depth_bound_reaches_the_mpc_as_y_min():
     pol = ControlPolicy(ROBUST)
     pol.step(np.array([0.0, 0.1, 0.0]), stamp=0.0)  # 10 m: bound 15 m
-    assert pol.controller.config.y_min == pytest.approx(1.0 / 15.0)
+    assert pol.controller.shaping.y_min == pytest.approx(1.0 / 15.0)
+    # on the live problem: the pixel rows' depth row, not a new configuration
+    assert pol.controller._bounds.y_min == pytest.approx(1.0 / 15.0)
+    assert pol.controller.config.y_min == ROBUST.y_min
 
 
 def test_goal_hold_and_the_closed_loop_run_the_same_policy():
@@ -186,8 +189,9 @@ def test_heading_weight_fades_with_depth_beyond_heading_fade_times_the_target_de
     # a far measurement: the plan solves with the faded weight, the base config keeps its own
     far = np.array([0.0, y_t / 4.0, cfg.target[2]])
     policy.step(far, 0.0, 0.0)
-    assert policy.controller.config.W1[2] == pytest.approx(0.25 * cfg.W1[2])
-    assert policy.config.W1 == cfg.W1
+    assert policy.controller.shaping.heading_weight == pytest.approx(0.25)
+    assert policy.controller._cost.W1[2] == pytest.approx(0.25 * cfg.W1[2])
+    assert policy.config.W1 == cfg.W1 == policy.controller.config.W1
 
 
 def test_a_far_start_180_degrees_off_takes_the_cheaper_way_round():

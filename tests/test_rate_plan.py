@@ -8,7 +8,7 @@ import pytest
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.model import ErrorModel
-from ibvs_ilqg_ros.core.mpc import make_cost
+from ibvs_ilqg_ros.core.planner import make_cost
 from ibvs_ilqg_ros.core.rate_plan import (
     VELOCITY_ROW_SCALE,
     RateCost,

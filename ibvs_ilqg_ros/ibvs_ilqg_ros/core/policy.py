@@ -43,7 +43,8 @@ from ibvs_ilqg_ros.core.actuation import Actuation
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
-from ibvs_ilqg_ros.core.mpc import MpcController, MpcResult
+from ibvs_ilqg_ros.core.mpc import MpcController
+from ibvs_ilqg_ros.core.planner import MpcResult, Shaping
 from ibvs_ilqg_ros.core.rate_plan import RateMpc
 from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance, PlanFallback, safe_command
 
@@ -354,15 +355,12 @@ class ControlPolicy:
 
     def _shape_plan(self, start: np.ndarray) -> None:
         """The plan's depth bound as the MPC's y_min (a linear state constraint y >= h / Z),
-        and its heading weight (:meth:`heading_weight`)."""
+        and its heading weight (:meth:`heading_weight`), set on the live problem."""
         if not self._own_mpc:
             return
         c, bound = self.config, self.depth_bound()
         y_min = max(c.y_min, c.h / bound) if math.isfinite(bound) else c.y_min
-        W1 = (c.W1[0], c.W1[1], c.W1[2] * self.heading_weight(start))
-        current = self.controller.config
-        if abs(current.y_min - y_min) > 1e-12 or tuple(current.W1) != W1:
-            self.controller.set_config(current.replace(y_min=y_min, W1=W1))
+        self.controller.shape(Shaping(y_min, self.heading_weight(start)))
 
     def _reachable(self, u: np.ndarray, applied: np.ndarray) -> np.ndarray:
         """``u`` limited to what the base reaches in one period from ``applied``."""

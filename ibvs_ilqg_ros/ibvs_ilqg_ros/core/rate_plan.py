@@ -32,9 +32,10 @@ from ibvs_ilqg_ros.core.constrained import (
 )
 from ibvs_ilqg_ros.core.cost import StageDerivatives, TerminalDerivatives
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.mpc import (
+from ibvs_ilqg_ros.core.planner import (
     MpcResult,
     Overruns,
+    Shaping,
     better_plan,
     heading_branch,
     ibvs_rollout,
@@ -44,6 +45,7 @@ from ibvs_ilqg_ros.core.mpc import (
     make_settings,
     other_branch,
     plan_stalled,
+    shape_cost,
     solve_both_branches,
 )
 from ibvs_ilqg_ros.core.visibility import pixel_bound_excess, pixel_constraints
@@ -179,7 +181,7 @@ class RateMpc:
 
     ``solve(state, u_prev)``: ``u_prev`` is the velocity the base executes when the first
     input acts. Same configuration, cost, pixel and depth rows and constrained solver
-    (``constrained.solve_constrained`` with ``mpc.make_constrained_settings``) as
+    (``constrained.solve_constrained`` with ``planner.make_constrained_settings``) as
     ``mpc.MpcController`` in robust mode; warm started from the previous plan and multipliers
     shifted by one step; a failed warm solve is retried from braking to a stop.
     """
@@ -187,6 +189,7 @@ class RateMpc:
     def __init__(self, config: ControllerConfig) -> None:
         self._config = config
         self._pending: ControllerConfig | None = None
+        self.shaping = Shaping(config.y_min)
         self._overruns = Overruns()
         self._build()
 
@@ -202,9 +205,8 @@ class RateMpc:
         self._model = RateModel(ErrorModel(c.T, c.h, c.target))
         self._cost = RateCost(make_cost(c), self._model)
         self._target = np.asarray(c.target, dtype=float)
-        self._bounds = c.image_bounds()
         self._velocity_rows = velocity_constraints(c.u_min, c.u_max)
-        self._cons = self._constraints(s=self._target)
+        self._apply_shaping()
         settings = make_constrained_settings(c)
         cap = settings.max_iterations or STEP_ITERATIONS
         settings = replace(settings, max_iterations=min(cap, STEP_ITERATIONS))
@@ -213,6 +215,17 @@ class RateMpc:
         rate = np.array([c.a_max * c.T, c.alpha_max * c.T])
         self._du_max = np.where(rate > 0.0, np.minimum(rate, span), span)
         self.reset()
+
+    def shape(self, shaping: Shaping) -> None:
+        """Per-step data on the live problem (``planner.Planner.shape``)."""
+        if shaping != self.shaping:
+            self.shaping = shaping
+            self._apply_shaping()
+
+    def _apply_shaping(self) -> None:
+        self._bounds = replace(self._config.image_bounds(), y_min=self.shaping.y_min)
+        self._cons = self._constraints(s=self._target)
+        shape_cost(self._cost.base, self._config, self.shaping.heading_weight)
 
     def _constraints(self, s: np.ndarray) -> LinearStateConstraints:
         """Pixel and depth rows (margin growing from the pixel of state ``s``), then the

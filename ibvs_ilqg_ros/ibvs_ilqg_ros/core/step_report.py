@@ -17,7 +17,7 @@ import numpy as np
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.text import plain
 from ibvs_ilqg_ros.core.config import ControllerConfig
-from ibvs_ilqg_ros.core.mpc import MpcResult
+from ibvs_ilqg_ros.core.planner import MpcResult
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
     BAD_MEASUREMENT,

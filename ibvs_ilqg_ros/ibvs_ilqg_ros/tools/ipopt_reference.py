@@ -11,7 +11,8 @@ both solve the same rows. Cost: docs/spec.md §3 exactly, the stage sum over ``k
 the terminal term.
 
 Gaps are compared apples to apples: :func:`plan_cost` is OUR cost of an input sequence (simulate
-eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of ``mpc.make_cost``), and
+eq (9) from ``e_0`` with the core's :class:`ErrorModel`, sum the terms of
+``planner.make_cost``), and
 every IPOPT solution is scored with it too. CasADi is a benchmark-only extra: only the
 benchmark scripts (``scripts/bench_solver.py``) and their tests import this module; nothing the
 nodes run does.
@@ -30,7 +31,7 @@ from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.cost import trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel, check_state
-from ibvs_ilqg_ros.core.mpc import input_bound_excess, make_cost
+from ibvs_ilqg_ros.core.planner import input_bound_excess, make_cost
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels, tube_offsets
 
 # Receding-horizon warm start: primal and dual values of the previous solution shifted by one
