@@ -10,6 +10,9 @@ watchdog. Before any solve it decides, from the latest inputs and the clocks:
 - **repeated**: the feature answered last, received again: the same command again;
 - **fresh**: solve (``resumed`` when this ends a hold: the old plan is for another state).
 
+A frame that does not come when expected (:func:`late_frame`) is a step of its own, without a
+measurement, decided as a fresh one would be (its inputs checked alike).
+
 :class:`InputFaults` keeps the refused inputs, :class:`HoldState` when a hold sends its zero.
 Times: ``arrival``/``now`` on the node clock (simulated with ``use_sim_time``), ``wall`` on
 ``time.monotonic()``; stamps as integer nanoseconds, compared exactly.
@@ -188,6 +191,24 @@ def decide(
         # watchdog: nothing was commanded yet, or each feature gets its own answer
         return Decision(Verdict.WAITING, problem)
     return Decision(Verdict.FRESH if solve else Verdict.IDLE)
+
+
+def late_frame(
+    last_stamp: float, stepped: float | None, now: float, period: float, late: float
+) -> float | None:
+    """The stamp of the frame that is late at ``now``, or None.
+
+    Frames are expected every ``period`` after the last feature's ``last_stamp``; one is late
+    once ``now`` is more than ``late`` periods past its expected stamp (0: never). ``stepped``
+    is the stamp of the last late frame already stepped for: each missing frame is one step
+    (``ControlPolicy.step(None, stamp, now)``), not one per check.
+    """
+    if late <= 0.0 or period <= 0.0:
+        return None
+    base = last_stamp if stepped is None or stepped < last_stamp else stepped
+    expected = base + period
+    # a microsecond of slack: a simulated clock lands on the late time exactly
+    return expected if now + 1e-6 >= expected + late * period else None
 
 
 class InputFaults:
