@@ -1,14 +1,22 @@
-"""The simulator's effects of a real base and camera: command delay, a CameraInfo calibration
-error."""
+"""The simulator's effects of a real base and camera: command delay, speed gains, frames that go
+missing, CameraInfo calibration errors; sim_node's parameters as documented."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
+import yaml
+from conftest import REPO
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.geometry import Pose
+from ibvs_sim_ros.core.frame_drops import FrameDrops
 from ibvs_sim_ros.core.robot import CommandFilter, Limits
-from ibvs_sim_ros.core.simulator import Camera
+from ibvs_sim_ros.core.simulator import Camera, Simulator
+
+K_PAPER = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 
 
 def test_a_delayed_command_acts_after_the_delay_and_zero_before():
@@ -65,3 +73,148 @@ def test_sim_node_publishes_the_scaled_camera_info_and_delays_commands(rclpy_con
         assert node.info_msg.k[0] == pytest.approx(-542.5 * 0.9)
     finally:
         node.destroy_node()
+
+
+def test_the_base_moves_at_gain_times_the_command_then_under_the_acceleration_limit():
+    sim = Simulator(
+        Pose(0.0, 0.0, 0.0),
+        [[0.0, 5.0]],
+        1.0,
+        Camera(K=K_PAPER),
+        Limits(a_max=1.0),
+        linear_gain=1.1,
+        angular_gain=0.85,
+    )
+    applied = [sim.step(0.5, 0.4, 0.15) for _ in range(6)]
+    v = [a[0] for a in applied]
+    # the gain scales the command, the limit bounds the change of the real velocity
+    np.testing.assert_allclose(v, [0.15, 0.30, 0.45, 0.55, 0.55, 0.55])
+    np.testing.assert_allclose([a[1] for a in applied], 0.85 * 0.4)  # alpha unlimited
+    with pytest.raises(ValueError, match='angular_gain'):
+        sim.set_gains(1.0, 0.0)
+
+
+def test_frame_drops_follow_the_seed_and_the_step_not_the_call_order():
+    d = FrameDrops(rate=0.2, seed=7)
+    first = [d.dropped(k, 0.15) for k in range(400)]
+    again = [FrameDrops(rate=0.2, seed=7).dropped(k, 0.15) for k in reversed(range(400))][::-1]
+    other = [FrameDrops(rate=0.2, seed=8).dropped(k, 0.15) for k in range(400)]
+    assert first == again and first != other
+    assert not first[0], 'frame 0 is never dropped (the lock-step start gate answers it)'
+    assert 0.14 < np.mean(first) < 0.26
+    assert not any(FrameDrops().dropped(k, 0.15) for k in range(100))
+
+
+def test_a_burst_drops_k_frames_in_a_row_once_from_its_start():
+    d = FrameDrops(burst=5, burst_start=1.5)
+    drops = [k for k in range(100) if d.dropped(k, 0.15)]
+    assert drops == [10, 11, 12, 13, 14]
+    assert [k for k in range(20) if FrameDrops(burst=2).dropped(k, 0.15)] == [1, 2]
+    with pytest.raises(ValueError, match='frame_drop_rate'):
+        FrameDrops(rate=1.0)
+
+
+def test_camera_info_reports_a_moved_principal_point():
+    cam = Camera(K=K_PAPER, info_principal_offset=(10.0, -8.0))
+    np.testing.assert_allclose(cam.reported_K[:2, 2], [330.0, 232.0])
+    np.testing.assert_array_equal(cam.K, K_PAPER)
+
+
+def _lockstep_with_drops(ctx, steps, **overrides):
+    """Lock-step answered on every image; returns (image stamps, odometry, sim counts)."""
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from ros_harness import Rig
+    from sensor_msgs.msg import Image
+
+    from ibvs_sim_ros.nodes.sim_node import SimNode
+
+    kw = {'mode': 'lockstep', 'lockstep_timeout': 30.0, **overrides}
+    sim = SimNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in kw.items()])
+    node = Node('answers', context=ctx)
+    pub = node.create_publisher(Twist, conventions.CMD_VEL, 10)
+    images: list[int] = []
+    odom: list[Odometry] = []
+
+    def on_image(msg: Image) -> None:
+        images.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        t = Twist()
+        t.linear.x, t.angular.z = conventions.twist_from_u(0.1 * len(images), 0.0)
+        pub.publish(t)
+
+    node.create_subscription(Image, conventions.IMAGE, on_image, 10)
+    node.create_subscription(Odometry, conventions.ODOM, odom.append, 10)
+    rig = Rig(ctx, sim, node)
+    try:
+        rig.spin_until(lambda: sim.counts['steps'] >= steps, 15.0, period=0.01)
+        counts = dict(sim.counts)
+    finally:
+        rig.close()
+    return images, odom, counts
+
+
+def test_lockstep_steps_on_over_dropped_frames_with_the_last_command(rclpy_context):
+    """A dropped frame is never answered: lock-step steps on at once (no timeout: it is 30 s
+    here), the base keeping the last command; odometry comes for every step."""
+    from ibvs_sim_ros.nodes.sim_node import SIM_START_NS
+
+    images, odom, counts = _lockstep_with_drops(
+        rclpy_context, 12, frame_drop_burst=3, frame_drop_burst_start=0.6
+    )
+    period = 150_000_000
+    steps_seen = [(s - SIM_START_NS) // period for s in images]
+    assert steps_seen[:9] == [0, 1, 2, 3, 7, 8, 9, 10, 11][: len(steps_seen[:9])]
+    assert 4 not in steps_seen and 5 not in steps_seen and 6 not in steps_seen
+    assert counts['lockstep_timeouts'] == 0 and counts['dropped_frames'] == 3
+    v = [conventions.u_from_twist(m.twist.twist.linear.x, m.twist.twist.angular.z)[0] for m in odom]
+    # the answer to image 3 (the 4th: 0.4 m/s) acts over steps 3..6, the dropped ones included
+    np.testing.assert_allclose(v[4:8], [0.4, 0.4, 0.4, 0.4])
+    assert v[8] == pytest.approx(0.5)
+
+
+def test_random_drops_in_lockstep_neither_stall_nor_time_out(rclpy_context):
+    images, _, counts = _lockstep_with_drops(rclpy_context, 40, frame_drop_rate=0.3, seed=3)
+    expected = [k for k in range(41) if not FrameDrops(rate=0.3, seed=3).dropped(k, 0.15)]
+    assert counts['dropped_frames'] == 41 - len(expected) > 5
+    assert counts['lockstep_timeouts'] == 0
+    assert len(images) >= len(expected) - 1
+
+
+def _sim_param_table() -> dict[str, str]:
+    """msg_conventions.md's sim_node parameter table: name -> default cell."""
+    text = (REPO / 'msg_conventions.md').read_text()
+    section = text.split('### sim_node')[1].split('\n### ')[0]
+    table = section.split('**Parameters**')[1]
+    rows = {}
+    for line in table.splitlines():
+        cells = [c.strip() for c in line.strip().strip('|').split('|')]
+        if len(cells) >= 2 and cells[0].startswith('`'):
+            for name in re.findall(r'`([a-z_0-9]+)`', cells[0]):
+                rows[name] = cells[1]
+    return rows
+
+
+def test_sim_node_parameters_agree_with_config_and_msg_conventions():
+    """Each declared parameter has its default in config/sim.yaml and a row in
+    msg_conventions.md, and nothing else is there; the new effects' defaults agree."""
+    from ibvs_sim_ros.nodes.sim_node import PARAMS
+
+    cfg = yaml.safe_load((REPO / 'ibvs_sim_ros' / 'config' / 'sim.yaml').read_text())
+    defaults = cfg['sim_node']['ros__parameters']
+    declared = {p.name for p in PARAMS}
+    assert declared == set(defaults)
+    table = _sim_param_table()
+    assert set(table) == declared
+    for name in (
+        'linear_gain',
+        'angular_gain',
+        'frame_drop_rate',
+        'frame_drop_burst',
+        'frame_drop_burst_start',
+        'camera_info_principal_offset',
+    ):
+        cell = table[name]
+        value = yaml.safe_load(cell if cell.startswith('[') else cell.split(',')[0])
+        assert value == defaults[name], name

@@ -31,12 +31,21 @@ sim_node:
     background: 0
     foreground: 255
     noise_sigma: 0.0          # grey levels, Gaussian pixel noise
-    seed: 0                   # noise seed; -1 = unseeded
+    seed: 0                   # seed of the noise and the frame drops; -1 = unseeded
     # hardware limits (docs/spec.md §5: |v| <= 1 m/s, |w| <= 1 rad/s)
     v_max: 1.0
     w_max: 1.0
     a_max: 0.0                # m/s^2, 0 = unlimited
     alpha_max: 0.0            # rad/s^2, 0 = unlimited
     cmd_delay: 0.0            # s from a cmd_vel's arrival to its effect (sim time in simtime/lockstep)
+    # the base's response: it moves at gain x the commanded (clamped) speed (calibration error)
+    linear_gain: 1.0
+    angular_gain: 1.0
+    # frames the camera loses (the image is not published; the base keeps the last command)
+    frame_drop_rate: 0.0      # probability per frame, seeded by seed
+    frame_drop_burst: 0       # frames lost in a row once (0 = no burst)
+    frame_drop_burst_start: 0.0   # s of simulated time: the burst starts at the first step from here
     # calibration error: CameraInfo reports fx, fy times this, images are rendered with fx, fy
     camera_info_focal_scale: 1.0
+    # calibration error: CameraInfo reports cx, cy plus this (px), images use cx, cy
+    camera_info_principal_offset: [0.0, 0.0]

@@ -10,6 +10,7 @@ from typing import Any
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.geometry import Pose, pose_from_paper_state
+from ibvs_sim_ros.core.frame_drops import FrameDrops
 from ibvs_sim_ros.core.robot import Limits
 from ibvs_sim_ros.core.simulator import Camera, Simulator
 
@@ -49,12 +50,28 @@ def build_simulator(cfg: dict[str, Any]) -> Simulator:
     )
     sim = Simulator(pose, features, h, camera, limits_from(cfg), seed=cfg['seed'])
     apply_camera_settings(sim.camera, cfg)
+    apply_base_settings(sim, cfg)
     return sim
 
 
 def limits_from(cfg: dict[str, Any]) -> Limits:
     """Hardware limits from the parameters."""
     return Limits(cfg['v_max'], cfg['w_max'], cfg['a_max'], cfg['alpha_max'])
+
+
+def apply_base_settings(sim: Simulator, cfg: dict[str, Any]) -> None:
+    """The base's response to commands (may change at run time)."""
+    sim.set_gains(float(cfg['linear_gain']), float(cfg['angular_gain']))
+
+
+def frame_drops_from(cfg: dict[str, Any]) -> FrameDrops:
+    """The frames the camera loses, seeded by the simulator's ``seed``."""
+    return FrameDrops(
+        float(cfg['frame_drop_rate']),
+        int(cfg['frame_drop_burst']),
+        float(cfg['frame_drop_burst_start']),
+        int(cfg['seed']),
+    )
 
 
 def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
@@ -68,3 +85,9 @@ def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
     if not scale > 0.0:
         raise ValueError(f'parameter camera_info_focal_scale = {scale}: must be > 0')
     camera.info_focal_scale = scale
+    offset = [float(v) for v in cfg['camera_info_principal_offset']]
+    if len(offset) != 2:
+        raise ValueError(
+            f'parameter camera_info_principal_offset = {offset}: needs 2 values (dx, dy) px'
+        )
+    camera.info_principal_offset = (offset[0], offset[1])

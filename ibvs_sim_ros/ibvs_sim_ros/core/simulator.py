@@ -1,8 +1,10 @@
 """The simulated world as one object: robot pose, ground features, camera and its images.
 
 Stepping integrates the unicycle exactly (``geometry.integrate_unicycle``) with the command held
-over the period, after the acceleration limits; observing renders the camera image
-(``render.render``) and the ground truth of the first feature (docs/spec.md §1: ``(x, y, theta)``).
+over the period: the base executes ``linear_gain`` and ``angular_gain`` times the command (a
+wheel radius or wheel base off its calibration), then the acceleration limits; observing
+renders the camera image (``render.render``) and the ground truth of the first feature
+(docs/spec.md §1: ``(x, y, theta)``).
 Noise comes from one seeded generator drawn in a fixed order, so a run with the same seed and
 the same commands is reproducible bit for bit. No rclpy import: ``sim_node`` is a thin wrapper.
 """
@@ -38,12 +40,17 @@ class Camera:
     background: int = 0
     foreground: int = 255
     noise_sigma: float = 0.0
-    # CameraInfo reports fx, fy times this while images use K: a calibration error
+    # CameraInfo reports fx, fy times this and cx, cy plus info_principal_offset (px) while
+    # images use K: a calibration error
     info_focal_scale: float = 1.0
+    info_principal_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.info_focal_scale) and self.info_focal_scale > 0.0):
             raise ValueError(f'camera_info_focal_scale must be > 0, got {self.info_focal_scale}')
+        off = self.info_principal_offset
+        if len(off) != 2 or not np.all(np.isfinite(off)):
+            raise ValueError(f'camera_info_principal_offset must be 2 finite values, got {off}')
         self.K = np.asarray(self.K, dtype=float)
         if self.K.shape != (3, 3) or self.K[0, 0] == 0.0 or self.K[1, 1] == 0.0:
             raise ValueError(f'K must be 3x3 with non-zero focal lengths, got {self.K.tolist()}')
@@ -52,10 +59,13 @@ class Camera:
 
     @property
     def reported_K(self) -> np.ndarray:
-        """The intrinsics the CameraInfo claims: K with fx, fy scaled by info_focal_scale."""
+        """The intrinsics the CameraInfo claims: K with fx, fy scaled by info_focal_scale and
+        cx, cy moved by info_principal_offset."""
         K = self.K.copy()
         K[0, 0] *= self.info_focal_scale
         K[1, 1] *= self.info_focal_scale
+        K[0, 2] += float(self.info_principal_offset[0])
+        K[1, 2] += float(self.info_principal_offset[1])
         return K
 
     @property
@@ -66,7 +76,8 @@ class Camera:
 
 @dataclass
 class Simulator:
-    """The world state and its time step; ``features``: ground points ``(X, Z)``, shape (n, 2)."""
+    """The world state and its time step; ``features``: ground points ``(X, Z)``, shape (n, 2);
+    the base moves at ``linear_gain``, ``angular_gain`` times the (clamped) command."""
 
     pose: Pose
     features: np.ndarray
@@ -74,6 +85,8 @@ class Simulator:
     camera: Camera
     limits: Limits = field(default_factory=Limits)
     seed: int = 0
+    linear_gain: float = 1.0
+    angular_gain: float = 1.0
 
     def __post_init__(self) -> None:
         self.features = np.atleast_2d(np.asarray(self.features, dtype=float))
@@ -86,9 +99,22 @@ class Simulator:
         self.v = 0.0
         self.w = 0.0
         self.rng = np.random.default_rng(self.seed if self.seed >= 0 else None)
+        self.set_gains(self.linear_gain, self.angular_gain)
+
+    def set_gains(self, linear: float, angular: float) -> None:
+        """The base's response to a command: executed speed = gain x commanded speed."""
+        for name, g in (('linear_gain', linear), ('angular_gain', angular)):
+            if not (np.isfinite(g) and g > 0.0):
+                raise ValueError(f'{name} must be finite and > 0, got {g}')
+        self.linear_gain, self.angular_gain = float(linear), float(angular)
 
     def step(self, v_cmd: float, w_cmd: float, dt: float) -> tuple[float, float]:
-        """Advance by ``dt`` under a (limit-checked) command; returns the applied ``(v, w)``."""
+        """Advance by ``dt`` under a (limit-checked) command; returns the applied ``(v, w)``.
+
+        The gains scale the command before the acceleration limits: ``a_max``, ``alpha_max``
+        bound the change of the velocity the robot really has.
+        """
+        v_cmd, w_cmd = self.linear_gain * v_cmd, self.angular_gain * w_cmd
         v, w = rate_limit(v_cmd, w_cmd, self.v, self.w, self.limits, dt)
         self.pose = integrate_unicycle(self.pose, v, w, dt)
         self.v, self.w = v, w

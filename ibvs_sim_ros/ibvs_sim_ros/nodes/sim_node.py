@@ -11,6 +11,8 @@ as fast as possible); ``lockstep`` steps once per answered image (or after
 Lock-step start gate: until the first command arrives, step 0 is published again every
 ``lockstep_timeout`` instead of stepping, so a pipeline whose links are still being matched
 (separate processes) misses no simulated time and the run is the same as in one process.
+A dropped frame (``frame_drop_rate``, ``frame_drop_burst``) is a step without its image; in
+lock-step the simulator steps on at once with the last command (no answer can come).
 """
 
 from __future__ import annotations
@@ -34,7 +36,13 @@ from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
-from ibvs_sim_ros.core.sim_config import apply_camera_settings, build_simulator, limits_from
+from ibvs_sim_ros.core.sim_config import (
+    apply_base_settings,
+    apply_camera_settings,
+    build_simulator,
+    frame_drops_from,
+    limits_from,
+)
 
 NODE_NAME = 'sim_node'
 MODES = ('realtime', 'simtime', 'lockstep')
@@ -136,7 +144,13 @@ PARAMS = [
     Param('background', 'background grey level', 0, 255),
     Param('foreground', 'feature grey level', 0, 255),
     Param('noise_sigma', 'Gaussian pixel noise (grey levels)', 0.0, 255.0),
-    Param('seed', 'noise seed; -1 = unseeded', -1, 2**31 - 1, read_only=True),
+    Param(
+        'seed',
+        'seed of the image noise and the frame drops; -1 = unseeded',
+        -1,
+        2**31 - 1,
+        read_only=True,
+    ),
     Param('v_max', 'hardware limit |v| (m/s)', 0.0, 100.0),
     Param('w_max', 'hardware limit |w| (rad/s)', 0.0, 100.0),
     Param('a_max', 'linear acceleration limit (m/s^2), 0 = unlimited', 0.0, 1000.0),
@@ -152,6 +166,37 @@ PARAMS = [
         'CameraInfo reports fx, fy times this; images use the true ones (calibration error)',
         0.01,
         100.0,
+    ),
+    Param(
+        'linear_gain',
+        'the base moves at this times the commanded linear speed (wheel radius off)',
+        0.1,
+        10.0,
+    ),
+    Param(
+        'angular_gain',
+        'the base turns at this times the commanded turn rate (wheel base off)',
+        0.1,
+        10.0,
+    ),
+    Param(
+        'frame_drop_rate',
+        'probability that a frame is not published (the image; seeded by seed)',
+        0.0,
+        0.99,
+    ),
+    Param('frame_drop_burst', 'frames not published in a row, once (0 = none)', 0, 100000),
+    Param(
+        'frame_drop_burst_start',
+        's of simulated time from the first frame: the burst starts at the first step from here',
+        0.0,
+        1e6,
+    ),
+    Param(
+        'camera_info_principal_offset',
+        'CameraInfo reports cx, cy plus this (dx, dy px); images use the true ones',
+        -1e4,
+        1e4,
     ),
 ]
 BY_NAME = {p.name: p for p in PARAMS}
@@ -171,6 +216,7 @@ class SimNode(Node):
             declare(self, PARAMS, load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME))
             self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
             self.sim = build_simulator(self.cfg)
+            self.drops = frame_drops_from(self.cfg)
             if self.cfg['mode'] == 'realtime' and self.get_parameter('use_sim_time').value:
                 raise ValueError(
                     "parameter 'use_sim_time' = True: mode 'realtime' steps on the wall clock "
@@ -194,6 +240,7 @@ class SimNode(Node):
         self.started = False
         self.next_step_wall = 0.0  # lock-step pacing: time.monotonic() of the earliest next step
         self.pace_timer = None
+        self.drop_timer = None  # lock-step: the step after a dropped frame, pending
         self.counts = {
             'steps': 0,
             'rejected': 0,
@@ -201,6 +248,7 @@ class SimNode(Node):
             'lockstep_timeouts': 0,
             'start_repeats': 0,
             'late_answers': 0,  # stamped answers to an earlier image (lock-step)
+            'dropped_frames': 0,  # images not published (frame_drop_rate, frame_drop_burst)
         }
         self.events: dict[str, tuple[int, str]] = {}
         self.last_diag = -math.inf
@@ -369,10 +417,21 @@ class SimNode(Node):
                 self.pace_timer = self.create_timer(wait, self.paced_step, clock=self.steady)
                 return
             self.advance()
-        self.publish_step()
+        published = self.publish_step()
         speed = self.cfg['speed']
         self.next_step_wall = time.monotonic() + (self.dt / speed if speed > 0.0 else 0.0)
-        self.timeout_timer.reset()
+        if published:
+            self.timeout_timer.reset()
+        else:  # nobody can answer an image never sent: step on with the last command
+            self.timeout_timer.cancel()
+            self.drop_timer = self.create_timer(0.0, self.step_after_drop, clock=self.steady)
+
+    def step_after_drop(self) -> None:
+        """Lock-step: the step after a dropped frame, from the executor (not recursively, so
+        that what arrived meanwhile is taken first), paced as any step."""
+        self.destroy_timer(self.drop_timer)
+        self.drop_timer = None
+        self.lockstep_step()
 
     def paced_step(self) -> None:
         """The step an early answer waited for (lock-step with ``speed`` > 0)."""
@@ -453,18 +512,25 @@ class SimNode(Node):
             )
         else:
             self.event('command', DiagnosticStatus.OK, 'ok')
-        if self.mode == 'lockstep' and self.started and answers_now:
+        if self.mode == 'lockstep' and self.started and answers_now and self.drop_timer is None:
             self.lockstep_step()
 
     # --- publishing ---------------------------------------------------------------------
-    def publish_step(self) -> None:
+    def publish_step(self) -> bool:
         """Clock, image, camera info, odometry and ground truth, all with one stamp (the image
-        first after the clock: it is what the pipeline waits for)."""
+        first after the clock: it is what the pipeline waits for). A dropped frame
+        (``frame_drop_rate``, ``frame_drop_burst``) has everything but the image: its
+        CameraInfo still tells a consumer that a frame was lost. Returns whether the image
+        was published."""
         ns = self.now_ns()
         stamp = to_time_msg(ns)
         if self.pub_clock is not None:
             self.pub_clock.publish(ClockMsg(clock=stamp))
-        self.pub_image.publish(self.image_msg(stamp))
+        published = not self.drops.dropped(self.counts['steps'], self.dt)
+        if published:
+            self.pub_image.publish(self.image_msg(stamp))
+        else:
+            self.counts['dropped_frames'] += 1
         self.info_msg.header.stamp = stamp
         self.pub_info.publish(self.info_msg)
         self.pub_odom.publish(self.odom_msg(stamp))
@@ -482,6 +548,7 @@ class SimNode(Node):
             else:
                 self.event('feature', DiagnosticStatus.WARN, 'feature outside the image')
         self.publish_diagnostics()
+        return published
 
     def camera_info(self) -> CameraInfo:
         """CameraInfo of the simulated camera: K (focal lengths times camera_info_focal_scale),
@@ -576,6 +643,9 @@ class SimNode(Node):
         """Apply accepted runtime changes."""
         self.cfg.update({k: v for k, v in values.items() if k in BY_NAME})
         self.sim.limits = self.filter.limits = limits_from(self.cfg)
+        apply_base_settings(self.sim, self.cfg)
+        if changed & {'frame_drop_rate', 'frame_drop_burst', 'frame_drop_burst_start'}:
+            self.drops = frame_drops_from(self.cfg)
         self.filter.timeout = self.cfg['cmd_timeout']
         self.filter.delay = float(self.cfg['cmd_delay'])
         apply_camera_settings(self.sim.camera, self.cfg)
