@@ -6,12 +6,19 @@ runs sim_node, perception_node and controller_node in this process (``tools/lock
 simulated time, one step per answered image. The effects are set on the simulator
 (``cmd_delay``, ``a_max``, ``alpha_max``, ``camera_info_focal_scale``; the true camera height
 stays, the controller is told ``h`` times ``--height-scale``) and the controller is configured as
-a user would (``actuation_delay``, ``a_max``, ``alpha_max``, the target in pixels). Success,
-in view, runaways and final errors come from the simulator's ground truth. A run stops when it
-has settled (as the ROS-free loop), at the time limit, or once the feature has left the image
-(it can no longer succeed; its final error is then the one at that step). ``--latency`` and
-``--pixel-noise`` have no lock-step equivalent here (the pipeline's latency is its own; image
-noise is grey-level noise, not a pixel offset) and are refused.
+a user would (``actuation_delay``, ``a_max``, ``alpha_max``, the target in pixels). Effects the
+controller is not told of are the simulator's too: ``--speed-scale V W`` (``linear_gain``,
+``angular_gain``), ``--delay-error S`` (the controller's ``actuation_delay`` is S x the
+simulator's ``cmd_delay``; needs ``--delay-steps``), ``--drop-rate P`` (``frame_drop_rate``),
+``--drop-burst K`` (``frame_drop_burst``, from a step drawn in 5..60 as the ROS-free loop
+draws it), ``--principal-offset DX DY`` (the images' principal point is (DX, DY) px off the
+CameraInfo's). Success, in view, runaways and final errors come from the simulator's ground
+truth, in the true camera's pixels. A run stops when it has settled (as the ROS-free loop), at
+the time limit, or once the feature has left the image (it can no longer succeed; its final
+error is then the one at that step). ``--latency`` and ``--pixel-noise`` have no lock-step
+equivalent here (the pipeline's latency is its own; image noise is grey-level noise, not a
+pixel offset), nor ``--period-jitter`` and ``--camera-pitch`` (the simulator has neither): all
+four are refused.
 
     nice -n 10 bash scripts/env.sh python scripts/evaluate_pipeline.py --n 20 --seed 1 \\
         --delay-steps 1 --accel-limits 1.0 2.0 --json /tmp/pipeline.json
@@ -30,12 +37,41 @@ import numpy as np
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core import closed_loop as cl
-from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance
+from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixels
 from ibvs_ilqg_ros.tools import evaluation as ev
-from ibvs_ilqg_ros.tools.lockstep_run import run_lockstep, settle_watch
+from ibvs_ilqg_ros.tools.lockstep_run import run_lockstep
 
 T = 0.15
 SETTLE_STEPS = 10
+SUCCESS_PX, SUCCESS_DEG = 1.0, 0.3
+# The ROS-free loop's draw of a burst's first step (its own stream of the start's seed).
+BURST_STREAM, BURST_STEPS = 7919, (5, 61)
+
+
+def burst_start_s(seed: int, time_limit: float) -> float:
+    """Simulated time of the first frame of a burst: the step the ROS-free loop draws for the
+    same start seed (after its per-frame draws), so both lose the same frames in a row."""
+    rng = np.random.default_rng([seed, BURST_STREAM])
+    rng.random(int(round(time_limit / T)))
+    return int(rng.integers(*BURST_STEPS)) * T
+
+
+def sim_effects(effects: ev.Effects, bounds: ImageBounds, seed: int, time_limit: float) -> dict:
+    """sim_node's parameters for the effects the controller is not told of."""
+    dx, dy = effects.principal_offset_px
+    out = {
+        'linear_gain': effects.linear_gain,
+        'angular_gain': effects.angular_gain,
+        'frame_drop_rate': effects.drop_rate,
+        'frame_drop_burst': effects.drop_burst,
+        # the images' principal point is (dx, dy) off; CameraInfo reports the nominal one
+        'cx': bounds.cx + dx,
+        'cy': bounds.cy + dy,
+        'camera_info_principal_offset': [-dx, -dy],
+    }
+    if effects.drop_burst:
+        out['frame_drop_burst_start'] = burst_start_s(seed, time_limit)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -46,9 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     effects = ev.effects_from(args)
     if effects.latency_s or effects.pixel_noise_px:
         ap.error('--latency and --pixel-noise have no lock-step equivalent (see the docstring)')
+    if effects.period_jitter_s or effects.camera_pitch_deg:
+        ap.error('--period-jitter and --camera-pitch: sim_node has neither (see the docstring)')
+    if effects.delay_error != 1.0 and not effects.delay_steps:
+        ap.error('--delay-error scales the delay of --delay-steps: give --delay-steps too')
     sets = ev.parse_sets(args.set)
     bounds = ImageBounds()
+    # the true camera: the principal point the images have (the controller is told bounds')
+    dx, dy = effects.principal_offset_px
+    seen = ImageBounds(cx=bounds.cx + dx, cy=bounds.cy + dy)
     target = np.asarray(cl.PAPER_TARGET)
+    target_px = pixels(target, bounds)
     starts, cats = ev.starts_from(args, bounds)
     max_steps = int(round(args.time_limit / T))
     out: dict = {
@@ -63,10 +107,21 @@ def main(argv: list[str] | None = None) -> int:
         'categories': cats,
         'modes': {},
     }
-    settled = settle_watch(target, bounds.fx, bounds.fy, 1.0, 0.3, SETTLE_STEPS)
+
+    def error_px(x: np.ndarray) -> float:
+        return float(np.linalg.norm(pixels(x, seen) - target_px))
+
+    def error_deg(x: np.ndarray) -> float:
+        return abs(math.degrees(conventions.wrap_angle(x[2] - target[2])))
+
+    def settled(states: list[np.ndarray]) -> bool:
+        last = states[-SETTLE_STEPS:]
+        return len(last) == SETTLE_STEPS and all(
+            error_px(x) < SUCCESS_PX and error_deg(x) < SUCCESS_DEG for x in last
+        )
 
     def done(states: list[np.ndarray]) -> bool:
-        return bool(states) and (not in_view(states[-1], bounds) or settled(states))
+        return bool(states) and (not in_view(states[-1], seen) or settled(states))
 
     for mode in [m.strip() for m in args.modes.split(',') if m.strip()]:
         controller = ev.controller_values(mode, effects, sets, bounds, 1.0)
@@ -87,12 +142,13 @@ def main(argv: list[str] | None = None) -> int:
                 'alpha_max': effects.alpha_max,
                 'camera_info_focal_scale': effects.focal_scale,
                 'seed': args.seed * 1000 + i,
+                **sim_effects(effects, bounds, args.seed * 1000 + i, args.time_limit),
             }
             r = run_lockstep({'sim_node': sim, 'controller_node': controller}, done, max_steps + 1)
             states = np.array(r.states) if r.states else np.array([s])
-            views = [in_view(x, bounds) for x in states]
-            err_px = [pixel_distance(x, target, bounds) for x in states]
-            err_deg = [abs(math.degrees(conventions.wrap_angle(x[2] - target[2]))) for x in states]
+            views = [in_view(x, seen) for x in states]
+            err_px = [error_px(x) for x in states]
+            err_deg = [error_deg(x) for x in states]
             ok = settled(list(states)) and all(views)
             depth = 1.0 / states[:, 1]
             start_depth = 1.0 / s[1]
@@ -109,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                     'solve_ms': r.solve_ms,
                     'steps': len(states),
                     'lockstep_timeouts': r.timeouts,
+                    'dropped_frames': r.dropped_frames,
                     'first_command': list(r.commands[0]) if r.commands else None,
                 }
             )
@@ -116,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             print(
                 f'[{mode}] {i + 1}/{len(starts)} {cat:8s} {"ok  " if ok else "FAIL"} '
                 f'end {err_px[-1]:8.3f} px {err_deg[-1]:7.3f} deg steps {len(states):4d} '
-                f'in view {all(views)!s:5} timeouts {r.timeouts}  so far {done_ok}/{i + 1}  '
+                f'in view {all(views)!s:5} timeouts {r.timeouts} dropped {r.dropped_frames}  '
+                f'so far {done_ok}/{i + 1}  '
                 f'{time.perf_counter() - t0:6.1f} s',
                 file=sys.stderr,
                 flush=True,

@@ -41,6 +41,27 @@ class Effects:
     focal_scale: float = 1.0  # controller's focal length / the camera's
     height_scale: float = 1.0  # controller's camera height / the true one
     pixel_noise_px: float = 0.0
+    # what the controller is not told (its starting guesses stay the defaults)
+    linear_gain: float = 1.0  # the base executes linear_gain x the commanded v
+    angular_gain: float = 1.0  # ... and angular_gain x the commanded w
+    delay_error: float = 1.0  # the controller's actuation_delay / the plant's delay
+    drop_rate: float = 0.0  # probability that a frame is missing
+    drop_burst: int = 0  # K consecutive frames missing once
+    period_jitter_s: float = 0.0  # each period T + uniform(-A, A) s
+    camera_pitch_deg: float = 0.0  # the camera pitched down (deg)
+    principal_offset_px: tuple[float, float] = (0.0, 0.0)  # true - told principal point (px)
+
+    def loop_effects(self) -> dict[str, Any]:
+        """The ``closed_loop.LoopConfig`` fields of the effects the controller is not told."""
+        return dict(
+            linear_gain=self.linear_gain,
+            angular_gain=self.angular_gain,
+            drop_rate=self.drop_rate,
+            drop_burst=self.drop_burst,
+            period_jitter_s=self.period_jitter_s,
+            camera_pitch_deg=self.camera_pitch_deg,
+            principal_offset_px=tuple(self.principal_offset_px),
+        )
 
     def label(self) -> str:
         parts = []
@@ -56,6 +77,21 @@ class Effects:
             parts.append(f'--height-scale {self.height_scale:g}')
         if self.pixel_noise_px:
             parts.append(f'--pixel-noise {self.pixel_noise_px:g}')
+        if (self.linear_gain, self.angular_gain) != (1.0, 1.0):
+            parts.append(f'--speed-scale {self.linear_gain:g} {self.angular_gain:g}')
+        if self.delay_error != 1.0:
+            parts.append(f'--delay-error {self.delay_error:g}')
+        if self.drop_rate:
+            parts.append(f'--drop-rate {self.drop_rate:g}')
+        if self.drop_burst:
+            parts.append(f'--drop-burst {self.drop_burst}')
+        if self.period_jitter_s:
+            parts.append(f'--period-jitter {self.period_jitter_s:g}')
+        if self.camera_pitch_deg:
+            parts.append(f'--camera-pitch {self.camera_pitch_deg:g}')
+        if tuple(self.principal_offset_px) != (0.0, 0.0):
+            dx, dy = self.principal_offset_px
+            parts.append(f'--principal-offset {dx:g} {dy:g}')
         return ' '.join(parts) or 'none'
 
 
@@ -73,6 +109,37 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument('--focal-scale', type=float, default=1.0, help="controller's fx / true fx")
     ap.add_argument('--height-scale', type=float, default=1.0, help="controller's h / true h")
     ap.add_argument('--pixel-noise', type=float, default=0.0, help='sigma (px)')
+    ap.add_argument(
+        '--speed-scale',
+        type=float,
+        nargs=2,
+        default=(1.0, 1.0),
+        metavar=('V', 'W'),
+        help='the base executes V x the commanded linear and W x the angular speed',
+    )
+    ap.add_argument(
+        '--delay-error',
+        type=float,
+        default=1.0,
+        metavar='S',
+        help="the controller's actuation_delay is S x the plant's (with --delay-steps)",
+    )
+    ap.add_argument('--drop-rate', type=float, default=0.0, help='share of frames missing')
+    ap.add_argument(
+        '--drop-burst', type=int, default=0, metavar='K', help='K frames in a row missing once'
+    )
+    ap.add_argument(
+        '--period-jitter', type=float, default=0.0, metavar='A', help='period T +- A s (uniform)'
+    )
+    ap.add_argument('--camera-pitch', type=float, default=0.0, help='camera pitched down (deg)')
+    ap.add_argument(
+        '--principal-offset',
+        type=float,
+        nargs=2,
+        default=(0.0, 0.0),
+        metavar=('DX', 'DY'),
+        help="the camera's principal point is (DX, DY) px off the one the controller is told",
+    )
     ap.add_argument('--time-limit', type=float, default=60.0, help='seconds per run')
     ap.add_argument(
         '--set',
@@ -93,6 +160,14 @@ def effects_from(args: argparse.Namespace) -> Effects:
         args.focal_scale,
         args.height_scale,
         args.pixel_noise,
+        float(args.speed_scale[0]),
+        float(args.speed_scale[1]),
+        args.delay_error,
+        args.drop_rate,
+        args.drop_burst,
+        args.period_jitter,
+        args.camera_pitch,
+        (float(args.principal_offset[0]), float(args.principal_offset[1])),
     )
 
 
@@ -176,7 +251,9 @@ def controller_values(
         'h': h * effects.height_scale,
     }
     if effects.delay_steps:
-        values['actuation_delay'] = effects.delay_steps * float(sets.get('T', 0.15))
+        values['actuation_delay'] = (
+            effects.delay_error * effects.delay_steps * float(sets.get('T', 0.15))
+        )
     if effects.a_max or effects.alpha_max:
         values['a_max'], values['alpha_max'] = effects.a_max, effects.alpha_max
     values.update(sets)

@@ -44,6 +44,7 @@ class LockstepResult:
     solve_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
     timeouts: int = 0  # lock-step steps taken without an answer
+    dropped_frames: int = 0  # steps whose image the simulator did not publish
 
 
 def run_lockstep(
@@ -93,6 +94,7 @@ def run_lockstep(
         ):
             executor.spin_once(timeout_sec=0.05)
         out.timeouts = int(nodes[0].counts['lockstep_timeouts'])
+        out.dropped_frames = int(nodes[0].counts['dropped_frames'])
     finally:
         for n in nodes:
             executor.remove_node(n)
