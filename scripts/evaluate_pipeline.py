@@ -12,13 +12,13 @@ controller is not told of are the simulator's too: ``--speed-scale V W`` (``line
 simulator's ``cmd_delay``; needs ``--delay-steps``), ``--drop-rate P`` (``frame_drop_rate``),
 ``--drop-burst K`` (``frame_drop_burst``, from a step drawn in 5..60 as the ROS-free loop
 draws it), ``--principal-offset DX DY`` (the images' principal point is (DX, DY) px off the
-CameraInfo's). Success, in view, runaways and final errors come from the simulator's ground
-truth, in the true camera's pixels. A run stops when it has settled (as the ROS-free loop), at
-the time limit, or once the feature has left the image (it can no longer succeed; its final
-error is then the one at that step). ``--latency`` and ``--pixel-noise`` have no lock-step
-equivalent here (the pipeline's latency is its own; image noise is grey-level noise, not a
-pixel offset), nor ``--period-jitter`` and ``--camera-pitch`` (the simulator has neither): all
-four are refused.
+CameraInfo's), ``--period-jitter A`` (``period_jitter``), ``--camera-pitch DEG``
+(``camera_pitch``). Success, in view, runaways and final errors come from the simulator's
+ground truth, in the true (pitched, offset) camera's pixels. A run stops when it has settled
+(as the ROS-free loop), at the time limit, or once the feature has left the image (it can no
+longer succeed; its final error is then the one at that step). ``--latency`` and
+``--pixel-noise`` have no lock-step equivalent here (the pipeline's latency is its own; image
+noise is grey-level noise, not a pixel offset) and are refused.
 
     nice -n 10 bash scripts/env.sh python scripts/evaluate_pipeline.py --n 20 --seed 1 \\
         --delay-steps 1 --accel-limits 1.0 2.0 --json /tmp/pipeline.json
@@ -37,9 +37,10 @@ import numpy as np
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.core import closed_loop as cl
-from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixels
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 from ibvs_ilqg_ros.tools import evaluation as ev
 from ibvs_ilqg_ros.tools.lockstep_run import run_lockstep
+from ibvs_sim_ros.core.simulator import pitched
 
 T = 0.15
 SETTLE_STEPS = 10
@@ -68,6 +69,8 @@ def sim_effects(effects: ev.Effects, bounds: ImageBounds, seed: int, time_limit:
         'cx': bounds.cx + dx,
         'cy': bounds.cy + dy,
         'camera_info_principal_offset': [-dx, -dy],
+        'camera_pitch': effects.camera_pitch_deg,
+        'period_jitter': effects.period_jitter_s,
     }
     if effects.drop_burst:
         out['frame_drop_burst_start'] = burst_start_s(seed, time_limit)
@@ -82,8 +85,6 @@ def main(argv: list[str] | None = None) -> int:
     effects = ev.effects_from(args)
     if effects.latency_s or effects.pixel_noise_px:
         ap.error('--latency and --pixel-noise have no lock-step equivalent (see the docstring)')
-    if effects.period_jitter_s or effects.camera_pitch_deg:
-        ap.error('--period-jitter and --camera-pitch: sim_node has neither (see the docstring)')
     if effects.delay_error != 1.0 and not effects.delay_steps:
         ap.error('--delay-error scales the delay of --delay-steps: give --delay-steps too')
     sets = ev.parse_sets(args.set)
@@ -108,8 +109,21 @@ def main(argv: list[str] | None = None) -> int:
         'modes': {},
     }
 
+    def seen_pixel(x: np.ndarray) -> np.ndarray | None:
+        """The true camera's pixel of the feature of level state ``x`` (pitched, offset);
+        None when it is behind that camera."""
+        if not x[1] > 0.0:
+            return None
+        xc, yc, zc = pitched(np.array([[x[0], x[1], 1.0]]), effects.camera_pitch_deg)[0]
+        return pixels(np.array([xc / zc, yc / zc, 0.0]), seen) if zc > 1e-9 else None
+
+    def visible(x: np.ndarray) -> bool:
+        p = seen_pixel(x)
+        return p is not None and 0.0 <= p[0] <= seen.width and 0.0 <= p[1] <= seen.height
+
     def error_px(x: np.ndarray) -> float:
-        return float(np.linalg.norm(pixels(x, seen) - target_px))
+        p = seen_pixel(x)
+        return math.inf if p is None else float(np.linalg.norm(p - target_px))
 
     def error_deg(x: np.ndarray) -> float:
         return abs(math.degrees(conventions.wrap_angle(x[2] - target[2])))
@@ -121,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     def done(states: list[np.ndarray]) -> bool:
-        return bool(states) and (not in_view(states[-1], seen) or settled(states))
+        return bool(states) and (not visible(states[-1]) or settled(states))
 
     for mode in [m.strip() for m in args.modes.split(',') if m.strip()]:
         controller = ev.controller_values(mode, effects, sets, bounds, 1.0)
@@ -142,11 +156,12 @@ def main(argv: list[str] | None = None) -> int:
                 'alpha_max': effects.alpha_max,
                 'camera_info_focal_scale': effects.focal_scale,
                 'seed': args.seed * 1000 + i,
-                **sim_effects(effects, bounds, args.seed * 1000 + i, args.time_limit),
             }
+            unknown = sim_effects(effects, bounds, args.seed * 1000 + i, args.time_limit)
+            sim.update(unknown)
             r = run_lockstep({'sim_node': sim, 'controller_node': controller}, done, max_steps + 1)
             states = np.array(r.states) if r.states else np.array([s])
-            views = [in_view(x, seen) for x in states]
+            views = [visible(x) for x in states]
             err_px = [error_px(x) for x in states]
             err_deg = [error_deg(x) for x in states]
             ok = settled(list(states)) and all(views)
@@ -167,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                     'lockstep_timeouts': r.timeouts,
                     'dropped_frames': r.dropped_frames,
                     'first_command': list(r.commands[0]) if r.commands else None,
+                    'simulator': unknown,  # sim_node's values of the effects not told
                 }
             )
             done_ok = sum(x['success'] for x in runs)

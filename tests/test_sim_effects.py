@@ -218,3 +218,60 @@ def test_sim_node_parameters_agree_with_config_and_msg_conventions():
         cell = table[name]
         value = yaml.safe_load(cell if cell.startswith('[') else cell.split(',')[0])
         assert value == defaults[name], name
+
+
+def test_a_pitched_camera_sees_the_feature_higher_and_the_truth_stays_level():
+    from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
+
+    state = np.array([0.1, 0.2, 0.0])
+    pose = pose_from_paper_state(state, np.array([0.0, 0.0]), 1.0)
+    sim = Simulator(pose, [[0.0, 0.0]], 1.0, Camera(K=K_PAPER, pitch_deg=5.0))
+    np.testing.assert_allclose(sim.ground_truth(), state, atol=1e-12)
+    xc, yc, zc = sim.camera_points()[0]
+    phi = np.radians(5.0)  # the level ray (x, y, 1) in axes pitched down by phi
+    zp = np.sin(phi) * 0.2 + np.cos(phi)
+    np.testing.assert_allclose(
+        [xc / zc, yc / zc], [0.1 / zp, (np.cos(phi) * 0.2 - np.sin(phi)) / zp]
+    )
+    assert yc / zc < 0.2  # pitched down: the ground feature is seen nearer the horizon
+    with pytest.raises(ValueError, match='camera_pitch'):
+        Camera(K=K_PAPER, pitch_deg=50.0)
+
+
+def test_step_timing_jitters_within_its_bound_reproducibly():
+    from ibvs_sim_ros.core.step_timing import StepTiming
+
+    t = StepTiming(0.15, 0.03, seed=4)
+    ns = [t.step_ns(k) for k in range(500)]
+    assert ns == [StepTiming(0.15, 0.03, seed=4).step_ns(k) for k in range(500)]
+    assert 120_000_000 <= min(ns) < 125_000_000 and 175_000_000 < max(ns) <= 180_000_000
+    assert StepTiming(0.15).step_ns(7) == 150_000_000
+    with pytest.raises(ValueError, match='period_jitter'):
+        StepTiming(0.15, 0.15)
+
+
+def test_lockstep_period_jitter_moves_the_stamps_and_the_robot_by_each_steps_length(
+    rclpy_context,
+):
+    from ibvs_sim_ros.core.step_timing import StepTiming
+    from ibvs_sim_ros.nodes.sim_node import SIM_START_NS
+
+    images, odom, counts = _lockstep_with_drops(rclpy_context, 8, period_jitter=0.03, seed=9)
+    timing = StepTiming(0.15, 0.03, seed=9)
+    expected = np.cumsum([SIM_START_NS] + [timing.step_ns(k) for k in range(7)])
+    assert images[:8] == expected.tolist()
+    stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in odom[:8]]
+    assert stamps == expected.tolist()
+    # the robot drove straight at 0.1 k m/s over step k (answer k to image k, no delay)
+    x = [m.pose.pose.position.x for m in odom[:8]]
+    steps = np.diff(expected) * 1e-9
+    np.testing.assert_allclose(np.diff(x), 0.1 * np.arange(1, 8) * steps, atol=1e-9)
+
+
+def test_period_jitter_is_refused_in_realtime(rclpy_context):
+    from rclpy.parameter import Parameter
+
+    from ibvs_sim_ros.nodes.sim_node import SimNode
+
+    with pytest.raises(ValueError, match='period_jitter'):
+        SimNode(context=rclpy_context, parameter_overrides=[Parameter('period_jitter', value=0.01)])

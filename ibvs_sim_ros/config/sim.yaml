@@ -47,5 +47,7 @@ sim_node:
     frame_drop_burst_start: 0.0   # s of simulated time: the burst starts at the first step from here
     # calibration error: CameraInfo reports fx, fy times this, images are rendered with fx, fy
     camera_info_focal_scale: 1.0
+    camera_pitch: 0.0         # deg, the camera pitched down (ground truth stays the level camera's)
+    period_jitter: 0.0        # s, simtime/lockstep: each step lasts 1/rate + uniform(-A, A)
     # calibration error: CameraInfo reports cx, cy plus this (px), images use cx, cy
     camera_info_principal_offset: [0.0, 0.0]

@@ -13,6 +13,7 @@ from ibvs_ilqg_ros.common.geometry import Pose, pose_from_paper_state
 from ibvs_sim_ros.core.frame_drops import FrameDrops
 from ibvs_sim_ros.core.robot import Limits
 from ibvs_sim_ros.core.simulator import Camera, Simulator
+from ibvs_sim_ros.core.step_timing import StepTiming
 
 
 def validate(cfg: dict[str, Any]) -> None:
@@ -26,6 +27,16 @@ def validate(cfg: dict[str, Any]) -> None:
     f = cfg['features']
     if len(f) < 2 or len(f) % 2:
         raise ValueError(f'parameter features = {f!r}: needs X, Z pairs (an even count >= 2)')
+    if cfg['camera_pitch'] != 0.0 and cfg['disc_radius_m'] > 0.0:
+        raise ValueError(
+            f'parameter camera_pitch = {cfg["camera_pitch"]}: a ground disc (disc_radius_m > 0) '
+            'is drawn for a level camera only; use camera_pitch 0 or disc_radius_m 0'
+        )
+    if not cfg['period_jitter'] < 1.0 / cfg['rate']:
+        raise ValueError(
+            f'parameter period_jitter = {cfg["period_jitter"]}: must be below the period '
+            f'1 / rate = {1.0 / cfg["rate"]:g} s'
+        )
     if cfg['initial_state_source'] == 'paper' and not cfg['initial_state'][1] > 0.0:
         raise ValueError(
             f'parameter initial_state = {cfg["initial_state"]!r}: y must be > 0 '
@@ -74,6 +85,11 @@ def frame_drops_from(cfg: dict[str, Any]) -> FrameDrops:
     )
 
 
+def step_timing_from(cfg: dict[str, Any]) -> StepTiming:
+    """Each step's length: 1 / rate, jittered by period_jitter (seeded by seed)."""
+    return StepTiming(1.0 / float(cfg['rate']), float(cfg['period_jitter']), int(cfg['seed']))
+
+
 def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
     """The camera settings that may change at run time."""
     camera.radius_px = float(cfg['disc_radius_px'])
@@ -91,3 +107,6 @@ def apply_camera_settings(camera: Camera, cfg: dict[str, Any]) -> None:
             f'parameter camera_info_principal_offset = {offset}: needs 2 values (dx, dy) px'
         )
     camera.info_principal_offset = (offset[0], offset[1])
+    if cfg['camera_pitch'] != 0.0 and camera.disc_radius_m > 0.0:
+        raise ValueError('camera_pitch with a ground disc (disc_radius_m > 0) is not drawn')
+    camera.pitch_deg = float(cfg['camera_pitch'])

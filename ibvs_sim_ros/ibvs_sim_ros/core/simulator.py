@@ -44,10 +44,14 @@ class Camera:
     # images use K: a calibration error
     info_focal_scale: float = 1.0
     info_principal_offset: tuple[float, float] = (0.0, 0.0)
+    # pitched down by this (deg) about its x axis; the paper's camera is level
+    pitch_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.info_focal_scale) and self.info_focal_scale > 0.0):
             raise ValueError(f'camera_info_focal_scale must be > 0, got {self.info_focal_scale}')
+        if not (np.isfinite(self.pitch_deg) and abs(self.pitch_deg) < 45.0):
+            raise ValueError(f'camera_pitch must be within (-45, 45) deg, got {self.pitch_deg}')
         off = self.info_principal_offset
         if len(off) != 2 or not np.all(np.isfinite(off)):
             raise ValueError(f'camera_info_principal_offset must be 2 finite values, got {off}')
@@ -72,6 +76,18 @@ class Camera:
     def channels(self) -> int:
         """Bytes per pixel of the encoding."""
         return 1 if self.encoding == 'mono8' else 3
+
+
+def pitched(points: np.ndarray, pitch_deg: float) -> np.ndarray:
+    """Level camera-frame points (n, 3) in the axes of a camera pitched down by ``pitch_deg``
+    about its x axis (its z axis toward the ground)."""
+    if not pitch_deg:
+        return points
+    phi = np.radians(pitch_deg)
+    c, s = np.cos(phi), np.sin(phi)
+    return np.column_stack(
+        (points[:, 0], c * points[:, 1] - s * points[:, 2], s * points[:, 1] + c * points[:, 2])
+    )
 
 
 @dataclass
@@ -121,8 +137,10 @@ class Simulator:
         return v, w
 
     def camera_points(self) -> np.ndarray:
-        """Camera-frame coordinates (n, 3) of every feature."""
-        return np.atleast_2d(camera_point(self.pose, self.features, self.h))
+        """Camera-frame coordinates (n, 3) of every feature, in the (pitched) camera's axes."""
+        return pitched(
+            np.atleast_2d(camera_point(self.pose, self.features, self.h)), self.camera.pitch_deg
+        )
 
     def image(self) -> np.ndarray:
         """The camera image now; draws the noise of this frame from the run's generator."""
@@ -143,7 +161,8 @@ class Simulator:
 
     def ground_truth(self) -> np.ndarray | None:
         """The paper's state ``(x, y, theta)`` of the first feature, theta wrapped to
-        [-pi, pi) as the controller derives it from odometry; None when it is behind."""
+        [-pi, pi) as the controller derives it from odometry; None when it is behind. Always
+        the level camera's state (the robot's pose), whatever the camera's pitch."""
         s = paper_state(self.pose, self.features[0], self.h)
         if s is None:
             return None
@@ -152,10 +171,10 @@ class Simulator:
 
     def feature_in_image(self) -> bool:
         """Whether the first feature's centre projects inside the image."""
-        s = self.ground_truth()
-        if s is None:
+        xc, yc, zc = self.camera_points()[0]
+        if zc <= 1e-9:
             return False
-        px, py = normalized_to_pixel(s[0], s[1], self.camera.K)
+        px, py = normalized_to_pixel(xc / zc, yc / zc, self.camera.K)
         return bool(0.0 <= px <= self.camera.width - 1 and 0.0 <= py <= self.camera.height - 1)
 
     def odometry(self) -> tuple[float, float, float]:

@@ -42,6 +42,7 @@ from ibvs_sim_ros.core.sim_config import (
     build_simulator,
     frame_drops_from,
     limits_from,
+    step_timing_from,
 )
 
 NODE_NAME = 'sim_node'
@@ -193,6 +194,21 @@ PARAMS = [
         1e6,
     ),
     Param(
+        'camera_pitch',
+        'the camera pitched down by this (deg) about its x axis; ground truth stays the level '
+        "camera's (a point disc only: disc_radius_m 0)",
+        -44.0,
+        44.0,
+    ),
+    Param(
+        'period_jitter',
+        'simtime/lockstep: each step lasts 1/rate + uniform(-A, A) s (seeded by seed); '
+        'below 1/rate; realtime: 0 only',
+        0.0,
+        10.0,
+        read_only=True,
+    ),
+    Param(
         'camera_info_principal_offset',
         'CameraInfo reports cx, cy plus this (dx, dy px); images use the true ones',
         -1e4,
@@ -217,6 +233,12 @@ class SimNode(Node):
             self.cfg = {p.name: self.get_parameter(p.name).value for p in PARAMS}
             self.sim = build_simulator(self.cfg)
             self.drops = frame_drops_from(self.cfg)
+            self.timing = step_timing_from(self.cfg)
+            if self.cfg['mode'] == 'realtime' and self.cfg['period_jitter'] > 0.0:
+                raise ValueError(
+                    f"parameter 'period_jitter' = {self.cfg['period_jitter']}: mode 'realtime' "
+                    "steps on a wall timer (use mode 'simtime' or 'lockstep')"
+                )
             if self.cfg['mode'] == 'realtime' and self.get_parameter('use_sim_time').value:
                 raise ValueError(
                     "parameter 'use_sim_time' = True: mode 'realtime' steps on the wall clock "
@@ -462,10 +484,11 @@ class SimNode(Node):
                 throttle_duration_sec=WARN_PERIOD_S,
             )
         v, w = (0.0, 0.0) if wall_stale else self.filter.command(now_s)
-        self.sim.step(v, w, self.dt)
+        step_ns = self.timing.step_ns(self.counts['steps']) if self.mode != 'realtime' else None
+        self.sim.step(v, w, self.dt if step_ns is None else step_ns * 1e-9)
         self.counts['steps'] += 1
-        if self.mode != 'realtime':
-            self.t_ns += self.period_ns
+        if step_ns is not None:
+            self.t_ns += step_ns
 
     def on_cmd(self, cmd: Twist | TwistStamped) -> None:
         """Take a command; in lock-step it answers the current image and triggers a step.
