@@ -15,8 +15,9 @@ draws it), ``--principal-offset DX DY`` (the images' principal point is (DX, DY)
 CameraInfo's), ``--period-jitter A`` (``period_jitter``), ``--camera-pitch DEG``
 (``camera_pitch``). Success, in view, runaways and final errors come from the simulator's
 ground truth, in the true (pitched, offset) camera's pixels. A run stops when it has settled
-(as the ROS-free loop), at the time limit, or once the feature has left the image (it can no
-longer succeed; its final error is then the one at that step). ``--latency`` and
+(as the ROS-free loop), at the time limit, once the feature has left the image (it can no
+longer succeed; its final error is then the one at that step), or when the pipeline has stopped
+answering (``STALL_TIMEOUTS`` lock-step timeouts: ``stalled``, a failure). ``--latency`` and
 ``--pixel-noise`` have no lock-step equivalent here (the pipeline's latency is its own; image
 noise is grey-level noise, not a pixel offset) and are refused.
 
@@ -45,6 +46,10 @@ from ibvs_sim_ros.core.simulator import pitched
 T = 0.15
 SETTLE_STEPS = 10
 SUCCESS_PX, SUCCESS_DEG = 1.0, 0.3
+# Lock-step timeouts that end a run: the pipeline stopped answering (perception lost a feature
+# at the image border that the ground truth still has inside; the controller holds). Without
+# it such a run would step every lockstep_timeout to the time limit.
+STALL_TIMEOUTS = 3
 # The ROS-free loop's draw of a burst's first step (its own stream of the start's seed).
 BURST_STREAM, BURST_STEPS = 7919, (5, 61)
 
@@ -159,7 +164,12 @@ def main(argv: list[str] | None = None) -> int:
             }
             unknown = sim_effects(effects, bounds, args.seed * 1000 + i, args.time_limit)
             sim.update(unknown)
-            r = run_lockstep({'sim_node': sim, 'controller_node': controller}, done, max_steps + 1)
+            r = run_lockstep(
+                {'sim_node': sim, 'controller_node': controller},
+                done,
+                max_steps + 1,
+                max_timeouts=STALL_TIMEOUTS,
+            )
             states = np.array(r.states) if r.states else np.array([s])
             views = [visible(x) for x in states]
             err_px = [error_px(x) for x in states]
@@ -180,6 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                     'solve_ms': r.solve_ms,
                     'steps': len(states),
                     'lockstep_timeouts': r.timeouts,
+                    'stalled': r.timeouts >= STALL_TIMEOUTS,
                     'dropped_frames': r.dropped_frames,
                     'first_command': list(r.commands[0]) if r.commands else None,
                     'simulator': unknown,  # sim_node's values of the effects not told

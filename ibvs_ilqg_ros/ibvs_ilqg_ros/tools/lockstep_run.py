@@ -52,9 +52,12 @@ def run_lockstep(
     done,
     max_steps: int,
     wall_limit_s: float = 600.0,
+    max_timeouts: int | None = None,
 ) -> LockstepResult:
-    """Run the three nodes with ``params`` (per node name) until ``done(states)`` or
-    ``max_steps`` ground-truth states; the nodes and the context are destroyed afterwards."""
+    """Run the three nodes with ``params`` (per node name) until ``done(states)``,
+    ``max_steps`` ground-truth states or, with ``max_timeouts``, that many lock-step timeouts
+    (the pipeline stopped answering: perception lost the feature, the controller holds); the
+    nodes and the context are destroyed afterwards."""
     ctx = Context()
     rclpy.init(context=ctx)
     out = LockstepResult()
@@ -87,10 +90,12 @@ def run_lockstep(
         io.create_subscription(PointStamped, conventions.GROUND_TRUTH, on_truth, 100)
         io.create_subscription(Twist, conventions.CMD_VEL, on_cmd, 100)
         io.create_subscription(Float64MultiArray, conventions.ERROR, on_error, 100)
+        sim = nodes[0]
         while (
             len(out.states) < max_steps
             and not done(out.states)
             and time.monotonic() - t0 < wall_limit_s
+            and (max_timeouts is None or sim.counts['lockstep_timeouts'] < max_timeouts)
         ):
             executor.spin_once(timeout_sec=0.05)
         out.timeouts = int(nodes[0].counts['lockstep_timeouts'])
