@@ -19,7 +19,8 @@ writes a controller parameter file (``--out``; pass it to controller_node with
 
 Safety: every command is within ``--max-speed`` and ``--max-turn``; the robot stops (zero
 commands) at the end, on SIGINT/SIGTERM (Ctrl-C) in every state, when it is farther than
-``--max-distance`` from its start, when odometry is silent for ``--odom-timeout`` s, and after
+``--max-distance`` from its start, when odometry is silent for ``--odom-timeout`` s of its
+clock (or 5 s more of wall time: a simulated clock stops with its simulator), and after
 ``--timeout`` wall seconds. Odometry must measure the motion independently of the base's own
 calibration (a gyro for the heading, or external tracking): wheel odometry computed with the
 same wrong wheel base reports the commanded turn rate, and the gain then reads as 1.
@@ -51,6 +52,8 @@ from ibvs_ilqg_ros.tools import base_identification as bi
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 STOP_REPEATS = 5  # zero commands sent at the end (a lost message must not leave it moving)
+CONFIRM_S = 0.1  # wall s a silent odometry must last beyond --odom-timeout to stop the run
+WALL_GRACE_S = 5.0  # wall s beyond --odom-timeout without odometry (a simulator paced slowly)
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -99,8 +102,13 @@ class Exciter(Node):
         self.guard = bi.Guard(args.max_distance, args.odom_timeout)
         self.t_start: float | None = None
         self.last_odom: float | None = None
+        self.last_odom_wall: float | None = None
         self.pose = (0.0, 0.0)
         self.done = ''  # why it ended ('' while running)
+        # when odometry first looked silent (wall s): believed only if it still is on a tick
+        # CONFIRM_S later, after the executor has read what waited in the queue (a process
+        # paused on a loaded machine finds its timer due before the odometry it missed)
+        self.silent_since: float | None = None
         self.finished = False  # the whole excitation ran
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.msg_type = TwistStamped if args.stamped else Twist
@@ -118,6 +126,7 @@ class Exciter(Node):
         if not all(math.isfinite(v) for v in (t, p.x, p.y, yaw)):
             return
         self.last_odom = self.now()
+        self.last_odom_wall = time.monotonic()
         self.pose = (p.x, p.y)
         if self.t_start is not None and not self.done:
             self.samples.add_odom(t, p.x, p.y, yaw)
@@ -144,6 +153,14 @@ class Exciter(Node):
                 f'm/s, |wz| <= {self.args.max_turn} rad/s, within {self.args.max_distance} m'
             )
         reason = self.guard.check(now, self.last_odom, *self.pose)
+        if reason.startswith('no odometry'):
+            wall = time.monotonic()
+            if self.silent_since is None:
+                self.silent_since = wall
+            if wall - self.silent_since < CONFIRM_S:
+                return  # no new command meanwhile: the base keeps the last, briefly
+        else:
+            self.silent_since = None
         if reason:
             self.stop(reason)
             return
@@ -186,6 +203,11 @@ def run(args: argparse.Namespace, ros_argv: list[str]) -> int:
                     )
                 elif wall > args.timeout:
                     node.stop(f'--timeout {args.timeout} s of wall time')
+                elif (
+                    node.t_start is not None
+                    and time.monotonic() - node.last_odom_wall > args.odom_timeout + WALL_GRACE_S
+                ):  # in simulated time no clock ticks the timer once the source has died
+                    node.stop(f'no odometry for {args.odom_timeout + WALL_GRACE_S} s of wall time')
             t_end = time.monotonic() + 0.3
             while time.monotonic() < t_end:  # the zeros on their way
                 ex.spin_once(timeout_sec=0.02)

@@ -86,3 +86,27 @@ def test_ctrl_c_mid_excitation_stops_the_base_with_zero(rclpy_context, tmp_path)
     assert 'identify_base: signal 2' in reader.text()
     assert cmds[-1] == (0.0, 0.0)
     assert not (tmp_path / 'base.yaml').exists(), 'stopped early: nothing written'
+
+
+def test_without_odometry_nothing_moves_and_it_says_why(rclpy_context):
+    node = Node('cmd_listener', context=rclpy_context)
+    cmds: list[tuple[float, float]] = []
+    node.create_subscription(
+        Twist, conventions.CMD_VEL, lambda m: cmds.append((m.linear.x, m.angular.z)), 100
+    )
+    rig = Rig(rclpy_context, node)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, str(REPO / 'scripts' / 'identify_base.py'), '--startup-timeout', '2'],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        reader = LineReader(proc)
+        rig.spin_until(lambda: proc.poll() is not None, 60.0)
+        text = reader.finish(timeout=30)
+        rig.spin_for(0.5)
+    finally:
+        rig.close()
+    assert proc.returncode == 1 and 'no odometry on /odom within 2.0 s' in text, text
+    assert all(c == (0.0, 0.0) for c in cmds)
