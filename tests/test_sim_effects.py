@@ -275,3 +275,25 @@ def test_period_jitter_is_refused_in_realtime(rclpy_context):
 
     with pytest.raises(ValueError, match='period_jitter'):
         SimNode(context=rclpy_context, parameter_overrides=[Parameter('period_jitter', value=0.01)])
+
+
+def test_runtime_changes_of_the_effects_apply_or_are_refused(rclpy_context):
+    from rclpy.parameter import Parameter
+
+    from ibvs_sim_ros.nodes.sim_node import SimNode
+
+    sim = SimNode(context=rclpy_context, parameter_overrides=[Parameter('mode', value='simtime')])
+    try:
+        ok = sim.set_parameters(
+            [Parameter('angular_gain', value=0.85), Parameter('frame_drop_rate', value=0.2)]
+        )
+        assert all(r.successful for r in ok)
+        assert sim.sim.angular_gain == 0.85 and sim.drops.rate == 0.2
+        (res,) = sim.set_parameters([Parameter('camera_pitch', value=3.0)])
+        assert res.successful and sim.sim.camera.pitch_deg == 3.0
+        for name, value in [('disc_radius_m', 0.1), ('linear_gain', 0.0), ('period_jitter', 0.01)]:
+            (res,) = sim.set_parameters([Parameter(name, value=value)])
+            assert not res.successful and res.reason, name
+        assert sim.sim.camera.disc_radius_m == 0.0 and sim.sim.linear_gain == 1.0
+    finally:
+        sim.destroy_node()

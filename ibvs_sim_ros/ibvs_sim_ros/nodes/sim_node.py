@@ -661,6 +661,8 @@ class SimNode(Node):
         """Each value was checked (range, read-only); here what only the node knows."""
         if values['use_sim_time'] and self.mode == 'realtime':
             raise ValueError("mode 'realtime' steps on the wall clock: use_sim_time must be false")
+        if values['camera_pitch'] != 0.0 and values['disc_radius_m'] > 0.0:
+            raise ValueError('camera_pitch != 0 needs disc_radius_m 0 (a ground disc is level)')
 
     def take_change(self, values: dict[str, Any], changed: set[str]) -> None:
         """Apply accepted runtime changes."""
