@@ -120,18 +120,23 @@ def test_camera_info_reports_a_moved_principal_point():
     np.testing.assert_array_equal(cam.K, K_PAPER)
 
 
-def _lockstep_with_drops(ctx, steps, **overrides):
-    """Lock-step answered on every image; returns (image stamps, odometry, sim counts)."""
+def _lockstep_with_drops(ctx, steps, late_answers=None, **overrides):
+    """Lock-step answered on every image (and, with a list ``late_answers``, on every /clock
+    that comes without an image: its stamps are appended); returns (image stamps, odometry,
+    sim counts)."""
     from geometry_msgs.msg import Twist
     from nav_msgs.msg import Odometry
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from ros_harness import Rig
+    from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
 
-    from ibvs_sim_ros.nodes.sim_node import SimNode
+    from ibvs_sim_ros.nodes.sim_node import SIM_START_NS, SimNode
 
-    kw = {'mode': 'lockstep', 'lockstep_timeout': 30.0, **overrides}
+    late = 0.5 if late_answers is not None else 0.0  # 0: nobody answers a dropped frame
+    kw = {'mode': 'lockstep', 'lockstep_timeout': 30.0, 'lockstep_late_answer': late}
+    kw.update(overrides)
     sim = SimNode(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in kw.items()])
     node = Node('answers', context=ctx)
     pub = node.create_publisher(Twist, conventions.CMD_VEL, 10)
@@ -144,8 +149,17 @@ def _lockstep_with_drops(ctx, steps, **overrides):
         t.linear.x, t.angular.z = conventions.twist_from_u(0.1 * len(images), 0.0)
         pub.publish(t)
 
+    def on_clock(msg: Clock) -> None:
+        ns = msg.clock.sec * 10**9 + msg.clock.nanosec
+        if late_answers is not None and (ns - SIM_START_NS) % 150_000_000:  # between frames
+            late_answers.append(ns)
+            t = Twist()
+            t.linear.x, t.angular.z = conventions.twist_from_u(0.9, 0.0)
+            pub.publish(t)
+
     node.create_subscription(Image, conventions.IMAGE, on_image, 10)
     node.create_subscription(Odometry, conventions.ODOM, odom.append, 10)
+    node.create_subscription(Clock, conventions.CLOCK, on_clock, 10)
     rig = Rig(ctx, sim, node)
     try:
         rig.spin_until(lambda: sim.counts['steps'] >= steps, 15.0, period=0.01)
@@ -172,6 +186,25 @@ def test_lockstep_steps_on_over_dropped_frames_with_the_last_command(rclpy_conte
     # the answer to image 3 (the 4th: 0.4 m/s) acts over steps 3..6, the dropped ones included
     np.testing.assert_allclose(v[4:8], [0.4, 0.4, 0.4, 0.4])
     assert v[8] == pytest.approx(0.5)
+
+
+def test_lockstep_waits_half_a_period_into_a_dropped_frame_for_its_late_answer(rclpy_context):
+    """With ``lockstep_late_answer`` 0.5 a dropped frame's step stops half a period in, on
+    /clock, for the command a controller sends for a late frame; that command acts for the
+    rest of the period, without a timeout."""
+    from ibvs_sim_ros.nodes.sim_node import SIM_START_NS
+
+    late: list[int] = []
+    images, odom, counts = _lockstep_with_drops(
+        rclpy_context, 8, late, frame_drop_burst=1, frame_drop_burst_start=0.6
+    )
+    period = 150_000_000
+    assert counts['lockstep_timeouts'] == 0 and counts['dropped_frames'] == 1
+    assert [(t - SIM_START_NS) / period for t in late] == [4.5]  # frame 4's, half a period on
+    steps_seen = [(s - SIM_START_NS) // period for s in images]
+    assert 4 not in steps_seen and 5 in steps_seen  # the next frame on the grid again
+    v = [conventions.u_from_twist(m.twist.twist.linear.x, m.twist.twist.angular.z)[0] for m in odom]
+    assert v[5] == pytest.approx(0.9)  # the late answer acts until frame 5 answers
 
 
 def test_random_drops_in_lockstep_neither_stall_nor_time_out(rclpy_context):

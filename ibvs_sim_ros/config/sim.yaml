@@ -9,6 +9,8 @@ sim_node:
     cmd_vel_type: auto        # auto (the type of the first cmd_vel publisher) | twist | stamped
     speed: 0.0                # simtime: multiple of real time (0 = as fast as possible);
                               # lockstep: at most this multiple (0 = as fast as answered)
+    lockstep_late_answer: 0.5 # lockstep: a dropped frame's step waits for a cmd_vel this share of
+                              # the period after the frame's time (a controller's late-frame step)
     lockstep_timeout: 2.0     # lockstep: wall s to wait for the answer to an image, then use the last command
     cmd_timeout: 0.5          # s (stepping clock and wall time): no command for longer stops the robot
     # initial state

@@ -92,6 +92,14 @@ PARAMS = [
         3600.0,
     ),
     Param(
+        'lockstep_late_answer',
+        'lockstep: after a dropped frame simulated time advances this share of the period with '
+        "the last command and waits for a cmd_vel (a controller's step for a late frame), then "
+        'completes the period (0 = step on at once)',
+        0.0,
+        0.95,
+    ),
+    Param(
         'cmd_timeout',
         'seconds without a command after which the robot stops (on the stepping clock and on '
         'wall time: a controller that died stops the robot in every mode)',
@@ -263,6 +271,7 @@ class SimNode(Node):
         self.next_step_wall = 0.0  # lock-step pacing: time.monotonic() of the earliest next step
         self.pace_timer = None
         self.drop_timer = None  # lock-step: the step after a dropped frame, pending
+        self.rest_ns: int | None = None  # lock-step: the rest of a step split at a dropped frame
         self.counts = {
             'steps': 0,
             'rejected': 0,
@@ -444,9 +453,25 @@ class SimNode(Node):
         self.next_step_wall = time.monotonic() + (self.dt / speed if speed > 0.0 else 0.0)
         if published:
             self.timeout_timer.reset()
+        elif self.cfg['lockstep_late_answer'] > 0.0:  # wait for the late frame's command
+            self.advance_to_late_answer()
+            self.timeout_timer.reset()
         else:  # nobody can answer an image never sent: step on with the last command
             self.timeout_timer.cancel()
             self.drop_timer = self.create_timer(0.0, self.step_after_drop, clock=self.steady)
+
+    def advance_to_late_answer(self) -> None:
+        """Lock-step, a dropped frame: advance ``lockstep_late_answer`` of the step with the
+        last command and publish that time on /clock, so that a controller's timer finds the
+        frame late and answers it (``ControlPolicy.step`` without a measurement); the answer,
+        or a timeout, completes the step (:meth:`advance`)."""
+        full = self.timing.step_ns(self.counts['steps'])
+        part = min(round(self.cfg['lockstep_late_answer'] * self.dt * 1e9), full - 1)
+        self.integrate(part)
+        self.t_ns += part
+        self.rest_ns = full - part
+        if self.pub_clock is not None:
+            self.pub_clock.publish(ClockMsg(clock=to_time_msg(self.t_ns)))
 
     def step_after_drop(self) -> None:
         """Lock-step: the step after a dropped frame, from the executor (not recursively, so
@@ -483,12 +508,19 @@ class SimNode(Node):
                 f'no cmd_vel for more than {self.filter.timeout:g} s ({clock} time): robot stopped',
                 throttle_duration_sec=WARN_PERIOD_S,
             )
-        v, w = (0.0, 0.0) if wall_stale else self.filter.command(now_s)
         step_ns = self.timing.step_ns(self.counts['steps']) if self.mode != 'realtime' else None
-        self.sim.step(v, w, self.dt if step_ns is None else step_ns * 1e-9)
+        if self.rest_ns is not None:  # the rest of a step split at a dropped frame
+            step_ns, self.rest_ns = self.rest_ns, None
+        self.integrate(self.period_ns if step_ns is None else step_ns, wall_stale)
         self.counts['steps'] += 1
         if step_ns is not None:
             self.t_ns += step_ns
+
+    def integrate(self, ns: int, stopped: bool = False) -> None:
+        """Move the robot ``ns`` nanoseconds under the command in effect now (zero when
+        ``stopped``)."""
+        v, w = (0.0, 0.0) if stopped else self.filter.command(self.now_ns() * 1e-9)
+        self.sim.step(v, w, ns * 1e-9)
 
     def on_cmd(self, cmd: Twist | TwistStamped) -> None:
         """Take a command; in lock-step it answers the current image and triggers a step.
