@@ -5,8 +5,11 @@ Each start runs ``ibvs_ilqg_ros.core.closed_loop.run``: the exact unicycle obser
 camera, with the effects of a real base and camera (``--delay-steps``, ``--latency``,
 ``--accel-limits``: the plant has them and the controller is configured with them, as a user
 configures their base; ``--focal-scale``, ``--height-scale``: the controller's camera differs and
-it does not know; ``--pixel-noise``). The controller is ``core.policy.ControlPolicy`` built
-from controller_node's parameters (``tools.evaluation.deployed_policy``), the target in pixels.
+it does not know; ``--pixel-noise``; ``--speed-scale``, ``--delay-error``, ``--drop-rate``,
+``--drop-burst``, ``--period-jitter``, ``--camera-pitch``, ``--principal-offset``: a base and
+camera that differ from what the controller is told). The controller is
+``core.policy.ControlPolicy`` built from controller_node's parameters
+(``tools.evaluation.deployed_policy``), the target in pixels.
 Success: below 1 px and 0.3 deg for 10 consecutive steps within the time limit, with the
 feature inside the image at every step. A runaway: the feature's depth ever exceeded the
 larger of twice its start and its start plus 5 m.
@@ -68,6 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         a_max=effects.a_max,
         alpha_max=effects.alpha_max,
         T=float(sets.get('T', 0.15)),
+        **effects.loop_effects(),
     )
     out: dict = {
         'command': 'scripts/evaluate_controller.py ' + ' '.join(argv or sys.argv[1:]),

@@ -208,3 +208,68 @@ def test_a_far_start_180_degrees_off_takes_the_cheaper_way_round():
     assert off == pytest.approx(360.0 - 169.23, abs=0.1)  # the other way round
     assert both.result.cost < wrapped.result.cost
     assert both.u[0] > 0.5 and wrapped.u[0] < -0.5  # forward, not backing away
+
+
+def test_a_missing_frame_plans_from_the_estimate_moved_by_the_commands_then_zero():
+    """``step(None, ...)``: the estimate moved by what was sent, planned as from a
+    measurement, for ``dead_reckoning_time`` after the last measurement, then zero."""
+    from ibvs_ilqg_ros.core.policy import DEAD_RECKONING, NO_MEASUREMENT
+
+    ctl = Scripted()
+    settings = PolicySettings(dead_reckoning_time=0.35, identify_base=False)
+    pol = ControlPolicy(ROBUST, settings, ctl)
+    s0 = np.array([0.1, 0.2, 0.3])
+    first = pol.step(s0, stamp=0.0)
+    out = pol.step(None, stamp=0.15)
+    assert out.status == DEAD_RECKONING and out.measured is None and ctl.calls == 2
+    pose = integrate_unicycle(pose_from_paper_state(s0, FEATURE, 1.0), *first.u, 0.15)
+    np.testing.assert_allclose(out.estimate, paper_state(pose, FEATURE, 1.0), atol=1e-12)
+    np.testing.assert_allclose(ctl.states[1], out.estimate, atol=1e-12)  # no delay: plan there
+    np.testing.assert_allclose(out.u, [0.1, 0.0])  # the plan's first input, as ever
+    assert pol.step(None, stamp=0.30).status == DEAD_RECKONING  # 0.30 s <= 0.35 s
+    late = pol.step(None, stamp=0.45)  # 0.45 s since the last measurement: zero
+    assert late.status == NO_MEASUREMENT and not np.any(late.u) and ctl.calls == 3
+    # a measurement again: fused with the estimate moved on, control as before
+    back = pol.step(np.asarray(paper_state(pose, FEATURE, 1.0)), stamp=0.6)
+    assert back.status == CONTROL and ctl.calls == 4
+
+
+def test_a_missing_frame_before_any_measurement_is_a_zero():
+    from ibvs_ilqg_ros.core.policy import NO_MEASUREMENT
+
+    pol = ControlPolicy(ROBUST, PolicySettings(), Scripted())
+    out = pol.step(None, stamp=0.0)
+    assert out.status == NO_MEASUREMENT and not np.any(out.u)
+
+
+def test_a_missing_frame_at_the_goal_keeps_the_robot_parked():
+    goal = GoalTolerance(px=5.0, deg=5.0, resume_px=6.0, resume_deg=6.0)
+    ctl = Scripted()
+    pol = ControlPolicy(ROBUST, PolicySettings(goal=goal), ctl)
+    target = np.array(ROBUST.target)
+    assert pol.step(target, stamp=0.0).status == AT_GOAL
+    out = pol.step(None, stamp=0.15)
+    assert out.status == AT_GOAL and not np.any(out.u) and ctl.calls == 0
+
+
+def test_identified_gains_divide_the_command_and_scale_the_prediction():
+    """A base that turns at 0.8 x the command: once identified the policy commands w / 0.8
+    for the planned w, and predicts the turn the base makes."""
+    cfg = ROBUST
+    ctl = Scripted()
+    ctl.solve = lambda state: SimpleNamespace(  # type: ignore[method-assign]
+        u=np.array([0.1, 0.3]), inputs=np.tile([0.1, 0.3], (5, 1)), success=True
+    )
+    pol = ControlPolicy(cfg, PolicySettings(), ctl)
+    pose = pose_from_paper_state(np.array([0.0, 0.3, 0.0]), FEATURE, 1.0)
+    out = None
+    for k in range(12):
+        s = paper_state(pose, FEATURE, 1.0)
+        out = pol.step(s, stamp=0.15 * k)
+        pose = integrate_unicycle(pose, float(out.u[0]), 0.8 * float(out.u[1]), 0.15)
+    assert out is not None and out.base is not None
+    assert out.base.angular_used == pytest.approx(0.8, abs=1e-3)
+    assert out.base.linear_used == pytest.approx(1.0, abs=0.01)
+    planned = ctl.solve(np.zeros(3)).u  # what the scripted plan asks the base to execute
+    np.testing.assert_allclose(out.u[1], planned[1] / out.base.angular_used, atol=1e-12)
+    assert pol.diagnostics()['base angular_gain'].startswith('0.800')

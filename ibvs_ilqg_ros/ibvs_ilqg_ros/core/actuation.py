@@ -38,6 +38,16 @@ class Actuation:
                 raise ValueError(f'{name} = {v!r}: must be finite and >= 0')
         self.delay, self.a_max, self.alpha_max = float(delay), float(a_max), float(alpha_max)
         self._sent: list[tuple[float, np.ndarray]] = []  # (time it acts, command), in order
+        self.gains = np.ones(2)  # the base executes gains x the command (v, w)
+
+    def set_delay(self, delay: float) -> None:
+        """A new delay for the commands recorded and to come (an identified delay)."""
+        delay = float(delay)
+        if not (math.isfinite(delay) and delay >= 0.0):
+            raise ValueError(f'delay = {delay!r}: must be finite and >= 0')
+        shift, self.delay = delay - self.delay, delay
+        if shift:
+            self._sent = [(a + shift, c) for a, c in self._sent]
 
     def reset(self) -> None:
         """Forget every command (the base is taken to be at rest, commanded zero)."""
@@ -92,7 +102,8 @@ class Actuation:
             dt = c - t
             if dt <= _EPS:
                 continue
-            applied = rate_limited(self.command_at(t), applied, self.a_max, self.alpha_max, dt)
+            u = self.gains * self.command_at(t)
+            applied = rate_limited(u, applied, self.a_max, self.alpha_max, dt)
             pose = integrate_unicycle(pose, float(applied[0]), float(applied[1]), dt)
             t = c
         return pose, applied

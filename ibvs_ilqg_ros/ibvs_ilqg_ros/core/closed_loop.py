@@ -37,7 +37,7 @@ from ibvs_ilqg_ros.core.policy import (
 )
 from ibvs_ilqg_ros.core.rate_plan import RateMpc
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
-from ibvs_ilqg_ros.core.visibility import ImageBounds, in_view, pixel_distance, pixels
+from ibvs_ilqg_ros.core.visibility import ImageBounds, pixel_distance, pixels
 
 PAPER_START = paper_scenario.START  # common/paper_scenario.py
 PAPER_TARGET = paper_scenario.TARGET
@@ -81,19 +81,75 @@ class LoopConfig:
     settle_steps: int = 10  # success needs this many consecutive steps inside the tolerance
     extra_steps: int = 0  # steps to keep running after settling (to measure the jitter)
     seed: int = 0
+    # effects the controller is not told of: the base executes these times the commanded
+    # (v, w) (a wheel radius or wheel base off); the camera drops frames (no image that
+    # period, the policy steps without a measurement); the period jitters; the camera is
+    # pitched down and its principal point is off (the controller assumes neither)
+    linear_gain: float = 1.0
+    angular_gain: float = 1.0
+    drop_rate: float = 0.0  # probability that a frame is missing
+    drop_burst: int = 0  # K > 0: K consecutive frames missing once, from a drawn step
+    period_jitter_s: float = 0.0  # each period T + uniform(-A, A) s
+    camera_pitch_deg: float = 0.0  # the true camera pitched down by this (deg)
+    principal_offset_px: tuple[float, float] = (0.0, 0.0)  # true (cx, cy) - told (cx, cy)
 
     def __post_init__(self) -> None:
         for name in ('T', 'h', 'time_limit_s'):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f'LoopConfig.{name} must be > 0, got {getattr(self, name)}')
         names = ('pixel_noise_px', 'theta_noise_deg', 'success_px', 'success_deg', 'latency_s')
-        for name in (*names, 'a_max', 'alpha_max'):
+        for name in (*names, 'a_max', 'alpha_max', 'linear_gain', 'angular_gain'):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f'LoopConfig.{name} must be >= 0, got {getattr(self, name)}')
         if self.settle_steps < 1 or self.extra_steps < 0 or self.delay_steps < 0:
             raise ValueError(
                 'LoopConfig.settle_steps must be >= 1, extra_steps and delay_steps >= 0'
             )
+        if not 0.0 <= self.drop_rate < 1.0 or self.drop_burst < 0:
+            raise ValueError('LoopConfig.drop_rate must be in [0, 1), drop_burst >= 0')
+        if not 0.0 <= self.period_jitter_s < self.T:
+            raise ValueError('LoopConfig.period_jitter_s must be in [0, T)')
+        if not abs(self.camera_pitch_deg) < 45.0:
+            raise ValueError('LoopConfig.camera_pitch_deg must be within (-45, 45) deg')
+
+
+def camera_pixels(state: np.ndarray, cfg: LoopConfig) -> tuple[float, float] | None:
+    """The true camera's pixel of the feature at paper state ``state`` (eq 1 with the camera
+    pitched down by ``camera_pitch_deg`` about its x axis and its principal point moved by
+    ``principal_offset_px``); None when the feature is behind that camera."""
+    b = cfg.bounds
+    x, y = float(state[0]), float(state[1])
+    if cfg.camera_pitch_deg == 0.0:
+        xn, yn = x, y
+    else:  # the level camera's ray (x, y, 1), seen from axes pitched down by phi
+        phi = math.radians(cfg.camera_pitch_deg)
+        c, s = math.cos(phi), math.sin(phi)
+        zp = s * y + c
+        if zp <= 1e-9:
+            return None
+        xn, yn = x / zp, (c * y - s) / zp
+    dx, dy = cfg.principal_offset_px
+    return b.cx + dx + b.fx * xn, b.cy + dy + b.fy * yn
+
+
+def camera_sees(state: np.ndarray, cfg: LoopConfig) -> bool:
+    """The feature in front of the true camera and inside its image (no margin)."""
+    p = camera_pixels(state, cfg) if state[1] > 0.0 else None
+    b = cfg.bounds
+    return p is not None and 0.0 <= p[0] <= b.width and 0.0 <= p[1] <= b.height
+
+
+def frame_drops(cfg: LoopConfig, n_steps: int) -> np.ndarray:
+    """Which frames are missing (bool per step), drawn from their own stream of ``seed`` so
+    the noise of a run with and without drops is the same: each with ``drop_rate``, and with
+    ``drop_burst`` K, K in a row from a step drawn in 5..60 (the manoeuvre)."""
+    rng = np.random.default_rng([cfg.seed, 7919])
+    drops = rng.random(n_steps) < cfg.drop_rate
+    drops[0] = False  # the first image starts the approach
+    if cfg.drop_burst > 0:
+        k0 = int(rng.integers(5, 61))
+        drops[k0 : k0 + cfg.drop_burst] = True
+    return drops
 
 
 @dataclass
@@ -162,7 +218,8 @@ def measure(
     heading plus noise."""
     z = np.array(state, dtype=float)
     K = cfg.bounds.K if K is None else K
-    px, py = pixels(state, cfg.bounds)
+    seen = camera_pixels(state, cfg)
+    px, py = seen if seen is not None else pixels(state, cfg.bounds)
     if cfg.pixel_noise_px > 0.0:
         px, py = np.array([px, py]) + rng.normal(0.0, cfg.pixel_noise_px, 2)
     z[0], z[1] = pixel_to_normalized(px, py, K)
@@ -216,6 +273,9 @@ def run(
     pose = pose_from_paper_state(np.asarray(start, dtype=float), FEATURE, cfg.h)
     state = np.asarray(paper_state(pose, FEATURE, cfg.h), dtype=float)
     plant = Actuation(cfg.delay_steps * cfg.T, cfg.a_max, cfg.alpha_max)
+    gains = np.array([cfg.linear_gain, cfg.angular_gain])
+    target_px = np.asarray(pixels(target, cfg.bounds), dtype=float)
+    jitter = np.random.default_rng([cfg.seed, 104729])
     applied = np.zeros(2)
     records: list[StepRecord] = []
     n_steps = int(round(cfg.time_limit_s / cfg.T))
@@ -226,13 +286,17 @@ def run(
     diverged = False
     start_depth = cfg.h / state[1]
     max_depth = start_depth
+    drops = frame_drops(cfg, n_steps)
     t0 = time.perf_counter()
+    stamp = 0.0
     for k in range(n_steps):
-        stamp = k * cfg.T
         z = measure(state, cfg, rng, ctrl_K)
-        out = policy.step(z, stamp, stamp + cfg.latency_s)
-        plant.send(stamp + cfg.latency_s, out.u)
-        epx, edeg = pixel_distance(state, target, cfg.bounds), heading_error_deg(state, target)
+        if drops[k]:  # no image this period: the policy steps on its estimate
+            out = policy.step(None, stamp, stamp + cfg.latency_s)
+        else:
+            out = policy.step(z, stamp, stamp + cfg.latency_s)
+        plant.send(stamp + cfg.latency_s, gains * out.u)  # the base executes gain x command
+        epx, edeg = image_error_px(state, target_px, cfg), heading_error_deg(state, target)
         res = out.result
         solved = out.solved
         failed += out.status in (FALLBACK_PLAN, FALLBACK_ZERO)
@@ -242,7 +306,7 @@ def run(
             z,
             out.estimate if out.estimate is not None else z,
             out.u.copy(),
-            in_view(state, cfg.bounds),
+            camera_sees(state, cfg),
             epx,
             edeg,
             out.status == AT_GOAL,
@@ -267,8 +331,12 @@ def run(
             settled = None
         if settled is not None and k - settled + 1 >= cfg.settle_steps + cfg.extra_steps:
             break
-        pose, applied = plant.move(pose, applied, stamp, stamp + cfg.T, cfg.T)
-        plant.prune(stamp + cfg.T)
+        period = cfg.T
+        if cfg.period_jitter_s > 0.0:
+            period += float(jitter.uniform(-cfg.period_jitter_s, cfg.period_jitter_s))
+        pose, applied = plant.move(pose, applied, stamp, stamp + period, cfg.T)
+        stamp += period
+        plant.prune(stamp)
         nxt = paper_state(pose, FEATURE, cfg.h)
         if nxt is None or not nxt[1] > 0.0:
             lost = True
@@ -277,7 +345,7 @@ def run(
         max_depth = max(max_depth, cfg.h / state[1])
     views = [r.in_view for r in records]
     in_view_all = all(views) and not lost
-    final_px = pixel_distance(state, target, cfg.bounds)
+    final_px = image_error_px(state, target_px, cfg)
     final_deg = heading_error_deg(state, target)
     return RunResult(
         records=records,
@@ -295,6 +363,15 @@ def run(
         max_depth=float(max_depth if not lost else math.inf),
         diverged=diverged,
     )
+
+
+def image_error_px(state: np.ndarray, target_px: np.ndarray, cfg: LoopConfig) -> float:
+    """Pixel distance of the feature in the true camera's image from the target pixel (the
+    level camera's error with neither pitch nor principal point offset)."""
+    if cfg.camera_pitch_deg == 0.0 and cfg.principal_offset_px == (0.0, 0.0):
+        return pixel_distance(state, np.asarray(cfg.target, dtype=float), cfg.bounds)
+    p = camera_pixels(state, cfg)
+    return math.inf if p is None else float(np.hypot(p[0] - target_px[0], p[1] - target_px[1]))
 
 
 def pixel_jitter(result: RunResult, bounds: ImageBounds, last: int) -> tuple[float, float]:

@@ -40,6 +40,7 @@ import numpy as np
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
+from ibvs_ilqg_ros.core.base_estimate import BaseEstimate, BaseEstimateSettings, BaseEstimator
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
@@ -60,6 +61,8 @@ class StepStatus(StrEnum):
     FALLBACK_ZERO = 'fallback: zero'  # solve failed and no valid plan: zero sent
     BAD_MEASUREMENT = 'bad measurement'  # not finite or above the horizon: zero sent
     DIVERGED = 'diverged'  # the depth passed the divergence bound: stopped until reset
+    DEAD_RECKONING = 'dead reckoning'  # no new measurement: planned from the estimate moved on
+    NO_MEASUREMENT = 'no measurement: zero'  # none for longer than dead_reckoning_time: zero
 
 
 CONTROL = StepStatus.CONTROL
@@ -68,6 +71,8 @@ FALLBACK_PLAN = StepStatus.FALLBACK_PLAN
 FALLBACK_ZERO = StepStatus.FALLBACK_ZERO
 BAD_MEASUREMENT = StepStatus.BAD_MEASUREMENT
 DIVERGED = StepStatus.DIVERGED
+DEAD_RECKONING = StepStatus.DEAD_RECKONING
+NO_MEASUREMENT = StepStatus.NO_MEASUREMENT
 
 
 def plans_rates(config: ControllerConfig) -> bool:
@@ -101,6 +106,18 @@ class PolicySettings:
     # the estimate stays within this of the measurement (px in the image, deg; 0: no bound)
     filter_track_px: float = 0.0
     filter_track_deg: float = 0.0
+    # s: without a new measurement the policy plans from its estimate moved by the commands
+    # sent for at most this long after the last measurement, then sends zero
+    dead_reckoning_time: float = 1.0
+    # identify the base's gains and delay online (base_estimate.py) and use them once confident
+    identify_base: bool = True
+    base: BaseEstimateSettings = BaseEstimateSettings()
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dead_reckoning_time) and self.dead_reckoning_time >= 0.0):
+            raise ValueError(
+                f'dead_reckoning_time = {self.dead_reckoning_time!r}: must be finite and >= 0 s'
+            )
 
 
 @dataclass
@@ -123,6 +140,7 @@ class PolicyStep:
     repeated: bool = False  # the same measurement again: nothing solved, same command
     depth: float = math.nan  # estimated feature depth h / y (m)
     depth_bound: float = math.nan  # the plan's depth bound (m)
+    base: BaseEstimate | None = None  # the base as identified (gains, delay, uncertainty)
 
     @property
     def solved(self) -> bool:
@@ -155,6 +173,12 @@ class ControlPolicy:
         )
         self.goal = GoalLatch(settings.goal) if settings.goal is not None else None
         self.actuation = Actuation(config.actuation_delay, config.a_max, config.alpha_max)
+        self.base = None
+        if settings.identify_base:
+            self.base = BaseEstimator(
+                settings.base, config.actuation_delay, config.T, config.h, config.fy,
+                config.a_max, config.alpha_max,
+            )  # fmt: skip
         self._target = np.asarray(config.target, dtype=float)
         self._u_min, self._u_max = np.array(config.u_min), np.array(config.u_max)
 
@@ -177,6 +201,8 @@ class ControlPolicy:
         be at rest), the goal latch and, unless ``keep_divergence``, a divergence stop."""
         self.controller.reset()
         self.actuation.reset()
+        if self.base is not None:
+            self.base.reset()
         if self.goal is not None:  # else the last approach's goal would hold the next one
             self.goal.reset()
         self.fallback = PlanFallback()
@@ -191,6 +217,7 @@ class ControlPolicy:
         self.filter.reset()
         self._last: PolicyStep | None = None
         self._est_stamp: float | None = None
+        self._measured_stamp: float | None = None  # stamp of the last measurement fused
 
     # --- geometry helpers ---
     def _move(self, state: np.ndarray, applied: np.ndarray, t0: float, t1: float):
@@ -235,11 +262,33 @@ class ControlPolicy:
         return e, e_px, math.degrees(abs(e[2]))
 
     # --- the step ---
-    def step(self, z: np.ndarray, stamp: float, now: float | None = None) -> PolicyStep:
+    def base_estimate(self) -> BaseEstimate | None:
+        """The base as identified so far (None: identification off)."""
+        return None if self.base is None else self.base.estimate()
+
+    def diagnostics(self) -> dict[str, str]:
+        """Key-value pairs of the identified base for a diagnostic status."""
+        est = self.base_estimate()
+        return {} if est is None else est.diagnostics()
+
+    def _identify(self, z: np.ndarray, stamp: float) -> BaseEstimate | None:
+        """Feed the estimator the measurement; the prediction takes what it is confident of."""
+        if self.base is None:
+            return None
+        self.base.update(stamp, z)
+        est = self.base.estimate()
+        self.actuation.gains = np.array([est.linear_used, est.angular_used])
+        if abs(est.delay_used - self.actuation.delay) > 1e-12:
+            self.actuation.set_delay(est.delay_used)
+        return est
+
+    def step(self, z: np.ndarray | None, stamp: float, now: float | None = None) -> PolicyStep:
         """The command for measurement ``z = (x, y, theta)`` of the image taken at ``stamp``.
 
         ``now`` (s, same clock) is when the command is sent; the image's age ``now - stamp``
-        and ``actuation_delay`` are predicted over. Default: ``now = stamp``.
+        and ``actuation_delay`` are predicted over. Default: ``now = stamp``. ``z = None``: no
+        new measurement (a missing frame): the plan from the estimate moved to ``stamp`` by
+        the commands sent, for ``dead_reckoning_time`` after the last measurement, then zero.
         """
         stamp = float(stamp)
         now = stamp if now is None else max(float(now), stamp)
@@ -247,6 +296,8 @@ class ControlPolicy:
         if last is not None and stamp == last.stamp:
             out = PolicyStep(**{**last.__dict__, 'repeated': True, 'solve_ms': 0.0})
             return out
+        if z is None:
+            return self._dead_reckon(stamp, now)
         z = np.array(z, dtype=float)
         if z.shape != (3,) or not (np.all(np.isfinite(z)) and z[1] > 0.0):
             self.forget_estimate()
@@ -259,20 +310,67 @@ class ControlPolicy:
                 now,
             )  # fmt: skip
         z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
+        base = self._identify(z, stamp)
         est = self._estimate(z, stamp)
+        self._measured_stamp = stamp
+        return self._control(est, stamp, now, z, base, measured=True)
+
+    def _dead_reckon(self, stamp: float, now: float) -> PolicyStep:
+        """A step without a measurement: the estimate moved by the commands sent, planned
+        from as from a measurement, while the last measurement is recent enough."""
+        prior, last = self.filter.estimate, self._est_stamp
+        measured = self._measured_stamp
+        base = self.base_estimate()
+        age = math.inf if measured is None else stamp - measured
+        if prior is None or last is None or not age <= self.settings.dead_reckoning_time:
+            fail = 'no measurement' + (f' for {age:.2f} s' if math.isfinite(age) else '')
+            step = PolicyStep(np.zeros(2), NO_MEASUREMENT, stamp, None, None, None, None,
+                              math.nan, math.nan, False, failure=fail, base=base)  # fmt: skip
+            return self._finish(step, now)
+        est = prior.copy()
+        if stamp > last:
+            moved, self._applied = self._move(prior, self._applied, last, stamp)
+            if moved is None:
+                self.forget_estimate()
+                fail = 'no measurement and the feature predicted lost'
+                step = PolicyStep(np.zeros(2), NO_MEASUREMENT, stamp, None, None, None, None,
+                                  math.nan, math.nan, False, failure=fail, base=base)  # fmt: skip
+                return self._finish(step, now)
+            est = moved
+            est[2] = prior[2] + wrap_angle(float(moved[2]) - float(prior[2]))
+            self.filter.estimate = est.copy()
+            self._est_stamp = stamp
+            self.actuation.prune(stamp)
+        return self._control(est, stamp, now, None, base, measured=False)
+
+    def _control(
+        self,
+        est: np.ndarray,
+        stamp: float,
+        now: float,
+        z: np.ndarray | None,
+        base: BaseEstimate | None,
+        measured: bool,
+    ) -> PolicyStep:
+        """Divergence guard, goal latch, prediction, MPC and fallback from the estimate."""
         e, e_px, e_deg = self._errors(est)
         depth = self.config.h / est[1]
         if self._depth0 is None:
             self._depth0 = depth
         report = dict(measured=z, estimate=est, error=e, error_px=e_px, error_deg=e_deg)
-        report.update(depth=depth, depth_bound=self.depth_bound())
+        report.update(depth=depth, depth_bound=self.depth_bound(), base=base)
         if self.diverged or depth > self.divergence_depth():
             self.diverged = True
             fail = f'feature depth {depth:.1f} m beyond {self.divergence_depth():.1f} m: stopped'
             step = PolicyStep(np.zeros(2), DIVERGED, stamp, plan_start=None, at_goal=False,
                               failure=fail, **report)  # fmt: skip
             return self._finish(step, now)
-        at_goal = self.goal.update(e_px, e_deg) if self.goal is not None else False
+        if self.goal is None:
+            at_goal = False
+        elif measured:
+            at_goal = self.goal.update(e_px, e_deg)
+        else:  # no new evidence: the latch keeps its state
+            at_goal = self.goal.at_goal
         if at_goal and self.settings.stop_at_goal:
             step = PolicyStep(np.zeros(2), AT_GOAL, stamp, plan_start=None, at_goal=True, **report)
             return self._finish(step, now)
@@ -305,7 +403,9 @@ class ControlPolicy:
                     failure = f'plan leaves the image by {excess - self.config.margin:.1f} px'
             elif inputs is not None:
                 self.fallback.store(inputs, stamp, self.config.T)
-        u = self._reachable(u, applied)
+        u = self._command(self._reachable(u, applied))
+        if not measured and status == CONTROL:
+            status = DEAD_RECKONING
         step = PolicyStep(u, status, stamp, plan_start=start, at_goal=at_goal, result=result,
                           solve_ms=solve_ms, failure=failure, **report)  # fmt: skip
         return self._finish(step, now)
@@ -330,7 +430,7 @@ class ControlPolicy:
 
     def _plan_start(self, est: np.ndarray, stamp: float, now: float):
         """The estimate moved to when the new command acts (``now + actuation_delay``)."""
-        t_act = now + self.config.actuation_delay
+        t_act = now + self.actuation.delay  # the identified delay once confident
         if t_act <= stamp:
             return est, self._applied
         moved, applied = self._move(est, self._applied, stamp, t_act)
@@ -371,7 +471,17 @@ class ControlPolicy:
                 out[i] = min(max(out[i], applied[i] - lim * c.T), applied[i] + lim * c.T)
         return np.clip(out, self._u_min, self._u_max)
 
+    def _command(self, u: np.ndarray) -> np.ndarray:
+        """The command that makes the base execute the planned velocity ``u``: divided by the
+        identified gains, within the bounds."""
+        g = self.actuation.gains
+        if np.all(g == 1.0):
+            return u
+        return np.clip(np.asarray(u, dtype=float) / g, self._u_min, self._u_max)
+
     def _finish(self, step: PolicyStep, now: float) -> PolicyStep:
         self.actuation.send(now, step.u)
+        if self.base is not None:
+            self.base.record(now, step.u)
         self._last = step
         return step

@@ -1,0 +1,244 @@
+"""The base identified online: the gains it executes the commands with and its delay.
+
+A real base turns at a rate its wheel-base calibration gets wrong, drives at a speed its wheel
+radius gets wrong, and acts on a command after a delay that is only guessed. Between two
+measurements (stamps ``t0 < t1``) the heading changes by ``angular_gain`` times the integral of
+the commanded ``w`` as the base executed it (each command acting ``delay`` after it was sent,
+under the acceleration limits), and the robot advances by ``linear_gain`` times the integral of
+``v``. The heading is odometry's; the advance is the change of the robot's position relative to
+the feature, reconstructed from the measured feature and heading (``geometry.
+pose_from_paper_state``), so the linear gain is in the controller's own units: a camera height
+told 10 % high reads as a base 10 % fast, which is what the image prediction needs.
+
+For every delay of a grid the two integrals are least-squares regressors of the measured
+changes (exponential forgetting): the gains are the slopes, the delay the grid point of least
+residual (its spread: a likelihood weighting of the grid by the residuals), the uncertainties
+the slopes' standard errors. No rclpy import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ibvs_ilqg_ros.common.conventions import wrap_angle
+from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
+
+_EPS = 1e-9
+FEATURE = np.zeros(2)
+
+
+@dataclass(frozen=True)
+class BaseEstimateSettings:
+    """How the base is identified (``PolicySettings`` carries them)."""
+
+    delay_max: float = 0.5  # s: the largest delay considered
+    delay_step: float = 0.01  # s: the grid of delays
+    gain_min: float = 0.5  # the identified gains are kept within [gain_min, gain_max]
+    gain_max: float = 1.5
+    forgetting: float = 0.995  # per measurement (0.995: about 200 measurements remembered)
+    min_samples: int = 3  # measurements with motion before an estimate is used
+    gain_std_max: float = 0.03  # an identified gain is used below this standard error
+    delay_std_max: float = 0.03  # s: the identified delay is used below this spread
+    heading_sigma: float = 1e-3  # rad: noise of a measured heading change (odometry)
+    pixel_sigma: float = 1.0  # px: noise of a measured pixel, for the advance's weight
+
+    def __post_init__(self) -> None:
+        checks = (
+            ('delay_max', 0.0 <= self.delay_max <= 2.0),
+            ('delay_step', 0.0 < self.delay_step <= max(self.delay_max, 1e-3)),
+            ('gain_min', 0.0 < self.gain_min <= 1.0),
+            ('gain_max', 1.0 <= self.gain_max <= 5.0),
+            ('forgetting', 0.5 <= self.forgetting <= 1.0),
+            ('min_samples', self.min_samples >= 2),
+            ('gain_std_max', self.gain_std_max > 0.0),
+            ('delay_std_max', self.delay_std_max > 0.0),
+            ('heading_sigma', self.heading_sigma > 0.0),
+            ('pixel_sigma', self.pixel_sigma > 0.0),
+        )
+        for name, ok in checks:
+            if not ok:
+                raise ValueError(f'BaseEstimateSettings.{name} = {getattr(self, name)!r}')
+
+
+@dataclass(frozen=True)
+class BaseEstimate:
+    """What the base is believed to do; ``*_used``: what the prediction and the plan take."""
+
+    linear_gain: float
+    linear_gain_std: float
+    angular_gain: float
+    angular_gain_std: float
+    delay: float  # s
+    delay_std: float  # s
+    samples: int
+    linear_used: float
+    angular_used: float
+    delay_used: float
+
+    def diagnostics(self) -> dict[str, str]:
+        """Key-value pairs for a diagnostic status."""
+        return {
+            'base linear_gain': f'{self.linear_gain:.3f} +- {self.linear_gain_std:.3f}',
+            'base angular_gain': f'{self.angular_gain:.3f} +- {self.angular_gain_std:.3f}',
+            'base delay (s)': f'{self.delay:.3f} +- {self.delay_std:.3f}',
+            'base samples': str(self.samples),
+            'base used (linear, angular, delay)': (
+                f'{self.linear_used:.3f}, {self.angular_used:.3f}, {self.delay_used:.3f}'
+            ),
+        }
+
+
+class BaseEstimator:
+    """Least squares of the measured motion on the commands, over a grid of delays."""
+
+    def __init__(
+        self,
+        settings: BaseEstimateSettings,
+        prior_delay: float,
+        T: float,
+        h: float,
+        focal: float,
+        a_max: float = 0.0,
+        alpha_max: float = 0.0,
+    ) -> None:
+        self.s = settings
+        n = int(math.floor(settings.delay_max / settings.delay_step + 1e-9)) + 1
+        self.delays = np.arange(n) * settings.delay_step
+        self.prior_delay = float(min(max(prior_delay, 0.0), settings.delay_max))
+        self.T, self.h, self.focal = float(T), float(h), abs(float(focal))
+        self.limits = np.array([a_max, alpha_max], dtype=float)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the commands and the sums (a new approach; the gains are kept by the caller
+        through a new estimator only when the parameters change)."""
+        m = len(self.delays)
+        self._cmds: list[tuple[float, np.ndarray]] = []  # (send time, command)
+        self._applied = np.zeros((m, 2))  # per delay: the executed command at _last time
+        self._last: tuple[float, float, np.ndarray, float] | None = None  # t, theta, pos, var
+        self._sxx = np.zeros((m, 2))  # sum of regressor^2 per delay, (v, w)
+        self._sxy = np.zeros((m, 2))
+        self._syy = np.zeros(2)
+        self._n = 0.0
+        self.samples = 0
+
+    def record(self, t: float, u: np.ndarray) -> None:
+        """A command sent at ``t`` (what the base was told, before its gains)."""
+        while self._cmds and self._cmds[-1][0] >= t - _EPS:
+            self._cmds.pop()
+        self._cmds.append((float(t), np.array(u, dtype=float)))
+
+    def _integrals(self, t0: float, t1: float) -> np.ndarray:
+        """Per delay, the integral over [t0, t1] of the executed (v, w) (before the gains)."""
+        out = np.zeros((len(self.delays), 2))
+        sends = np.array([c[0] for c in self._cmds]) if self._cmds else np.zeros(0)
+        cmds = np.array([c[1] for c in self._cmds]) if self._cmds else np.zeros((0, 2))
+        limited = bool(np.any(self.limits > 0.0))
+        for j, d in enumerate(self.delays):
+            acts = sends + d
+            cuts = sorted({t1, *(a for a in acts if t0 + _EPS < a < t1 - _EPS)})
+            if limited:
+                k = 1
+                while t0 + k * self.T < t1 - _EPS:
+                    cuts.append(t0 + k * self.T)
+                    k += 1
+                cuts = sorted(set(cuts))
+            t, a = t0, self._applied[j]
+            for c in cuts:
+                dt = c - t
+                if dt <= _EPS:
+                    continue
+                i = int(np.searchsorted(acts, t + _EPS, side='right')) - 1
+                u = cmds[i] if i >= 0 else np.zeros(2)
+                if limited:
+                    step = np.where(self.limits > 0.0, self.limits * dt, np.inf)
+                    u = np.clip(u, a - step, a + step)
+                a = u
+                out[j] += a * dt
+                t = c
+            self._applied[j] = a
+        return out
+
+    def update(self, t: float, state: np.ndarray) -> None:
+        """A measurement at ``t``: paper state (x, y, theta), the heading from odometry."""
+        x, y, theta = (float(v) for v in state)
+        if not (y > 0.0 and math.isfinite(x) and math.isfinite(theta)):
+            return
+        pose = pose_from_paper_state(state, FEATURE, self.h)
+        pos = np.array([pose.X, pose.Z])
+        # variance of the position from a pixel's noise: depth h / y, dZ = Z^2 / h dy
+        depth = self.h / y
+        sy = self.s.pixel_sigma / self.focal
+        var = (depth * depth / self.h * sy) ** 2 * (1.0 + x * x) + (depth * sy) ** 2
+        last = self._last
+        self._last = (float(t), theta, pos, var)
+        if last is None or not t > last[0] + _EPS:
+            if last is None:
+                self._applied[:] = 0.0
+            return
+        t0, th0, p0, var0 = last
+        reg = self._integrals(t0, float(t))  # (m, 2)
+        dth = wrap_angle(theta - th0)
+        mid = th0 + 0.5 * dth
+        adv = float((pos - p0) @ np.array([math.sin(mid), math.cos(mid)]))
+        lam = self.s.forgetting
+        wv = 1.0 / (var + var0 + 1e-12)
+        ww = 1.0 / self.s.heading_sigma**2
+        self._sxx *= lam
+        self._sxy *= lam
+        self._syy *= lam
+        self._n = lam * self._n + 1.0
+        self._sxx += reg * reg * np.array([wv, ww])
+        self._sxy += reg * np.array([adv * wv, dth * ww])
+        self._syy += np.array([adv * adv * wv, dth * dth * ww])
+        # drop what has acted for good: keep the commands acting after t - delay_max
+        keep = float(t) - self.s.delay_max - self.T
+        while len(self._cmds) > 1 and self._cmds[1][0] <= keep:
+            self._cmds.pop(0)
+        if abs(reg).max() > 1e-6:
+            self.samples += 1
+
+    def estimate(self) -> BaseEstimate:
+        """The current estimate; the prior (gains 1, the configured delay) until confident."""
+        s = self.s
+        sxx = np.maximum(self._sxx, 1e-12)
+        slope = self._sxy / sxx  # (m, 2)
+        sse = np.maximum(self._syy - self._sxy * slope, 0.0)  # (m, 2)
+        excited = self._sxx.max(axis=0) > 1e-9
+        cost = np.where(excited, sse, 0.0).sum(axis=1)
+        j = int(np.argmin(cost))
+        dof = max(self._n - 1.0, 1.0)
+        # residual variance per unit weight (1 = the assumed noise); never below the assumed
+        scale = max(float(cost[j]) / max(dof * max(int(excited.sum()), 1), 1.0), 1e-2)
+        like = np.exp(-(cost - cost[j]) / (2.0 * scale))
+        like /= like.sum()
+        delay = float(self.delays[j])
+        delay_std = float(math.sqrt(max(float(like @ (self.delays - delay) ** 2), 0.0)))
+        var_w = max(float(sse[j, 0]) / dof, 1e-2)
+        var_a = max(float(sse[j, 1]) / dof, 1e-2)
+        g = slope[j]
+        std = np.array([math.sqrt(var_w / sxx[j, 0]), math.sqrt(var_a / sxx[j, 1])])
+        std = np.where(excited, std, math.inf)
+        enough = self.samples >= s.min_samples
+
+        def used(k: int) -> float:
+            if enough and std[k] < s.gain_std_max and math.isfinite(g[k]):
+                return float(min(max(g[k], s.gain_min), s.gain_max))
+            return 1.0
+
+        delay_ok = enough and delay_std < s.delay_std_max and bool(excited.any())
+        return BaseEstimate(
+            linear_gain=float(g[0]) if excited[0] else 1.0,
+            linear_gain_std=float(std[0]),
+            angular_gain=float(g[1]) if excited[1] else 1.0,
+            angular_gain_std=float(std[1]),
+            delay=delay,
+            delay_std=delay_std,
+            samples=self.samples,
+            linear_used=used(0),
+            angular_used=used(1),
+            delay_used=delay if delay_ok else self.prior_delay,
+        )
