@@ -9,8 +9,8 @@ import pytest
 
 from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
 from ibvs_ilqg_ros.core import closed_loop as cl
-from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.config import ControllerConfig
+from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.policy import DEAD_RECKONING, ControlPolicy, PolicySettings
 from ibvs_ilqg_ros.core.visibility import pixels
 
@@ -71,9 +71,11 @@ def test_a_pitched_camera_and_an_offset_principal_point_move_the_pixel():
     px, py = cl.camera_pixels(s, cl.LoopConfig(camera_pitch_deg=phi))
     b = level.bounds
     yn = (py - b.cy) / b.fy
-    assert math.degrees(math.atan(yn)) == pytest.approx(
-        math.degrees(math.atan(0.3)) - phi, abs=0.05 * abs(s[0]) + 1e-6
-    ) or abs(yn - math.tan(math.atan(0.3) - math.radians(phi))) < 0.02
+    assert (
+        math.degrees(math.atan(yn))
+        == pytest.approx(math.degrees(math.atan(0.3)) - phi, abs=0.05 * abs(s[0]) + 1e-6)
+        or abs(yn - math.tan(math.atan(0.3) - math.radians(phi))) < 0.02
+    )
 
 
 def test_period_jitter_moves_the_stamps_within_its_bound():
