@@ -37,6 +37,24 @@ ROWS = [
         '--pixel-noise 1.0 --delay-steps 1 --height-scale 1.1 --focal-scale 0.95 '
         '--accel-limits 0.5 1.0'.split(),
     ),
+    # a base and a camera that are not what the controller is told (it identifies the base)
+    ('turn 0.85', ['--speed-scale', '1.0', '0.85']),
+    ('turn 1.15', ['--speed-scale', '1.0', '1.15']),
+    ('drive 0.85', ['--speed-scale', '0.85', '1.0']),
+    ('delay told 0.5 x', ['--delay-steps', '1', '--delay-error', '0.5']),
+    ('delay told 0.8 x', ['--delay-steps', '1', '--delay-error', '0.8']),
+    ('delay told 1.2 x', ['--delay-steps', '1', '--delay-error', '1.2']),
+    ('delay told 2 x', ['--delay-steps', '1', '--delay-error', '2.0']),
+    ('frames missing 20 %', ['--drop-rate', '0.2']),
+    ('5 frames missing', ['--drop-burst', '5']),
+    ('period jitter 30 ms', ['--period-jitter', '0.03']),
+    ('camera pitch 5 deg', ['--camera-pitch', '5']),
+    ('principal point off', ['--principal-offset', '10', '-8']),
+    (
+        'uncalibrated combination',
+        '--speed-scale 0.9 0.9 --camera-pitch 2 --delay-steps 1 --delay-error 0.8 '
+        '--drop-rate 0.1 --pixel-noise 0.5'.split(),
+    ),
 ]
 
 

@@ -110,3 +110,13 @@ controller_node:
     filter_track_px: 5.0       # the estimate stays within 5 px of the measured feature: noise
                                # is averaged, a prediction's bias (calibration) is not kept
     filter_track_deg: 2.0      # and within 2 deg of the measured heading
+    # --- a base that is not what it is told (core/base_estimate.py; docs/robust_mode.md) ---
+    dead_reckoning_time: 1.0   # s: a missing frame is planned from the estimate moved by the
+                               # commands sent, this long after the last feature; then zero
+    identify_base: true        # identify the base's gains and delay online (actuation_delay is
+                               # the starting guess), used once confident
+    base_gain_min: 0.5         # identified gains are used within [base_gain_min, base_gain_max]
+    base_gain_max: 1.5
+    base_delay_max: 0.5        # s: largest delay considered
+    base_gain_std_max: 0.03    # a gain is used below this standard error
+    base_delay_std_max: 0.03   # s: the delay is used below this spread

@@ -32,6 +32,7 @@ from ibvs_ilqg_ros.core.config import (
     NODE_FIELDS,
     ControllerConfig,
 )
+from ibvs_ilqg_ros.core.base_estimate import BaseEstimateSettings
 from ibvs_ilqg_ros.core.input_checks import input_bounds_problem
 from ibvs_ilqg_ros.core.policy import ControlPolicy, PolicySettings
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
@@ -107,6 +108,20 @@ OWN_PARAMS = [
           'feature (0: no bound)', 0.0, 1e4, default=5.0, unit='px'),
     Param('filter_track_deg', 'feature filter: the estimate stays within this of the measured '
           'heading (0: no bound)', 0.0, 360.0, default=2.0, unit='deg'),
+    Param('dead_reckoning_time', 'a step without a new feature (a missing frame) plans from the '
+          'estimate moved by the commands sent for this long after the last feature, then '
+          'sends zero', 0.0, 10.0, default=1.0, unit='s'),
+    Param('identify_base', "identify the base's linear and angular gains and its delay online "
+          '(actuation_delay: the starting guess) and use them once confident', default=True),
+    Param('base_gain_min', 'identified gains are used within [base_gain_min, base_gain_max]',
+          0.1, 1.0, default=0.5),
+    Param('base_gain_max', '... (a gain: executed / commanded speed)', 1.0, 5.0, default=1.5),
+    Param('base_delay_max', 'largest delay the identification considers', 0.0, 2.0,
+          default=0.5, unit='s'),
+    Param('base_gain_std_max', 'an identified gain is used once its standard error is below '
+          'this', 1e-4, 1.0, default=0.03),
+    Param('base_delay_std_max', 'the identified delay is used once its spread is below this',
+          1e-4, 1.0, default=0.03, unit='s'),
     Param('v_limit', "the base's hardware limit |v|: u_min and u_max stay within it", 1e-6,
           100.0, read_only=True, default=1.0, unit='m/s'),
     Param('w_limit', "the base's hardware limit |w|: u_min and u_max stay within it", 1e-6,
@@ -210,6 +225,15 @@ def policy_settings(values: Mapping[str, Any]) -> PolicySettings:
         filter_track_deg=float(values['filter_track_deg']),
         goal=goal_tolerance(values),
         stop_at_goal=bool(values['stop_at_goal']),
+        dead_reckoning_time=float(values['dead_reckoning_time']),
+        identify_base=bool(values['identify_base']),
+        base=BaseEstimateSettings(
+            delay_max=float(values['base_delay_max']),
+            gain_min=float(values['base_gain_min']),
+            gain_max=float(values['base_gain_max']),
+            gain_std_max=float(values['base_gain_std_max']),
+            delay_std_max=float(values['base_delay_std_max']),
+        ),
     )
 
 
