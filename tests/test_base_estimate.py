@@ -63,10 +63,17 @@ def test_the_gains_and_the_delay_of_a_synthetic_base_are_found(gv, gw, delay):
     assert e.angular_gain_std < 0.01 and e.delay_std < 0.011
 
 
-def test_until_confident_the_prior_is_used():
-    e = drive(1.0, 0.8, 0.2, steps=2, prior_delay=0.1).estimate()
-    assert e.samples < BaseEstimateSettings().min_samples
+def test_before_any_motion_the_prior_is_used():
+    e = BaseEstimator(BaseEstimateSettings(), 0.1, T, H, F).estimate()
     assert (e.linear_used, e.angular_used, e.delay_used) == (1.0, 1.0, 0.1)
+    assert e.delay_std > 0.03  # the prior's spread, not a measured one
+
+
+def test_the_first_measurement_that_contradicts_the_prior_delay_moves_it():
+    """Told 0.075 s, the base acts after 0.15 s: the first period without motion rules out
+    every delay below 0.15 s, and the closest to the prior that remains is taken."""
+    e = drive(1.0, 1.0, 0.15, steps=2, prior_delay=0.075).estimate()
+    assert e.delay_used == pytest.approx(0.15, abs=1e-9)
 
 
 def test_the_used_gains_stay_within_their_plausible_range():

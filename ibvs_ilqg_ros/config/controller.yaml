@@ -114,9 +114,9 @@ controller_node:
     dead_reckoning_time: 1.0   # s: a missing frame is planned from the estimate moved by the
                                # commands sent, this long after the last feature; then zero
     identify_base: true        # identify the base's gains and delay online (actuation_delay is
-                               # the starting guess), used once confident
+                               # the prior), used as identified
     base_gain_min: 0.5         # identified gains are used within [base_gain_min, base_gain_max]
     base_gain_max: 1.5
     base_delay_max: 0.5        # s: largest delay considered
-    base_gain_std_max: 0.03    # a gain is used below this standard error
-    base_delay_std_max: 0.03   # s: the delay is used below this spread
+    base_gain_prior_std: 0.1   # the gains' prior: 1 within this
+    base_delay_prior_std: 0.05 # s: the delay's prior: actuation_delay within this

@@ -10,10 +10,13 @@ the feature, reconstructed from the measured feature and heading (``geometry.
 pose_from_paper_state``), so the linear gain is in the controller's own units: a camera height
 told 10 % high reads as a base 10 % fast, which is what the image prediction needs.
 
-For every delay of a grid the two integrals are least-squares regressors of the measured
-changes (exponential forgetting): the gains are the slopes, the delay the grid point of least
-residual (its spread: a likelihood weighting of the grid by the residuals), the uncertainties
-the slopes' standard errors. No rclpy import.
+For every delay of a grid the two integrals are regressors of the measured changes, weighted by
+their noise (odometry's heading; the feature's pixel noise through the depth), with exponential
+forgetting: the gains are the slopes, regularised towards 1, and the delay the grid point of
+the largest posterior, with the configured ``actuation_delay`` as the prior. So before any
+motion the prior is used, and the first measurement that contradicts it moves the estimate
+(a command that has not acted after 0.15 s rules out every shorter delay at once). The spreads
+are the posterior's. No rclpy import.
 """
 
 from __future__ import annotations
@@ -39,9 +42,8 @@ class BaseEstimateSettings:
     gain_min: float = 0.5  # the identified gains are kept within [gain_min, gain_max]
     gain_max: float = 1.5
     forgetting: float = 0.995  # per measurement (0.995: about 200 measurements remembered)
-    min_samples: int = 3  # measurements with motion before an estimate is used
-    gain_std_max: float = 0.03  # an identified gain is used below this standard error
-    delay_std_max: float = 0.03  # s: the identified delay is used below this spread
+    gain_prior_std: float = 0.1  # the gains' prior: 1 within this (the data soon outweigh it)
+    delay_prior_std: float = 0.05  # s: the delay's prior: actuation_delay within this
     heading_sigma: float = 1e-3  # rad: noise of a measured heading change (odometry)
     pixel_sigma: float = 1.0  # px: noise of a measured pixel, for the advance's weight
 
@@ -52,9 +54,8 @@ class BaseEstimateSettings:
             ('gain_min', 0.0 < self.gain_min <= 1.0),
             ('gain_max', 1.0 <= self.gain_max <= 5.0),
             ('forgetting', 0.5 <= self.forgetting <= 1.0),
-            ('min_samples', self.min_samples >= 2),
-            ('gain_std_max', self.gain_std_max > 0.0),
-            ('delay_std_max', self.delay_std_max > 0.0),
+            ('gain_prior_std', self.gain_prior_std > 0.0),
+            ('delay_prior_std', self.delay_prior_std > 0.0),
             ('heading_sigma', self.heading_sigma > 0.0),
             ('pixel_sigma', self.pixel_sigma > 0.0),
         )
@@ -65,7 +66,8 @@ class BaseEstimateSettings:
 
 @dataclass(frozen=True)
 class BaseEstimate:
-    """What the base is believed to do; ``*_used``: what the prediction and the plan take."""
+    """What the base is believed to do (maximum a posteriori, with standard deviations);
+    ``*_used``: what the prediction and the plan take (the gains within their bounds)."""
 
     linear_gain: float
     linear_gain_std: float
@@ -202,43 +204,37 @@ class BaseEstimator:
             self.samples += 1
 
     def estimate(self) -> BaseEstimate:
-        """The current estimate; the prior (gains 1, the configured delay) until confident."""
+        """The maximum a posteriori gains and delay (priors: gains 1 within ``gain_prior_std``,
+        the configured delay within ``delay_prior_std``), bounded, with their spread."""
         s = self.s
-        sxx = np.maximum(self._sxx, 1e-12)
-        slope = self._sxy / sxx  # (m, 2)
-        sse = np.maximum(self._syy - self._sxy * slope, 0.0)  # (m, 2)
-        excited = self._sxx.max(axis=0) > 1e-9
-        cost = np.where(excited, sse, 0.0).sum(axis=1)
-        j = int(np.argmin(cost))
+        p_g = 1.0 / s.gain_prior_std**2  # prior precision of a gain
+        sxx, sxy, syy = self._sxx, self._sxy, self._syy
         dof = max(self._n - 1.0, 1.0)
-        # residual variance per unit weight (1 = the assumed noise); never below the assumed
-        scale = max(float(cost[j]) / max(dof * max(int(excited.sum()), 1), 1.0), 1e-2)
-        like = np.exp(-(cost - cost[j]) / (2.0 * scale))
-        like /= like.sum()
+        # the noise as the least-squares residuals show it, relative to the assumed (>= 1 %)
+        ls = np.maximum(syy - sxy * sxy / np.maximum(sxx, 1e-12), 0.0).sum(axis=1)
+        scale = max(float(ls.min()) / (2.0 * dof), 1e-2)
+        sxx, sxy, syy = sxx / scale, sxy / scale, syy / scale
+        g = (sxy + p_g) / (sxx + p_g)  # (m, 2): the slopes regularised towards 1
+        data = np.maximum(syy - 2.0 * g * sxy + g * g * sxx, 0.0).sum(axis=1)
+        prior = (p_g * (g - 1.0) ** 2).sum(axis=1)
+        prior += ((self.delays - self.prior_delay) / s.delay_prior_std) ** 2
+        cost = data + prior
+        j = int(np.argmin(cost))
+        post = np.exp(-0.5 * (cost - cost[j]))
+        post /= post.sum()
         delay = float(self.delays[j])
-        delay_std = float(math.sqrt(max(float(like @ (self.delays - delay) ** 2), 0.0)))
-        var_w = max(float(sse[j, 0]) / dof, 1e-2)
-        var_a = max(float(sse[j, 1]) / dof, 1e-2)
-        g = slope[j]
-        std = np.array([math.sqrt(var_w / sxx[j, 0]), math.sqrt(var_a / sxx[j, 1])])
-        std = np.where(excited, std, math.inf)
-        enough = self.samples >= s.min_samples
-
-        def used(k: int) -> float:
-            if enough and std[k] < s.gain_std_max and math.isfinite(g[k]):
-                return float(min(max(g[k], s.gain_min), s.gain_max))
-            return 1.0
-
-        delay_ok = enough and delay_std < s.delay_std_max and bool(excited.any())
+        delay_std = float(math.sqrt(max(float(post @ (self.delays - delay) ** 2), 0.0)))
+        std = np.sqrt(1.0 / (sxx[j] + p_g))
+        gj = np.clip(g[j], s.gain_min, s.gain_max)
         return BaseEstimate(
-            linear_gain=float(g[0]) if excited[0] else 1.0,
+            linear_gain=float(g[j, 0]),
             linear_gain_std=float(std[0]),
-            angular_gain=float(g[1]) if excited[1] else 1.0,
+            angular_gain=float(g[j, 1]),
             angular_gain_std=float(std[1]),
             delay=delay,
             delay_std=delay_std,
             samples=self.samples,
-            linear_used=used(0),
-            angular_used=used(1),
-            delay_used=delay if delay_ok else self.prior_delay,
+            linear_used=float(gj[0]),
+            angular_used=float(gj[1]),
+            delay_used=delay,
         )

@@ -112,16 +112,16 @@ OWN_PARAMS = [
           'estimate moved by the commands sent for this long after the last feature, then '
           'sends zero', 0.0, 10.0, default=1.0, unit='s'),
     Param('identify_base', "identify the base's linear and angular gains and its delay online "
-          '(actuation_delay: the starting guess) and use them once confident', default=True),
+          '(actuation_delay: the prior) and predict and plan with them', default=True),
     Param('base_gain_min', 'identified gains are used within [base_gain_min, base_gain_max]',
           0.1, 1.0, default=0.5),
     Param('base_gain_max', '... (a gain: executed / commanded speed)', 1.0, 5.0, default=1.5),
     Param('base_delay_max', 'largest delay the identification considers', 0.0, 2.0,
           default=0.5, unit='s'),
-    Param('base_gain_std_max', 'an identified gain is used once its standard error is below '
-          'this', 1e-4, 1.0, default=0.03),
-    Param('base_delay_std_max', 'the identified delay is used once its spread is below this',
-          1e-4, 1.0, default=0.03, unit='s'),
+    Param('base_gain_prior_std', "the gains' prior: 1 within this (standard deviation)", 1e-3,
+          10.0, default=0.1),
+    Param('base_delay_prior_std', "the delay's prior: actuation_delay within this (standard "
+          'deviation)', 1e-3, 10.0, default=0.05, unit='s'),
     Param('v_limit', "the base's hardware limit |v|: u_min and u_max stay within it", 1e-6,
           100.0, read_only=True, default=1.0, unit='m/s'),
     Param('w_limit', "the base's hardware limit |w|: u_min and u_max stay within it", 1e-6,
@@ -231,8 +231,8 @@ def policy_settings(values: Mapping[str, Any]) -> PolicySettings:
             delay_max=float(values['base_delay_max']),
             gain_min=float(values['base_gain_min']),
             gain_max=float(values['base_gain_max']),
-            gain_std_max=float(values['base_gain_std_max']),
-            delay_std_max=float(values['base_delay_std_max']),
+            gain_prior_std=float(values['base_gain_prior_std']),
+            delay_prior_std=float(values['base_delay_prior_std']),
         ),
     )
 
