@@ -26,13 +26,13 @@ from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.parameters import Param, Switch
 from ibvs_ilqg_ros.common.text import plain
+from ibvs_ilqg_ros.core.base_estimate import BaseEstimateSettings
 from ibvs_ilqg_ros.core.config import (
     CONFIG_PARAMS,
     MODE_PRESETS,
     NODE_FIELDS,
     ControllerConfig,
 )
-from ibvs_ilqg_ros.core.base_estimate import BaseEstimateSettings
 from ibvs_ilqg_ros.core.input_checks import input_bounds_problem
 from ibvs_ilqg_ros.core.policy import ControlPolicy, PolicySettings
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
