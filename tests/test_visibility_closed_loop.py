@@ -108,7 +108,8 @@ def test_failed_solves_without_a_plan_apply_zero():
     res = cl.run(ctl, cl.PAPER_START, cl.LoopConfig(time_limit_s=1.5))
     assert res.failed_solves == 5 and ctl.calls == 10
     assert all(not np.any(r.u) for r in res.records if not r.solved)
-    assert all(r.u[0] == 0.5 for r in res.records if r.solved)
+    # the command is the planned velocity over the identified linear gain (1 within 1 % here)
+    assert all(abs(r.u[0] - 0.5) < 5e-3 for r in res.records if r.solved)
 
 
 def test_goal_hysteresis_holds_still_and_noise_is_seeded():
