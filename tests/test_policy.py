@@ -276,3 +276,17 @@ def test_identified_gains_divide_the_command_and_scale_the_prediction():
     np.testing.assert_allclose(out.u[1], planned[1] / out.base.angular_used, atol=1e-12)
     gain = float(pol.diagnostics()['base angular_gain'].split()[0])
     assert gain == pytest.approx(0.8, abs=2e-3)
+
+
+def test_a_feature_at_or_above_the_horizon_is_taken_at_the_farthest_depth():
+    """A camera pitched down sees a far feature above its principal row (y <= 0 for the level
+    model): within horizon_band it is taken at y_min and planned towards; beyond, refused."""
+    ctl = Scripted()
+    pol = ControlPolicy(ROBUST, PolicySettings(horizon_band=0.1), ctl)
+    out = pol.step(np.array([0.05, -0.05, 0.0]), stamp=0.0)
+    assert out.status == CONTROL and out.measured[1] == ROBUST.y_min
+    assert ctl.states[0][1] == pytest.approx(ROBUST.y_min)
+    bad = pol.step(np.array([0.05, -0.2, 0.0]), stamp=0.15)
+    assert bad.status == 'bad measurement' and not np.any(bad.u)
+    off = ControlPolicy(ROBUST, PolicySettings(horizon_band=0.0), Scripted())
+    assert off.step(np.array([0.05, -0.05, 0.0]), stamp=0.0).status == 'bad measurement'

@@ -127,6 +127,13 @@ class BaseEstimator:
         self._n = 0.0
         self.samples = 0
 
+    def break_interval(self, t: float) -> None:
+        """A measurement at ``t`` whose position is unknown: the next one starts a new
+        interval (the executed commands are followed through the gap)."""
+        if self._last is not None and t > self._last[0] + _EPS:
+            self._integrals(self._last[0], float(t))
+        self._last = None
+
     def record(self, t: float, u: np.ndarray) -> None:
         """A command sent at ``t`` (what the base was told, before its gains)."""
         while self._cmds and self._cmds[-1][0] >= t - _EPS:
@@ -178,8 +185,6 @@ class BaseEstimator:
         last = self._last
         self._last = (float(t), theta, pos, var)
         if last is None or not t > last[0] + _EPS:
-            if last is None:
-                self._applied[:] = 0.0
             return
         t0, th0, p0, var0 = last
         reg = self._integrals(t0, float(t))  # (m, 2)

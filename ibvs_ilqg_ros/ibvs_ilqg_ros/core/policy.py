@@ -112,8 +112,15 @@ class PolicySettings:
     # identify the base's gains and delay online (base_estimate.py) and use them once confident
     identify_base: bool = True
     base: BaseEstimateSettings = BaseEstimateSettings()
+    # a feature measured up to this far (normalised y) above y_min, the horizon included, is
+    # taken at y_min, the plan's farthest depth: a camera pitched down sees a far feature at
+    # or above its principal row, where the level model has no depth; approaching brings it
+    # down (0: refused, as a bad measurement)
+    horizon_band: float = 0.1
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.horizon_band) and 0.0 <= self.horizon_band <= 1.0):
+            raise ValueError(f'horizon_band = {self.horizon_band!r}: must be in [0, 1]')
         if not (math.isfinite(self.dead_reckoning_time) and self.dead_reckoning_time >= 0.0):
             raise ValueError(
                 f'dead_reckoning_time = {self.dead_reckoning_time!r}: must be finite and >= 0 s'
@@ -282,6 +289,13 @@ class ControlPolicy:
             self.actuation.set_delay(est.delay_used)
         return est
 
+    def _no_identify(self, stamp: float) -> BaseEstimate | None:
+        """A measurement whose depth is unknown (taken at y_min): no evidence of the motion."""
+        if self.base is None:
+            return None
+        self.base.break_interval(stamp)
+        return self.base.estimate()
+
     def step(self, z: np.ndarray | None, stamp: float, now: float | None = None) -> PolicyStep:
         """The command for measurement ``z = (x, y, theta)`` of the image taken at ``stamp``.
 
@@ -299,6 +313,10 @@ class ControlPolicy:
         if z is None:
             return self._dead_reckon(stamp, now)
         z = np.array(z, dtype=float)
+        far = False
+        y_min, band = self.config.y_min, self.settings.horizon_band
+        if z.shape == (3,) and band > 0.0 and y_min - band < z[1] < y_min:
+            z[1], far = y_min, True  # beyond the farthest depth the plan knows: at it
         if z.shape != (3,) or not (np.all(np.isfinite(z)) and z[1] > 0.0):
             self.forget_estimate()
             return self._finish(
@@ -310,7 +328,7 @@ class ControlPolicy:
                 now,
             )  # fmt: skip
         z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
-        base = self._identify(z, stamp)
+        base = self._identify(z, stamp) if not far else self._no_identify(stamp)
         est = self._estimate(z, stamp)
         self._measured_stamp = stamp
         return self._control(est, stamp, now, z, base, measured=True)
