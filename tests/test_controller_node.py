@@ -406,7 +406,9 @@ def test_failed_solve_falls_back_to_the_previous_plan_then_zero(rig):
     assert np.all(np.isfinite(plan))
     rig.node.policy.controller.solve = lambda *args: failing_result()
     cmd = rig.step(START)
-    np.testing.assert_allclose(u_of(cmd), np.clip(plan[1], -1.0, 1.0), atol=1e-12)
+    # the plan's velocity over the gains identified so far (the rig's robot stands still)
+    gains = rig.node.policy.actuation.gains
+    np.testing.assert_allclose(u_of(cmd), np.clip(plan[1] / gains, -1.0, 1.0), atol=1e-12)
     status = rig.last_status()
     assert status.level == DiagnosticStatus.WARN and 'previous plan' in status.message
     assert 'forced failure' in {kv.key: kv.value for kv in status.values}['fallback']

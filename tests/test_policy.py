@@ -274,7 +274,7 @@ def test_identified_gains_divide_the_command_and_scale_the_prediction():
     assert out.base.linear_used == pytest.approx(1.0, abs=0.01)
     planned = ctl.solve(np.zeros(3)).u  # what the scripted plan asks the base to execute
     np.testing.assert_allclose(out.u[1], planned[1] / out.base.angular_used, atol=1e-12)
-    gain = float(pol.diagnostics()['base angular_gain'].split()[0])
+    gain = float(pol.diagnostics()['base_angular_gain'].split()[0])
     assert gain == pytest.approx(0.8, abs=2e-3)
 
 
@@ -288,5 +288,24 @@ def test_a_feature_at_or_above_the_horizon_is_taken_at_the_farthest_depth():
     assert ctl.states[0][1] == pytest.approx(ROBUST.y_min)
     bad = pol.step(np.array([0.05, -0.2, 0.0]), stamp=0.15)
     assert bad.status == 'bad measurement' and not np.any(bad.u)
-    off = ControlPolicy(ROBUST, PolicySettings(horizon_band=0.0), Scripted())
+    off = ControlPolicy(ROBUST, PolicySettings(), Scripted())  # the default: refused
     assert off.step(np.array([0.05, -0.05, 0.0]), stamp=0.0).status == 'bad measurement'
+
+
+def test_the_step_report_carries_the_base_and_reports_steps_without_a_feature():
+    from ibvs_ilqg_ros.core.controller_params import PAPER_CAMERA
+    from ibvs_ilqg_ros.core.step_report import Level, StepReporter
+
+    pol = ControlPolicy(ROBUST, PolicySettings(dead_reckoning_time=0.2), Scripted())
+    rep = StepReporter()
+
+    def report(step):
+        return rep.report(step, ROBUST, PAPER_CAMERA, (0.0, 0.0), (0.0, 0.0), 'robust', {})
+
+    first = report(pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.0))
+    assert first.level == Level.OK and 'base_angular_gain' in first.info
+    reckoned = report(pol.step(None, stamp=0.15))
+    assert reckoned.level == Level.WARN and 'dead reckoning' in reckoned.message
+    assert 'base_delay_s' in reckoned.info
+    none = report(pol.step(None, stamp=0.3))  # 0.3 s > 0.2 s since the last feature
+    assert none.level == Level.WARN and 'sent zero' in none.message

@@ -81,14 +81,14 @@ class BaseEstimate:
     delay_used: float
 
     def diagnostics(self) -> dict[str, str]:
-        """Key-value pairs for a diagnostic status."""
+        """Key-value pairs for a diagnostic status (estimate +- standard deviation; used)."""
         return {
-            'base linear_gain': f'{self.linear_gain:.3f} +- {self.linear_gain_std:.3f}',
-            'base angular_gain': f'{self.angular_gain:.3f} +- {self.angular_gain_std:.3f}',
-            'base delay (s)': f'{self.delay:.3f} +- {self.delay_std:.3f}',
-            'base samples': str(self.samples),
-            'base used (linear, angular, delay)': (
-                f'{self.linear_used:.3f}, {self.angular_used:.3f}, {self.delay_used:.3f}'
+            'base_linear_gain': f'{self.linear_gain:.3f} +- {self.linear_gain_std:.3f}',
+            'base_angular_gain': f'{self.angular_gain:.3f} +- {self.angular_gain_std:.3f}',
+            'base_delay_s': f'{self.delay:.3f} +- {self.delay_std:.3f}',
+            'base_samples': str(self.samples),
+            'base_used': (
+                f'({self.linear_used:.3f}, {self.angular_used:.3f}, {self.delay_used:.3f} s)'
             ),
         }
 

@@ -124,7 +124,7 @@ OWN_PARAMS = [
           'deviation)', 1e-3, 10.0, default=0.05, unit='s'),
     Param('horizon_band', 'a feature measured up to this far (normalised y) below y_min, at or '
           'above the horizon, is taken at y_min (a camera pitched down sees far features '
-          'there; 0: refused)', 0.0, 1.0, default=0.1),
+          'there; 0: refused, as y <= 0 always was)', 0.0, 1.0, default=0.0),
     Param('v_limit', "the base's hardware limit |v|: u_min and u_max stay within it", 1e-6,
           100.0, read_only=True, default=1.0, unit='m/s'),
     Param('w_limit', "the base's hardware limit |w|: u_min and u_max stay within it", 1e-6,

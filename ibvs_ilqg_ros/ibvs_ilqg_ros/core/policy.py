@@ -115,8 +115,8 @@ class PolicySettings:
     # a feature measured up to this far (normalised y) above y_min, the horizon included, is
     # taken at y_min, the plan's farthest depth: a camera pitched down sees a far feature at
     # or above its principal row, where the level model has no depth; approaching brings it
-    # down (0: refused, as a bad measurement)
-    horizon_band: float = 0.1
+    # down (0, the default: refused as a bad measurement, docs/spec.md §1)
+    horizon_band: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.horizon_band) and 0.0 <= self.horizon_band <= 1.0):

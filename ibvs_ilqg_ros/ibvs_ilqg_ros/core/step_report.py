@@ -21,9 +21,11 @@ from ibvs_ilqg_ros.core.planner import MpcResult
 from ibvs_ilqg_ros.core.policy import (
     AT_GOAL,
     BAD_MEASUREMENT,
+    DEAD_RECKONING,
     DIVERGED,
     FALLBACK_PLAN,
     FALLBACK_ZERO,
+    NO_MEASUREMENT,
     PolicyStep,
 )
 
@@ -81,6 +83,12 @@ class StepReporter:
             return StepReport(
                 Level.WARN, reason, {'mode': mode}, warnings=[('bad', reason + ', sent zero')]
             )
+        base = {} if step.base is None else step.base.diagnostics()
+        if step.status == NO_MEASUREMENT or step.error is None:
+            reason = f'{step.failure or "no measurement"}: sent zero'
+            return StepReport(
+                Level.WARN, reason, {'mode': mode, **base}, warnings=[('none', reason)]
+            )
         e = step.error
         e_px = np.array(camera.pixel_offset(e[0], e[1]))
         info = {
@@ -91,6 +99,7 @@ class StepReporter:
             **{k: str(v) for k, v in counters.items()},
             'depth_m': f'{step.depth:.3f}',
             'depth_bound_m': f'{step.depth_bound:.3f}',
+            **base,
         }
         no_solve = (0.0, -1.0, 0)
         if step.status == DIVERGED:
@@ -161,6 +170,8 @@ class StepReporter:
             level, message = Level.WARN, 'controlling, plan infeasible'
         elif step.at_goal:
             level, message = Level.OK, 'goal reached, regulating'
+        elif step.status == DEAD_RECKONING:
+            level, message = Level.WARN, 'controlling without a new feature (dead reckoning)'
         else:
             level, message = Level.OK, 'controlling'
         return StepReport(level, message, info, e_px, warnings, error, path)
