@@ -9,6 +9,7 @@ import pytest
 
 from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
 from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
 from ibvs_ilqg_ros.core.policy import DEAD_RECKONING, ControlPolicy, PolicySettings
@@ -24,10 +25,9 @@ class Constant:
     def reset(self) -> None:
         pass
 
-    def solve(self, state):
-        from types import SimpleNamespace
-
-        return SimpleNamespace(u=self.u.copy(), inputs=np.tile(self.u, (20, 1)), success=True)
+    def solve(self, state, u_prev=None):
+        u = self.u.copy()
+        return ClassicIbvsResult(u, u, np.zeros(2), 0.0, True, 'x', inputs=np.tile(u, (20, 1)))
 
 
 def policy(u) -> ControlPolicy:

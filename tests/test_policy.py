@@ -259,8 +259,9 @@ def test_identified_gains_divide_the_command_and_scale_the_prediction():
     for the planned w, and predicts the turn the base makes."""
     cfg = ROBUST
     ctl = Scripted()
-    ctl.solve = lambda state: SimpleNamespace(  # type: ignore[method-assign]
-        u=np.array([0.1, 0.3]), inputs=np.tile([0.1, 0.3], (5, 1)), success=True
+    u = np.array([0.1, 0.3])
+    ctl.solve = lambda state, u_prev=None: ClassicIbvsResult(  # type: ignore[method-assign]
+        u, u, np.zeros(2), 0.0, True, 'x', inputs=np.tile(u, (5, 1))
     )
     pol = ControlPolicy(cfg, PolicySettings(), ctl)
     pose = pose_from_paper_state(np.array([0.0, 0.3, 0.0]), FEATURE, 1.0)
@@ -293,7 +294,7 @@ def test_a_feature_at_or_above_the_horizon_is_taken_at_the_farthest_depth():
 
 
 def test_the_step_report_carries_the_base_and_reports_steps_without_a_feature():
-    from ibvs_ilqg_ros.core.controller_params import PAPER_CAMERA
+    from ibvs_ilqg_ros.common.paper_scenario import CAMERA as PAPER_CAMERA
     from ibvs_ilqg_ros.core.step_report import Level, StepReporter
 
     pol = ControlPolicy(ROBUST, PolicySettings(dead_reckoning_time=0.2), Scripted())

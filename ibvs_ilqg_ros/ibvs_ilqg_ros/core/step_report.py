@@ -131,6 +131,9 @@ class StepReporter:
         )
         error = (step.solve_ms, cost, result.iterations)
         if not isinstance(result, MpcResult):  # a control law: no plan, no budget
+            if step.status == DEAD_RECKONING:
+                level, message = Level.WARN, 'controlling without a new feature (dead reckoning)'
+                return StepReport(level, message, info, e_px, [], error, path)
             return StepReport(Level.OK, 'controlling', info, e_px, [], error, path)
         info['converged'] = str(result.converged)
         warnings: list[tuple[str, str]] = []
