@@ -28,6 +28,7 @@ from dataclasses import fields, replace
 from pathlib import Path
 
 from ibvs_ilqg_ros.core import closed_loop as cl
+from ibvs_ilqg_ros.core.controller_params import DEFAULTS
 from ibvs_ilqg_ros.core.visibility import ImageBounds
 from ibvs_ilqg_ros.tools import evaluation as ev
 
@@ -70,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         latency_s=effects.latency_s,
         a_max=effects.a_max,
         alpha_max=effects.alpha_max,
-        T=float(sets.get('T', 0.15)),
+        T=float(sets.get('T', DEFAULTS['T'])),
+        frame_late=float(sets.get('frame_late', DEFAULTS['frame_late'])),
         **effects.loop_effects(),
     )
     out: dict = {

@@ -40,8 +40,10 @@ class Rig(ros_harness.Rig):
 
     def __init__(self, ctx, overrides: dict | None = None, K=PAPER_K):
         # the test publisher sets states at will, which no cmd_vel moved the robot to: the
-        # feature filter (tested on its own below) is off unless a test turns it on
-        overrides = {'filter_gain': [1.0, 1.0, 1.0], **(overrides or {})}
+        # feature filter (tested on its own below) is off unless a test turns it on; so is
+        # the step for a late frame (test_a_late_frame_is_a_step_of_its_own), the features
+        # coming when the test sends them, not at a camera's rate
+        overrides = {'filter_gain': [1.0, 1.0, 1.0], 'frame_late': 0.0, **(overrides or {})}
         params = [Parameter(k, value=v) for k, v in overrides.items()]
         self.node = ControllerNode(context=ctx, parameter_overrides=params)
         self.io = rclpy.create_node('controller_test_io', context=ctx)
@@ -664,3 +666,33 @@ def test_feature_filter_parameters_are_validated(rig):
     rig.step(START)
     filt = rig.node.policy.filter
     assert tuple(filt.gain) == (0.2, 0.3, 1.0) and not filt.predict
+
+
+def test_a_late_frame_is_a_step_of_its_own(rclpy_context):
+    """A frame that does not come half a period after its time: the node steps without it
+    (the policy's dead reckoning, a WARN), once per missing frame, until the feature counts as
+    lost (feature_timeout): then it holds with zero."""
+    T = 0.15
+    rig = Rig(rclpy_context, {'frame_late': 0.5, 'feature_timeout': 0.5, 'odom_timeout': 60.0})
+    try:
+        rig.camera_info()
+        rig.step(START)
+        n = len(rig.cmds)
+        t0 = time.monotonic()
+        assert rig.spin_until(lambda: len(rig.cmds) > n, 2.0)
+        first = time.monotonic() - t0
+        assert first >= 1.5 * T - 0.05, f'a late step {first:.3f} s after the frame'
+        assert np.any(u_of(rig.cmds[n]) != 0.0), 'the plan for now, not a stop'
+
+        def reckoned() -> bool:
+            return any('dead reckoning' in d.status[0].message for d in rig.diags)
+
+        assert rig.spin_until(reckoned, 1.0), [d.status[0].message for d in rig.diags][-3:]
+        # until the feature is lost: zero, and the hold says why
+        assert rig.spin_until(lambda: 'feature stale' in rig.last_status().message, 3.0)
+        late_steps = len(rig.cmds) - n
+        assert 1 <= late_steps <= 4, late_steps  # one per missing frame up to 0.5 s
+        assert np.all(u_of(rig.cmds[-1]) == 0.0)
+        assert_safe(rig.cmds[-1])
+    finally:
+        rig.close()

@@ -310,3 +310,19 @@ def test_the_step_report_carries_the_base_and_reports_steps_without_a_feature():
     assert 'base_delay_s' in reckoned.info
     none = report(pol.step(None, stamp=0.3))  # 0.3 s > 0.2 s since the last feature
     assert none.level == Level.WARN and 'sent zero' in none.message
+
+
+def test_a_frame_that_comes_after_its_late_step_is_fused_not_repeated():
+    """The node steps without a frame that is late; when that frame comes after all, its
+    measurement is fused and solved for, not answered as a repeat of the late step."""
+    from ibvs_ilqg_ros.core.policy import DEAD_RECKONING
+
+    ctl = Scripted()
+    pol = ControlPolicy(ROBUST, PolicySettings(identify_base=False), ctl)
+    pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.0)
+    late = pol.step(None, 0.15, 0.225)
+    assert late.status == DEAD_RECKONING and late.measured is None
+    came = pol.step(np.array([0.1, 0.2, 0.0]), 0.15, 0.24)
+    assert not came.repeated and came.measured is not None and ctl.calls == 3
+    again = pol.step(np.array([0.1, 0.2, 0.0]), 0.15, 0.3)
+    assert again.repeated and ctl.calls == 3  # the measured step, answered once

@@ -111,6 +111,8 @@ controller_node:
                                # is averaged, a prediction's bias (calibration) is not kept
     filter_track_deg: 2.0      # and within 2 deg of the measured heading
     # --- a base that is not what it is told (core/base_estimate.py; docs/robust_mode.md) ---
+    frame_late: 0.5            # a frame 0.5 T past its expected time is late: the node steps
+                               # without it (the policy's dead reckoning); 0 = never
     dead_reckoning_time: 1.0   # s: a missing frame is planned from the estimate moved by the
                                # commands sent, this long after the last feature; then zero
     identify_base: true        # identify the base's gains and delay online (actuation_delay is

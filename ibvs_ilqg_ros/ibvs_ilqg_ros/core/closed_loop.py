@@ -88,6 +88,9 @@ class LoopConfig:
     linear_gain: float = 1.0
     angular_gain: float = 1.0
     drop_rate: float = 0.0  # probability that a frame is missing
+    # a missing frame's command is sent this share of T after the frame's time (the node's
+    # frame_late: it waits that long before stepping without it)
+    frame_late: float = 0.5
     drop_burst: int = 0  # K > 0: K consecutive frames missing once, from a drawn step
     period_jitter_s: float = 0.0  # each period T + uniform(-A, A) s
     camera_pitch_deg: float = 0.0  # the true camera pitched down by this (deg)
@@ -291,11 +294,13 @@ def run(
     stamp = 0.0
     for k in range(n_steps):
         z = measure(state, cfg, rng, ctrl_K)
-        if drops[k]:  # no image this period: the policy steps on its estimate
-            out = policy.step(None, stamp, stamp + cfg.latency_s)
+        sent = stamp + cfg.latency_s
+        if drops[k]:  # no image this period: the node finds the frame late and steps on its
+            sent += cfg.frame_late * cfg.T  # estimate (controller_node's frame_late)
+            out = policy.step(None, stamp, sent)
         else:
-            out = policy.step(z, stamp, stamp + cfg.latency_s)
-        plant.send(stamp + cfg.latency_s, gains * out.u)  # the base executes gain x command
+            out = policy.step(z, stamp, sent)
+        plant.send(sent, gains * out.u)  # the base executes gain x command
         epx, edeg = image_error_px(state, target_px, cfg), heading_error_deg(state, target)
         res = out.result
         solved = out.solved

@@ -108,6 +108,9 @@ OWN_PARAMS = [
           'feature (0: no bound)', 0.0, 1e4, default=5.0, unit='px'),
     Param('filter_track_deg', 'feature filter: the estimate stays within this of the measured '
           'heading (0: no bound)', 0.0, 360.0, default=2.0, unit='deg'),
+    Param('frame_late', 'a frame this share of the period T past its expected time is late: '
+          'the node steps without it (the plan from the estimate moved by the commands sent; '
+          'trigger on_feature; 0: never)', 0.0, 10.0, default=0.5),
     Param('dead_reckoning_time', 'a step without a new feature (a missing frame) plans from the '
           'estimate moved by the commands sent for this long after the last feature, then '
           'sends zero', 0.0, 10.0, default=1.0, unit='s'),

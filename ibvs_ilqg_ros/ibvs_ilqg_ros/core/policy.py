@@ -307,7 +307,9 @@ class ControlPolicy:
         stamp = float(stamp)
         now = stamp if now is None else max(float(now), stamp)
         last = self._last
-        if last is not None and stamp == last.stamp:
+        # the same stamp again is answered as before, unless a measurement comes for a stamp
+        # that was only dead-reckoned (a frame that came after the node stepped without it)
+        if last is not None and stamp == last.stamp and (z is None or last.measured is not None):
             out = PolicyStep(**{**last.__dict__, 'repeated': True, 'solve_ms': 0.0})
             return out
         if z is None:
@@ -435,8 +437,9 @@ class ControlPolicy:
             if stamp > last:
                 moved, self._applied = self._move(prior, self._applied, last, stamp)
                 prior = moved if self.settings.filter_predict else prior
-            else:
+            elif stamp < last:
                 prior = None  # out of order: the prediction would be a guess
+            # (stamp == last: the estimate was dead-reckoned to this stamp already)
         est = self.filter.fuse(z, prior)
         if not (np.all(np.isfinite(est)) and est[1] > 0.0):  # never hand the solver less
             self.filter.reset()

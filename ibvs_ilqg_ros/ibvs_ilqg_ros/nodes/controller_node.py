@@ -56,6 +56,7 @@ from ibvs_ilqg_ros.core.input_decision import (
     Verdict,
     decide,
     feature_fault,
+    late_frame,
     odometry_fault,
 )
 from ibvs_ilqg_ros.core.policy import ControlPolicy
@@ -101,6 +102,8 @@ class ControllerNode(Node):
         self._config_error: str | None = None
         self._want_solve = False
         self._want_check = False
+        self._want_late: float | None = None  # stamp of a late frame to step without (> 0)
+        self._late_stepped: float | None = None  # the last late frame stepped for
         # set by destroy_node under _pub_lock: the worker ends and nothing is published after
         self._stopped = threading.Event()
         self._pub_lock = threading.Lock()
@@ -135,6 +138,8 @@ class ControllerNode(Node):
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
         if self._values['trigger'] == 'timer':
             self.create_timer(1.0 / self._values['rate'], self._on_tick)
+        else:  # a frame that does not come in time is a step of its own (node clock)
+            self.create_timer(config.T / 5.0, self._on_late_check)
         # notices when the inputs stop coming; on the steady clock, so that it also runs when a
         # simulated /clock stops (use_sim_time): a stopped clock is itself a lost input
         timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
@@ -222,6 +227,17 @@ class ControllerNode(Node):
     def _on_watchdog(self) -> None:
         self._wake(solve=False)
 
+    def _on_late_check(self) -> None:
+        with self._lock:
+            f, values = self._feature, self._values
+            if f is None or self._answer_wall == -math.inf or self._want_solve:
+                return  # nothing answered yet, or a frame is in
+            T = self._policy.config.T
+            late = late_frame(f.stamp, self._late_stepped, self._now(), T, values['frame_late'])
+            if late is not None:
+                self._late_stepped = self._want_late = late
+                self._lock.notify_all()
+
     def _wake(self, solve: bool) -> None:
         with self._lock:
             self._want_solve |= solve
@@ -250,19 +266,23 @@ class ControllerNode(Node):
     def _run(self) -> None:
         while True:
             with self._lock:
-                while not (self._want_solve or self._want_check or self._stopped.is_set()):
+                while not (self._want_solve or self._want_check or self._want_late):
+                    if self._stopped.is_set():
+                        return
                     self._lock.wait()
                 if self._stopped.is_set():
                     return
                 solve, self._want_solve, self._want_check = self._want_solve, False, False
+                late, self._want_late = (None, None) if solve else (self._want_late, None)
             try:
-                self._cycle(solve)
+                self._cycle(solve, late)
             except Exception as exc:  # a message must never kill the controller
                 self._warn(f'controller cycle failed: {type(exc).__name__}: {exc}')
                 self._publish_cmd(np.zeros(2))
                 self._diagnose(Level.ERROR, f'internal error, sent zero: {exc}', {})
 
-    def _cycle(self, solve: bool) -> None:
+    def _cycle(self, solve: bool, late: float | None = None) -> None:
+        """One cycle: a feature's (or tick's) solve, a late frame's step or the watchdog."""
         if solve:
             self._await_step_inputs()
         with self._lock:
@@ -276,17 +296,22 @@ class ControllerNode(Node):
         if dirty:
             self._apply_config(values, camera)
         self._sent = None
+        ask = solve or late is not None  # a late frame asks for a command as a feature does
+        repeat = self._last_answer if late is None else None
         decision = decide(
-            solve, feature, odom, camera is not None, values, self._now(), time.monotonic(),
-            self._answer_wall, fault, self._config_error, self._last_answer,
+            ask, feature, odom, camera is not None, values, self._now(), time.monotonic(),
+            self._answer_wall, fault, self._config_error, repeat,
         )  # fmt: skip
         try:
-            self._act(decision, solve, feature, odom, camera, values)
+            if late is not None and decision.verdict == Verdict.FRESH:
+                self._control(None, odom, camera, values, late)
+            else:
+                self._act(decision, ask, feature, odom, camera, values)
         finally:
-            if solve:  # answered (a command or a hold's zero): wall timeouts count from here
+            if ask:  # answered (a command or a hold's zero): wall timeouts count from here
                 self._answer_wall = time.monotonic()
-                if feature is not None and self._sent is not None:
-                    self._last_answer = Answer(feature, self._sent)
+            if solve and feature is not None and self._sent is not None:
+                self._last_answer = Answer(feature, self._sent)
 
     def _act(self, decision, solve, feature, odom, camera, values) -> None:
         """Carry out a cycle's verdict (``core/input_decision.py``)."""
@@ -370,39 +395,52 @@ class ControllerNode(Node):
         self._diagnose(level, message or f'holding: {reason}', info)
 
     def _control(
-        self, f: FeatureSample, odom: OdomSample, camera: PinholeCamera, values: dict[str, Any]
+        self,
+        f: FeatureSample | None,
+        odom: OdomSample,
+        camera: PinholeCamera,
+        values: dict[str, Any],
+        late: float | None = None,
     ) -> None:
-        """One policy step (``core.policy.ControlPolicy.step``) and its messages."""
+        """One policy step (``core.policy.ControlPolicy.step``) and its messages: of the
+        feature ``f``, or without a measurement for the late frame stamped ``late``."""
         now = self._now()
-        if values['input'] == 'pixels':
-            x, y = camera.normalize(f.a, f.b)
-        else:
-            x, y = f.a, f.b
-        theta = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
+        stamp = f.stamp if f is not None else late
         # the image's age: the command is sent now (node clock); a stamp from another clock
         # (ahead, or more than a second behind) carries no age
-        sent = now if 0.0 <= now - f.stamp <= 1.0 else f.stamp
-        step = self._policy.step(np.array([x, y, theta], dtype=float), f.stamp, sent)
+        sent = now if 0.0 <= now - stamp <= 1.0 else stamp
+        if f is None:
+            x = y = math.nan
+            step = self._policy.step(None, stamp, sent)
+        else:
+            if values['input'] == 'pixels':
+                x, y = camera.normalize(f.a, f.b)
+            else:
+                x, y = f.a, f.b
+            theta = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
+            step = self._policy.step(np.array([x, y, theta], dtype=float), stamp, sent)
         counters = {
             'sync_misses': self.sync_misses,
             'superseded_features': self.superseded_features,
             'repeated_features': self.repeated_features,
         }
         config = self._policy.controller.config
+        measured = (math.nan, math.nan) if f is None else (f.a, f.b)
         report = self._reporter.report(
-            step, config, camera, (f.a, f.b), (x, y), self._mode(), counters
+            step, config, camera, measured, (x, y), self._mode(), counters
         )
         self._publish_cmd(step.u)
         for kind, text in report.warnings:
             self._warnings.warn(text, kind)
         if report.path is not None:
+            stamp_ns = round(stamp * 1e9)
             path = messages.plan_path(
-                f.stamp_ns, odom.x, odom.y, odom.yaw, odom.frame, report.path, config.T
+                stamp_ns, odom.x, odom.y, odom.yaw, odom.frame, report.path, config.T
             )
             if path is not None:
                 self._send(self._path_pub, path)
         if report.error is not None:
-            msg = messages.error_array(f.stamp, step.error, report.error_px, *report.error)
+            msg = messages.error_array(stamp, step.error, report.error_px, *report.error)
             if msg is not None:
                 self._send(self._error_pub, msg)
         self._diagnose(report.level, report.message, report.info)
