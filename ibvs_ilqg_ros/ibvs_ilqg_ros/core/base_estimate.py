@@ -46,6 +46,11 @@ class BaseEstimateSettings:
     delay_prior_std: float = 0.05  # s: the delay's prior: actuation_delay within this
     heading_sigma: float = 1e-3  # rad: noise of a measured heading change (odometry)
     pixel_sigma: float = 1.0  # px: noise of a measured pixel, for the advance's weight
+    # an estimate is used only where it differs from what the controller was told by more
+    # than this and by more than its spread (3 sigma gains, 2 sigma delay): a calibrated base
+    # is then controlled exactly as told, not with its estimate's noise
+    gain_deadband: float = 0.02
+    delay_deadband: float = 0.015  # s
 
     def __post_init__(self) -> None:
         checks = (
@@ -58,6 +63,8 @@ class BaseEstimateSettings:
             ('delay_prior_std', self.delay_prior_std > 0.0),
             ('heading_sigma', self.heading_sigma > 0.0),
             ('pixel_sigma', self.pixel_sigma > 0.0),
+            ('gain_deadband', 0.0 <= self.gain_deadband < 1.0),
+            ('delay_deadband', 0.0 <= self.delay_deadband <= 1.0),
         )
         for name, ok in checks:
             if not ok:
@@ -231,6 +238,9 @@ class BaseEstimator:
         delay_std = float(math.sqrt(max(float(post @ (self.delays - delay) ** 2), 0.0)))
         std = np.sqrt(1.0 / (sxx[j] + p_g))
         gj = np.clip(g[j], s.gain_min, s.gain_max)
+        gj = np.where(np.abs(gj - 1.0) > np.maximum(s.gain_deadband, 3.0 * std), gj, 1.0)
+        significant = abs(delay - self.prior_delay) > max(s.delay_deadband, 2.0 * delay_std)
+        used_delay = delay if significant else self.prior_delay
         return BaseEstimate(
             linear_gain=float(g[j, 0]),
             linear_gain_std=float(std[0]),
@@ -241,5 +251,5 @@ class BaseEstimator:
             samples=self.samples,
             linear_used=float(gj[0]),
             angular_used=float(gj[1]),
-            delay_used=delay,
+            delay_used=used_delay,
         )
