@@ -53,3 +53,17 @@ sim_node:
     period_jitter: 0.0        # s, simtime/lockstep: each step lasts 1/rate + uniform(-A, A)
     # calibration error: CameraInfo reports cx, cy plus this (px), images use cx, cy
     camera_info_principal_offset: [0.0, 0.0]
+    # lens: the images are rendered through it and CameraInfo publishes it (common/camera.py)
+    distortion_model: plumb_bob       # plumb_bob | rational_polynomial | equidistant
+    distortion_coeffs: [0.0, 0.0, 0.0, 0.0, 0.0]   # OpenCV order; all zero = ideal lens
+    # scene (core/render.py): plain = the feature on background; cluttered = textured floor,
+    # light gradient, read + shot noise, motion blur, distractors (placed from seed)
+    scene: plain
+    distractors: 3            # cluttered: ground blobs of the feature's size and brightness
+    occlusion: 0.0            # fraction of the feature's image width behind a bar, 0 = none
+    exposure_s: 0.005         # cluttered: s of exposure, motion blur from the robot's motion
+    # feature: disc, or an ArUco marker flat on the ground centred on the first feature
+    feature_type: disc        # disc | aruco
+    aruco_id: 0
+    aruco_dictionary: 4X4_50  # DICT_4X4_50 of OpenCV
+    marker_size_m: 0.5        # m, side of the marker's black square

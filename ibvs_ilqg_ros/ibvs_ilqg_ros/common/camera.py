@@ -3,10 +3,17 @@
 Like image_geometry's ``PinholeCameraModel`` (``fromCameraInfo``, ``fx()``, ``cx()``, ...), one
 object holds the intrinsics and the image size, so every node and tool reads them from one
 place instead of picking ``k[0]``, ``k[2]``, ... out of the message. Differences, on purpose:
-it takes the plain values (``k``, ``width``, ``height``), not the message, so it has no ROS
-import; it uses ``K`` and no distortion (the feature pixels are those of an ideal, or already
-rectified, image: the simulator renders one, docs/spec.md §1); focal lengths may be negative
-(the paper's are, docs/spec.md §1), only zero is refused. No rclpy import.
+it takes the plain values (``k``, ``width``, ``height``, ``distortion_model``, ``d``), not the
+message, so it has no ROS import; focal lengths may be negative (the paper's are, docs/spec.md
+§1), only zero is refused.
+
+Lens distortion: the models of ``CameraInfo.distortion_model`` that OpenCV implements,
+``plumb_bob`` (5 coefficients), ``rational_polynomial`` (8) and ``equidistant`` (4, OpenCV's
+fisheye model). A *raw* pixel is where the lens puts a point; its *ideal* pixel is eq (1) of
+the undistorted ray through ``K`` (``P = K``, no rectification). The controller works in the
+ideal image; perception turns the raw measurement into it (:meth:`PinholeCamera.undistort`, by
+``cv2.undistortPoints``) and the simulator renders through the same model
+(:meth:`PinholeCamera.distort`, by ``cv2.projectPoints``). No rclpy import.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -23,10 +31,20 @@ from ibvs_ilqg_ros.common.conventions import (
     pixel_to_normalized,
 )
 
+# CameraInfo.distortion_model names and their coefficient counts (REP 104, OpenCV's order:
+# plumb_bob k1 k2 p1 p2 k3; rational_polynomial k1 k2 p1 p2 k3 k4 k5 k6; equidistant k1..k4)
+DISTORTION_MODELS = {'plumb_bob': 5, 'rational_polynomial': 8, 'equidistant': 4}
+# Iterations of the undistortion: OpenCV's default (5) leaves tenths of a pixel at the border
+# of a wide lens; these converge to well below 1e-3 px there.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
 
 @dataclass(frozen=True)
 class PinholeCamera:
-    """Intrinsics (px) and image size (px; 0 when unknown) of an ideal pinhole camera."""
+    """Intrinsics (px), image size (px; 0 when unknown) and lens distortion of a camera.
+
+    ``distortion_model`` '' (or all-zero ``d``) is an ideal pinhole camera.
+    """
 
     fx: float
     fy: float
@@ -34,6 +52,8 @@ class PinholeCamera:
     cy: float
     width: int = 0
     height: int = 0
+    distortion_model: str = ''
+    d: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         for name in ('fx', 'fy', 'cx', 'cy'):
@@ -51,14 +71,43 @@ class PinholeCamera:
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
                 raise ValueError(f'camera {name} = {v!r}: must be an integer >= 0 (0: unknown)')
             object.__setattr__(self, name, int(v))
+        model, d = self.distortion_model, self.d
+        try:
+            coeffs = tuple(float(c) for c in np.asarray(d, dtype=np.float64).ravel())
+        except (TypeError, ValueError):
+            raise ValueError(f'distortion coefficients {d!r}: must be numbers') from None
+        if not all(math.isfinite(c) for c in coeffs):
+            raise ValueError(f'distortion coefficients {list(coeffs)}: must be finite')
+        if not any(coeffs):  # no distortion, whatever the name (ROS: plumb_bob, d = 0)
+            model, coeffs = '', ()
+        elif model not in DISTORTION_MODELS:
+            raise ValueError(
+                f'distortion_model {model!r} with non-zero d: supported are '
+                f'{", ".join(DISTORTION_MODELS)}'
+            )
+        else:
+            n = DISTORTION_MODELS[model]
+            if len(coeffs) > n and any(coeffs[n:]):
+                raise ValueError(f'{model} takes {n} coefficients, got {list(coeffs)}')
+            coeffs = (coeffs + (0.0,) * n)[:n]  # fewer: the missing higher orders are zero
+        object.__setattr__(self, 'distortion_model', model)
+        object.__setattr__(self, 'd', coeffs)
 
     @classmethod
-    def from_camera_info(cls, k: ArrayLike, width: int = 0, height: int = 0) -> PinholeCamera:
-        """From ``CameraInfo.k`` (9 numbers, row-major), ``.width`` and ``.height``.
+    def from_camera_info(
+        cls,
+        k: ArrayLike,
+        width: int = 0,
+        height: int = 0,
+        distortion_model: str = '',
+        d: ArrayLike = (),
+    ) -> PinholeCamera:
+        """From ``CameraInfo.k`` (9 numbers, row-major), ``.width``, ``.height``,
+        ``.distortion_model`` and ``.d``.
 
         ValueError says why the values are unusable: not 9 finite numbers, a zero focal
-        length, or a matrix that is not a pinhole ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
-        (skew is not modelled).
+        length, a matrix that is not a pinhole ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``
+        (skew is not modelled), or a distortion OpenCV does not model.
         """
         try:
             K = np.array(k, dtype=np.float64)  # a copy: the camera outlives the message
@@ -77,12 +126,86 @@ class PinholeCamera:
                 f'CameraInfo.k is not a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]: '
                 f'{K.ravel().tolist()}'
             )
-        return cls(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(width), int(height))
+        return cls(
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            int(width),
+            int(height),
+            str(distortion_model),
+            tuple(np.asarray(d, dtype=np.float64).ravel()) if len(d) else (),
+        )
 
     @classmethod
-    def from_matrix(cls, K: ArrayLike, width: int = 0, height: int = 0) -> PinholeCamera:
+    def from_matrix(
+        cls,
+        K: ArrayLike,
+        width: int = 0,
+        height: int = 0,
+        distortion_model: str = '',
+        d: ArrayLike = (),
+    ) -> PinholeCamera:
         """From a 3x3 camera matrix (same checks as :meth:`from_camera_info`)."""
-        return cls.from_camera_info(np.asarray(K, dtype=float).ravel(), width, height)
+        return cls.from_camera_info(
+            np.asarray(K, dtype=float).ravel(), width, height, distortion_model, d
+        )
+
+    @property
+    def distorted(self) -> bool:
+        """Whether the lens distorts (raw and ideal pixels differ)."""
+        return bool(self.d)
+
+    @property
+    def D(self) -> np.ndarray:
+        """The distortion coefficients as OpenCV takes them (empty for none)."""
+        return np.array(self.d, dtype=np.float64)
+
+    def undistort(self, px: ArrayLike, py: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Raw pixels (where the lens puts a point) -> ideal pixels (eq (1) of the ray).
+
+        ``cv2.undistortPoints`` iterated to convergence (``cv2.fisheye.undistortPoints`` for
+        equidistant), with ``P = K`` so the answer is in the ideal image; the identity without
+        distortion.
+        """
+        u, v = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
+        if not self.distorted:
+            return u.copy(), v.copy()
+        pts = np.stack((u.ravel(), v.ravel()), axis=-1).reshape(-1, 1, 2)
+        K = self.K
+        if self.distortion_model == 'equidistant':
+            out = cv2.fisheye.undistortPoints(
+                pts, K, self.D, R=np.eye(3), P=K, criteria=_UNDISTORT_CRITERIA
+            )
+        else:
+            out = cv2.undistortPoints(
+                pts, K, self.D, R=np.eye(3), P=K, criteria=_UNDISTORT_CRITERIA
+            )
+        out = out.reshape(-1, 2)
+        return out[:, 0].reshape(u.shape), out[:, 1].reshape(u.shape)
+
+    def distort(self, px: ArrayLike, py: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Ideal pixels -> raw pixels: the lens model forward, by ``cv2.projectPoints``
+        (``cv2.fisheye.projectPoints`` for equidistant); the identity without distortion."""
+        u, v = np.broadcast_arrays(np.asarray(px, float), np.asarray(py, float))
+        if not self.distorted:
+            return u.copy(), v.copy()
+        x, y = self.normalize(u.ravel(), v.ravel())
+        return tuple(c.reshape(u.shape) for c in self.project_rays(x, y))
+
+    def project_rays(self, x: ArrayLike, y: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised rays ``(x, y, 1)`` -> raw pixels through the lens (eq (1) without it)."""
+        x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+        if not self.distorted:
+            return self.project(x, y)
+        pts = np.stack((x.ravel(), y.ravel(), np.ones(x.size)), axis=-1).reshape(-1, 1, 3)
+        zero = np.zeros((3, 1))
+        if self.distortion_model == 'equidistant':
+            out, _ = cv2.fisheye.projectPoints(pts, zero, zero, self.K, self.D)
+        else:
+            out, _ = cv2.projectPoints(pts, zero, zero, self.K, self.D)
+        out = out.reshape(-1, 2)
+        return out[:, 0].reshape(x.shape), out[:, 1].reshape(x.shape)
 
     @property
     def K(self) -> np.ndarray:
@@ -99,7 +222,8 @@ class PinholeCamera:
         return normalized_to_pixel(np.asarray(x, float), np.asarray(y, float), self.K)
 
     def normalize(self, px: ArrayLike, py: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
-        """Eq (1) inverted: pixels ``(px, py)`` -> normalised ``(x, y)``."""
+        """Eq (1) inverted: ideal pixels ``(px, py)`` -> normalised ``(x, y)`` (K only; raw
+        pixels of a distorting lens go through :meth:`undistort` first)."""
         return pixel_to_normalized(np.asarray(px, float), np.asarray(py, float), self.K)
 
     def pixel_offset(self, dx: ArrayLike, dy: ArrayLike) -> tuple[np.ndarray, np.ndarray]:

@@ -1,8 +1,10 @@
 """perception_node: camera images -> the feature's pixel and normalised coordinates.
 
-A thin ROS wrapper around :mod:`ibvs_ilqg_ros.perception.feature`. Publishes ``feature`` (pixels,
-eq (1)'s ``(px, py)``, area in ``point.z``) and ``feature/normalized`` (``(x, y)`` through
-CameraInfo's K, docs/spec.md §7), both with the image's header so latency can be traced end to end.
+A thin ROS wrapper around :mod:`ibvs_ilqg_ros.perception.measurement` (a disc tracked through
+clutter, or an ArUco marker; the raw pixel undistorted with CameraInfo's lens model). Publishes
+``feature`` (ideal-image pixels, eq (1)'s ``(px, py)``, area in ``point.z``) and
+``feature/normalized`` (``(x, y)`` through CameraInfo's K, docs/spec.md §7), both with the
+image's header so latency can be traced end to end.
 Bad input (a malformed image, no feature, no CameraInfo) never stops it: a throttled warning, a
 status on ``/diagnostics`` and nothing (or only pixels) published.
 """
@@ -27,19 +29,26 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.markers import ARUCO_DICTIONARIES
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
-    Blob,
     DetectorConfig,
-    FeatureTracker,
     ImageFormatError,
     image_from_fields,
     to_gray,
 )
+from ibvs_ilqg_ros.perception.marker import MarkerConfig
+from ibvs_ilqg_ros.perception.measurement import (
+    AMBIGUOUS,
+    FEATURE_TYPES,
+    FeaturePerception,
+    Measurement,
+)
+from ibvs_ilqg_ros.perception.tracking import GateConfig, GatedTracker
 
 NODE_NAME = 'perception_node'
 DETECTOR_PARAMS = [
@@ -54,6 +63,30 @@ DETECTOR_PARAMS = [
     Param('roi_half_size', 'px, window around the last detection, 0 = whole frame', 0, 4096),
     Param('coarse_factor', 'max-pooling factor of the whole-frame search, 1 = none', 1, 16),
     Param('reject_border', 'a blob cut by the image edge is not a detection'),
+    Param(
+        'adaptive_block_px',
+        'px, odd: side of the mean a pixel is compared with (threshold_mode local)',
+        3,
+        1001,
+    ),
+]
+FEATURE_PARAMS = [
+    Param(
+        'feature_type', 'disc (blob tracker) or aruco (marker of aruco_id)', choices=FEATURE_TYPES
+    ),
+    Param('aruco_id', 'id of the marker that is the feature', 0, 999),
+    Param(
+        'aruco_dictionary', 'OpenCV predefined dictionary (DICT_<name>)', choices=ARUCO_DICTIONARIES
+    ),
+    Param(
+        'initial_pixel',
+        'raw pixel (u, v) near which the disc is at the first lock; negative = none (a first '
+        'frame with several candidates is then reported ambiguous)',
+        -1.0,
+        1e5,
+    ),
+    Param('gate_px', 'px, radius around the predicted position a detection must lie in', 0.5, 1e4),
+    Param('max_coast', 'frames without a detection before the lock is dropped', 0, 1000),
 ]
 NODE_PARAMS = [
     Param('publish_debug_image', 'publish an annotated bgr8 image on feature/debug_image'),
@@ -86,7 +119,7 @@ NODE_PARAMS = [
 ]
 RATE_WINDOW_S = 5.0  # s of wall time over which the received image rate is measured
 QOS_POLL_S = 0.5  # s of wall time between checks of the image publishers' QoS (auto)
-_SPECS = {p.name: p for p in DETECTOR_PARAMS + NODE_PARAMS}
+_SPECS = {p.name: p for p in DETECTOR_PARAMS + FEATURE_PARAMS + NODE_PARAMS}
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
@@ -97,16 +130,15 @@ class PerceptionNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         try:  # a bad parameter stops the start-up with its name; leave no half-made node
             defaults = load_defaults('ibvs_ilqg_ros', 'perception.yaml', NODE_NAME)
-            declare(self, DETECTOR_PARAMS + NODE_PARAMS, defaults)
-            config = DetectorConfig.from_dict(self._values(DETECTOR_PARAMS))
+            declare(self, DETECTOR_PARAMS + FEATURE_PARAMS + NODE_PARAMS, defaults)
+            self.perception = self._make_perception(self._values(DETECTOR_PARAMS + FEATURE_PARAMS))
         except Exception:
             self.destroy_node()
             raise
-        self.tracker = FeatureTracker(config)
         watch_parameters(
             self,
             _SPECS,
-            lambda: self._values(DETECTOR_PARAMS + NODE_PARAMS),
+            lambda: self._values(DETECTOR_PARAMS + FEATURE_PARAMS + NODE_PARAMS),
             self._check_change,
             self._take_change,
         )
@@ -120,7 +152,8 @@ class PerceptionNode(Node):
         self.size: tuple[int, int] | None = None
         self.frames = 0
         self.detections = 0
-        self.last_blob: Blob | None = None
+        self.last_blob: Measurement | None = None
+        self.candidates = 0
         self.last_image_ns: int | None = None
         self.status: tuple[int, str] = (WARN, f'waiting for images on {conventions.IMAGE}')
 
@@ -242,18 +275,33 @@ class PerceptionNode(Node):
     def _values(self, params: list[Param]) -> dict:
         return {p.name: self._param(p.name) for p in params}
 
+    @property
+    def tracker(self) -> GatedTracker:
+        """The disc tracker (its config is the detector's)."""
+        return self.perception.tracker
+
     # --- runtime parameter changes (ros_params.watch_parameters) ---
     @staticmethod
-    def _detector_config(values: dict[str, Any]) -> DetectorConfig:
-        return DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+    def _make_perception(values: dict[str, Any]) -> FeaturePerception:
+        """The perception core of these parameter values (ValueError names a bad one)."""
+        detector = DetectorConfig.from_dict({p.name: values[p.name] for p in DETECTOR_PARAMS})
+        hint = [float(c) for c in values['initial_pixel']]
+        if len(hint) not in (0, 2):
+            raise ValueError(f'initial_pixel = {hint}: needs 2 values (u, v), or negatives')
+        gate = GateConfig(
+            gate_px=float(values['gate_px']),
+            max_coast=int(values['max_coast']),
+            initial_pixel=tuple(hint) if len(hint) == 2 and min(hint) >= 0.0 else None,
+        )
+        marker = MarkerConfig(values['aruco_dictionary'], int(values['aruco_id']))
+        return FeaturePerception(values['feature_type'], detector, gate, marker)
 
     def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
-        """Each value was checked; here the detector settings as a whole."""
-        self._detector_config(values)
+        """Each value was checked; here the detector and feature settings as a whole."""
+        self._make_perception(values)
 
     def _take_change(self, values: dict[str, Any], changed: set[str]) -> None:
-        self.tracker.config = self._detector_config(values)
-        self.tracker.reset()
+        self.perception = self._make_perception(values)
 
     def _warn(self, kind: str, text: str) -> None:
         """Log a warning, at most once per warn_period_s for each kind of problem."""
@@ -269,7 +317,9 @@ class PerceptionNode(Node):
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
-            self.camera = PinholeCamera.from_camera_info(msg.k, msg.width, msg.height)
+            self.camera = PinholeCamera.from_camera_info(
+                msg.k, msg.width, msg.height, msg.distortion_model, msg.d
+            )
             self.info_problem = ''
             self._recovered('camera_info', 'CameraInfo received: normalised coordinates published')
         except ValueError as exc:
@@ -290,7 +340,8 @@ class PerceptionNode(Node):
                 self.size = (msg.height, msg.width)
                 self.tracker.reset()
             gray = to_gray(image, msg.encoding)  # once: the tracker and the debug image use it
-            blob = self.tracker.update(gray)
+            outcome = self.perception.update(gray, self._lens_for(msg))
+            blob = outcome.measurement
         except ImageFormatError as exc:
             self._bad_input(f'bad image: {exc}')
             return
@@ -298,7 +349,15 @@ class PerceptionNode(Node):
             self._bad_input(f'image processing failed: {type(exc).__name__}: {exc}')
             return
         self.last_blob = blob
-        if blob is None:
+        self.candidates = outcome.candidates
+        if blob is None and outcome.status == AMBIGUOUS:
+            text = (
+                f'ambiguous first frame: {outcome.candidates} candidates like the feature, none '
+                'picked (set initial_pixel or use feature_type aruco)'
+            )
+            self._warn('ambiguous', text)
+            self._set_status(WARN, 'ambiguous: several candidates like the feature, none picked')
+        elif blob is None:
             self._warn('not_found', 'feature not found in the image')
             self._set_status(WARN, 'feature not found')
         else:
@@ -308,7 +367,14 @@ class PerceptionNode(Node):
         if self._param('publish_debug_image'):
             self._publish_debug(msg, gray, blob)
 
-    def _publish_feature(self, msg: Image, blob: Blob) -> None:
+    def _lens_for(self, msg: Image) -> PinholeCamera | None:
+        """The CameraInfo's camera when it describes this image (undistortion), else None."""
+        cam = self.camera
+        if cam is None or (cam.size is not None and cam.size != (msg.width, msg.height)):
+            return None
+        return cam
+
+    def _publish_feature(self, msg: Image, blob: Measurement) -> None:
         if not all(math.isfinite(c) for c in (blob.u, blob.v, blob.area)):
             self._bad_input('non-finite centroid, nothing published')
             return
@@ -345,13 +411,14 @@ class PerceptionNode(Node):
         self.pub_normalized.publish(norm)
         self._set_status(OK, 'feature tracked')
 
-    def _publish_debug(self, msg: Image, gray: np.ndarray, blob: Blob | None) -> None:
+    def _publish_debug(self, msg: Image, gray: np.ndarray, blob: Measurement | None) -> None:
         """The grey image the detector saw, in bgr8, with the detection's cross and box."""
         shown = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         if blob is not None:
             x, y, w, h = blob.bbox
             cv2.rectangle(shown, (x - 2, y - 2), (x + w + 1, y + h + 1), (0, 255, 0), 1)
-            cv2.drawMarker(shown, (round(blob.u), round(blob.v)), (0, 0, 255), cv2.MARKER_CROSS, 15)
+            raw = (round(blob.raw_u), round(blob.raw_v))
+            cv2.drawMarker(shown, raw, (0, 0, 255), cv2.MARKER_CROSS, 15)
         out = Image(header=msg.header, height=shown.shape[0], width=shown.shape[1])
         out.encoding, out.step, out.data = 'bgr8', shown.shape[1] * 3, shown.tobytes()
         self.pub_debug.publish(out)
@@ -399,6 +466,7 @@ class PerceptionNode(Node):
             'u_px': f'{blob.u:.3f}' if blob else '',
             'v_px': f'{blob.v:.3f}' if blob else '',
             'area_px': f'{blob.area:.0f}' if blob else '',
+            'candidates': str(self.candidates),
             'received_hz': f'{rate:.2f}',
             'frames_lost': str(self.lost_frames),
         }

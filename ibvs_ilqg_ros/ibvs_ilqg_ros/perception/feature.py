@@ -27,7 +27,7 @@ import numpy as np
 
 # Supported encodings and their channel counts (REP 104 / sensor_msgs image_encodings names).
 ENCODINGS = {'mono8': 1, 'bgr8': 3, 'rgb8': 3}
-THRESHOLD_MODES = ('fixed', 'otsu')
+THRESHOLD_MODES = ('fixed', 'otsu', 'local')
 POLARITIES = ('bright', 'dark')
 # Pixels around a component that its moments include: anti-aliased edges fall below the
 # threshold, so the mask is dilated by EDGE_PX; the background is measured in the ring beyond.
@@ -105,6 +105,9 @@ class DetectorConfig:
     the shape bounds. ``roi_half_size``: half side (px) of
     the window searched around the previous detection, 0 = always search the whole frame.
     ``coarse_factor``: max-pooling factor of the whole-frame search, 1 = none.
+    ``local`` (threshold_mode): a pixel is foreground when it exceeds the mean of its
+    ``adaptive_block_px`` square by ``min_contrast / 2``: a threshold that follows the floor's
+    light and texture.
     """
 
     threshold_mode: str
@@ -118,6 +121,7 @@ class DetectorConfig:
     roi_half_size: int
     coarse_factor: int
     reject_border: bool
+    adaptive_block_px: int = 51
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> None:
@@ -143,14 +147,18 @@ class DetectorConfig:
             bad('roi_half_size', 'must be >= 0')
         if not 1 <= self.coarse_factor <= 16:
             bad('coarse_factor', 'must be in [1, 16]')
+        if not (3 <= self.adaptive_block_px <= 1001 and self.adaptive_block_px % 2 == 1):
+            bad('adaptive_block_px', 'must be odd and in [3, 1001]')
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DetectorConfig:
         """The config from a mapping holding (at least) every field, e.g. node parameters."""
-        missing = [f.name for f in fields(cls) if f.name not in values]
+        missing = [
+            f.name for f in fields(cls) if f.name not in values and f.name != 'adaptive_block_px'
+        ]
         if missing:
             raise KeyError(f'detector settings missing: {", ".join(missing)}')
-        return cls(**{f.name: values[f.name] for f in fields(cls)})
+        return cls(**{f.name: values[f.name] for f in fields(cls) if f.name in values})
 
 
 @dataclass(frozen=True)
@@ -187,6 +195,17 @@ def _otsu(gray: np.ndarray) -> tuple[int, float]:
 def _threshold(gray: np.ndarray, config: DetectorConfig) -> np.ndarray | None:
     """The foreground mask (0/255) of a region, or None when Otsu finds no contrast in it."""
     t = config.threshold
+    if config.threshold_mode == 'local':
+        h, w = gray.shape
+        block = min(config.adaptive_block_px, (min(h, w) // 2) * 2 + 1)
+        if block < 3:
+            return None
+        bright = config.polarity == 'bright'
+        kind = cv2.THRESH_BINARY if bright else cv2.THRESH_BINARY_INV
+        c = -0.5 * config.min_contrast if bright else 0.5 * config.min_contrast
+        return cv2.adaptiveThreshold(
+            np.ascontiguousarray(gray), 255, cv2.ADAPTIVE_THRESH_MEAN_C, kind, block, c
+        )
     if config.threshold_mode == 'otsu':
         t, gap = _otsu(gray)
         if gap < config.min_contrast:

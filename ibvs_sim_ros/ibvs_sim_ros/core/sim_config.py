@@ -9,11 +9,15 @@ from __future__ import annotations
 from typing import Any
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import DISTORTION_MODELS, PinholeCamera
 from ibvs_ilqg_ros.common.geometry import Pose, pose_from_paper_state
 from ibvs_sim_ros.core.frame_drops import FrameDrops
+from ibvs_sim_ros.core.render import marker_texture
 from ibvs_sim_ros.core.robot import Limits
 from ibvs_sim_ros.core.simulator import Camera, Simulator
 from ibvs_sim_ros.core.step_timing import StepTiming
+
+LENS_MODELS = tuple(DISTORTION_MODELS)
 
 
 def validate(cfg: dict[str, Any]) -> None:
@@ -37,6 +41,15 @@ def validate(cfg: dict[str, Any]) -> None:
             f'parameter period_jitter = {cfg["period_jitter"]}: must be below the period '
             f'1 / rate = {1.0 / cfg["rate"]:g} s'
         )
+    try:
+        PinholeCamera(1.0, 1.0, 0.0, 0.0, 0, 0, cfg['distortion_model'], cfg['distortion_coeffs'])
+    except ValueError as exc:
+        raise ValueError(f'parameters distortion_model, distortion_coeffs: {exc}') from None
+    if cfg['feature_type'] == 'aruco':
+        try:
+            marker_texture(cfg['aruco_dictionary'], int(cfg['aruco_id']))
+        except ValueError as exc:
+            raise ValueError(f'parameters aruco_dictionary, aruco_id: {exc}') from None
     if cfg['initial_state_source'] == 'paper' and not cfg['initial_state'][1] > 0.0:
         raise ValueError(
             f'parameter initial_state = {cfg["initial_state"]!r}: y must be > 0 '
@@ -58,6 +71,16 @@ def build_simulator(cfg: dict[str, Any]) -> Simulator:
         width=cfg['width'],
         height=cfg['height'],
         encoding=cfg['encoding'],
+        distortion_model=cfg['distortion_model'],
+        distortion_coeffs=tuple(float(c) for c in cfg['distortion_coeffs']),
+        scene=cfg['scene'],
+        feature_type=cfg['feature_type'],
+        aruco_id=int(cfg['aruco_id']),
+        aruco_dictionary=cfg['aruco_dictionary'],
+        marker_size_m=float(cfg['marker_size_m']),
+        distractors=int(cfg['distractors']) if cfg['scene'] == 'cluttered' else 0,
+        occlusion=float(cfg['occlusion']),
+        exposure_s=float(cfg['exposure_s']) if cfg['scene'] == 'cluttered' else 0.0,
     )
     sim = Simulator(pose, features, h, camera, limits_from(cfg), seed=cfg['seed'])
     apply_camera_settings(sim.camera, cfg)

@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ibvs_ilqg_ros.common.conventions import normalized_to_pixel, wrap_angle
+from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import (
     Pose,
     camera_point,
@@ -23,7 +24,17 @@ from ibvs_ilqg_ros.common.geometry import (
     odom_pose,
     paper_state,
 )
-from ibvs_sim_ros.core.render import ENCODINGS, render
+from ibvs_ilqg_ros.common.markers import aruco_dictionary
+from ibvs_sim_ros.core.render import (
+    ENCODINGS,
+    FEATURE_TYPES,
+    SCENES,
+    Lens,
+    floor_texture,
+    marker_texture,
+    render,
+    render_scene,
+)
 from ibvs_sim_ros.core.robot import Limits, rate_limit
 
 
@@ -46,6 +57,18 @@ class Camera:
     info_principal_offset: tuple[float, float] = (0.0, 0.0)
     # pitched down by this (deg) about its x axis; the paper's camera is level
     pitch_deg: float = 0.0
+    # the lens (common/camera.py models; '' or zero coefficients: none)
+    distortion_model: str = ''
+    distortion_coeffs: tuple[float, ...] = ()
+    # the scene and the feature (render.render_scene)
+    scene: str = 'plain'
+    feature_type: str = 'disc'
+    aruco_id: int = 0
+    aruco_dictionary: str = '4X4_50'
+    marker_size_m: float = 0.5
+    distractors: int = 0
+    occlusion: float = 0.0
+    exposure_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.info_focal_scale) and self.info_focal_scale > 0.0):
@@ -60,6 +83,35 @@ class Camera:
             raise ValueError(f'K must be 3x3 with non-zero focal lengths, got {self.K.tolist()}')
         if self.encoding not in ENCODINGS:
             raise ValueError(f'encoding must be one of {ENCODINGS}, got {self.encoding!r}')
+        if self.scene not in SCENES:
+            raise ValueError(f'scene must be one of {SCENES}, got {self.scene!r}')
+        if self.feature_type not in FEATURE_TYPES:
+            raise ValueError(
+                f'feature_type must be one of {FEATURE_TYPES}, got {self.feature_type!r}'
+            )
+        if self.feature_type == 'aruco':
+            aruco_dictionary(self.aruco_dictionary)  # ValueError naming it
+        self.model = PinholeCamera(
+            float(self.K[0, 0]),
+            float(self.K[1, 1]),
+            float(self.K[0, 2]),
+            float(self.K[1, 2]),
+            int(self.width),
+            int(self.height),
+            self.distortion_model,
+            tuple(self.distortion_coeffs),
+        )
+
+    @property
+    def simple(self) -> bool:
+        """The plain scene of one disc through an ideal lens (``render.render``'s fast path)."""
+        return (
+            self.scene == 'plain'
+            and self.feature_type == 'disc'
+            and not self.model.distorted
+            and not self.distractors
+            and not self.occlusion
+        )
 
     @property
     def reported_K(self) -> np.ndarray:
@@ -123,6 +175,17 @@ class Simulator:
             if not (np.isfinite(g) and g > 0.0):
                 raise ValueError(f'{name} must be finite and > 0, got {g}')
         self.linear_gain, self.angular_gain = float(linear), float(angular)
+        # the scene's own generator, so the noise stream is the same with or without clutter
+        layout = np.random.default_rng([self.seed, 1] if self.seed >= 0 else None)
+        self.distractors = distractor_points(self.features[0, :2], self.camera.distractors, layout)
+        c = self.camera
+        self._lens = Lens(c.model) if c.model.distorted else None
+        self._texture = (
+            floor_texture(int(layout.integers(2**31))) if c.scene == 'cluttered' else None
+        )
+        self._marker_tex = (
+            marker_texture(c.aruco_dictionary, c.aruco_id) if c.feature_type == 'aruco' else None
+        )
 
     def step(self, v_cmd: float, w_cmd: float, dt: float) -> tuple[float, float]:
         """Advance by ``dt`` under a (limit-checked) command; returns the applied ``(v, w)``.
@@ -142,9 +205,55 @@ class Simulator:
             np.atleast_2d(camera_point(self.pose, self.features, self.h)), self.camera.pitch_deg
         )
 
+    def marker_corners(self, pose: Pose | None = None) -> np.ndarray:
+        """Camera-frame corners (4, 3) of the marker's printed square (quiet zone included),
+        flat on the ground and centred on the first feature, in the texture's corner order."""
+        c = self.camera
+        cells = aruco_dictionary(c.aruco_dictionary).markerSize + 2
+        half = 0.5 * c.marker_size_m * (cells + 2) / cells
+        X, Z = self.features[0, :2]
+        world = np.array(
+            [[X - half, Z + half], [X + half, Z + half], [X + half, Z - half], [X - half, Z - half]]
+        )
+        return np.atleast_2d(camera_point(pose or self.pose, world, self.h))
+
+    def _blur_px(self) -> tuple[float, float]:
+        """Image displacement of the first feature over the exposure (the robot's motion)."""
+        e = self.camera.exposure_s
+        if e <= 0.0 or (self.v == 0.0 and self.w == 0.0):
+            return 0.0, 0.0
+        a = integrate_unicycle(self.pose, self.v, self.w, -0.5 * e)
+        b = integrate_unicycle(self.pose, self.v, self.w, 0.5 * e)
+        pa = camera_point(a, self.features[0], self.h)
+        pb = camera_point(b, self.features[0], self.h)
+        if pa[2] <= 1e-6 or pb[2] <= 1e-6:
+            return 0.0, 0.0
+        K = self.camera.K
+        return (
+            float(K[0, 0] * (pb[0] / pb[2] - pa[0] / pa[2])),
+            float(K[1, 1] * (pb[1] / pb[2] - pa[1] / pa[2])),
+        )
+
     def image(self) -> np.ndarray:
         """The camera image now; draws the noise of this frame from the run's generator."""
         c = self.camera
+        if not c.simple:
+            return render_scene(
+                c,
+                c.model,
+                self._lens,
+                self.pose,
+                self.h,
+                self.camera_points()[:1],
+                np.atleast_2d(camera_point(self.pose, self.distractors, self.h))
+                if len(self.distractors)
+                else np.zeros((0, 3)),
+                self.marker_corners() if c.feature_type == 'aruco' else None,
+                self._blur_px(),
+                self.rng,
+                self._texture,
+                self._marker_tex,
+            )
         return render(
             self.camera_points(),
             c.K,
@@ -169,14 +278,44 @@ class Simulator:
         s[2] = wrap_angle(s[2])
         return s
 
-    def feature_in_image(self) -> bool:
-        """Whether the first feature's centre projects inside the image."""
+    def feature_pixel(self) -> tuple[float, float] | None:
+        """The raw image pixel of the first feature (through the lens); None behind."""
         xc, yc, zc = self.camera_points()[0]
         if zc <= 1e-9:
+            return None
+        px, py = self.camera.model.project_rays(xc / zc, yc / zc)
+        return float(px), float(py)
+
+    def feature_in_image(self) -> bool:
+        """Whether the first feature's centre projects inside the (raw) image."""
+        p = self.feature_pixel()
+        if p is None:
             return False
-        px, py = normalized_to_pixel(xc / zc, yc / zc, self.camera.K)
+        px, py = p
         return bool(0.0 <= px <= self.camera.width - 1 and 0.0 <= py <= self.camera.height - 1)
 
     def odometry(self) -> tuple[float, float, float]:
         """REP 103 ``(x, y, yaw)`` in the odom frame fixed at the start pose."""
         return odom_pose(self.pose, self.origin)
+
+
+# Distractors: at least this far (m) across the robot's start heading from the feature, so a
+# distractor and the feature never share the pixel of a ground point seen from afar.
+DISTRACTOR_MIN_GAP_M = 0.6
+DISTRACTOR_SPREAD_M = 2.5
+
+
+def distractor_points(feature: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` seeded ground points ``(X, Z)`` around the feature, each at least
+    DISTRACTOR_MIN_GAP_M from it in X and from one another."""
+    out: list[np.ndarray] = []
+    tries = 0
+    while len(out) < n and tries < 10000:
+        tries += 1
+        p = feature + rng.uniform(-DISTRACTOR_SPREAD_M, DISTRACTOR_SPREAD_M, 2)
+        if abs(p[0] - feature[0]) < DISTRACTOR_MIN_GAP_M:
+            continue
+        if any(np.hypot(*(p - q)) < DISTRACTOR_MIN_GAP_M for q in out):
+            continue
+        out.append(p)
+    return np.array(out).reshape(-1, 2)

@@ -33,8 +33,10 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import CameraInfo, Image
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.markers import ARUCO_DICTIONARIES
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
+from ibvs_sim_ros.core.render import FEATURE_TYPES, SCENES
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import (
     apply_base_settings,
@@ -43,6 +45,10 @@ from ibvs_sim_ros.core.sim_config import (
     frame_drops_from,
     limits_from,
     step_timing_from,
+    LENS_MODELS,
+    apply_camera_settings,
+    build_simulator,
+    limits_from,
 )
 
 NODE_NAME = 'sim_node'
@@ -221,6 +227,66 @@ PARAMS = [
         'CameraInfo reports cx, cy plus this (dx, dy px); images use the true ones',
         -1e4,
         1e4,
+        'distortion_model',
+        'lens model the images are rendered through and CameraInfo names',
+        choices=LENS_MODELS,
+        read_only=True,
+    ),
+    Param(
+        'distortion_coeffs',
+        'lens coefficients in OpenCV order (plumb_bob k1 k2 p1 p2 k3; rational_polynomial 8; '
+        'equidistant k1..k4); all zero = an ideal lens',
+        -1e3,
+        1e3,
+        read_only=True,
+    ),
+    Param(
+        'scene',
+        'plain: the feature on background; cluttered: textured floor, light gradient, read and '
+        'shot noise, motion blur, distractors',
+        choices=SCENES,
+        read_only=True,
+    ),
+    Param(
+        'distractors',
+        'cluttered: ground blobs like the feature (its size and brightness), placed from seed',
+        0,
+        100,
+        read_only=True,
+    ),
+    Param(
+        'occlusion',
+        "fraction of the feature's image width covered by a bar (0 = none)",
+        0.0,
+        0.9,
+        read_only=True,
+    ),
+    Param(
+        'exposure_s',
+        "cluttered: exposure (s): the image is blurred by the robot's motion over it",
+        0.0,
+        0.1,
+        read_only=True,
+    ),
+    Param(
+        'feature_type',
+        'disc (disc_radius_px / disc_radius_m) or aruco (a marker flat on the ground)',
+        choices=FEATURE_TYPES,
+        read_only=True,
+    ),
+    Param('aruco_id', 'id of the marker drawn (feature_type aruco)', 0, 999, read_only=True),
+    Param(
+        'aruco_dictionary',
+        'OpenCV predefined dictionary of the marker (DICT_<name>)',
+        choices=ARUCO_DICTIONARIES,
+        read_only=True,
+    ),
+    Param(
+        'marker_size_m',
+        "side (m) of the marker's black square, centred on the first feature",
+        0.01,
+        100.0,
+        read_only=True,
     ),
 ]
 BY_NAME = {p.name: p for p in PARAMS}
@@ -607,14 +673,14 @@ class SimNode(Node):
 
     def camera_info(self) -> CameraInfo:
         """CameraInfo of the simulated camera: K (focal lengths times camera_info_focal_scale),
-        plumb_bob with zero distortion, P = [K | 0]."""
+        the lens's distortion_model and d (the images are rendered through them), P = [K | 0]."""
         c = self.sim.camera
         K = c.reported_K
         msg = CameraInfo()
         msg.header.frame_id = self.frames['camera']
         msg.width, msg.height = c.width, c.height
-        msg.distortion_model = 'plumb_bob'
-        msg.d = [0.0] * 5
+        msg.distortion_model = self.cfg['distortion_model']
+        msg.d = [float(v) for v in self.cfg['distortion_coeffs']]
         msg.k = [float(v) for v in K.ravel()]
         msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         msg.p = [K[0, 0], 0.0, K[0, 2], 0.0, 0.0, K[1, 1], K[1, 2], 0.0, 0.0, 0.0, 1.0, 0.0]
