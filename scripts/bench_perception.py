@@ -1,6 +1,23 @@
-"""Frames per second of the feature extraction, core and node, on 640 x 480 mono8.
+"""Frames per second of the feature extraction, core and node, on 640 x 480 mono8; and its
+detection, false locks and error in the simulator's scenes, lenses and feature types.
 
     bash scripts/env.sh python scripts/bench_perception.py [--frames 2000] [--out FILE.json]
+    bash scripts/env.sh python scripts/bench_perception.py --scene cluttered \
+        --feature-type disc --distortion plumb_bob --sequences 40 --out FILE.json
+
+Scene figures (``--scene``, ``--feature-type``, ``--distortion``, at 640 x 480 and 1280 x 720):
+``--sequences`` runs of ``--seq-frames`` frames of the simulator (``Simulator.image``, the
+scene sim_node renders), the robot driving forward and back while turning to keep the feature
+in view (its image moves across the field, blurred by the motion), each from a seeded random
+start and with its own scene seed; perception is ``FeaturePerception`` as perception_node
+runs it (given the robot's velocities since the last frame, as the node takes them from
+cmd_vel). Per visible frame (disc: its
+centre 8 px inside the image; aruco: the whole marker inside and at least 20 px across):
+``detection_rate`` (a measurement within 3 px of the true ideal pixel), ``false_lock_rate``
+(one farther: a distractor or the floor; counted after the first lock, and in frames where
+the feature is out of view too, over the visible frames), ``error_px``
+(median / p99 / max of the correct ones) and ``fps`` of the perception alone; the first frame
+is also run without ``initial_pixel`` to count ambiguous first frames (reported, not picked).
 
 Core: ``FeatureTracker.update`` / ``detect`` on one core (OpenCV single-threaded, the process
 pinned to one CPU when the OS allows it) over pre-rendered simulator frames of a disc moving
@@ -30,8 +47,13 @@ import numpy as np
 import yaml
 
 from ibvs_ilqg_ros.common import conventions, paper_scenario
+from ibvs_ilqg_ros.common.geometry import integrate_unicycle, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.perception.feature import DetectorConfig, FeatureTracker, detect, find_feature
+from ibvs_ilqg_ros.perception.marker import MarkerConfig
+from ibvs_ilqg_ros.perception.measurement import FeaturePerception
+from ibvs_ilqg_ros.perception.tracking import AMBIGUOUS, GateConfig
 from ibvs_sim_ros.core.render import render
+from ibvs_sim_ros.core.sim_config import build_simulator
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -188,13 +210,298 @@ def bench_node(n: int) -> dict:
     }
 
 
+LENSES = {'none': [0.0] * 5, 'plumb_bob': [-0.30, 0.10, 0.001, -0.001, -0.02]}
+SIZES = {'640x480': (640, 480, 1.0), '1280x720': (1280, 720, 2.0)}  # same field of view
+T = 0.15  # s per frame: one control period
+
+
+def sim_defaults() -> dict:
+    text = (REPO / 'ibvs_sim_ros' / 'config' / 'sim.yaml').read_text()
+    return yaml.safe_load(text)['sim_node']['ros__parameters']
+
+
+def perception_defaults() -> dict:
+    text = (REPO / 'ibvs_ilqg_ros' / 'config' / 'perception.yaml').read_text()
+    return yaml.safe_load(text)['perception_node']['ros__parameters']
+
+
+def marker_extent(sim) -> tuple[float, float] | None:
+    """Horizontal and vertical extent (px) of the marker's black square in the raw image;
+    None unless all of it is in front of the camera and inside the image."""
+    cam = sim.camera.model
+    c = sim.marker_corners()  # the printed square, its white quiet zone included
+    centre = c.mean(axis=0)
+    n = marker_cells(sim)
+    sq = centre + (c - centre) * n / (n + 2)  # the black square inside the quiet zone
+    if np.any(sq[:, 2] <= 0.05):
+        return None
+    u, v = cam.project_rays(sq[:, 0] / sq[:, 2], sq[:, 1] / sq[:, 2])
+    inside = u.min() >= 1 and v.min() >= 1 and u.max() <= cam.width - 2
+    if not (inside and v.max() <= cam.height - 2):
+        return None
+    return float(np.ptp(u)), float(np.ptp(v))
+
+
+def marker_cells(sim) -> int:
+    """Cells across the marker's black square (its bits and border)."""
+    from ibvs_ilqg_ros.common.markers import aruco_dictionary
+
+    return aruco_dictionary(sim.camera.aruco_dictionary).markerSize + 2
+
+
+def steer(sim, x_goal: float, v: float) -> float:
+    """The turn rate (of a few) that brings the feature's x nearest ``x_goal`` next frame."""
+    best, w_best = None, 0.0
+    for w in np.linspace(-0.8, 0.8, 17):
+        s = paper_state(integrate_unicycle(sim.pose, v, w, T), sim.features[0], sim.h)
+        if s is None:
+            continue
+        cost = abs(s[0] - x_goal)
+        if best is None or cost < best:
+            best, w_best = cost, float(w)
+    return w_best
+
+
+def bench_scene(args, size: str) -> dict:
+    """Detection figures over seeded sequences of the simulator's scene (module docstring)."""
+    width, height, zoom = SIZES[size]
+    pc = perception_defaults()
+    if args.threshold_mode:
+        pc['threshold_mode'] = args.threshold_mode
+    det = DetectorConfig.from_dict(pc)
+    marker = MarkerConfig(pc['aruco_dictionary'], int(pc['aruco_id']))
+    rng = np.random.default_rng(args.seed)
+    counts = {
+        'frames': 0,
+        'visible': 0,
+        'correct': 0,
+        'false_lock': 0,
+        'false_lock_unseen': 0,
+        'ambiguous_first': 0,
+    }
+    errors, elapsed, found_at = [], 0.0, []
+    extents = []
+    for seq in range(args.sequences):
+        start = [rng.uniform(-0.45, 0.45), rng.uniform(0.12, 0.45), rng.uniform(-0.4, 0.4)]
+        cfg = dict(
+            sim_defaults(),
+            scene=args.scene,
+            feature_type=args.feature_type,
+            marker_size_m=args.marker_size,
+            distortion_coeffs=LENSES[args.distortion],
+            initial_state=start,
+            seed=args.seed * 1000 + seq,
+            width=width,
+            height=height,
+            fx=-542.5 * zoom,
+            fy=-542.5 * zoom,
+            cx=width / 2,
+            cy=height / 2,
+            disc_radius_px=6.0 * zoom,
+        )
+        sim = build_simulator(cfg)
+        cam = sim.camera.model
+        hint = sim.feature_pixel()
+        perception = FeaturePerception(
+            args.feature_type, det, GateConfig(initial_pixel=hint), marker
+        )
+        first = True
+        locked = False
+        period = rng.uniform(6.0, 12.0)
+        motion = None
+        for k in range(args.seq_frames):
+            img = sim.image()
+            truth = sim.ground_truth()
+            raw = sim.feature_pixel()
+            visible = truth is not None and raw is not None
+            margin = 8 * zoom
+            if visible:
+                visible = margin <= raw[0] <= width - margin and margin <= raw[1] <= height - margin
+            if visible and args.feature_type == 'aruco':
+                ext = marker_extent(sim)
+                visible = ext is not None and ext[0] >= 20.0
+                if visible:
+                    extents.append(ext)
+            if first and args.feature_type == 'disc':
+                probe = FeaturePerception('disc', det, GateConfig())
+                if probe.update(img, cam).status == AMBIGUOUS:
+                    counts['ambiguous_first'] += 1
+                first = False
+            t0 = time.perf_counter()
+            out = perception.update(img, cam, motion)
+            elapsed += time.perf_counter() - t0
+            counts['frames'] += 1
+            m = out.measurement
+            if not visible and m is not None and locked:
+                # the feature out of view (or too small) and something published: a false
+                # lock unless it is the feature itself near the border
+                iu, iv = (np.nan, np.nan) if truth is None else cam.project(truth[0], truth[1])
+                if not np.hypot(m.u - iu, m.v - iv) <= 3.0:
+                    counts['false_lock'] += 1
+                    counts['false_lock_unseen'] += 1
+            if visible:
+                counts['visible'] += 1
+                iu, iv = cam.project(truth[0], truth[1])
+                if m is not None:
+                    e = float(np.hypot(m.u - iu, m.v - iv))
+                    if e <= 3.0:
+                        counts['correct'] += 1
+                        errors.append(e)
+                        locked = True
+                        found_at.append(1.0 / truth[1])  # depth (m) = h / y, h = 1 m
+                    elif locked or args.feature_type == 'aruco':
+                        counts['false_lock'] += 1
+            x_goal = 0.4 * np.sin(2 * np.pi * k * T / period + seq)
+            v = 0.5 * np.sin(2 * np.pi * k * T / (1.5 * period))
+            if truth is not None and truth[1] > 0.5 and v > 0:
+                v = -v  # not closer than 2 m
+            if truth is not None and truth[1] < 0.11 and v < 0:
+                v = -v  # not farther than 9 m
+            w = steer(sim, x_goal, v)
+            sim.step(v, w, T)
+            motion = (v, w, T)
+    e = np.array(errors) if errors else np.array([np.nan])
+    vis = max(counts['visible'], 1)
+    out = {
+        'size': size,
+        'scene': args.scene,
+        'feature_type': args.feature_type,
+        'distortion': args.distortion,
+        'threshold_mode': det.threshold_mode,
+        'sequences': args.sequences,
+        **counts,
+        'detection_rate': counts['correct'] / vis,
+        'false_lock_rate': counts['false_lock'] / vis,
+        'error_px': {
+            'median': float(np.median(e)),
+            'p99': float(np.percentile(e, 99)),
+            'max': float(np.max(e)),
+        },
+        'fps': counts['frames'] / elapsed if elapsed > 0 else 0.0,
+    }
+    if args.feature_type == 'aruco':
+        out['marker_size_m'] = args.marker_size
+        if extents:
+            ex = np.array(extents)
+            out['marker_extent_px_min'] = [float(ex[:, 0].min()), float(ex[:, 1].min())]
+        if found_at:
+            out['found_depth_m_max'] = float(max(found_at))
+    return out
+
+
+def bench_lens_grid(args, size: str) -> dict:
+    """The disc at ideal pixels on a grid over the whole image (every one whose raw pixel the
+    lens keeps 10 px inside the image), rendered through the lens, measured and undistorted:
+    the error to the ideal projection (a fresh perception per position)."""
+    width, height, zoom = SIZES[size]
+    cfg = dict(
+        sim_defaults(),
+        scene=args.scene,
+        distortion_coeffs=LENSES[args.distortion],
+        width=width,
+        height=height,
+        fx=-542.5 * zoom,
+        fy=-542.5 * zoom,
+        cx=width / 2,
+        cy=height / 2,
+        disc_radius_px=6.0 * zoom,
+    )
+    sim = build_simulator(cfg)
+    cam = sim.camera.model
+    det = DetectorConfig.from_dict(perception_defaults())
+    errors, offsets, missed = [], [], 0
+    for px in np.linspace(10, width - 10, 31):
+        for py in np.linspace(10, height - 10, 24):
+            x, y = cam.normalize(px, py)
+            if not y > 0.02:  # the ground is below the horizon only
+                continue
+            sim.pose = pose_from_paper_state(np.array([x, y, 0.0]), sim.features[0], sim.h)
+            raw = sim.feature_pixel()
+            m = 10 * zoom
+            if not (m <= raw[0] <= width - m and m <= raw[1] <= height - m):
+                continue
+            out = FeaturePerception('disc', det).update(sim.image(), cam)
+            if out.measurement is None:
+                missed += 1
+                continue
+            errors.append(float(np.hypot(out.measurement.u - px, out.measurement.v - py)))
+            offsets.append(float(np.hypot(raw[0] - px, raw[1] - py)))
+    e = np.array(errors)
+    return {
+        'positions': len(errors) + missed,
+        'missed': missed,
+        'raw_offset_px_max': max(offsets),
+        'error_px': {
+            'median': float(np.median(e)),
+            'p99': float(np.percentile(e, 99)),
+            'max': float(e.max()),
+        },
+    }
+
+
+def main_scene(args) -> int:
+    """The scene figures (module docstring), printed and saved as JSON."""
+    cv2.setNumThreads(1)
+    results = []
+    for size in args.sizes.split(','):
+        r = bench_scene(args, size)
+        if args.distortion != 'none' and args.feature_type == 'disc':
+            r['lens_grid'] = g = bench_lens_grid(args, size)
+            print(
+                f'{size} lens grid: {g["positions"]} positions, raw offset up to '
+                f'{g["raw_offset_px_max"]:.1f} px, undistorted error median '
+                f'{g["error_px"]["median"]:.4f} p99 {g["error_px"]["p99"]:.4f} max '
+                f'{g["error_px"]["max"]:.4f} px'
+            )
+        results.append(r)
+        print(
+            f'{size} {args.scene} {args.feature_type} lens {args.distortion}: visible '
+            f'{r["visible"]}/{r["frames"]}, detection {r["detection_rate"]:.4f}, false locks '
+            f'{r["false_lock"]} ({r["false_lock_rate"]:.4f}), ambiguous first frames '
+            f'{r["ambiguous_first"]}/{r["sequences"]}, error median '
+            f'{r["error_px"]["median"]:.3f} p99 {r["error_px"]["p99"]:.3f} max '
+            f'{r["error_px"]["max"]:.3f} px, {r["fps"]:.0f} frames/s'
+            + (
+                f', found up to {r.get("found_depth_m_max", 0):.1f} m'
+                if 'marker_size_m' in r
+                else ''
+            )
+        )
+    payload = {
+        'command': 'scripts/bench_perception.py ' + ' '.join(sys.argv[1:]),
+        'machine': {
+            'cpus': os.cpu_count(),
+            'loadavg_at_start': os.getloadavg(),
+            'opencv': cv2.__version__,
+        },
+        'scene_results': results,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(payload, indent=2) + '\n')
+    print(f'saved {args.out}')
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--frames', type=int, default=2000, help='frames per core case')
     parser.add_argument('--node-frames', type=int, default=500, help='round trips through the node')
     parser.add_argument('--out', type=Path, default=REPO / 'docs' / 'perception_benchmark.json')
     parser.add_argument('--no-node', action='store_true', help='core only (no rclpy)')
+    parser.add_argument('--scene', choices=('plain', 'cluttered'), help='scene figures instead')
+    parser.add_argument('--feature-type', choices=('disc', 'aruco'), default='disc')
+    parser.add_argument('--distortion', choices=tuple(LENSES), default='none')
+    parser.add_argument(
+        '--sizes', default='640x480,1280x720', help='comma list of ' + ','.join(SIZES)
+    )
+    parser.add_argument('--sequences', type=int, default=40, help='scene: sequences per size')
+    parser.add_argument('--seq-frames', type=int, default=60, help='scene: frames per sequence')
+    parser.add_argument('--marker-size', type=float, default=0.5, help='aruco: black square (m)')
+    parser.add_argument('--threshold-mode', default=None, help='scene: override the yaml mode')
+    parser.add_argument('--seed', type=int, default=0, help='scene: seed of starts and scenes')
     args = parser.parse_args()
+    if args.scene:
+        return main_scene(args)
     if args.frames < 10 or args.node_frames < 10:
         parser.error('--frames and --node-frames must be >= 10')
 

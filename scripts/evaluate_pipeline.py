@@ -23,6 +23,13 @@ noise is grey-level noise, not a pixel offset) and are refused.
 
     nice -n 10 bash scripts/env.sh python scripts/evaluate_pipeline.py --n 20 --seed 1 \\
         --delay-steps 1 --accel-limits 1.0 2.0 --json /tmp/pipeline.json
+
+The camera and the scene are sim_node's and perception_node's parameters: ``--node-set
+sim_node.scene=cluttered`` (repeatable, ``NODE.PARAM=VALUE``, the value read as YAML), e.g. a
+lens (``sim_node.distortion_coeffs=[-0.3,0.1,0.001,-0.001,-0.02]``) or the marker
+(``sim_node.feature_type=aruco`` with ``perception_node.feature_type=aruco``).
+``--initial-pixel`` gives perception_node the feature's raw pixel at each start (how a user
+resolves a first frame with look-alikes of the disc).
 """
 
 from __future__ import annotations
@@ -37,8 +44,10 @@ from pathlib import Path
 import numpy as np
 
 from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
+from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 from ibvs_ilqg_ros.tools import evaluation as ev
 from ibvs_ilqg_ros.tools.lockstep_run import run_lockstep
 from ibvs_sim_ros.core.simulator import pitched
@@ -82,11 +91,46 @@ def sim_effects(effects: ev.Effects, bounds: ImageBounds, seed: int, time_limit:
     return out
 
 
+def start_pixel(sim_sets: dict, state: np.ndarray) -> list[float]:
+    """The raw image pixel of the feature at a paper start, through sim_node's camera."""
+    cfg = {**load_defaults('ibvs_sim_ros', 'sim.yaml', 'sim_node'), **sim_sets}
+    cam = PinholeCamera(
+        cfg['fx'],
+        cfg['fy'],
+        cfg['cx'],
+        cfg['cy'],
+        cfg['width'],
+        cfg['height'],
+        cfg['distortion_model'],
+        tuple(cfg['distortion_coeffs']),
+    )
+    u, v = cam.project_rays(state[0], state[1])
+    return [float(u), float(v)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     ev.add_arguments(ap)
     ap.add_argument('--modes', default='robust', help='comma list: robust, paper')
+    ap.add_argument(
+        '--node-set',
+        action='append',
+        default=[],
+        metavar='NODE.PARAM=VALUE',
+        help='a sim_node or perception_node parameter (repeatable)',
+    )
+    ap.add_argument(
+        '--initial-pixel',
+        action='store_true',
+        help="perception_node.initial_pixel = the feature's raw pixel at each start",
+    )
     args = ap.parse_args(argv)
+    node_sets: dict[str, dict] = {'sim_node': {}, 'perception_node': {}}
+    for item in args.node_set:
+        name, _, rest = item.partition('.')
+        if name not in node_sets or '=' not in rest:
+            ap.error(f'--node-set {item!r}: NODE.PARAM=VALUE with NODE sim_node or perception_node')
+        node_sets[name].update(ev.parse_sets([rest]))
     effects = ev.effects_from(args)
     if effects.latency_s or effects.pixel_noise_px:
         ap.error('--latency and --pixel-noise have no lock-step equivalent (see the docstring)')
@@ -109,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         'n': len(starts),
         'effects': effects.label(),
         'set': args.set,
+        'node_set': args.node_set,
+        'initial_pixel': args.initial_pixel,
         'start_states': starts.tolist(),
         'categories': cats,
         'modes': {},
@@ -161,11 +207,15 @@ def main(argv: list[str] | None = None) -> int:
                 'alpha_max': effects.alpha_max,
                 'camera_info_focal_scale': effects.focal_scale,
                 'seed': args.seed * 1000 + i,
+                **node_sets['sim_node'],
             }
             unknown = sim_effects(effects, bounds, args.seed * 1000 + i, args.time_limit)
             sim.update(unknown)
+            perception = dict(node_sets['perception_node'])
+            if args.initial_pixel:
+                perception['initial_pixel'] = start_pixel(sim, s)
             r = run_lockstep(
-                {'sim_node': sim, 'controller_node': controller},
+                {'sim_node': sim, 'controller_node': controller, 'perception_node': perception},
                 done,
                 max_steps + 1,
                 max_timeouts=STALL_TIMEOUTS,

@@ -222,8 +222,9 @@ def test_area_circularity_and_border_bounds_reject():
 
 def test_low_contrast_blob_is_rejected():
     img = render(point_at_pixel(320.0, 240.0, REAL_K), REAL_K, background=100, foreground=130)
-    assert detect(img, default_config(threshold=115)) is None  # contrast 30 < 40
-    assert detect(img, default_config(threshold=115, min_contrast=20.0)) is not None
+    fixed = {'threshold_mode': 'fixed', 'threshold': 115}
+    assert detect(img, default_config(**fixed)) is None  # contrast 30 < 40
+    assert detect(img, default_config(**fixed, min_contrast=20.0)) is not None
 
 
 def test_detect_refuses_a_non_image():

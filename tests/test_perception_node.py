@@ -105,7 +105,16 @@ def rig(rclpy_context):
 
 
 @pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])
-def test_feature_and_normalized_carry_the_image_header_and_the_right_values(rig, K):
+def test_feature_and_normalized_carry_the_image_header_and_the_right_values(rclpy_context, K):
+    # the disc jumps across the image between frames: a gate wider than the image follows it
+    rig = Rig(rclpy_context, overrides=[Parameter('gate_px', value=2000.0)])
+    try:
+        check_header_and_values(rig, K)
+    finally:
+        rig.close()
+
+
+def check_header_and_values(rig, K):
     rig.pub_info.publish(info_msg(K))
     assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
     targets = [(101.3, 77.8, 11, 5), (320.6, 240.2, 12, 250_000_000), (555.1, 400.9, 13, 999)]

@@ -3,7 +3,7 @@
 # explains them.
 perception_node:
   ros__parameters:
-    threshold_mode: fixed      # fixed | otsu (per searched region)
+    threshold_mode: local      # fixed | otsu (per searched region) | local (halfway from its median to 255)
     threshold: 128             # grey level; bright blob: > threshold, dark blob: <= threshold
     polarity: bright           # bright | dark blob on its background
     min_area: 20.0             # px, smallest accepted blob (thresholded pixels)
@@ -23,10 +23,10 @@ perception_node:
                                # (reliable when every image publisher is) | reliable |
                                # best_effort (a lost UDP fragment drops a whole large frame)
     image_depth: 1             # keep-last depth: 1 = always the newest frame, no backlog
-    adaptive_block_px: 51      # px, odd: local mean of the adaptive threshold (threshold_mode local)
     feature_type: disc         # disc (blob tracker) | aruco (the marker of aruco_id)
     aruco_id: 0
     aruco_dictionary: 4X4_50   # OpenCV DICT_4X4_50
     initial_pixel: [-1.0, -1.0]  # raw pixel (u, v) of the disc at the first lock; negative = none
     gate_px: 12.0              # px around the predicted position a detection must lie in
-    max_coast: 5               # frames without a detection before the lock is dropped
+    max_coast: 5               # frames without a detection over which the gate grows by gate_px
+    camera_height: 1.0         # m above the ground: with odom's velocities, predicts the disc's motion

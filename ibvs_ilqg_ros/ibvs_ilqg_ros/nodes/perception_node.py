@@ -20,7 +20,8 @@ from typing import Any
 import cv2
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import PointStamped, Twist, TwistStamped
+from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
@@ -52,7 +53,12 @@ from ibvs_ilqg_ros.perception.tracking import GateConfig, GatedTracker
 
 NODE_NAME = 'perception_node'
 DETECTOR_PARAMS = [
-    Param('threshold_mode', 'fixed grey level or Otsu per region', choices=THRESHOLD_MODES),
+    Param(
+        'threshold_mode',
+        'fixed grey level, Otsu per region, or local (halfway between the region median and '
+        'full scale)',
+        choices=THRESHOLD_MODES,
+    ),
     Param('threshold', 'grey level of the fixed threshold (bright: > it, dark: <= it)', 0, 254),
     Param('polarity', 'the feature is brighter or darker than its background', choices=POLARITIES),
     Param('min_area', 'smallest accepted blob, thresholded pixels', 1.0, 1e7),
@@ -63,12 +69,6 @@ DETECTOR_PARAMS = [
     Param('roi_half_size', 'px, window around the last detection, 0 = whole frame', 0, 4096),
     Param('coarse_factor', 'max-pooling factor of the whole-frame search, 1 = none', 1, 16),
     Param('reject_border', 'a blob cut by the image edge is not a detection'),
-    Param(
-        'adaptive_block_px',
-        'px, odd: side of the mean a pixel is compared with (threshold_mode local)',
-        3,
-        1001,
-    ),
 ]
 FEATURE_PARAMS = [
     Param(
@@ -86,7 +86,13 @@ FEATURE_PARAMS = [
         1e5,
     ),
     Param('gate_px', 'px, radius around the predicted position a detection must lie in', 0.5, 1e4),
-    Param('max_coast', 'frames without a detection before the lock is dropped', 0, 1000),
+    Param('max_coast', 'frames without a detection over which the gate grows', 0, 1000),
+    Param(
+        'camera_height',
+        "m, camera above the ground: with odometry's velocities it predicts the disc's motion",
+        1e-3,
+        100.0,
+    ),
 ]
 NODE_PARAMS = [
     Param('publish_debug_image', 'publish an annotated bgr8 image on feature/debug_image'),
@@ -124,7 +130,8 @@ OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.E
 
 
 class PerceptionNode(Node):
-    """Subscribes camera/image_raw and camera/camera_info; publishes feature, feature/normalized."""
+    """Subscribes camera/image_raw, camera/camera_info, odom and cmd_vel; publishes feature,
+    feature/normalized."""
 
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -181,6 +188,17 @@ class PerceptionNode(Node):
             )
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
+        )
+        # the robot's velocities: the disc tracker's gate follows the motion they cause
+        self._odom: deque[tuple[float, float, float]] = deque(maxlen=64)  # (stamp, v, w)
+        self._prev_image_stamp: float | None = None
+        self.create_subscription(Odometry, conventions.ODOM, self._on_odom, 10)
+        # ... and the commands being executed (newer than odometry: they cause the next frame's
+        # motion); cmd_vel is Twist or TwistStamped, taken from its first publisher's type
+        self._cmd: tuple[float, float, float] | None = None  # (time.monotonic(), v, w)
+        self._cmd_sub = None
+        self._cmd_timer = self.create_timer(
+            QOS_POLL_S, self._subscribe_cmd, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
         # steady clock: with use_sim_time a /clock that stops must not silence the status
         self.create_timer(
@@ -294,7 +312,9 @@ class PerceptionNode(Node):
             initial_pixel=tuple(hint) if len(hint) == 2 and min(hint) >= 0.0 else None,
         )
         marker = MarkerConfig(values['aruco_dictionary'], int(values['aruco_id']))
-        return FeaturePerception(values['feature_type'], detector, gate, marker)
+        return FeaturePerception(
+            values['feature_type'], detector, gate, marker, float(values['camera_height'])
+        )
 
     def _check_change(self, values: dict[str, Any], changed: set[str]) -> None:
         """Each value was checked; here the detector and feature settings as a whole."""
@@ -313,6 +333,50 @@ class PerceptionNode(Node):
         if kind in self._warned:
             self._warned.discard(kind)
             self.get_logger().info(text)
+
+    def _on_odom(self, msg: Odometry) -> None:
+        t = msg.twist.twist
+        v, w = conventions.u_from_twist(t.linear.x, t.angular.z)
+        if math.isfinite(v) and math.isfinite(w):
+            self._odom.append((msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec, v, w))
+
+    def _subscribe_cmd(self) -> None:
+        """Subscribe cmd_vel with the type its publishers use, once one is seen."""
+        topic = self.resolve_topic_name(conventions.CMD_VEL)
+        types = {i.topic_type for i in self.get_publishers_info_by_topic(topic)}
+        kind = (
+            TwistStamped
+            if 'geometry_msgs/msg/TwistStamped' in types
+            else Twist
+            if 'geometry_msgs/msg/Twist' in types
+            else None
+        )
+        if kind is None:
+            return
+        self.destroy_timer(self._cmd_timer)
+        self._cmd_sub = self.create_subscription(kind, conventions.CMD_VEL, self._on_cmd, 10)
+
+    def _on_cmd(self, msg: Twist | TwistStamped) -> None:
+        t = msg.twist if isinstance(msg, TwistStamped) else msg
+        v, w = conventions.u_from_twist(t.linear.x, t.angular.z)
+        if math.isfinite(v) and math.isfinite(w):
+            self._cmd = (time.monotonic(), v, w)
+
+    def _motion_for(self, msg: Image) -> tuple[float, float, float] | None:
+        """The robot's paper (v, w) over the time since the previous image: the last command
+        (within 1 s of wall time), else odometry's twist (stamped with this image when there
+        is one, else the newest)."""
+        stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+        prev, self._prev_image_stamp = self._prev_image_stamp, stamp
+        if prev is None or stamp <= prev:
+            return None
+        if self._cmd is not None and time.monotonic() - self._cmd[0] < 1.0:
+            return self._cmd[1], self._cmd[2], stamp - prev
+        if not self._odom:
+            return None
+        same = [o for o in self._odom if o[0] == stamp]
+        _, v, w = same[-1] if same else self._odom[-1]
+        return v, w, stamp - prev
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
@@ -340,7 +404,7 @@ class PerceptionNode(Node):
                 self.size = (msg.height, msg.width)
                 self.tracker.reset()
             gray = to_gray(image, msg.encoding)  # once: the tracker and the debug image use it
-            outcome = self.perception.update(gray, self._lens_for(msg))
+            outcome = self.perception.update(gray, self._lens_for(msg), self._motion_for(msg))
             blob = outcome.measurement
         except ImageFormatError as exc:
             self._bad_input(f'bad image: {exc}')

@@ -105,9 +105,9 @@ class DetectorConfig:
     the shape bounds. ``roi_half_size``: half side (px) of
     the window searched around the previous detection, 0 = always search the whole frame.
     ``coarse_factor``: max-pooling factor of the whole-frame search, 1 = none.
-    ``local`` (threshold_mode): a pixel is foreground when it exceeds the mean of its
-    ``adaptive_block_px`` square by ``min_contrast / 2``: a threshold that follows the floor's
-    light and texture.
+    ``local`` (threshold_mode): the threshold is halfway between the searched region's median
+    grey level and full scale (bright; dark: half the median), so it follows the floor's light
+    where the feature is (the window around the prediction when tracking).
     """
 
     threshold_mode: str
@@ -121,7 +121,6 @@ class DetectorConfig:
     roi_half_size: int
     coarse_factor: int
     reject_border: bool
-    adaptive_block_px: int = 51
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> None:
@@ -147,18 +146,14 @@ class DetectorConfig:
             bad('roi_half_size', 'must be >= 0')
         if not 1 <= self.coarse_factor <= 16:
             bad('coarse_factor', 'must be in [1, 16]')
-        if not (3 <= self.adaptive_block_px <= 1001 and self.adaptive_block_px % 2 == 1):
-            bad('adaptive_block_px', 'must be odd and in [3, 1001]')
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> DetectorConfig:
         """The config from a mapping holding (at least) every field, e.g. node parameters."""
-        missing = [
-            f.name for f in fields(cls) if f.name not in values and f.name != 'adaptive_block_px'
-        ]
+        missing = [f.name for f in fields(cls) if f.name not in values]
         if missing:
             raise KeyError(f'detector settings missing: {", ".join(missing)}')
-        return cls(**{f.name: values[f.name] for f in fields(cls) if f.name in values})
+        return cls(**{f.name: values[f.name] for f in fields(cls)})
 
 
 @dataclass(frozen=True)
@@ -196,16 +191,9 @@ def _threshold(gray: np.ndarray, config: DetectorConfig) -> np.ndarray | None:
     """The foreground mask (0/255) of a region, or None when Otsu finds no contrast in it."""
     t = config.threshold
     if config.threshold_mode == 'local':
-        h, w = gray.shape
-        block = min(config.adaptive_block_px, (min(h, w) // 2) * 2 + 1)
-        if block < 3:
-            return None
-        bright = config.polarity == 'bright'
-        kind = cv2.THRESH_BINARY if bright else cv2.THRESH_BINARY_INV
-        c = -0.5 * config.min_contrast if bright else 0.5 * config.min_contrast
-        return cv2.adaptiveThreshold(
-            np.ascontiguousarray(gray), 255, cv2.ADAPTIVE_THRESH_MEAN_C, kind, block, c
-        )
+        # halfway between the region's median (its floor, lit as it is) and full scale
+        median = float(np.median(gray))
+        t = int(round(0.5 * (median + 255.0))) if config.polarity == 'bright' else int(median / 2)
     if config.threshold_mode == 'otsu':
         t, gap = _otsu(gray)
         if gap < config.min_contrast:

@@ -28,6 +28,7 @@ from ibvs_ilqg_ros.perception.tracking import (
     TRACKED,
     GateConfig,
     GatedTracker,
+    motion_shift,
 )
 
 FEATURE_TYPES = ('disc', 'aruco')
@@ -63,7 +64,11 @@ class FeaturePerception:
         detector: DetectorConfig,
         gate: GateConfig | None = None,
         marker: MarkerConfig | None = None,
+        camera_height: float = 1.0,
     ) -> None:
+        if not (math.isfinite(camera_height) and camera_height > 0.0):
+            raise ValueError(f'camera_height = {camera_height!r}: must be > 0 m')
+        self.camera_height = float(camera_height)
         if feature_type not in FEATURE_TYPES:
             raise ValueError(f'feature_type = {feature_type!r}: one of {FEATURE_TYPES}')
         self.feature_type = feature_type
@@ -73,11 +78,23 @@ class FeaturePerception:
     def reset(self) -> None:
         self.tracker.reset()
 
-    def update(self, gray: np.ndarray, camera: PinholeCamera | None) -> Outcome:
-        """The feature in this mono8 frame; ``camera`` None: raw pixels (no lens known)."""
+    def update(
+        self,
+        gray: np.ndarray,
+        camera: PinholeCamera | None,
+        motion: tuple[float, float, float] | None = None,
+    ) -> Outcome:
+        """The feature in this mono8 frame; ``camera`` None: raw pixels (no lens known);
+        ``motion``: the robot's paper ``(v, w)`` and the seconds since the previous frame."""
         if self.marker is not None:
             return self._marker(gray, camera)
-        r = self.tracker.update(gray)
+        shift = (0.0, 0.0)
+        pred = self.tracker.predicted()
+        if pred is not None and camera is not None and motion is not None:
+            lin, ang, dt = motion
+            if all(math.isfinite(c) for c in motion):
+                shift = motion_shift(camera, pred[0], pred[1], lin, ang, dt, self.camera_height)
+        r = self.tracker.update(gray, shift)
         if r.blob is None:
             return Outcome(None, r.status, r.candidates)
         b = r.blob

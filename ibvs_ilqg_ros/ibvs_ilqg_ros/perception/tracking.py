@@ -7,13 +7,16 @@ one is the feature:
 - *Acquisition* (no lock): the whole frame's candidates. One: locked. None: not found. Several:
   **ambiguous** (reported, nothing is picked), unless ``initial_pixel`` says where the feature
   is (the candidate nearest it within the gate is taken).
-- *Tracking*: the next position is predicted from the track's image velocity (the motion the
-  last commands produced, constant over a frame); only candidates within ``gate_px`` (plus half
-  the predicted step) of the prediction can continue the track, the nearest wins. A frame
-  without one is coasted through unless the whole frame holds exactly one candidate (an
-  unambiguous frame, as for the first lock: the feature moved faster than predicted); after
-  ``max_coast`` such frames the lock is dropped and acquisition starts again (where several
-  candidates are again ambiguous, never a silent jump to a distractor).
+- *Tracking*: the next position is predicted from the robot's motion since the last frame
+  (the velocities of the commands being executed, or odometry's: :func:`motion_shift`) plus
+  the rest of the track's image velocity (what that model misses); only candidates within
+  the gate (``gate_px``, plus half the predicted step) of the prediction can continue the
+  track, the nearest wins. A frame without one is coasted through: the prediction goes on,
+  the gate grows by ``gate_px`` a frame for ``max_coast`` frames (then the status is "not
+  found"); while the prediction lies outside the image the feature is out of view and it
+  follows the robot's motion alone. Once locked, the tracker never takes a candidate outside
+  its gate: a jump to a distractor cannot happen, a feature lost for good stays lost until
+  :meth:`reset`.
 
 No rclpy import.
 """
@@ -25,9 +28,44 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ibvs_ilqg_ros.perception.feature import Blob, DetectorConfig, _search_frame, _search_window
+from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.geometry import Pose, camera_point, integrate_unicycle
+from ibvs_ilqg_ros.perception.feature import (
+    EDGE_PX,
+    Blob,
+    DetectorConfig,
+    _search_frame,
+    _search_window,
+)
 
 TRACKED, NOT_FOUND, AMBIGUOUS, COASTING = 'tracked', 'not_found', 'ambiguous', 'coasting'
+
+
+def motion_shift(
+    camera: PinholeCamera, u: float, v: float, lin: float, ang: float, dt: float, h: float
+) -> tuple[float, float]:
+    """Raw-pixel displacement of the ground point at raw ``(u, v)`` while the robot drives
+    ``(lin, ang)`` (the paper's ``(v, w)``, docs/spec.md §1) for ``dt`` s, the camera ``h`` m
+    above the ground.
+
+    The point's depth is ``h / y`` (eq (1) on the ground plane); the robot's motion is the
+    exact unicycle arc (``common/geometry.integrate_unicycle``) and the point is seen from
+    the new pose (``camera_point``), then through the lens. A wrong ``h`` scales only the
+    translation's part; the turn's part is exact.
+    """
+    if dt <= 0.0 or (lin == 0.0 and ang == 0.0):
+        return 0.0, 0.0
+    iu, iv = camera.undistort(u, v)
+    x, y = (float(c) for c in camera.normalize(iu, iv))
+    if not y > 1e-6:  # at or above the horizon: no ground depth
+        return 0.0, 0.0
+    zc = h / y
+    moved = integrate_unicycle(Pose(0.0, 0.0, 0.0), lin, ang, dt)
+    p = camera_point(moved, np.array([x * zc, zc]), h)
+    if not p[2] > 1e-6:
+        return 0.0, 0.0
+    ru, rv = camera.project_rays(p[0] / p[2], p[1] / p[2])
+    return float(ru) - u, float(rv) - v
 
 
 @dataclass(frozen=True)
@@ -66,9 +104,7 @@ class GatedTracker:
 
     def reset(self) -> None:
         """Drop the lock (e.g. a new image size); the initial pixel applies again."""
-        self.last: Blob | None = None
-        self.velocity = np.zeros(2)
-        self.missed = 0
+        self.reset_lock()
         self.locked_once = False
 
     @property
@@ -79,15 +115,17 @@ class GatedTracker:
         """Where the feature should be in this frame (None: no lock)."""
         if self.last is None:
             return None
-        return np.array([self.last.u, self.last.v]) + (self.missed + 1) * self.velocity
+        return np.array([self.last.u, self.last.v]) + self.turn + (self.missed + 1) * self.velocity
 
-    def update(self, gray: np.ndarray) -> TrackResult:
-        """The feature in this mono8 frame."""
+    def update(self, gray: np.ndarray, turn_px: tuple[float, float] = (0.0, 0.0)) -> TrackResult:
+        """The feature in this mono8 frame; ``turn_px``: the shift the robot's motion since the
+        previous frame predicts for the feature (:func:`motion_shift`)."""
         if self.last is None:
             return self._acquire(gray)
+        self.turn = self.turn + np.asarray(turn_px, dtype=float)
         pred = self.predicted()
-        step = float(np.hypot(*self.velocity)) * (self.missed + 1)
-        radius = self.gate.gate_px * (1 + self.missed) + 0.5 * step
+        step = float(np.hypot(*(np.asarray(turn_px, dtype=float) + self.velocity)))  # this frame
+        radius = self.gate.gate_px * (1 + min(self.missed, self.gate.max_coast)) + 0.5 * step
         size = max(self.last.bbox[2], self.last.bbox[3])
         half = max(self.config.roi_half_size, math.ceil(radius + 2 * size))
         h, w = gray.shape
@@ -97,22 +135,28 @@ class GatedTracker:
         blobs = _search_window(gray, self.config, x0, y0, x1, y1)[0] if x0 < x1 and y0 < y1 else []
         near = [b for b in blobs if math.hypot(b.u - pred[0], b.v - pred[1]) <= radius]
         if not near:
-            whole = _search_frame(gray, self.config)
-            if len(whole) == 1:  # one candidate in the whole frame: unambiguous, re-acquired
-                self.last, self.velocity, self.missed = whole[0], np.zeros(2), 0
-                return TrackResult(whole[0], TRACKED, 1)
+            edge = 0.5 * size + EDGE_PX + 1  # nearer the border a blob is cut (reject_border)
+            if not (edge <= pred[0] < w - edge and edge <= pred[1] < h - edge):
+                # out of view: follow the robot's motion alone
+                self.velocity = np.zeros(2)
+                return TrackResult(None, COASTING, len(blobs))
             self.missed += 1
-            if self.missed > self.gate.max_coast:
-                self.last = None
-                self.missed = 0
-                return TrackResult(None, NOT_FOUND, len(blobs))
-            return TrackResult(None, COASTING, len(blobs))
+            status = COASTING if self.missed <= self.gate.max_coast else NOT_FOUND
+            return TrackResult(None, status, len(blobs))
         best = min(near, key=lambda b: math.hypot(b.u - pred[0], b.v - pred[1]))
         frames = self.missed + 1
-        new_v = np.array([best.u - self.last.u, best.v - self.last.v]) / frames
-        self.velocity = new_v
-        self.last, self.missed = best, 0
+        moved = np.array([best.u - self.last.u, best.v - self.last.v])
+        self.velocity = (moved - self.turn) / frames
+        self.last, self.missed, self.turn = best, 0, np.zeros(2)
         return TrackResult(best, TRACKED, len(near))
+
+    def _lock(self, blob: Blob) -> None:
+        self.last, self.velocity, self.missed, self.turn = blob, np.zeros(2), 0, np.zeros(2)
+        self.locked_once = True
+
+    def reset_lock(self) -> None:
+        """Drop the lock but not the memory of a first one (the initial pixel is spent)."""
+        self.last, self.velocity, self.missed, self.turn = None, np.zeros(2), 0, np.zeros(2)
 
     def _acquire(self, gray: np.ndarray) -> TrackResult:
         blobs = _search_frame(gray, self.config)
@@ -128,6 +172,5 @@ class GatedTracker:
             return TrackResult(None, NOT_FOUND, 0)
         if len(blobs) > 1:
             return TrackResult(None, AMBIGUOUS, len(blobs))
-        self.last, self.velocity, self.missed = blobs[0], np.zeros(2), 0
-        self.locked_once = True
+        self._lock(blobs[0])
         return TrackResult(blobs[0], TRACKED, 1)
