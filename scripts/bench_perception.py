@@ -445,7 +445,7 @@ def main_scene(args) -> int:
     results = []
     for size in args.sizes.split(','):
         r = bench_scene(args, size)
-        if args.distortion != 'none' and args.feature_type == 'disc':
+        if args.distortion != 'none' and args.feature_type == 'disc' and args.scene == 'plain':
             r['lens_grid'] = g = bench_lens_grid(args, size)
             print(
                 f'{size} lens grid: {g["positions"]} positions, raw offset up to '
