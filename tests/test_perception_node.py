@@ -357,3 +357,15 @@ def test_camera_info_after_the_first_images(rclpy_context, monkeypatch, grace, w
         assert bool(warnings) is warned and bool(recovered) is warned, log.lines
     finally:
         rig.close()
+
+
+def test_a_first_frame_with_look_alikes_is_reported_ambiguous_and_nothing_published(rig):
+    rig.pub_info.publish(info_msg(REAL_K))
+    assert rig.spin_until(lambda: rig.node.camera is not None, 3.0)
+    x1, y1 = conventions.pixel_to_normalized(200.0, 240.0, REAL_K)
+    x2, y2 = conventions.pixel_to_normalized(440.0, 240.0, REAL_K)
+    two = render(np.array([[2 * x1, 2 * y1, 2.0], [2 * x2, 2 * y2, 2.0]]), REAL_K)
+    assert rig.send(image_msg(two, 'mono8', 5, 0))
+    status = rig.wait_status(DiagnosticStatus.WARN, 'ambiguous')
+    assert {v.key: v.value for v in status.values}['candidates'] == '2'
+    assert rig.got['feature'] == [] and rig.got['normalized'] == []
