@@ -39,16 +39,13 @@ from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults,
 from ibvs_sim_ros.core.render import FEATURE_TYPES, SCENES
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import (
+    LENS_MODELS,
     apply_base_settings,
     apply_camera_settings,
     build_simulator,
     frame_drops_from,
     limits_from,
     step_timing_from,
-    LENS_MODELS,
-    apply_camera_settings,
-    build_simulator,
-    limits_from,
 )
 
 NODE_NAME = 'sim_node'
@@ -227,6 +224,8 @@ PARAMS = [
         'CameraInfo reports cx, cy plus this (dx, dy px); images use the true ones',
         -1e4,
         1e4,
+    ),
+    Param(
         'distortion_model',
         'lens model the images are rendered through and CameraInfo names',
         choices=LENS_MODELS,
