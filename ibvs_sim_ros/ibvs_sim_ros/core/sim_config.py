@@ -31,6 +31,14 @@ def validate(cfg: dict[str, Any]) -> None:
     f = cfg['features']
     if len(f) < 2 or len(f) % 2:
         raise ValueError(f'parameter features = {f!r}: needs X, Z pairs (an even count >= 2)')
+    lens = any(float(c) != 0.0 for c in cfg['distortion_coeffs'])
+    if cfg['camera_pitch'] != 0.0 and (
+        cfg['scene'] != 'plain' or cfg['feature_type'] != 'disc' or lens
+    ):
+        raise ValueError(
+            f'parameter camera_pitch = {cfg["camera_pitch"]}: the cluttered scene, the marker '
+            'and a lens are rendered for a level camera only; use camera_pitch 0'
+        )
     if cfg['camera_pitch'] != 0.0 and cfg['disc_radius_m'] > 0.0:
         raise ValueError(
             f'parameter camera_pitch = {cfg["camera_pitch"]}: a ground disc (disc_radius_m > 0) '
