@@ -302,9 +302,9 @@ def bench_scene(args, size: str) -> dict:
         sim = build_simulator(cfg)
         cam = sim.camera.model
         hint = sim.feature_pixel()
-        perception = FeaturePerception(
-            args.feature_type, det, GateConfig(initial_pixel=hint), marker
-        )
+        gate_px = args.gate_px if args.gate_px is not None else float(pc['gate_px'])
+        gate = GateConfig(gate_px, int(pc['max_coast']), initial_pixel=hint)
+        perception = FeaturePerception(args.feature_type, det, gate, marker)
         first = True
         locked = False
         period = rng.uniform(6.0, 12.0)
@@ -323,7 +323,7 @@ def bench_scene(args, size: str) -> dict:
                 if visible:
                     extents.append(ext)
             if first and args.feature_type == 'disc':
-                probe = FeaturePerception('disc', det, GateConfig())
+                probe = FeaturePerception('disc', det, GateConfig(gate_px, int(pc['max_coast'])))
                 if probe.update(img, cam).status == AMBIGUOUS:
                     counts['ambiguous_first'] += 1
                 first = False
@@ -498,6 +498,7 @@ def main() -> int:
     parser.add_argument('--seq-frames', type=int, default=60, help='scene: frames per sequence')
     parser.add_argument('--marker-size', type=float, default=0.5, help='aruco: black square (m)')
     parser.add_argument('--threshold-mode', default=None, help='scene: override the yaml mode')
+    parser.add_argument('--gate-px', type=float, default=None, help='scene: override gate_px')
     parser.add_argument('--seed', type=int, default=0, help='scene: seed of starts and scenes')
     args = parser.parse_args()
     if args.scene:
