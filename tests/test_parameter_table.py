@@ -150,3 +150,75 @@ def test_the_evaluation_builds_the_deployed_policy_without_ros():
     )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.splitlines()[-1]) == {'mode': 'robust', 'N': 20, 'ros': []}
+
+
+def _doc_rows(section_title: str) -> dict[str, str]:
+    """Name -> default cell of each parameter row of a node's section of msg_conventions.md
+    (a row naming several parameters gives each its value of the cell, in order)."""
+    import re
+
+    text = DOC.read_text()
+    section = text.split(f'### {section_title}')[1].split('\n### ')[0]
+    rows: dict[str, str] = {}
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip('|').split('|')]
+        if len(cells) < 4 or not cells[0].startswith('`'):
+            continue
+        names = re.findall(r'`([A-Za-z_0-9]+)`', cells[0])
+        values = [cells[1]] if len(names) == 1 else [v.strip() for v in cells[1].split(', ')]
+        if len(values) == 1:  # one value for all the row's names
+            values = values * len(names)
+        for name, value in zip(names, values, strict=False):
+            rows[name] = value
+    return rows
+
+
+def _same_default(cell: str, value) -> bool:
+    shown = yaml.safe_load(cell.strip('`'))
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        # (a default shown rounded, as 1/0.15 = 6.6667, is the same default)
+        return isinstance(shown, (int, float)) and math.isclose(shown, value, rel_tol=1e-4)
+    if isinstance(value, list):
+        return (
+            isinstance(shown, list)
+            and len(shown) == len(value)
+            and all(
+                math.isclose(a, b) if isinstance(b, float) else a == b
+                for a, b in zip(shown, value, strict=True)
+            )
+        )
+    return shown == value
+
+
+@pytest.mark.parametrize(
+    ('package', 'config', 'node', 'module'),
+    [
+        ('ibvs_sim_ros', 'sim.yaml', 'sim_node', 'ibvs_sim_ros.nodes.sim_node'),
+        (
+            'ibvs_ilqg_ros',
+            'perception.yaml',
+            'perception_node',
+            'ibvs_ilqg_ros.nodes.perception_node',
+        ),
+    ],
+)
+def test_the_simulator_and_the_perception_are_declared_configured_and_documented_alike(
+    package, config, node, module
+):
+    """Each declared parameter has its default in the node's config file and a row in
+    msg_conventions.md showing that default, and nothing else is there."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    params = getattr(mod, 'PARAMS', None) or (
+        mod.DETECTOR_PARAMS + mod.FEATURE_PARAMS + mod.NODE_PARAMS
+    )
+    declared = {p.name for p in params}
+    values = yaml.safe_load((REPO / package / 'config' / config).read_text())[node][
+        'ros__parameters'
+    ]
+    assert declared == set(values)
+    rows = _doc_rows(node)
+    assert set(rows) == declared, sorted(set(rows) ^ declared)
+    wrong = {k: (rows[k], v) for k, v in values.items() if not _same_default(rows[k], v)}
+    assert wrong == {}
