@@ -16,7 +16,7 @@ float is declared, so a ``ros2 param dump`` loads back.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -29,11 +29,13 @@ from rcl_interfaces.msg import (
     ParameterDescriptor,
     SetParametersResult,
 )
+from rcl_interfaces.srv import SetParameters
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from ibvs_ilqg_ros.common.parameters import Param, Switch
+from ibvs_ilqg_ros.common.text import plain
 
 
 def config_path(package: str, file_name: str) -> Path:
@@ -85,13 +87,69 @@ def declare(
         if switch is not None and p.name == switch.name:
             defaults.update(switch.presets[node.get_parameter(p.name).value])
     node.add_pre_set_parameters_callback(lambda changes: _pre_set(node, changes, switch))
+    if switch is not None:
+        switch_first(node, switch.name)
     fixed = {p.name for p in params if p.read_only}
     node.add_on_set_parameters_callback(lambda changes: _keep_fixed(node, changes, fixed))
 
 
+def as_plain(value: Any) -> Any:
+    """A parameter value with its arrays as lists: the parameter services deliver arrays as
+    ``array.array`` (``ros2 param load``, ``set_parameters``), the config file as lists."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        return value
+    return [as_plain(v) for v in value]
+
+
+def same_value(a: Any, b: Any) -> bool:
+    """Whether two parameter values are equal, an ``array.array`` and a list alike."""
+    return as_plain(a) == as_plain(b)
+
+
+def _switch_first_order(names: list[str], switch: str) -> list[int]:
+    """Indices of ``names`` with the switch's first, the others in their order."""
+    return sorted(range(len(names)), key=lambda i: names[i] != switch)
+
+
+def switch_first(node: Node, switch: str) -> None:
+    """Set the switch before the other parameters of one request, whatever their order.
+
+    ``ros2 param load`` sends a dump (keys sorted: ``WN`` and ``constraints`` before
+    ``mode``) in one SetParameters request, and rclpy's service, like ``Node.set_parameters``,
+    sets its parameters one at a time in that order: a preset applied after them would
+    overwrite the file's values, and a value that only the file's mode allows (``constraints:
+    dual`` in paper mode) would be refused before the mode it needs arrives. With the switch
+    first, its preset comes first and the file's explicit values after it, as at start-up. The
+    results keep the request's order.
+    """
+    for srv in node.services:
+        if srv.srv_type is SetParameters and srv.srv_name.endswith('/set_parameters'):
+            inner = srv.callback
+
+            def on_request(request, response, inner=inner):
+                names = [p.name for p in request.parameters]
+                order = _switch_first_order(names, switch)
+                if order == sorted(order):
+                    return inner(request, response)
+                ordered = SetParameters.Request(parameters=[request.parameters[i] for i in order])
+                results = inner(ordered, SetParameters.Response()).results
+                response.results = [results[order.index(i)] for i in range(len(order))]
+                return response
+
+            srv.callback = on_request
+    set_each = node.set_parameters
+
+    def set_parameters(parameter_list: list[Parameter]) -> list[SetParametersResult]:
+        order = _switch_first_order([p.name for p in parameter_list], switch)
+        results = set_each([parameter_list[i] for i in order])
+        return [results[order.index(i)] for i in range(len(order))]
+
+    node.set_parameters = set_parameters  # one at a time too, like the service
+
+
 def _keep_fixed(node: Node, changes: list[Parameter], fixed: set[str]) -> SetParametersResult:
     for c in changes:
-        if c.name in fixed and c.value != node.get_parameter(c.name).value:
+        if c.name in fixed and not same_value(c.value, node.get_parameter(c.name).value):
             return SetParametersResult(successful=False, reason=_fixed_reason(c.name))
     return SetParametersResult(successful=True)
 
@@ -172,7 +230,7 @@ def _pre_set(node: Node, changes: list[Parameter], switch: Switch | None) -> lis
         return out
     named = {c.name for c in out}
     for c in list(out):
-        if c.name == switch.name and c.value != node.get_parameter(c.name).value:
+        if c.name == switch.name and not same_value(c.value, node.get_parameter(c.name).value):
             preset = switch.presets.get(c.value, {})
             out += [Parameter(k, value=v) for k, v in preset.items() if k not in named]
     return out
@@ -193,7 +251,11 @@ def checked_changes(
     for p in params:
         if p.name in specs:
             spec = specs[p.name]
-            if spec.read_only and current is not None and p.value != current.get(p.name):
+            if (
+                spec.read_only
+                and current is not None
+                and not same_value(p.value, current.get(p.name))
+            ):
                 raise ValueError(_fixed_reason(p.name))
             check(spec, p.value)
             changes[p.name] = p.value
@@ -233,7 +295,7 @@ def watch_parameters(
         for p in params:
             spec = specs.get(p.name)
             if spec is not None:
-                if spec.read_only and p.value != values.get(p.name):
+                if spec.read_only and not same_value(p.value, values.get(p.name)):
                     raise ValueError(f'parameter {p.name!r} is read-only at run time')
                 check(spec, p.value)
             elif p.name not in values:
@@ -251,10 +313,54 @@ def watch_parameters(
             return SetParametersResult(successful=False, reason=str(exc))
         return SetParametersResult(successful=True)
 
+    logged = {name: as_plain(v) for name, v in current().items()}
+
     def post_set(params: list[Parameter]) -> None:
         values, changed = merged(params)
+        for p in params:  # once per accepted change, with the value it replaces
+            new = as_plain(p.value)
+            if p.name in logged and logged[p.name] != new:
+                node.get_logger().info(
+                    f'parameter {p.name}: {plain(logged[p.name])} -> {plain(new)}'
+                )
+                logged[p.name] = new
         if changed:
             apply(values, changed)
 
     node.add_on_set_parameters_callback(on_set)
     node.add_post_set_parameters_callback(post_set)
+
+
+def parameter_help(
+    node_name: str, params: list[Param], defaults: Mapping[str, Any], switch: Switch | None = None
+) -> str:
+    """The ``--help`` text of a node executable: each parameter with its default (the config
+    file's, with the preset of the switch's default), its range or choices and description."""
+    values = dict(defaults)
+    if switch is not None:
+        values.update(switch.presets.get(values.get(switch.name), {}))
+    lines = [
+        f'usage: {node_name} [-h] [--ros-args [-p NAME:=VALUE ...] [--params-file FILE]]',
+        '',
+        f'Parameters of {node_name} (default from the config file; range; description):',
+    ]
+    for p in params:
+        allowed = p.range_text() if p.default is not None or p.choices else _allowed(p)
+        fixed = ', fixed at start-up' if p.read_only else ''
+        preset = f', preset by {switch.name}' if switch and _in_presets(switch, p.name) else ''
+        lines.append(f'  {p.name} = {plain(values.get(p.name))}  ({allowed}{fixed}{preset})')
+        lines.append(f'      {p.description}')
+    return '\n'.join(lines)
+
+
+def _allowed(p: Param) -> str:
+    """An untyped parameter's range (its type is the config file's value)."""
+    if p.min is None and p.max is None:
+        return 'any'
+    lo = '-inf' if p.min is None else plain(p.min)
+    hi = 'inf' if p.max is None else plain(p.max)
+    return f'[{lo}, {hi}]'
+
+
+def _in_presets(switch: Switch, name: str) -> bool:
+    return any(name in preset for preset in switch.presets.values())
