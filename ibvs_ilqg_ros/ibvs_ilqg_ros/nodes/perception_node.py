@@ -33,7 +33,13 @@ from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.markers import ARUCO_DICTIONARIES
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    declare,
+    load_defaults,
+    parameter_help,
+    watch_parameters,
+)
 from ibvs_ilqg_ros.perception.feature import (
     POLARITIES,
     THRESHOLD_MODES,
@@ -181,6 +187,10 @@ class PerceptionNode(Node):
         self._info_stamps: deque[float] = deque(maxlen=256)  # stamps of recent CameraInfo
         self._image_sub = None
         self._image_reliable = False
+        self._retiring = None  # the subscription a switch replaces, until the new one delivers
+        self._generation = 0  # of the image subscription, one more per switch
+        self._taken: tuple[tuple[int, int], int] | None = None  # (stamp, generation) last taken
+        self.resubscriptions = 0
         self._subscribe_images()
         if self._param('image_reliability') == 'auto':  # follow the publishers' QoS
             self.create_timer(
@@ -216,39 +226,78 @@ class PerceptionNode(Node):
             reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         )
 
-    def _want_reliable(self) -> bool:
+    def _want_reliable(self) -> bool | None:
         """image_reliability; auto: reliable when every image publisher offers it.
 
         A best-effort reader drops a whole frame when one of its UDP fragments is lost, which
         for 1080p and larger images is most frames; a reliable reader does not match a
         best-effort publisher (camera drivers with the sensor-data QoS), so auto follows them.
+        None (auto, no publisher in the graph): no reason to change. Publishers also vanish
+        from the graph while they live: a process stopped for longer than the DDS lease
+        (20 s; run_demo holds the simulator while the controller starts) is dropped until it
+        announces itself again, and a subscription swapped then would be swapped back under
+        the first images that follow.
         """
         choice = self._param('image_reliability')
         if choice != 'auto':
             return choice == 'reliable'
         infos = self.get_publishers_info_by_topic(self.resolve_topic_name(conventions.IMAGE))
-        if not infos:  # nobody yet: best-effort matches any publisher that comes
-            return False
+        if not infos:
+            return None
         return all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
 
     def _subscribe_images(self) -> None:
-        """(Re)create the image subscription when the wanted reliability changed."""
+        """Create the image subscription, or replace it when the wanted reliability changed.
+
+        Make before break: the new subscription is created first and the old one is destroyed
+        only once the new one has delivered an image (:meth:`_on_image_from`), so a switch
+        while images flow loses none that both could take; a frame that both deliver is taken
+        once. Frames that still never arrive are counted in ``lost_frames`` as any others.
+        """
         reliable = self._want_reliable()
-        if self._image_sub is not None:
-            if reliable == self._image_reliable:
-                return
-            self.destroy_subscription(self._image_sub)
+        if self._image_sub is not None and (reliable is None or reliable == self._image_reliable):
+            return
+        reliable = bool(reliable)
+        if self._retiring is not None:  # a switch still under way: its old one goes now
+            self.destroy_subscription(self._retiring)
+            self._retiring = None
+        old, self._retiring = self._image_sub, self._image_sub
         self._image_reliable = reliable
+        self._generation += 1
         qos = self.image_qos(reliable)
+        gen = self._generation
+
+        def on_image(msg: Image) -> None:
+            self._on_image_from(gen, msg)
+
         try:
             events = SubscriptionEventCallbacks(message_lost=self._on_message_lost)
             self._image_sub = self.create_subscription(
-                Image, conventions.IMAGE, self._on_image, qos, event_callbacks=events
+                Image, conventions.IMAGE, on_image, qos, event_callbacks=events
             )
         except Exception:  # noqa: BLE001 - an rmw without the message-lost event
-            self._image_sub = self.create_subscription(
-                Image, conventions.IMAGE, self._on_image, qos
+            self._image_sub = self.create_subscription(Image, conventions.IMAGE, on_image, qos)
+        if old is not None:
+            self.resubscriptions += 1
+            self.get_logger().info(
+                f'image publishers are {"all reliable" if reliable else "not all reliable"}: '
+                f'subscribing {conventions.IMAGE} as {"reliable" if reliable else "best_effort"}'
             )
+
+    def _on_image_from(self, gen: int, msg: Image) -> None:
+        """An image from subscription ``gen``: during a switch the newer one wins, a frame
+        the other subscription delivered already is skipped."""
+        stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        if self._retiring is not None:
+            if gen == self._generation:  # the new subscription delivers: the old one goes
+                self.destroy_subscription(self._retiring)
+                self._retiring = None
+            if self._taken is not None and gen != self._taken[1] and stamp <= self._taken[0]:
+                return  # the same frame through the other subscription
+        elif gen != self._generation:
+            return  # queued on a subscription already replaced
+        self._taken = (stamp, gen)
+        self._on_image(msg)
 
     def _on_message_lost(self, info) -> None:
         self.lost_frames += int(info.total_count_change)
@@ -539,7 +588,12 @@ class PerceptionNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run perception_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
-    return run_executable(PerceptionNode, NODE_NAME, args)
+
+    def usage() -> str:
+        defaults = load_defaults('ibvs_ilqg_ros', 'perception.yaml', NODE_NAME)
+        return parameter_help(NODE_NAME, DETECTOR_PARAMS + NODE_PARAMS, defaults)
+
+    return run_executable(PerceptionNode, NODE_NAME, args, usage)
 
 
 if __name__ == '__main__':
