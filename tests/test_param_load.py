@@ -1,8 +1,9 @@
 """``ros2 param load`` of a dump onto each running node, through the parameter services.
 
-What ``ros2 param load`` does (Jazzy's ros2cli): rclpy's ``AsyncParameterClient.load_parameter_file``
-sends every parameter of the file in one SetParameters request, in the file's order (a dump's
-keys are sorted), and rclpy's service sets them one at a time; arrays arrive as ``array.array``.
+What ``ros2 param load`` does (Jazzy's ros2cli): rclpy's
+``AsyncParameterClient.load_parameter_file`` sends every parameter of the file in one
+SetParameters request, in the file's order (a dump's keys are sorted), and rclpy's service sets
+them one at a time; arrays arrive as ``array.array``.
 A dump must load back with no refusal but rclpy's own read-only
 ``start_type_description_service``, and end with the file's values whatever the node was running.
 """
