@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ibvs_ilqg_ros.core import condensed_kernels as ck
+from ibvs_ilqg_ros.core import kernel_warmup
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.ilqg import IlqgResult, IlqgSettings, Termination, rollout, solve
 from ibvs_ilqg_ros.core.model import ErrorModel
@@ -446,18 +447,19 @@ def polish(
     c = cons.residual(es)
     rows = np.isfinite(c) & ((c > -tol) | (nu > 0.0))
     Ck = np.ascontiguousarray(cons.matrices(N), dtype=float)
+    kernels = kernel_warmup.condensed()  # compiled, or plain Python while they compile
     for _ in range(iterations):
         U = us.reshape(-1).copy()
-        if ck.AVAILABLE:
+        if kernels is ck and ck.AVAILABLE:
             H, g, S = _condensed_fast(model, cost, cons, es, us, nu, second_order)
         else:
             H, g, S = condensed(model, cost, cons, es, us, nu, second_order)
-        J_all = ck.row_jacobians(Ck, np.ascontiguousarray(S))
+        J_all = kernels.row_jacobians(Ck, np.ascontiguousarray(S))
         # the augmented Hessian's weight: H_ff + sigma J'J is positive definite exactly when H
         # is on the active rows' null space
         sigma = 1e3 * max(1.0, float(np.max(np.abs(np.diag(H))))) if H.size else 1.0
         cz = np.where(np.isfinite(c), c, 0.0)
-        status, dU, nu_new = ck.active_set_step(H, g, J_all, cz, rows, U, lo_f, hi_f, sigma)
+        status, dU, nu_new = kernels.active_set_step(H, g, J_all, cz, rows, U, lo_f, hi_f, sigma)
         if status != ck.SETTLED:
             return Polished(es, us, nu, False)
         nu = nu_new

@@ -38,7 +38,7 @@ from enum import Enum
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ibvs_ilqg_ros.core import ibvs_kernels
+from ibvs_ilqg_ros.core import ibvs_kernels, kernel_warmup
 from ibvs_ilqg_ros.core.cost import Cost, StageDerivatives, TerminalDerivatives, trajectory_cost
 from ibvs_ilqg_ros.core.model import ErrorModel
 
@@ -469,7 +469,7 @@ class _PythonPasses:
     ):
         self.model, self.cost, self.second = model, cost, second_order
         # the general recursion compiled (ibvs_kernels.backward_dense) for two inputs
-        self.dense = dense and m == 2 and ibvs_kernels.AVAILABLE
+        self.dense = dense and m == 2 and kernel_warmup.compiled_ready()
         self._at: tuple[np.ndarray, np.ndarray] | None = None
 
     def start(self, e0: np.ndarray, us: np.ndarray) -> tuple[np.ndarray, float, bool]:
@@ -650,8 +650,9 @@ def _bound(b: ArrayLike) -> np.ndarray:
 def _passes(model: ErrorModel, cost: Cost, s: IlqgSettings, n: int, m: int):
     """The compiled passes when numba is installed and the model and cost offer their packed
     form (the IBVS model, or its rate model, with the Lorentzian cost, with or without linear
-    rows); else the Python passes (their general recursion compiled for two inputs)."""
-    if ibvs_kernels.AVAILABLE and s.compiled and m == 2 and n in (3, 5):
+    rows); else the Python passes (their general recursion compiled for two inputs). While a
+    background warm-up compiles them (``kernel_warmup.py``) the numpy passes serve."""
+    if kernel_warmup.compiled_ready() and s.compiled and m == 2 and n in (3, 5):
         mp = getattr(model, 'packed' if n == 3 else 'packed_rate', None)
         cp = getattr(cost, 'packed', None)
         c = cp() if mp is not None and cp is not None else None

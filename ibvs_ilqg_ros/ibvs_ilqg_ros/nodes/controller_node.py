@@ -32,7 +32,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.core import ibvs_kernels
+from ibvs_ilqg_ros.core import kernel_warmup
 from ibvs_ilqg_ros.core.config import PRESET_FIELDS
 from ibvs_ilqg_ros.core.controller_params import (
     DEFAULTS,
@@ -59,6 +59,7 @@ from ibvs_ilqg_ros.core.input_decision import (
     late_frame,
     odometry_fault,
 )
+from ibvs_ilqg_ros.core.kernel_warmup import BackgroundWarmUp, WarmUpReport
 from ibvs_ilqg_ros.core.policy import ControlPolicy
 from ibvs_ilqg_ros.core.step_report import Level, StepReporter
 from ibvs_ilqg_ros.core.supervisor import safe_command
@@ -77,14 +78,16 @@ class ControllerNode(Node):
     """Subscribes feature, camera_info and odom; publishes cmd_vel, the plan, error, diagnostics."""
 
     def __init__(self, **kwargs: Any) -> None:
-        # the compiled solver passes load (compile, the first time after an install) before
-        # the node joins the graph: whoever waits for the node to appear (run_demo, a launch
-        # file's event) then finds its subscriptions there at once, and no first control
-        # step pays for the compilation
-        took = ibvs_kernels.warm_up()
         super().__init__(NODE_NAME, **kwargs)
-        if took > 1.0:
-            self.get_logger().info(f'compiled the solver passes in {took:.1f} s (cached now)')
+        # the compiled solver passes load on a thread (compile, the first start after an
+        # install): the node controls at once, with the numpy passes until they are ready
+        self._warm_up = BackgroundWarmUp(self._on_warm_up)
+        if self._warm_up.start():
+            self.get_logger().info(
+                'loading the compiled solver passes from the cache (numpy passes until then)'
+                if kernel_warmup.cached()
+                else 'compiling the solver passes (first start only; numpy passes until then)'
+            )
         declare(self, PARAMS, DEFAULTS, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         check_input_bounds(self._values)
@@ -243,6 +246,13 @@ class ControllerNode(Node):
             self._want_solve |= solve
             self._want_check |= not solve
             self._lock.notify_all()
+
+    def _on_warm_up(self, report: WarmUpReport) -> None:
+        """The warm-up thread's end: say what it did (nothing once the node is stopping)."""
+        stopped = getattr(self, '_stopped', None)  # set up after the warm-up starts
+        if stopped is None or not stopped.is_set():
+            log = self.get_logger()
+            (log.warning if report.error else log.info)(report.text())
 
     # --- runtime parameter changes (ros_params.watch_parameters) ---
     def _current_values(self) -> dict[str, Any]:
