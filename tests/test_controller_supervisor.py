@@ -129,6 +129,41 @@ def test_wall_timeouts_count_from_the_later_of_arrival_and_answer():
     assert wall_input_problem(10.0, 9.9, 9.0, 9.4, 0.5, 0.5) == WALL_STALE_ODOM
 
 
+def test_wall_ages_start_at_the_clocks_last_advance_and_at_a_resume():
+    """In lock-step the clock moves once per answered step: a slow image after an advance is
+    no lost input; a clock that stops is, a timeout after its last advance; a node that was
+    itself suspended gives its inputs a full timeout from its resume."""
+    from ibvs_ilqg_ros.core.supervisor import WALL_STALE_FEATURE, WallAges, wall_input_problem
+
+    ages = WallAges(gap_s=0.75)
+    answered = 10.0
+    # checks every 0.125 s; the simulator stepped (clock 1 -> 2) at 10.05 s after the answer
+    assert ages.update(1, 10.0) == 10.0
+    assert ages.update(2, 10.05) == 10.05
+    # the image of that step comes late (perception on a loaded machine): 0.6 s after the
+    # answer, but only 0.55 s after the advance... and 0.45 s at the check of 10.5 s
+    since = ages.update(2, 10.5)
+    assert wall_input_problem(10.5, 9.9, 9.9, answered, 0.5, 0.5, since) is None
+    # the clock never advances again (the simulator died): stale a timeout after the advance
+    for t in (10.625, 10.75):
+        since = ages.update(2, t)
+    assert since == 10.05
+    assert wall_input_problem(10.75, 9.9, 9.9, answered, 0.5, 0.5, since) == WALL_STALE_FEATURE
+    # without a simulated clock the node clock always advances: the wall check never fires
+    # (the node-clock ages are wall time already)
+    live = WallAges(gap_s=0.75)
+    assert wall_input_problem(20.0, 9.0, 9.0, 9.0, 0.5, 0.5, live.update(123, 20.0)) is None
+    # the node itself was suspended 5 s (run_demo freezes the controller while it stops the
+    # others): the inputs get a timeout from the resume, not the frozen time as their age
+    frozen = WallAges(gap_s=0.75)
+    frozen.update(7, 30.0)
+    since = frozen.update(7, 35.0)
+    assert since == 35.0
+    assert wall_input_problem(35.1, 29.9, 29.9, 29.95, 0.5, 0.5, since) is None
+    since = frozen.update(7, 35.125)
+    assert wall_input_problem(35.6, 29.9, 29.9, 29.95, 0.5, 0.5, since) == WALL_STALE_FEATURE
+
+
 def test_goal_latch_parks_a_hovering_robot_and_resumes_only_on_a_lasting_error():
     tol = sv.GoalTolerance(
         px=0.5, deg=0.15, resume_px=0.9, resume_deg=0.28, settle_px=0.8, settle_deg=0.25,

@@ -141,9 +141,12 @@ def decide(
     fault: tuple[str, str] | None = None,
     config_error: str | None = None,
     last_answer: Answer | None = None,
+    since_wall: float = -math.inf,
 ) -> Decision:
     """The verdict of one cycle (``solve``: a feature or tick asks for a command; else the
-    watchdog). ``answer_wall``: wall time of the last answer to a feature."""
+    watchdog). ``answer_wall``: wall time of the last answer to a feature; ``since_wall``:
+    where wall-time ages start besides (``supervisor.WallAges``: the clock's last advance,
+    the node's resume)."""
     if fault is not None:
         return Decision(Verdict.REFUSED, f'refused {fault[0]}: {fault[1]}')
     # Odometry stamped no earlier than the feature is that image's (or a later) pose, as fresh
@@ -184,6 +187,7 @@ def decide(
             answer_wall,
             values['feature_timeout'],
             values['odom_timeout'],
+            since_wall,
         )
     if problem is not None:
         if solve or problem in (STALE_FEATURE, WALL_STALE_FEATURE):

@@ -59,19 +59,52 @@ def wall_input_problem(
     answered_wall: float,
     feature_timeout: float,
     odom_timeout: float,
+    since_wall: float = -math.inf,
 ) -> str | None:
     """The same timeouts on wall time (``time.monotonic()`` seconds), or None.
 
     With ``use_sim_time`` the node clock is ``/clock``: a simulator that dies stops it, and
     ages measured on it never grow. A stopped clock is itself a lost input, so the ages are
-    also measured on wall time, from the later of the arrival and the node's last answer (in
-    lock-step the next input only comes after the answer, however long the solve took).
+    also measured on wall time, from the latest of the arrival, the node's last answer (in
+    lock-step the next input only comes after the answer, however long the solve took) and
+    ``since_wall`` (:class:`WallAges`: the clock's last advance, the node's own resume).
     """
-    if now - max(feature_wall, answered_wall) > feature_timeout:
+    if now - max(feature_wall, answered_wall, since_wall) > feature_timeout:
         return WALL_STALE_FEATURE
-    if now - max(odom_wall, answered_wall) > odom_timeout:
+    if now - max(odom_wall, answered_wall, since_wall) > odom_timeout:
         return WALL_STALE_ODOM
     return None
+
+
+class WallAges:
+    """Where wall-time input ages start besides arrivals and answers.
+
+    - The node clock's last advance: a clock that still runs (a live ``/clock``, or no
+      simulated time at all) makes the ages measured on it the authority; the wall check is
+      for a clock that stopped. In lock-step the clock moves once per answered step, so
+      a healthy loop whose perception or simulator needs longer than the timeout on a loaded
+      machine (a first image, a compile on another core) is not a lost input.
+    - The node's own resume: when the checks stopped for longer than ``gap_s`` (the process
+      was suspended, or starved of CPU), the wall time that passed says nothing about the
+      inputs; they get a full timeout from the resume.
+    """
+
+    def __init__(self, gap_s: float) -> None:
+        self.gap_s = gap_s
+        self._clock_ns: int | None = None
+        self._last_check = -math.inf
+        self.since = -math.inf
+
+    def update(self, clock_ns: int, wall: float) -> float:
+        """Record one check at node-clock ``clock_ns`` and wall time ``wall``; the start of
+        the ages (``wall_input_problem``'s ``since_wall``)."""
+        if clock_ns != self._clock_ns:
+            self._clock_ns = clock_ns
+            self.since = wall
+        elif wall - self._last_check > self.gap_s:
+            self.since = wall
+        self._last_check = wall
+        return self.since
 
 
 class HoldLatch:

@@ -62,7 +62,7 @@ from ibvs_ilqg_ros.core.input_decision import (
 from ibvs_ilqg_ros.core.kernel_warmup import BackgroundWarmUp, WarmUpReport
 from ibvs_ilqg_ros.core.policy import ControlPolicy
 from ibvs_ilqg_ros.core.step_report import Level, StepReporter
-from ibvs_ilqg_ros.core.supervisor import safe_command
+from ibvs_ilqg_ros.core.supervisor import WallAges, safe_command
 from ibvs_ilqg_ros.node_support import controller_messages as messages
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
@@ -146,8 +146,10 @@ class ControllerNode(Node):
         # notices when the inputs stop coming; on the steady clock, so that it also runs when a
         # simulated /clock stops (use_sim_time): a stopped clock is itself a lost input
         timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
+        period = min(max(timeout / 4.0, 0.01), 0.25)
+        self._wall_ages = WallAges(gap_s=4.0 * period + 0.25)
         self.create_timer(
-            min(max(timeout / 4.0, 0.01), 0.25),
+            period,
             self._on_watchdog,
             clock=Clock(clock_type=ClockType.STEADY_TIME),
         )
@@ -308,9 +310,11 @@ class ControllerNode(Node):
         self._sent = None
         ask = solve or late is not None  # a late frame asks for a command as a feature does
         repeat = self._last_answer if late is None else None
+        wall = time.monotonic()
+        since = self._wall_ages.update(self.get_clock().now().nanoseconds, wall)
         decision = decide(
-            ask, feature, odom, camera is not None, values, self._now(), time.monotonic(),
-            self._answer_wall, fault, self._config_error, repeat,
+            ask, feature, odom, camera is not None, values, self._now(), wall,
+            self._answer_wall, fault, self._config_error, repeat, since,
         )  # fmt: skip
         try:
             if late is not None and decision.verdict == Verdict.FRESH:
