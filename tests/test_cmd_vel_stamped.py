@@ -151,3 +151,77 @@ def test_lockstep_steps_only_on_the_answer_to_the_current_image(rclpy_context):
     assert counts['late_answers'] >= 1
     # the two answers in time stepped; after them every step came from the timeout
     assert counts['steps'] == 2 + counts['lockstep_timeouts'] and counts['lockstep_timeouts'] >= 1
+
+
+def _type_statuses(diags: list, node_name: str) -> list:
+    name = f'/{node_name}: {conventions.CMD_VEL} type'
+    return [s for a in diags for s in a.status if s.name == name]
+
+
+def test_a_cmd_vel_type_mismatch_is_named_by_the_side_that_sees_it(rclpy_context):
+    """TwistStamped from the controller, a base that subscribes Twist: the controller names
+    the base and its type in a warning and on /diagnostics; the simulator set to Twist names
+    the controller. The controller says so once it is gone. (One DDS participant takes one
+    type per topic: the other sides have contexts of their own, as separate processes do.)"""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.context import Context
+
+    contexts = [Context(), Context()]
+    for c in contexts:
+        rclpy.init(context=c)
+    ctl = ControllerNode(
+        context=rclpy_context, parameter_overrides=[Parameter('cmd_vel_stamped', value=True)]
+    )
+    io = rclpy.create_node('diag_listener', context=rclpy_context)
+    diags: list[DiagnosticArray] = []
+    io.create_subscription(DiagnosticArray, conventions.DIAGNOSTICS, diags.append, 100)
+    sim = SimNode(
+        context=contexts[0], parameter_overrides=[Parameter('cmd_vel_type', value='twist')]
+    )
+    base = rclpy.create_node('twist_base', context=contexts[1])
+    base.create_subscription(Twist, conventions.CMD_VEL, lambda _m: None, 10)
+    executors = []
+    for nodes, c in (((ctl, io), rclpy_context), ((sim,), contexts[0]), ((base,), contexts[1])):
+        ex = SingleThreadedExecutor(context=c)
+        for n in nodes:
+            ex.add_node(n)
+        executors.append((ex, nodes))
+
+    def spin(done, timeout: float = 10.0) -> bool:
+        end = time.monotonic() + timeout
+        while not done() and time.monotonic() < end:
+            for ex, _ in executors:
+                ex.spin_once(timeout_sec=0.005)
+        return bool(done())
+
+    def warned(node_name: str, who: str) -> bool:
+        return any(
+            s.level == DiagnosticStatus.WARN and who in s.message
+            for s in _type_statuses(diags, node_name)
+        )
+
+    try:
+        assert spin(lambda: warned('controller_node', '/twist_base (geometry_msgs/msg/Twist)'))
+        assert spin(lambda: warned('sim_node', '/controller_node (geometry_msgs/msg/TwistStamped)'))
+        status = _type_statuses(diags, 'controller_node')[-1]
+        assert 'this node uses geometry_msgs/msg/TwistStamped' in status.message
+        for ex, nodes in executors[1:]:  # the base and the simulator go
+            for n in nodes:
+                ex.remove_node(n)
+                n.destroy_node()
+            ex.shutdown()
+        del executors[1:]
+
+        def ok_again() -> bool:
+            s = _type_statuses(diags, 'controller_node')
+            return bool(s) and s[-1].level == DiagnosticStatus.OK
+
+        assert spin(ok_again)
+    finally:
+        for ex, nodes in executors:
+            for n in nodes:
+                ex.remove_node(n)
+                n.destroy_node()
+            ex.shutdown()
+        for c in contexts:
+            rclpy.try_shutdown(context=c)

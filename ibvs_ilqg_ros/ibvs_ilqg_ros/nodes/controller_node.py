@@ -66,7 +66,8 @@ from ibvs_ilqg_ros.core.supervisor import WallAges, safe_command
 from ibvs_ilqg_ros.node_support import controller_messages as messages
 from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import declare, watch_parameters
+from ibvs_ilqg_ros.node_support.ros_params import declare, parameter_help, watch_parameters
+from ibvs_ilqg_ros.node_support.topic_types import TypeWatch, type_name
 
 WARN_PERIOD_S = 2.0  # s, the throttle of each kind of warning (node_support/log_throttle.py)
 # re-exported for the tools and tests that build what the node builds
@@ -139,6 +140,9 @@ class ControllerNode(Node):
         self._path_pub = self.create_publisher(Path, conventions.PREDICTED_PATH, 10)
         self._error_pub = self.create_publisher(Float64MultiArray, conventions.ERROR, 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, conventions.DIAGNOSTICS, 10)
+        # a base subscribing cmd_vel with the other type hears nothing: say so, and whom
+        own = type_name(cmd_type)
+        TypeWatch(self, conventions.CMD_VEL, lambda: own, 'subscriptions', self._diag_pub)
         if self._values['trigger'] == 'timer':
             self.create_timer(1.0 / self._values['rate'], self._on_tick)
         else:  # a frame that does not come in time is a step of its own (node clock)
@@ -528,7 +532,12 @@ class ControllerNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run controller_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
-    return run_executable(ControllerNode, NODE_NAME, args)
+    return run_executable(
+        ControllerNode,
+        NODE_NAME,
+        args,
+        lambda: parameter_help(NODE_NAME, PARAMS, DEFAULTS, MODE_SWITCH),
+    )
 
 
 if __name__ == '__main__':

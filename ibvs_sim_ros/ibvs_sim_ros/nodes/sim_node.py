@@ -35,7 +35,14 @@ from sensor_msgs.msg import CameraInfo, Image
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.markers import ARUCO_DICTIONARIES
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, diagnostic_status, run_executable
-from ibvs_ilqg_ros.node_support.ros_params import Param, declare, load_defaults, watch_parameters
+from ibvs_ilqg_ros.node_support.ros_params import (
+    Param,
+    declare,
+    load_defaults,
+    parameter_help,
+    watch_parameters,
+)
+from ibvs_ilqg_ros.node_support.topic_types import TypeWatch, type_name
 from ibvs_sim_ros.core.render import FEATURE_TYPES, SCENES
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import (
@@ -370,6 +377,14 @@ class SimNode(Node):
         )
         self.sub_cmd = None
         self.cmd_type = self.cfg['cmd_vel_type']
+        # a controller publishing cmd_vel with the other type is never heard: say so, and whom
+        TypeWatch(
+            self,
+            conventions.CMD_VEL,
+            lambda: type_name(_CMD_MSG[self.cmd_type]) if self.cmd_type in _CMD_MSG else None,
+            'publishers',
+            self.pub_diag,
+        )
         if self.cmd_type != 'auto':
             self.subscribe_cmd(self.cmd_type)
         else:  # the graph tells the type: a topic has one type, a subscription of another
@@ -780,7 +795,12 @@ class SimNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run sim_node until SIGINT or SIGTERM (0); a bad parameter: fatal log, exit 2."""
-    return run_executable(SimNode, NODE_NAME, args)
+
+    def usage() -> str:
+        defaults = load_defaults('ibvs_sim_ros', 'sim.yaml', NODE_NAME)
+        return parameter_help(NODE_NAME, PARAMS, defaults)
+
+    return run_executable(SimNode, NODE_NAME, args, usage)
 
 
 if __name__ == '__main__':
