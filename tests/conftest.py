@@ -17,6 +17,16 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(scope='session', autouse=True)
+def compiled_kernels():
+    """The solver's compiled passes loaded once for the session: a node made by a test then
+    starts no background warm-up (whose numpy passes would time the first tests differently);
+    the warm-up itself is tested on its own (test_kernel_warmup.py, test_startup_signals.py)."""
+    from ibvs_ilqg_ros.core import ibvs_kernels
+
+    ibvs_kernels.warm_up()
+
+
 @pytest.fixture
 def rclpy_context():
     """A fresh rclpy context for one test; every node made on it must be destroyed by the test."""

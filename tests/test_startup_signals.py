@@ -37,6 +37,7 @@ STOP_TIMEOUT_S = 15.0  # failure bound; node_main forces the exit 5 s after a si
 K = conventions.camera_matrix(-542.5, -542.5, 320.0, 240.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('name', sorted(EXES))
 @pytest.mark.parametrize('flag', ['--help', '-h'])
 def test_help_prints_the_parameters_and_starts_no_node(name: str, flag: str):

@@ -194,6 +194,16 @@ def _die_with_parent() -> None:
         pass
 
 
+# the kernels ibvs_kernels.warm_up calls (their callees are compiled into them, inline)
+_ENTRY_POINTS = {
+    ibvs_kernels: (
+        'rollout_cost', 'backward', 'forward', 'line_search', 'iterate', 'forward_rate',
+        'rollout_rate', 'rate_value', 'line_search_rate', 'backward_rate', 'backward_dense',
+    ),
+    condensed_kernels: ('condensed', 'row_jacobians', 'active_set_step'),
+}  # fmt: skip
+
+
 def _loaded() -> bool:
-    """Every kernel already has a compiled overload in this process."""
-    return all(d.signatures for d in _dispatchers())
+    """Every kernel the solvers call has a compiled overload in this process already."""
+    return all(getattr(m, n).signatures for m, names in _ENTRY_POINTS.items() for n in names)
