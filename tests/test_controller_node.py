@@ -63,6 +63,7 @@ class Rig(ros_harness.Rig):
             DiagnosticArray, conventions.DIAGNOSTICS, self.diags.append, 100
         )
         super().__init__(ctx, self.node, self.io)
+        self._count_outputs()
         self.stamp_ns = 1_000_000_000
 
     def camera_info(self) -> None:
@@ -98,15 +99,62 @@ class Rig(ros_harness.Rig):
 
     def step(self, state, normalized: bool = False, with_odom: bool = True) -> Twist:
         """Odometry and feature for a paper state, one stamp; returns the answering cmd_vel."""
-        n = len(self.cmds)
+        n, cycles = len(self.cmds), self.solve_cycles
         stamp = self.stamp()
         if with_odom:
             self.odom(conventions.yaw_from_theta(state[2]), stamp)
         self.feature(state[0], state[1], stamp, normalized)
         assert self.spin_until(lambda: len(self.cmds) > n), 'no cmd_vel answered the feature'
-        self.spin_for(0.02)  # let path, error and diagnostics arrive too
+        self.wait_outputs(cycles)
         assert len(self.cmds) == n + 1, 'exactly one cmd_vel per feature'
         return self.cmds[-1]
+
+    def _count_outputs(self) -> None:
+        """Count what the node publishes, per topic, and the control cycles it completes."""
+        node = self.node
+        self.sent = {'cmd': 0, 'path': 0, 'error': 0, 'diag': 0}
+        self.solve_cycles = 0  # control cycles completed (a feature or tick answered)
+        self.busy = False  # the worker is in a cycle
+        topics = {
+            id(node._cmd_pub): 'cmd',
+            id(node._path_pub): 'path',
+            id(node._error_pub): 'error',
+            id(node._diag_pub): 'diag',
+        }
+        send, cycle = node._send, node._cycle
+
+        def counted_send(publisher, msg) -> None:
+            send(publisher, msg)
+            kind = topics.get(id(publisher))
+            if kind is not None:
+                self.sent[kind] += 1
+
+        def counted_cycle(solve: bool) -> None:
+            self.busy = True
+            try:
+                cycle(solve)
+            finally:
+                self.solve_cycles += bool(solve)
+                self.busy = False
+
+        node._send, node._cycle = counted_send, counted_cycle
+
+    def wait_outputs(self, after: int, timeout: float = 10.0) -> None:
+        """Until the node has completed a control cycle since ``after`` of them, is not in
+        another, and every cmd_vel, path, error and diagnostics message it published has
+        arrived here (what the tests read after a step)."""
+
+        def arrived() -> bool:
+            got = {
+                'cmd': len(self.cmds),
+                'path': len(self.paths),
+                'error': len(self.errors),
+                'diag': len(self.diags),
+            }
+            done = self.solve_cycles > after and not self.busy
+            return done and all(got[k] >= v for k, v in self.sent.items())
+
+        assert self.spin_until(arrived, timeout), ('outputs missing', self.sent)
 
     def last_status(self):
         return self.diags[-1].status[0]
@@ -585,8 +633,11 @@ def test_slow_solve_takes_the_latest_feature_and_never_queues(rig):
         rig.odom(conventions.yaw_from_theta(START[2]), stamp)
         rig.feature(*START[:2], stamp)
         rig.spin_for(0.01)
-    last_feature = rig.node._feature.stamp
-    assert last_feature == pytest.approx(stamps[-1], abs=1e-6), 'callbacks ran during solves'
+    # callbacks run during solves: the last feature reaches the node while it still solves
+    # (0.2 s a solve), not after a backlog (waited for, not slept: a loaded machine)
+    assert rig.spin_until(lambda: abs(rig.node._feature.stamp - stamps[-1]) < 1e-6, 0.15), (
+        'callbacks ran during solves'
+    )
     rig.node.policy.controller.solve = real_solve
     rig.spin_for(0.5)
     answered = len(rig.cmds) - n_cmds
