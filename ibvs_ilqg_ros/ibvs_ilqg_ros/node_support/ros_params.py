@@ -8,7 +8,10 @@ rejects an out-of-range runtime change with a reason.
 What the parameter server shows is what runs. A *switch* (controller_node's ``mode``) is a
 parameter whose value chooses the defaults of others: they are declared with the preset of the
 switch's start-up value, and a runtime change of the switch writes its preset into them in the
-same atomic set (unless the set names them too). Numbers are typed loosely, as YAML and the
+same atomic set (unless the set names them too). In a set of several parameters one at a
+time (``ros2 param load``, ``Node.set_parameters``) the switch goes first
+(:func:`switch_first`), so the values set with it win over its preset, in any order, as at
+start-up. Numbers are typed loosely, as YAML and the
 command line write them: an integer (``-p WN:=2000``) or a string such as ``'1e-06'`` (which
 PyYAML, and so ``ros2 param set`` and ``ros2 param load``, read as a string) is accepted where a
 float is declared, so a ``ros2 param dump`` loads back.
