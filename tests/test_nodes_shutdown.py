@@ -86,7 +86,11 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
     """Long solves (N = 100, the largest) on a stream of features: the signal lands while the
     worker solves; the node stops the worker, publishes nothing after, exits 0."""
     proc = start('controller_node', '-p', 'N:=100', '-p', 'max_iterations:=50')
+    reader = ros_harness.LineReader(proc)
     try:
+        # the compiled passes first (the numpy ones that serve while they load take many
+        # seconds a solve at N = 100): the stop during the compile is test_startup_signals'
+        reader.wait_for('cache loaded|compiled the solver passes in', timeout=300.0)
         io.count(Twist, conventions.CMD_VEL)
         info = io.node.create_publisher(CameraInfo, conventions.CAMERA_INFO, 10)
         odom = io.node.create_publisher(Odometry, conventions.ODOM, 10)
@@ -110,7 +114,8 @@ def test_controller_stops_cleanly_mid_solve(io, sig):
             'no cmd_vel'
         )
         io.spin_for(0.3, each=publish)  # the next solve is under way
-        out = stop(proc, sig)
+        proc.send_signal(sig)
+        out = reader.finish(timeout=8.0)
     finally:
         kill(proc)
     assert_clean(proc, out, 'controller_node')
