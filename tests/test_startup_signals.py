@@ -230,3 +230,24 @@ def test_the_controller_answers_a_stop_during_the_compile(peer, phase, sig):
             proc.wait()
         for pid in compile_children(cache):
             os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+def test_a_start_with_a_current_cache_loads_it_before_the_first_step():
+    """Every start but the first after an install: the cache (current: this session loaded
+    it) is loaded before the node controls, so its first step is solved compiled, as a
+    lock-step run's reproducibility needs; no numpy passes, no background compile."""
+    from ibvs_ilqg_ros.core import kernel_warmup
+
+    assert kernel_warmup.cached(), 'the session loaded (compiled) the passes: a current cache'
+    proc, reader = start('controller_node')
+    try:
+        reader.wait_for('controller ready', timeout=60.0)
+        before_ready = reader.text()
+        assert 'solver passes: cache loaded in' in before_ready, before_ready
+        assert 'numpy passes until then' not in before_ready
+        stop_and_check(proc, reader, signal.SIGINT)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -103,6 +103,23 @@ class WarmUpReport:
         return f'solver passes: cache loaded in {self.seconds:.1f} s, compiled passes from now on'
 
 
+def load_cached() -> WarmUpReport | None:
+    """Load a current cache here and now (a second or a few): the compiled passes from the
+    first step, as on every start but the first after an install, so a lock-step run stays
+    the same run whatever the machine's load. None, and nothing done, when the cache is not
+    current (then :class:`BackgroundWarmUp` compiles while the numpy passes serve) or the
+    kernels are loaded or loading already."""
+    with _start_lock:
+        if not ibvs_kernels.AVAILABLE or _compiling.is_set() or _loaded() or not cached():
+            return None
+        t0, before = time.perf_counter(), _misses()
+        try:
+            ibvs_kernels.warm_up()
+        except Exception:  # noqa: BLE001 - the background warm-up tries again
+            return None
+        return WarmUpReport(time.perf_counter() - t0, _misses() - before)
+
+
 class BackgroundWarmUp:
     """The kernels compiled in a child process, then loaded here, on a daemon thread.
 

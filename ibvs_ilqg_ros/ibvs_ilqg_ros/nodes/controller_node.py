@@ -79,11 +79,15 @@ class ControllerNode(Node):
     """Subscribes feature, camera_info and odom; publishes cmd_vel, the plan, error, diagnostics."""
 
     def __init__(self, **kwargs: Any) -> None:
+        # the compiled solver passes: from a current cache before the node joins the graph (a
+        # few seconds); else (the first start after an install) compiled in the background,
+        # the node controlling at once with the numpy passes until they are ready
+        loaded = kernel_warmup.load_cached()
         super().__init__(NODE_NAME, **kwargs)
-        # the compiled solver passes load on a thread (compile, the first start after an
-        # install): the node controls at once, with the numpy passes until they are ready
         self._warm_up = BackgroundWarmUp(self._on_warm_up)
-        if self._warm_up.start():
+        if loaded is not None:
+            self.get_logger().info(loaded.text())
+        elif self._warm_up.start():
             self.get_logger().info(
                 'loading the compiled solver passes from the cache (numpy passes until then)'
                 if kernel_warmup.cached()
