@@ -3,8 +3,9 @@
 The numba kernels (``ibvs_kernels.py``, ``condensed_kernels.py``) compile on the first start
 after an install (tens of seconds on a loaded 2-core machine) and load from numba's cache after
 that (a second or two). A node that waited for them before controlling would be silent that
-long. :class:`BackgroundWarmUp` runs ``ibvs_kernels.warm_up`` on a thread instead; while it
-runs, :func:`compiled_ready` is False and the solvers take the numpy passes (``ilqg.py``'s
+long. A current cache is loaded at once (:func:`load_cached`, as a node starts); without one
+:class:`BackgroundWarmUp` compiles in a child process and loads the result on a thread; while
+it runs, :func:`compiled_ready` is False and the solvers take the numpy passes (``ilqg.py``'s
 ``_PythonPasses``, the polish's numpy condensing and plain-Python active-set step): the same
 arithmetic, the plans equal to ~1e-4 (``tests/test_core_ibvs_kernels.py``). A compiled kernel
 is never called while another thread compiles, so the control thread never waits for numba's
