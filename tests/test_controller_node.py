@@ -129,12 +129,12 @@ class Rig(ros_harness.Rig):
             if kind is not None:
                 self.sent[kind] += 1
 
-        def counted_cycle(solve: bool) -> None:
+        def counted_cycle(solve: bool, *more) -> None:
             self.busy = True
             try:
-                cycle(solve)
+                cycle(solve, *more)
             finally:
-                self.solve_cycles += bool(solve)
+                self.solve_cycles += bool(solve or any(m is not None for m in more))
                 self.busy = False
 
         node._send, node._cycle = counted_send, counted_cycle
