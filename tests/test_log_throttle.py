@@ -57,3 +57,16 @@ def test_named_kinds_and_a_period_read_at_each_call():
     period[0] = 0.25
     assert w.warn('a later', 'camera_info')  # the shorter period applies at once
     assert logger.lines == ['a', 'b', 'a later (1 more since the last)']
+
+
+def test_a_status_is_due_at_once_on_a_change_and_once_per_period_unchanged():
+    from ibvs_ilqg_ros.node_support.log_throttle import ChangeThrottle
+
+    t = [0.0]
+    due = ChangeThrottle(lambda: 0.5, clock=lambda: t[0])
+    assert due.due(('OK', 'controlling')) and not due.due(('OK', 'controlling'))
+    assert due.due(('WARN', 'holding'))  # a change: at once
+    t[0] = 0.4
+    assert not due.due(('WARN', 'holding'))
+    t[0] = 0.6
+    assert due.due(('WARN', 'holding')) and due.last == (0.6, ('WARN', 'holding'))

@@ -20,6 +20,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from ibvs_ilqg_ros.common import paper_scenario
@@ -252,6 +253,15 @@ def check_input_bounds(values: Mapping[str, Any]) -> None:
     )
     if problem is not None:
         raise ValueError(problem)
+
+
+def command_bounds(
+    values: Mapping[str, Any], config: ControllerConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of every command sent: ``u_min``/``u_max`` within the base's hardware limits
+    (``v_limit``, ``w_limit``)."""
+    limit = np.array([values['v_limit'], values['w_limit']], dtype=float)
+    return np.maximum(np.array(config.u_min), -limit), np.minimum(np.array(config.u_max), limit)
 
 
 def check_values(values: Mapping[str, Any], camera: PinholeCamera | None = None) -> None:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.common.conventions import theta_from_yaw
 from ibvs_ilqg_ros.common.text import plain
 from ibvs_ilqg_ros.core.input_checks import feature_problem, planar_odometry_problem, stamp_problem
 from ibvs_ilqg_ros.core.supervisor import (
@@ -197,6 +198,26 @@ def decide(
     return Decision(Verdict.FRESH if solve else Verdict.IDLE)
 
 
+def measurement(
+    f: FeatureSample, odom: OdomSample, camera: PinholeCamera, values: Mapping[str, Any]
+) -> np.ndarray:
+    """The paper state ``(x, y, theta)`` measured: the feature (pixels through the camera, or
+    normalised) and the heading of the odometry (``theta = -(yaw - yaw0)``)."""
+    x, y = camera.normalize(f.a, f.b) if values['input'] == 'pixels' else (f.a, f.b)
+    return np.array([x, y, theta_from_yaw(odom.yaw, values['yaw0'])], dtype=float)
+
+
+def command_time(now: float, stamp: float) -> float:
+    """When a command answering the image ``stamp`` is sent: ``now`` on the node clock; a
+    stamp from another clock (ahead, or more than a second behind) carries no age."""
+    return now if 0.0 <= now - stamp <= 1.0 else stamp
+
+
+def step_inputs_in(f: FeatureSample, odom: OdomSample | None, camera: PinholeCamera | None) -> bool:
+    """The camera and the odometry of the feature's step (stamped no earlier) are in."""
+    return camera is not None and odom is not None and odom.stamp_ns >= f.stamp_ns
+
+
 def late_frame(
     last_stamp: float, stepped: float | None, now: float, period: float, late: float
 ) -> float | None:
@@ -213,6 +234,20 @@ def late_frame(
     expected = base + period
     # a microsecond of slack: a simulated clock lands on the late time exactly
     return expected if now + 1e-6 >= expected + late * period else None
+
+
+class LateFrames:
+    """Each missing frame stepped for once (:func:`late_frame`)."""
+
+    def __init__(self) -> None:
+        self.stepped: float | None = None
+
+    def check(self, last_stamp: float, now: float, period: float, late: float) -> float | None:
+        """The stamp of a frame late at ``now`` not stepped for yet, or None."""
+        stamp = late_frame(last_stamp, self.stepped, now, period, late)
+        if stamp is not None:
+            self.stepped = stamp
+        return stamp
 
 
 class InputFaults:

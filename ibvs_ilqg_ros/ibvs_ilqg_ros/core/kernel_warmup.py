@@ -191,6 +191,23 @@ class BackgroundWarmUp:
         return int(out.split()[-1])
 
 
+def begin(loaded: WarmUpReport | None, log: Callable[[str, bool], None]) -> BackgroundWarmUp:
+    """A node's compiled passes: ``loaded`` (``load_cached()``, before the node joined the
+    graph) or a background warm-up, the numpy passes serving until it ends. Each event is told
+    through ``log(text, is_warning)``."""
+    warm = BackgroundWarmUp(lambda report: log(report.text(), bool(report.error)))
+    if loaded is not None:
+        log(loaded.text(), False)
+    elif warm.start():
+        log(
+            'loading the compiled solver passes from the cache (numpy passes until then)'
+            if cached()
+            else 'compiling the solver passes (first start only; numpy passes until then)',
+            False,
+        )
+    return warm
+
+
 def compile_and_cache() -> int:
     """Compile (or load) every kernel into numba's cache; the number compiled (cache misses)."""
     before = _misses()

@@ -57,3 +57,22 @@ class WarnThrottle:
         dropped = self.suppressed.pop(kind, 0)
         self._logger().warning(text if not dropped else f'{text} ({dropped} more since the last)')
         return True
+
+
+class ChangeThrottle:
+    """Whether a status is due: at once when its key changes, else once per period (a node's
+    unchanged ``/diagnostics``). ``period_s`` is read at each call (a node parameter)."""
+
+    def __init__(
+        self, period_s: Callable[[], float], clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self._period, self._clock = period_s, clock
+        self.last: tuple[float, object] = (-float('inf'), None)  # (time, key) last due
+
+    def due(self, key: object) -> bool:
+        now = self._clock()
+        last_time, last_key = self.last
+        if key == last_key and now - last_time < self._period():
+            return False
+        self.last = (now, key)
+        return True

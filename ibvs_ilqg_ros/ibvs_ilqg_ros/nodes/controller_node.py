@@ -32,6 +32,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ibvs_ilqg_ros.common import conventions
 from ibvs_ilqg_ros.common.camera import PinholeCamera
+from ibvs_ilqg_ros.core import input_decision as inputs
 from ibvs_ilqg_ros.core import kernel_warmup
 from ibvs_ilqg_ros.core.config import PRESET_FIELDS
 from ibvs_ilqg_ros.core.controller_params import (
@@ -43,28 +44,16 @@ from ibvs_ilqg_ros.core.controller_params import (
     build_config,
     check_input_bounds,
     check_values,
+    command_bounds,
     parameter_values,
     policy_settings,
 )
 from ibvs_ilqg_ros.core.input_checks import camera_info_problem
-from ibvs_ilqg_ros.core.input_decision import (
-    Answer,
-    FeatureSample,
-    HoldState,
-    InputFaults,
-    OdomSample,
-    Verdict,
-    decide,
-    feature_fault,
-    late_frame,
-    odometry_fault,
-)
-from ibvs_ilqg_ros.core.kernel_warmup import BackgroundWarmUp, WarmUpReport
 from ibvs_ilqg_ros.core.policy import ControlPolicy
 from ibvs_ilqg_ros.core.step_report import Level, StepReporter
 from ibvs_ilqg_ros.core.supervisor import WallAges, safe_command
 from ibvs_ilqg_ros.node_support import controller_messages as messages
-from ibvs_ilqg_ros.node_support.log_throttle import WarnThrottle
+from ibvs_ilqg_ros.node_support.log_throttle import ChangeThrottle, WarnThrottle
 from ibvs_ilqg_ros.node_support.node_main import diagnostic_array, run_executable
 from ibvs_ilqg_ros.node_support.ros_params import declare, parameter_help, watch_parameters
 from ibvs_ilqg_ros.node_support.topic_types import TypeWatch, type_name
@@ -84,26 +73,18 @@ class ControllerNode(Node):
         # the node controlling at once with the numpy passes until they are ready
         loaded = kernel_warmup.load_cached()
         super().__init__(NODE_NAME, **kwargs)
-        self._warm_up = BackgroundWarmUp(self._on_warm_up)
-        if loaded is not None:
-            self.get_logger().info(loaded.text())
-        elif self._warm_up.start():
-            self.get_logger().info(
-                'loading the compiled solver passes from the cache (numpy passes until then)'
-                if kernel_warmup.cached()
-                else 'compiling the solver passes (first start only; numpy passes until then)'
-            )
+        self._warm_up = kernel_warmup.begin(loaded, self._log_warm_up)
         declare(self, PARAMS, DEFAULTS, MODE_SWITCH)
         self._values = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         check_input_bounds(self._values)
         config = build_config(self._values)
         self._policy = ControlPolicy(config, policy_settings(self._values))
-        self._hold = HoldState()
-        self._faults = InputFaults()
+        self._hold = inputs.HoldState()
+        self._faults = inputs.InputFaults()
         self._reporter = StepReporter()
         self._lock = threading.Condition()
-        self._feature: FeatureSample | None = None
-        self._odom: OdomSample | None = None
+        self._feature: inputs.FeatureSample | None = None
+        self._odom: inputs.OdomSample | None = None
         self._camera: PinholeCamera | None = None  # intrinsics and image size (CameraInfo)
         self._warnings = WarnThrottle(lambda: self.get_logger(), WARN_PERIOD_S)
         self._config_dirty = False  # parameters or K changed: rebuild the config before solving
@@ -111,18 +92,15 @@ class ControllerNode(Node):
         self._want_solve = False
         self._want_check = False
         self._want_late: float | None = None  # stamp of a late frame to step without (> 0)
-        self._late_stepped: float | None = None  # the last late frame stepped for
+        self._late = inputs.LateFrames()
         # set by destroy_node under _pub_lock: the worker ends and nothing is published after
         self._stopped = threading.Event()
         self._pub_lock = threading.Lock()
-        self._diag_last = (-math.inf, None)
-        self.sync_misses = 0  # features answered without the odometry of their step
-        # features replaced by a newer one before their solve began: one answer for both
-        self.superseded_features = 0
-        # the same feature again (same stamp and value) in on_feature mode: answered with the
-        # last answer, not solved again (a lock-step simulator repeats an unanswered step)
-        self.repeated_features = 0
-        self._last_answer: Answer | None = None
+        self._diag_due = ChangeThrottle(lambda: self._values['diagnostics_period'])
+        # features answered without their step's odometry; replaced by a newer one before
+        # their solve (one answer for both); received again (answered as before, not solved)
+        self.sync_misses = self.superseded_features = self.repeated_features = 0
+        self._last_answer: inputs.Answer | None = None
         self._sent: np.ndarray | None = None  # the command published in this cycle
         self._answer_wall = -math.inf  # time.monotonic() of the last answer to a feature
 
@@ -156,11 +134,8 @@ class ControllerNode(Node):
         timeout = min(self._values['feature_timeout'], self._values['odom_timeout'])
         period = min(max(timeout / 4.0, 0.01), 0.25)
         self._wall_ages = WallAges(gap_s=4.0 * period + 0.25)
-        self.create_timer(
-            period,
-            self._on_watchdog,
-            clock=Clock(clock_type=ClockType.STEADY_TIME),
-        )
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(period, self._on_watchdog, clock=steady)
         watch_parameters(self, SPECS, self._current_values, self._check_change, self._take_change)
         self._worker = threading.Thread(target=self._run, name='controller_solve', daemon=True)
         self._worker.start()
@@ -176,10 +151,10 @@ class ControllerNode(Node):
 
     def _on_feature(self, msg: PointStamped) -> None:
         stamp = Time.from_msg(msg.header.stamp).nanoseconds
-        f = FeatureSample(stamp, self._now(), msg.point.x, msg.point.y, time.monotonic())
+        f = inputs.FeatureSample(stamp, self._now(), msg.point.x, msg.point.y, time.monotonic())
         superseded = False
         with self._lock:
-            problem = feature_fault(f, self._camera, self._values)
+            problem = inputs.feature_fault(f, self._camera, self._values)
             self._set_fault('feature', problem)
             self._feature = f
             if self._values['trigger'] == 'on_feature':
@@ -202,8 +177,8 @@ class ControllerNode(Node):
         frame = msg.header.frame_id or conventions.ODOM_FRAME
         now = self._now()
         stamp = Time.from_msg(msg.header.stamp).nanoseconds
-        o = OdomSample(stamp, now, p.x, p.y, yaw, frame, time.monotonic())
-        problem = odometry_fault(o, (q.x, q.y, q.z, q.w), self._values)
+        o = inputs.OdomSample(stamp, now, p.x, p.y, yaw, frame, time.monotonic())
+        problem = inputs.odometry_fault(o, (q.x, q.y, q.z, q.w), self._values)
         with self._lock:
             self._set_fault('odometry', problem)
             if problem is None:  # a refused message never replaces the last good one
@@ -245,11 +220,9 @@ class ControllerNode(Node):
             f, values = self._feature, self._values
             if f is None or self._answer_wall == -math.inf or self._want_solve:
                 return  # nothing answered yet, or a frame is in
-            T = self._policy.config.T
-            late = late_frame(f.stamp, self._late_stepped, self._now(), T, values['frame_late'])
-            if late is not None:
-                self._late_stepped = self._want_late = late
-                self._lock.notify_all()
+            T, late = self._policy.config.T, values['frame_late']
+            self._want_late = self._late.check(f.stamp, self._now(), T, late) or self._want_late
+            self._lock.notify_all()
 
     def _wake(self, solve: bool) -> None:
         with self._lock:
@@ -257,12 +230,11 @@ class ControllerNode(Node):
             self._want_check |= not solve
             self._lock.notify_all()
 
-    def _on_warm_up(self, report: WarmUpReport) -> None:
-        """The warm-up thread's end: say what it did (nothing once the node is stopping)."""
+    def _log_warm_up(self, text: str, warning: bool) -> None:
+        """What the warm-up did (nothing once the node is stopping)."""
         stopped = getattr(self, '_stopped', None)  # set up after the warm-up starts
         if stopped is None or not stopped.is_set():
-            log = self.get_logger()
-            (log.warning if report.error else log.info)(report.text())
+            (self.get_logger().warning if warning else self.get_logger().info)(text)
 
     # --- runtime parameter changes (ros_params.watch_parameters) ---
     def _current_values(self) -> dict[str, Any]:
@@ -320,12 +292,12 @@ class ControllerNode(Node):
         repeat = self._last_answer if late is None else None
         wall = time.monotonic()
         since = self._wall_ages.update(self.get_clock().now().nanoseconds, wall)
-        decision = decide(
+        decision = inputs.decide(
             ask, feature, odom, camera is not None, values, self._now(), wall,
             self._answer_wall, fault, self._config_error, repeat, since,
         )  # fmt: skip
         try:
-            if late is not None and decision.verdict == Verdict.FRESH:
+            if late is not None and decision.verdict == inputs.Verdict.FRESH:
                 self._control(None, odom, camera, values, late)
             else:
                 self._act(decision, ask, feature, odom, camera, values)
@@ -333,26 +305,26 @@ class ControllerNode(Node):
             if ask:  # answered (a command or a hold's zero): wall timeouts count from here
                 self._answer_wall = time.monotonic()
             if solve and feature is not None and self._sent is not None:
-                self._last_answer = Answer(feature, self._sent)
+                self._last_answer = inputs.Answer(feature, self._sent)
 
     def _act(self, decision, solve, feature, odom, camera, values) -> None:
         """Carry out a cycle's verdict (``core/input_decision.py``)."""
         verdict = decision.verdict
-        if verdict == Verdict.REFUSED:  # impossible input: zero and ERROR until plausible
+        if verdict == inputs.Verdict.REFUSED:  # impossible input: zero and ERROR until plausible
             kind = decision.reason.split(':', 1)[0]
             self._enter_hold(decision.reason, solve, values, Level.ERROR, f'holding: {kind}')
-        elif verdict == Verdict.STALE:
+        elif verdict == inputs.Verdict.STALE:
             self._enter_hold(decision.reason, solve, values)
-        elif verdict == Verdict.WAITING:
+        elif verdict == inputs.Verdict.WAITING:
             self._diagnose(Level.WARN, f'waiting: {decision.reason}', {'mode': self._mode()})
-        elif verdict == Verdict.REPEATED:
+        elif verdict == inputs.Verdict.REPEATED:
             self.repeated_features += 1
             self._publish_cmd(self._last_answer.u)
             self._warn(
                 f'feature of the image stamped {feature.stamp:.3f} s received again '
                 f'({self.repeated_features} so far): its last answer sent again'
             )
-        elif verdict == Verdict.FRESH:
+        elif verdict == inputs.Verdict.FRESH:
             if self._hold.release():  # fresh input after a hold: the old plan is for another state
                 self._policy.reset(keep_divergence=True)
                 self.get_logger().info('input fresh again, controlling')
@@ -377,12 +349,7 @@ class ControllerNode(Node):
         with self._lock:
             feature = self._feature
             while feature is not None and not self._stopped.is_set():
-                odom = self._odom
-                if (
-                    self._camera is not None
-                    and odom is not None
-                    and odom.stamp_ns >= feature.stamp_ns
-                ):
+                if inputs.step_inputs_in(feature, self._odom, self._camera):
                     return
                 left = deadline - time.monotonic()
                 if left <= 0.0:
@@ -418,29 +385,17 @@ class ControllerNode(Node):
 
     def _control(
         self,
-        f: FeatureSample | None,
-        odom: OdomSample,
+        f: inputs.FeatureSample | None,
+        odom: inputs.OdomSample,
         camera: PinholeCamera,
         values: dict[str, Any],
         late: float | None = None,
     ) -> None:
         """One policy step (``core.policy.ControlPolicy.step``) and its messages: of the
         feature ``f``, or without a measurement for the late frame stamped ``late``."""
-        now = self._now()
         stamp = f.stamp if f is not None else late
-        # the image's age: the command is sent now (node clock); a stamp from another clock
-        # (ahead, or more than a second behind) carries no age
-        sent = now if 0.0 <= now - stamp <= 1.0 else stamp
-        if f is None:
-            x = y = math.nan
-            step = self._policy.step(None, stamp, sent)
-        else:
-            if values['input'] == 'pixels':
-                x, y = camera.normalize(f.a, f.b)
-            else:
-                x, y = f.a, f.b
-            theta = conventions.theta_from_yaw(odom.yaw, values['yaw0'])
-            step = self._policy.step(np.array([x, y, theta], dtype=float), stamp, sent)
+        z = None if f is None else inputs.measurement(f, odom, camera, values)
+        step = self._policy.step(z, stamp, inputs.command_time(self._now(), stamp))
         counters = {
             'sync_misses': self.sync_misses,
             'superseded_features': self.superseded_features,
@@ -448,24 +403,24 @@ class ControllerNode(Node):
         }
         config = self._policy.controller.config
         measured = (math.nan, math.nan) if f is None else (f.a, f.b)
-        report = self._reporter.report(
-            step, config, camera, measured, (x, y), self._mode(), counters
-        )
+        xy = (math.nan, math.nan) if z is None else (z[0], z[1])
+        report = self._reporter.report(step, config, camera, measured, xy, self._mode(), counters)
         self._publish_cmd(step.u)
         for kind, text in report.warnings:
             self._warnings.warn(text, kind)
-        if report.path is not None:
-            stamp_ns = round(stamp * 1e9)
-            path = messages.plan_path(
-                stamp_ns, odom.x, odom.y, odom.yaw, odom.frame, report.path, config.T
-            )
-            if path is not None:
-                self._send(self._path_pub, path)
+        if report.path is not None:  # drawn from the odometry pose of the step
+            o, ns = odom, round(stamp * 1e9)
+            path = messages.plan_path(ns, o.x, o.y, o.yaw, o.frame, report.path, config.T)
+            self._send(self._path_pub, path)
         if report.error is not None:
-            msg = messages.error_array(stamp, step.error, report.error_px, *report.error)
-            if msg is not None:
-                self._send(self._error_pub, msg)
+            row = messages.error_array(stamp, step.error, report.error_px, *report.error)
+            self._send(self._error_pub, row)
         self._diagnose(report.level, report.message, report.info)
+
+    @property
+    def _diag_last(self) -> tuple[float, object]:
+        """(time, (level, message, mode)) of the last /diagnostics status sent."""
+        return self._diag_due.last
 
     @property
     def policy(self) -> ControlPolicy:
@@ -482,14 +437,9 @@ class ControllerNode(Node):
         self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
-        cfg = self._policy.controller.config
-        limit = np.array([self._values['v_limit'], self._values['w_limit']])
-        lo = np.maximum(np.array(cfg.u_min), -limit)
-        hi = np.minimum(np.array(cfg.u_max), limit)
+        lo, hi = command_bounds(self._values, self._policy.controller.config)
         u = safe_command(u, lo, hi)
-        if u is None:  # unreachable by construction; never let NaN out
-            u = np.zeros(2)
-        self._sent = u
+        self._sent = u = np.zeros(2) if u is None else u  # None: unreachable; never NaN out
         if not self._stamped:
             self._send(self._cmd_pub, messages.twist(u))
             return
@@ -498,18 +448,15 @@ class ControllerNode(Node):
 
     def _diagnose(self, level: Level, message: str, values: dict[str, str]) -> None:
         """Publish on a change of level, message or mode, else at most every diagnostics_period."""
-        now = time.monotonic()
-        last_time, last_key = self._diag_last
-        key = (level, message, values.get('mode'))
-        if key == last_key and now - last_time < self._values['diagnostics_period']:
-            return
-        self._diag_last = (now, key)
-        self._send(self._diag_pub, diagnostic_array(self, int(level), 'control', message, values))
+        if self._diag_due.due((level, message, values.get('mode'))):
+            msg = diagnostic_array(self, int(level), 'control', message, values)
+            self._send(self._diag_pub, msg)
 
     def _send(self, publisher: Any, msg: Any) -> None:
-        """Publish unless the node is stopping (the worker may still be finishing a solve)."""
+        """Publish unless the node is stopping (the worker may still be finishing a solve) or
+        there is nothing to publish (a message with a value not finite: None)."""
         with self._pub_lock:
-            if self._stopped.is_set() or not self.context.ok():
+            if msg is None or self._stopped.is_set() or not self.context.ok():
                 return
             try:
                 publisher.publish(msg)
