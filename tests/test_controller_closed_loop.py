@@ -193,7 +193,9 @@ def test_robust_mode_holds_still_at_the_goal_with_image_noise(rclpy_context):
 
 
 def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):
-    """Perception stops finding the feature: one zero command, then silence, then recovery."""
+    """Perception stops finding the feature: each missing frame is a step of its own (the
+    plan from the estimate, then, once the feature counts as lost, zero: the lock-step
+    simulator is answered), then recovery."""
     loop = Loop(rclpy_context, lockstep_timeout=0.1, controller={'feature_timeout': 1.0})
     try:
         assert loop.spin_until(lambda: len(loop.cmds) >= 5)
@@ -209,9 +211,10 @@ def test_lost_feature_stops_the_robot_and_the_loop_recovers(rclpy_context):
         # feature_timeout (1 s of sim time) is 6.7 steps of 0.15 s; wait well past it
         assert loop.spin_until(lambda: loop.sim.counts['steps'] >= steps + 14, 30.0)
         assert len(loop.features) == n_features, 'perception found nothing'
-        after = loop.cmds[n_cmds:]
-        assert len(after) == 1, f'{len(after)} commands after the loss, expected one zero'
-        assert (after[0].linear.x, after[0].angular.z) == (0.0, 0.0)
+        after = [(c.linear.x, c.angular.z) for c in loop.cmds[n_cmds:]]
+        first_zero = after.index((0.0, 0.0))  # dead reckoning at most until feature_timeout
+        assert first_zero <= 7, after
+        assert all(u == (0.0, 0.0) for u in after[first_zero:]), 'zero once lost'
         assert loop.controller._hold.reason == 'feature stale (lost)'
         loop.perception.set_parameters([Parameter('min_area', value=20.0)])
         n_cmds = len(loop.cmds)
