@@ -283,23 +283,14 @@ def bench_scene(args, size: str) -> dict:
     extents = []
     for seq in range(args.sequences):
         start = [rng.uniform(-0.45, 0.45), rng.uniform(0.12, 0.45), rng.uniform(-0.4, 0.4)]
-        cfg = dict(
-            sim_defaults(),
-            scene=args.scene,
+        sim = sized_simulator(
+            args,
+            size,
             feature_type=args.feature_type,
             marker_size_m=args.marker_size,
-            distortion_coeffs=LENSES[args.distortion],
             initial_state=start,
             seed=args.seed * 1000 + seq,
-            width=width,
-            height=height,
-            fx=-542.5 * zoom,
-            fy=-542.5 * zoom,
-            cx=width / 2,
-            cy=height / 2,
-            disc_radius_px=6.0 * zoom,
         )
-        sim = build_simulator(cfg)
         cam = sim.camera.model
         hint = sim.feature_pixel()
         gate_px = args.gate_px if args.gate_px is not None else float(pc['gate_px'])
@@ -389,24 +380,33 @@ def bench_scene(args, size: str) -> dict:
     return out
 
 
-def bench_lens_grid(args, size: str) -> dict:
-    """The disc at ideal pixels on a grid over the whole image (every one whose raw pixel the
-    lens keeps 10 px inside the image), rendered through the lens, measured and undistorted:
-    the error to the ideal projection (a fresh perception per position)."""
+def sized_simulator(args, size: str, **changes):
+    """The simulator's defaults with the benchmark's scene and lens at an image ``size``: the
+    paper's camera scaled to it (principal point at the centre, the disc scaled alike)."""
     width, height, zoom = SIZES[size]
+
     cfg = dict(
         sim_defaults(),
         scene=args.scene,
         distortion_coeffs=LENSES[args.distortion],
         width=width,
         height=height,
-        fx=-542.5 * zoom,
-        fy=-542.5 * zoom,
+        fx=paper_scenario.CAMERA.fx * zoom,
+        fy=paper_scenario.CAMERA.fy * zoom,
         cx=width / 2,
         cy=height / 2,
         disc_radius_px=6.0 * zoom,
+        **changes,
     )
-    sim = build_simulator(cfg)
+    return build_simulator(cfg)
+
+
+def bench_lens_grid(args, size: str) -> dict:
+    """The disc at ideal pixels on a grid over the whole image (every one whose raw pixel the
+    lens keeps 10 px inside the image), rendered through the lens, measured and undistorted:
+    the error to the ideal projection (a fresh perception per position)."""
+    width, height, zoom = SIZES[size]
+    sim = sized_simulator(args, size)
     cam = sim.camera.model
     det = DetectorConfig.from_dict(perception_defaults())
     errors, offsets, missed = [], [], 0
