@@ -24,7 +24,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 from ibvs_ilqg_ros.core import closed_loop as cl
@@ -54,13 +54,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--modes', default='robust', help='comma list: robust, paper, ibvs')
     args = ap.parse_args(argv)
     effects = ev.effects_from(args)
-    modelled = {f.name for f in fields(cl.LoopConfig)}
-    default = ev.Effects().loop_effects()
-    unmodelled = [
-        k for k, v in effects.loop_effects().items() if k not in modelled and v != default[k]
-    ]
-    if unmodelled:  # an effect the ROS-free plant cannot model is refused, not ignored
-        ap.error(f'core/closed_loop.py models none of {unmodelled} (see evaluate_pipeline.py)')
     sets = ev.parse_sets(args.set)
     bounds = ImageBounds()
     starts, cats = ev.starts_from(args, bounds)

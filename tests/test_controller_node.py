@@ -276,7 +276,7 @@ def test_mode_presets_and_camera_info_reach_the_core_config():
 def test_startup_refuses_bad_parameters(rclpy_context):
     with pytest.raises(ParameterException, match='T out of range'):  # the descriptor's range
         ControllerNode(context=rclpy_context, parameter_overrides=[Parameter('T', value=-0.1)])
-    with pytest.raises(ValueError, match='trigger'):  # choices, by ros_params.check
+    with pytest.raises(ValueError, match='trigger'):  # choices, by Param.check
         ControllerNode(
             context=rclpy_context, parameter_overrides=[Parameter('trigger', value='sometimes')]
         )

@@ -184,7 +184,7 @@ def _declare_one(node: Node, p: Param, default: Any) -> None:
                 f'parameter {p.name!r} = {given!r}: must be of type {expected.name}'
             ) from None
         node.declare_parameter(p.name, value, d, ignore_override=True)
-    check(p, node.get_parameter(p.name).value)
+    p.check(node.get_parameter(p.name).value)
 
 
 def _as_type(value: Any, expected: Parameter.Type) -> Any:
@@ -239,16 +239,11 @@ def _pre_set(node: Node, changes: list[Parameter], switch: Switch | None) -> lis
     return out
 
 
-def check(p: Param, value: Any) -> None:
-    """Raise ValueError naming the parameter when value is outside its range or choices."""
-    p.check(value)
-
-
 def checked_changes(
     specs: dict[str, Param], params: list[Any], current: Mapping[str, Any] | None = None
 ) -> dict[str, Any]:
     """Name -> value of the changed parameters found in ``specs``, each passed through
-    :func:`check` (the first bad one raises ValueError naming it); others are left out. With
+    ``Param.check`` (the first bad one raises ValueError naming it); others are left out. With
     the ``current`` values, a change of a parameter fixed at start-up raises too."""
     changes = {}
     for p in params:
@@ -260,7 +255,7 @@ def checked_changes(
                 and not same_value(p.value, current.get(p.name))
             ):
                 raise ValueError(_fixed_reason(p.name))
-            check(spec, p.value)
+            spec.check(p.value)
             changes[p.name] = p.value
     return changes
 
@@ -283,7 +278,7 @@ def watch_parameters(
     """The one way the project's nodes take runtime parameter changes.
 
     On set, before anything changes: each changed parameter of ``specs`` is checked on its own
-    (range, choices, not read-only: :func:`check`), then ``validate(values, changed)`` sees the
+    (range, choices, not read-only: ``Param.check``), then ``validate(values, changed)`` sees the
     node's ``current()`` values with the whole change applied and raises ValueError to refuse it
     (the reason goes back to the caller, e.g. ``ros2 param set``). Only after every on-set
     callback accepted, ``apply(values, changed)`` takes the change over (rclpy's post-set
@@ -300,7 +295,7 @@ def watch_parameters(
             if spec is not None:
                 if spec.read_only and not same_value(p.value, values.get(p.name)):
                     raise ValueError(f'parameter {p.name!r} is read-only at run time')
-                check(spec, p.value)
+                spec.check(p.value)
             elif p.name not in values:
                 continue
             values[p.name] = p.value
