@@ -346,7 +346,7 @@ def test_bad_features_give_zero_without_crashing(rig):
         (0.1, -0.2, 0.0),
         (float('nan'), 0.2, 0.0),
         (0.1, float('inf'), 0.0),
-        (0.1, 0.0, 0.0),
+        (0.1, -0.5, 0.0),  # above the horizon beyond horizon_band: no depth at all
     ]:
         cmd = rig.step(state)
         assert_safe(cmd)

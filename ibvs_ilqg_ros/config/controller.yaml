@@ -122,6 +122,8 @@ controller_node:
     base_delay_max: 0.5        # s: largest delay considered
     base_gain_prior_std: 0.1   # the gains' prior: 1 within this
     base_delay_prior_std: 0.05 # s: the delay's prior: actuation_delay within this
-    horizon_band: 0.0          # > 0: a feature measured up to this (normalised y) below y_min,
-                               # at or above the horizon, is taken at y_min (a camera pitched
-                               # down sees far features there; 0.1 covers 5.7 deg); 0: refused
+    identify_pitch: true       # identify the camera's pitch online (core/camera_pitch.py) and
+                               # level the features and the target with it
+    horizon_band: 0.1          # a feature measured up to this (normalised y) below y_min, at
+                               # or above the horizon, is taken at y_min until the pitch is
+                               # identified (0.1 covers a pitch of 5.7 deg); 0: refused

@@ -88,3 +88,24 @@ def odom_pose(pose: Pose, origin: Pose) -> tuple[float, float, float]:
     robot's start position, so yaw = -theta and the controller's yaw_0 is 0.
     """
     return pose.Z - origin.Z, -(pose.X - origin.X), -pose.theta
+
+
+def pitched_from_level(x: np.ndarray, y: np.ndarray, pitch: float):
+    """The normalised image point ``(x, y)`` of a level camera seen by the same camera pitched
+    down by ``pitch`` (rad) about its x axis; ``z <= 0`` (behind it) gives non-finite values.
+    Arrays broadcast; returns ``(x', y')``."""
+    c, s = np.cos(pitch), np.sin(pitch)
+    z = s * np.asarray(y, dtype=float) + c
+    with np.errstate(divide='ignore', invalid='ignore'):
+        zz = np.where(z > 1e-9, z, np.nan)
+        return np.asarray(x, dtype=float) / zz, (c * np.asarray(y, dtype=float) - s) / zz
+
+
+def level_from_pitched(x: np.ndarray, y: np.ndarray, pitch: float):
+    """The inverse of :func:`pitched_from_level`: a pitched camera's normalised point as the
+    level camera at the same place would see it (the ray rotated back up by ``pitch``)."""
+    c, s = np.cos(pitch), np.sin(pitch)
+    z = c - s * np.asarray(y, dtype=float)
+    with np.errstate(divide='ignore', invalid='ignore'):
+        zz = np.where(z > 1e-9, z, np.nan)
+        return np.asarray(x, dtype=float) / zz, (c * np.asarray(y, dtype=float) + s) / zz

@@ -133,12 +133,26 @@ class BaseEstimator:
         self._syy = np.zeros(2)
         self._n = 0.0
         self.samples = 0
+        # the executed displacement (world X, Z; before the linear gain) at the delay believed,
+        # followed through measurements of unknown position too (``camera_pitch.py`` fits it)
+        self.travel = np.zeros(2)
+        self._gap: tuple[float, float] | None = None  # (t, theta) of a break in the intervals
+        self._j = int(np.argmin(np.abs(self.delays - self.prior_delay)))
 
-    def break_interval(self, t: float) -> None:
-        """A measurement at ``t`` whose position is unknown: the next one starts a new
-        interval (the executed commands are followed through the gap)."""
-        if self._last is not None and t > self._last[0] + _EPS:
-            self._integrals(self._last[0], float(t))
+    def _follow(self, reg: np.ndarray, th0: float, th1: float) -> None:
+        mid = th0 + 0.5 * wrap_angle(th1 - th0)
+        self.travel = self.travel + reg[self._j, 0] * np.array([math.sin(mid), math.cos(mid)])
+
+    def break_interval(self, t: float, theta: float = math.nan) -> None:
+        """A measurement at ``t`` (heading ``theta``) whose position is unknown: the next one
+        starts a new interval (the executed commands are followed through the gap)."""
+        t = float(t)
+        start = self._last[:2] if self._last is not None else self._gap
+        if start is not None and t > start[0] + _EPS:
+            reg = self._integrals(start[0], t)
+            if math.isfinite(theta):
+                self._follow(reg, start[1], theta)
+        self._gap = (t, theta) if math.isfinite(theta) else None
         self._last = None
 
     def record(self, t: float, u: np.ndarray) -> None:
@@ -189,12 +203,17 @@ class BaseEstimator:
         depth = self.h / y
         sy = self.s.pixel_sigma / self.focal
         var = (depth * depth / self.h * sy) ** 2 * (1.0 + x * x) + (depth * sy) ** 2
-        last = self._last
-        self._last = (float(t), theta, pos, var)
-        if last is None or not t > last[0] + _EPS:
+        last, gap = self._last, self._gap
+        self._last, self._gap = (float(t), theta, pos, var), None
+        if last is None:
+            if gap is not None and t > gap[0] + _EPS:
+                self._follow(self._integrals(gap[0], float(t)), gap[1], theta)
+            return
+        if not t > last[0] + _EPS:
             return
         t0, th0, p0, var0 = last
         reg = self._integrals(t0, float(t))  # (m, 2)
+        self._follow(reg, th0, theta)
         dth = wrap_angle(theta - th0)
         mid = th0 + 0.5 * dth
         adv = float((pos - p0) @ np.array([math.sin(mid), math.cos(mid)]))
@@ -241,6 +260,7 @@ class BaseEstimator:
         gj = np.where(np.abs(gj - 1.0) > np.maximum(s.gain_deadband, 3.0 * std), gj, 1.0)
         significant = abs(delay - self.prior_delay) > max(s.delay_deadband, 2.0 * delay_std)
         used_delay = delay if significant else self.prior_delay
+        self._j = int(np.argmin(np.abs(self.delays - used_delay)))
         return BaseEstimate(
             linear_gain=float(g[j, 0]),
             linear_gain_std=float(std[0]),

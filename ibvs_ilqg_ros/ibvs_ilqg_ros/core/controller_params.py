@@ -126,9 +126,12 @@ OWN_PARAMS = [
           10.0, default=0.1),
     Param('base_delay_prior_std', "the delay's prior: actuation_delay within this (standard "
           'deviation)', 1e-3, 10.0, default=0.05, unit='s'),
+    Param('identify_pitch', "identify the camera's pitch online (needs identify_base) and "
+          'take the features and the target as a level camera would see them', default=True),
     Param('horizon_band', 'a feature measured up to this far (normalised y) below y_min, at or '
-          'above the horizon, is taken at y_min (a camera pitched down sees far features '
-          'there; 0: refused, as y <= 0 always was)', 0.0, 1.0, default=0.0),
+          'above the horizon, is taken at y_min until the pitch is identified (a camera '
+          'pitched down sees far features there; 0.1 covers 5.7 deg; 0: refused)', 0.0, 1.0,
+          default=0.1),
     Param('v_limit', "the base's hardware limit |v|: u_min and u_max stay within it", 1e-6,
           100.0, read_only=True, default=1.0, unit='m/s'),
     Param('w_limit', "the base's hardware limit |w|: u_min and u_max stay within it", 1e-6,
@@ -234,6 +237,7 @@ def policy_settings(values: Mapping[str, Any]) -> PolicySettings:
         stop_at_goal=bool(values['stop_at_goal']),
         dead_reckoning_time=float(values['dead_reckoning_time']),
         identify_base=bool(values['identify_base']),
+        identify_pitch=bool(values['identify_pitch']),
         horizon_band=float(values['horizon_band']),
         base=BaseEstimateSettings(
             delay_max=float(values['base_delay_max']),

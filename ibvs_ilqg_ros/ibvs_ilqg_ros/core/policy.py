@@ -31,16 +31,17 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import wrap_angle
-from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.common.geometry import level_from_pitched, paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
 from ibvs_ilqg_ros.core.base_estimate import BaseEstimate, BaseEstimateSettings, BaseEstimator
+from ibvs_ilqg_ros.core.camera_pitch import PitchEstimate, PitchEstimator, PitchSettings
 from ibvs_ilqg_ros.core.classic_ibvs import ClassicIbvsResult
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE, FeatureFilter
@@ -50,6 +51,23 @@ from ibvs_ilqg_ros.core.rate_plan import RateMpc
 from ibvs_ilqg_ros.core.supervisor import GoalLatch, GoalTolerance, PlanFallback, safe_command
 
 Result = MpcResult | ClassicIbvsResult  # a controller's answer, read by attribute
+# rad: the levelling pitch follows the identified one in steps of at least this
+PITCH_STEP = math.radians(0.5)
+
+
+def level_camera(config: ControllerConfig, pitch: float) -> dict[str, float]:
+    """The intrinsics of a level camera whose image rows span what the camera pitched down by
+    ``pitch`` (rad) sees between its margins: the planner's pixel bounds for levelled
+    measurements. The rows map exactly at both margins (``y`` levelled depends on the row
+    only); the columns take the narrower of the two ends, so the plan never counts on more."""
+    if pitch == 0.0:
+        return {}
+    c, s = math.cos(pitch), math.sin(pitch)
+    m, H = config.margin, config.height
+    ya, yb = ((r - config.cy) / config.fy for r in (m, H - m))
+    la, lb = (float(level_from_pitched(0.0, y, pitch)[1]) for y in (ya, yb))
+    fy = (H - 2.0 * m) / (lb - la)
+    return {'fy': fy, 'cy': m - fy * la, 'fx': config.fx * max(c - s * ya, c - s * yb)}
 
 
 class StepStatus(StrEnum):
@@ -112,10 +130,15 @@ class PolicySettings:
     # identify the base's gains and delay online (base_estimate.py) and use them once confident
     identify_base: bool = True
     base: BaseEstimateSettings = BaseEstimateSettings()
+    # identify the camera's pitch online too (camera_pitch.py; needs identify_base): the
+    # measurements and the target are then taken as the level camera would see them
+    identify_pitch: bool = True
+    pitch: PitchSettings = PitchSettings()
     # a feature measured up to this far (normalised y) above y_min, the horizon included, is
     # taken at y_min, the plan's farthest depth: a camera pitched down sees a far feature at
     # or above its principal row, where the level model has no depth; approaching brings it
-    # down (0, the default: refused as a bad measurement, docs/spec.md §1)
+    # down, and once the pitch is identified it is levelled below y_min (0: refused as a bad
+    # measurement, docs/spec.md §1; the node's default is 0.1, core/controller_params.py)
     horizon_band: float = 0.0
 
     def __post_init__(self) -> None:
@@ -148,6 +171,7 @@ class PolicyStep:
     depth: float = math.nan  # estimated feature depth h / y (m)
     depth_bound: float = math.nan  # the plan's depth bound (m)
     base: BaseEstimate | None = None  # the base as identified (gains, delay, uncertainty)
+    pitch: PitchEstimate | None = None  # the camera's pitch as identified
 
     @property
     def solved(self) -> bool:
@@ -186,8 +210,15 @@ class ControlPolicy:
                 settings.base, config.actuation_delay, config.T, config.h, config.fy,
                 config.a_max, config.alpha_max,
             )  # fmt: skip
+        self.pitch = None
+        if settings.identify_base and settings.identify_pitch:
+            self.pitch = PitchEstimator(settings.pitch, config.h, config.fy)
+        self._pitch_used = 0.0  # rad: the pitch the measurements are levelled with
+        self._travel_seen = np.zeros(2)  # the base's travel the pitch estimator has had
         self._target = np.asarray(config.target, dtype=float)
         self._u_min, self._u_max = np.array(config.u_min), np.array(config.u_max)
+        self._plan_bounds = (self._u_min, self._u_max)  # in the base's executed units
+        self._plan_key: tuple | None = None  # what the planner's configuration was made for
 
     def set_config(self, config: ControllerConfig, settings: PolicySettings | None = None) -> None:
         """New parameters: the filter and the command record start afresh, the warm start
@@ -210,6 +241,10 @@ class ControlPolicy:
         self.actuation.reset()
         if self.base is not None:
             self.base.reset()
+        if self.pitch is not None:
+            self.pitch.reset()
+            self._level(0.0)
+        self._travel_seen = np.zeros(2)
         if self.goal is not None:  # else the last approach's goal would hold the next one
             self.goal.reset()
         self.fallback = PlanFallback()
@@ -273,10 +308,41 @@ class ControlPolicy:
         """The base as identified so far (None: identification off)."""
         return None if self.base is None else self.base.estimate()
 
+    def pitch_estimate(self) -> PitchEstimate | None:
+        """The camera's pitch as identified so far (None: identification off)."""
+        return None if self.pitch is None else self.pitch.estimate()
+
     def diagnostics(self) -> dict[str, str]:
-        """Key-value pairs of the identified base for a diagnostic status."""
-        est = self.base_estimate()
-        return {} if est is None else est.diagnostics()
+        """Key-value pairs of the identified base and camera pitch for a diagnostic status."""
+        est, pitch = self.base_estimate(), self.pitch_estimate()
+        out = {} if est is None else est.diagnostics()
+        return out if pitch is None else {**out, **pitch.diagnostics()}
+
+    def _level(self, pitch: float) -> None:
+        """Take measurements and the target as a level camera sees them, the camera being
+        pitched down by ``pitch`` (rad): the target is the pixel the camera itself should see."""
+        self._pitch_used = float(pitch)
+        tx, ty = level_from_pitched(self.config.target[0], self.config.target[1], pitch)
+        self._target = np.array([float(tx), float(ty), self.config.target[2]])
+        self.filter.reset()  # its estimate was levelled with the previous pitch
+
+    def _levelled(self, z: np.ndarray) -> np.ndarray:
+        if self._pitch_used == 0.0 or z.shape != (3,):
+            return z
+        x, y = level_from_pitched(z[0], z[1], self._pitch_used)
+        return np.array([float(x), float(y), z[2]])
+
+    def _identify_pitch(self, raw: np.ndarray) -> PitchEstimate | None:
+        """Feed the pitch estimator the camera's own measurement and the base's travel; a new
+        pitch is taken (from the next measurement on) once it moved by PITCH_STEP."""
+        if self.pitch is None or self.base is None:
+            return None
+        self.pitch.move(self.base.travel - self._travel_seen)
+        self._travel_seen = self.base.travel.copy()
+        est = self.pitch.update(float(raw[0]), float(raw[1]), float(raw[2]))
+        if abs(est.used - self._pitch_used) >= PITCH_STEP or (est.used == 0.0 != self._pitch_used):
+            self._level(est.used)
+        return est
 
     def _identify(self, z: np.ndarray, stamp: float) -> BaseEstimate | None:
         """Feed the estimator the measurement; the prediction takes what it is confident of."""
@@ -289,11 +355,11 @@ class ControlPolicy:
             self.actuation.set_delay(est.delay_used)
         return est
 
-    def _no_identify(self, stamp: float) -> BaseEstimate | None:
+    def _no_identify(self, stamp: float, theta: float) -> BaseEstimate | None:
         """A measurement whose depth is unknown (taken at y_min): no evidence of the motion."""
         if self.base is None:
             return None
-        self.base.break_interval(stamp)
+        self.base.break_interval(stamp, theta)
         return self.base.estimate()
 
     def step(self, z: np.ndarray | None, stamp: float, now: float | None = None) -> PolicyStep:
@@ -314,7 +380,8 @@ class ControlPolicy:
             return out
         if z is None:
             return self._dead_reckon(stamp, now)
-        z = np.array(z, dtype=float)
+        raw = np.array(z, dtype=float)
+        z = self._levelled(raw)
         far = False
         y_min, band = self.config.y_min, self.settings.horizon_band
         if z.shape == (3,) and band > 0.0 and y_min - band < z[1] < y_min:
@@ -330,10 +397,11 @@ class ControlPolicy:
                 now,
             )  # fmt: skip
         z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
-        base = self._identify(z, stamp) if not far else self._no_identify(stamp)
+        base = self._identify(z, stamp) if not far else self._no_identify(stamp, z[2])
+        pitch = self._identify_pitch(raw)
         est = self._estimate(z, stamp)
         self._measured_stamp = stamp
-        return self._control(est, stamp, now, z, base, measured=True)
+        return self._control(est, stamp, now, z, base, measured=True, pitch=pitch)
 
     def _dead_reckon(self, stamp: float, now: float) -> PolicyStep:
         """A step without a measurement: the estimate moved by the commands sent, planned
@@ -371,6 +439,7 @@ class ControlPolicy:
         z: np.ndarray | None,
         base: BaseEstimate | None,
         measured: bool,
+        pitch: PitchEstimate | None = None,
     ) -> PolicyStep:
         """Divergence guard, goal latch, prediction, MPC and fallback from the estimate."""
         e, e_px, e_deg = self._errors(est)
@@ -378,7 +447,8 @@ class ControlPolicy:
         if self._depth0 is None:
             self._depth0 = depth
         report = dict(measured=z, estimate=est, error=e, error_px=e_px, error_deg=e_deg)
-        report.update(depth=depth, depth_bound=self.depth_bound(), base=base)
+        pitch = self.pitch_estimate() if pitch is None else pitch
+        report.update(depth=depth, depth_bound=self.depth_bound(), base=base, pitch=pitch)
         if self.diverged or depth > self.divergence_depth():
             self.diverged = True
             fail = f'feature depth {depth:.1f} m beyond {self.divergence_depth():.1f} m: stopped'
@@ -395,6 +465,7 @@ class ControlPolicy:
             step = PolicyStep(np.zeros(2), AT_GOAL, stamp, plan_start=None, at_goal=True, **report)
             return self._finish(step, now)
         start, applied = self._plan_start(est, stamp, now)
+        self._sync_plan()
         self._shape_plan(start)
         t0 = time.perf_counter()
         result, failure = None, None
@@ -404,11 +475,11 @@ class ControlPolicy:
         except Exception as exc:  # the core refuses a state or breaks: the fallback path
             failure = f'solve raised {type(exc).__name__}: {exc}'
         solve_ms = 1e3 * (time.perf_counter() - t0)
-        u = safe_command(result.u, self._u_min, self._u_max) if failure is None else None
+        u = safe_command(result.u, *self._plan_bounds) if failure is None else None
         if failure is None and u is None:
             failure = f'solve returned a non-finite input {result.u}'
         if u is None:
-            u = self.fallback.next_input(stamp, self._u_min, self._u_max)
+            u = self.fallback.next_input(stamp, *self._plan_bounds)
             status = FALLBACK_PLAN if u is not None else FALLBACK_ZERO
             u = np.zeros(2) if u is None else u
         else:
@@ -417,7 +488,7 @@ class ControlPolicy:
             if (
                 excess > self.config.margin
             ):  # (nan: no pixel bounds, as in paper mode)  # the plan itself leaves the image
-                replay = self.fallback.next_input(stamp, self._u_min, self._u_max)
+                replay = self.fallback.next_input(stamp, *self._plan_bounds)
                 if replay is not None:  # the previous plan kept it inside: keep to that one
                     status, u = FALLBACK_PLAN, replay
                     failure = f'plan leaves the image by {excess - self.config.margin:.1f} px'
@@ -483,6 +554,25 @@ class ControlPolicy:
         y_min = max(c.y_min, c.h / bound) if math.isfinite(bound) else c.y_min
         self.controller.shape(Shaping(y_min, self.heading_weight(start)))
 
+    def _sync_plan(self) -> None:
+        """The plan in the base's executed velocities: its input bounds are the command bounds
+        times the identified gains (to 1 %), so a base that drives at 0.85 x is planned at
+        0.85 x its top speed, not commanded beyond the bound and clipped; the planner takes a
+        new configuration only when that changes (``Planner.set_config`` keeps the warm start)."""
+        g = np.round(self.actuation.gains, 2)
+        key = (*g.tolist(), self._pitch_used)
+        if key == self._plan_key:
+            return
+        self._plan_key = key
+        lo, hi = self._u_min * g, self._u_max * g
+        self._plan_bounds = (lo, hi)
+        if self._own_mpc:
+            c, target = self.config, tuple(float(v) for v in self._target)
+            camera = level_camera(c, self._pitch_used)
+            self.controller.set_config(
+                replace(c, u_min=tuple(lo), u_max=tuple(hi), target=target, **camera)
+            )
+
     def _reachable(self, u: np.ndarray, applied: np.ndarray) -> np.ndarray:
         """``u`` limited to what the base reaches in one period from ``applied``."""
         c = self.config
@@ -490,7 +580,7 @@ class ControlPolicy:
         for i, lim in enumerate((c.a_max, c.alpha_max)):
             if lim > 0.0:
                 out[i] = min(max(out[i], applied[i] - lim * c.T), applied[i] + lim * c.T)
-        return np.clip(out, self._u_min, self._u_max)
+        return np.clip(out, *self._plan_bounds)
 
     def _command(self, u: np.ndarray) -> np.ndarray:
         """The command that makes the base execute the planned velocity ``u``: divided by the

@@ -401,7 +401,7 @@ class ControllerNode(Node):
             'superseded_features': self.superseded_features,
             'repeated_features': self.repeated_features,
         }
-        config = self._policy.controller.config
+        config = self._policy.config
         measured = (math.nan, math.nan) if f is None else (f.a, f.b)
         xy = (math.nan, math.nan) if z is None else (z[0], z[1])
         report = self._reporter.report(step, config, camera, measured, xy, self._mode(), counters)
@@ -429,7 +429,7 @@ class ControllerNode(Node):
 
     # --- output ---
     def _mode(self) -> str:
-        cfg = self._policy.controller.config
+        cfg = self._policy.config
         return f'{cfg.mode} ({cfg.cost}, {cfg.constraints})'
 
     def _warn(self, text: str, kind: object = None) -> None:
@@ -437,7 +437,7 @@ class ControllerNode(Node):
         self._warnings.warn(text, kind, depth=2)
 
     def _publish_cmd(self, u: np.ndarray) -> None:
-        lo, hi = command_bounds(self._values, self._policy.controller.config)
+        lo, hi = command_bounds(self._values, self._policy.config)
         u = safe_command(u, lo, hi)
         self._sent = u = np.zeros(2) if u is None else u  # None: unreachable; never NaN out
         if not self._stamped:
