@@ -59,15 +59,17 @@ def approach(
     return out
 
 
-@pytest.mark.parametrize('pitch_deg', [-3.0, 2.0, 5.0, 8.0])
+@pytest.mark.parametrize('pitch_deg', [-3.0, 3.0, 5.0, 8.0])
 def test_the_pitch_of_a_synthetic_approach_is_found(pitch_deg):
     out = approach(pitch_deg, w=0.05)
     assert math.degrees(out.pitch) == pytest.approx(pitch_deg, abs=0.3)
     assert out.used == out.pitch and math.degrees(out.pitch_std) < 0.5
 
 
-def test_a_level_camera_stays_level_and_noise_keeps_it_near():
+def test_a_level_camera_stays_level_and_a_small_pitch_is_found_but_not_used():
     assert approach(0.0).used == 0.0
+    small = approach(1.5, w=0.05)  # within the deadband: the level model is kept
+    assert math.degrees(small.pitch) == pytest.approx(1.5, abs=0.3) and small.used == 0.0
     noisy = approach(5.0, noise_px=0.5, seed=3)
     assert math.degrees(noisy.pitch) == pytest.approx(5.0, abs=0.75)
 
@@ -82,7 +84,7 @@ def test_standing_still_says_nothing_of_the_pitch():
 def test_a_feature_above_the_horizon_rules_out_the_pitches_that_cannot_see_it():
     """Seen 2 deg above the principal row, the camera is pitched down by more than 2 deg."""
     est = PitchEstimator(PitchSettings(min_travel=0.0), H, F)
-    for k in range(10):
+    for k in range(25):
         out = est.update(0.0, -math.tan(math.radians(2.0)), 0.0)
         est.move(np.array([0.0, 1e-3 * k]))
     assert math.degrees(out.pitch) > 2.0

@@ -305,6 +305,7 @@ def test_the_step_report_carries_the_base_and_reports_steps_without_a_feature():
 
     first = report(pol.step(np.array([0.1, 0.2, 0.0]), stamp=0.0))
     assert first.level == Level.OK and 'base_angular_gain' in first.info
+    assert first.info['camera_pitch_used_deg'] == '0.00'
     reckoned = report(pol.step(None, stamp=0.15))
     assert reckoned.level == Level.WARN and 'dead reckoning' in reckoned.message
     assert 'base_delay_s' in reckoned.info

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,9 +38,18 @@ class PitchSettings:
     prior_std_deg: float = 3.0  # the prior: level within this
     gain_prior_std: float = 0.1  # the linear gain fitted with it: 1 within this
     pixel_sigma: float = 1.0  # px: a measured pixel's noise
-    # used only beyond this and beyond 3 standard deviations: a level camera stays level
-    deadband_deg: float = 0.5
-    min_travel: float = 0.3  # m: the window's robot has moved at least this before it counts
+    # used only beyond this and beyond 3 standard deviations: a level camera stays level. A
+    # level camera's own model errors (a height told 10 % high, a focal length 5 % off, 1 px
+    # noise) move the estimate by up to 1.25 deg, and levelling with a pitch 1 deg wrong moves
+    # the plan's image rows by as many pixels as the margin; a pitch below 2 deg costs the
+    # level model little (docs/robust_mode.md)
+    deadband_deg: float = 2.0
+    min_travel: float = 0.5  # m: the window's robot has moved at least this before it counts
+    min_rows: int = 20  # and the window holds at least this many measurements
+    # a pitch is used once its estimate has stayed beyond the deadband, within one
+    # pitch_step of itself, for this many measurements in a row: a short window of noisy,
+    # lagged images can fit a wrong pitch sharply for a step or two
+    persist: int = 15
 
     def __post_init__(self) -> None:
         checks = (
@@ -52,6 +61,8 @@ class PitchSettings:
             ('pixel_sigma', self.pixel_sigma > 0.0),
             ('deadband_deg', self.deadband_deg >= 0.0),
             ('min_travel', self.min_travel >= 0.0),
+            ('min_rows', self.min_rows >= 5),
+            ('persist', self.persist >= 1),
         )
         for name, ok in checks:
             if not ok:
@@ -95,6 +106,8 @@ class PitchEstimator:
         self._rows: deque[tuple[float, float, float, float, float]] = deque(maxlen=self.s.window)
         self._travel = np.zeros(2)  # executed displacement since the reset (gain 1), world
         self._estimate = LEVEL
+        self._streak: list[float] = []  # the last estimates beyond the deadband, in a row
+        self._used = 0.0
 
     def move(self, displacement: np.ndarray) -> None:
         """The base's executed displacement (world X, Z; before the linear gain) since the
@@ -105,8 +118,22 @@ class PitchEstimator:
         """A measured feature (normalised, as the camera sees it) and odometry's heading."""
         if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta):
             self._rows.append((x, y, theta, float(self._travel[0]), float(self._travel[1])))
-            self._estimate = self._fit()
+            self._estimate = self._persisted(self._fit())
         return self._estimate
+
+    def _persisted(self, est: PitchEstimate) -> PitchEstimate:
+        """``est`` with ``used`` the pitch that has persisted (``PitchSettings.persist``)."""
+        step = math.radians(self.s.pitch_step_deg) + 1e-9
+        if est.used == 0.0:
+            self._streak = []
+            self._used = 0.0
+        else:
+            if self._streak and abs(est.used - self._streak[-1]) > step:
+                self._streak = []
+            self._streak.append(est.used)
+            if len(self._streak) >= self.s.persist:
+                self._used = est.used
+        return replace(est, used=self._used)
 
     def estimate(self) -> PitchEstimate:
         return self._estimate
@@ -114,8 +141,8 @@ class PitchEstimator:
     def _fit(self) -> PitchEstimate:
         rows = np.array(self._rows)  # (k, 5)
         k = len(rows)
-        if k < 5 or np.ptp(rows[:, 3:5], axis=0).max() < self.s.min_travel:
-            return PitchEstimate(0.0, math.inf, 0.0, k)
+        if k < self.s.min_rows or np.ptp(rows[:, 3:5], axis=0).max() < self.s.min_travel:
+            return replace(self._estimate, samples=k)  # no new evidence: as it was
         xm, ym, th, D = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3:5]
         xl, yl = level_from_pitched(xm[None, :], ym[None, :], self.grid[:, None])  # (m, k)
         feasible = np.all(np.isfinite(yl) & (yl > 1e-4), axis=1)  # (m,)

@@ -328,7 +328,7 @@ class ControlPolicy:
 
     def _levelled(self, z: np.ndarray) -> np.ndarray:
         if self._pitch_used == 0.0 or z.shape != (3,):
-            return z
+            return z.copy()  # the caller edits it (horizon_band), the pitch estimator not
         x, y = level_from_pitched(z[0], z[1], self._pitch_used)
         return np.array([float(x), float(y), z[2]])
 
@@ -340,7 +340,7 @@ class ControlPolicy:
         self.pitch.move(self.base.travel - self._travel_seen)
         self._travel_seen = self.base.travel.copy()
         est = self.pitch.update(float(raw[0]), float(raw[1]), float(raw[2]))
-        if abs(est.used - self._pitch_used) >= PITCH_STEP or (est.used == 0.0 != self._pitch_used):
+        if abs(est.used - self._pitch_used) >= PITCH_STEP or est.used == 0.0 != self._pitch_used:
             self._level(est.used)
         return est
 

@@ -84,6 +84,8 @@ class StepReporter:
                 Level.WARN, reason, {'mode': mode}, warnings=[('bad', reason + ', sent zero')]
             )
         base = {} if step.base is None else step.base.diagnostics()
+        if step.pitch is not None:
+            base.update(step.pitch.diagnostics())
         if step.status == NO_MEASUREMENT or step.error is None:
             reason = f'{step.failure or "no measurement"}: sent zero'
             return StepReport(
