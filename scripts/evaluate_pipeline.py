@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, frame_loss
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
@@ -59,16 +59,12 @@ SUCCESS_PX, SUCCESS_DEG = 1.0, 0.3
 # at the image border that the ground truth still has inside; the controller holds). Without
 # it such a run would step every lockstep_timeout to the time limit.
 STALL_TIMEOUTS = 3
-# The ROS-free loop's draw of a burst's first step (its own stream of the start's seed).
-BURST_STREAM, BURST_STEPS = 7919, (5, 61)
 
 
 def burst_start_s(seed: int, time_limit: float) -> float:
     """Simulated time of the first frame of a burst: the step the ROS-free loop draws for the
     same start seed (after its per-frame draws), so both lose the same frames in a row."""
-    rng = np.random.default_rng([seed, BURST_STREAM])
-    rng.random(int(round(time_limit / T)))
-    return int(rng.integers(*BURST_STEPS)) * T
+    return frame_loss.burst_first_step(seed, int(round(time_limit / T))) * T
 
 
 def sim_effects(effects: ev.Effects, bounds: ImageBounds, seed: int, time_limit: float) -> dict:

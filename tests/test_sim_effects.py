@@ -10,8 +10,9 @@ import pytest
 import yaml
 from conftest import REPO
 
-from ibvs_ilqg_ros.common import conventions
+from ibvs_ilqg_ros.common import conventions, frame_loss
 from ibvs_ilqg_ros.common.geometry import Pose
+from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_sim_ros.core.frame_drops import FrameDrops
 from ibvs_sim_ros.core.robot import CommandFilter, Limits
 from ibvs_sim_ros.core.simulator import Camera, Simulator
@@ -103,6 +104,21 @@ def test_frame_drops_follow_the_seed_and_the_step_not_the_call_order():
     assert not first[0], 'frame 0 is never dropped (the lock-step start gate answers it)'
     assert 0.14 < np.mean(first) < 0.26
     assert not any(FrameDrops().dropped(k, 0.15) for k in range(100))
+
+
+def test_the_simulator_loses_the_frames_the_ros_free_loop_loses():
+    """With one seed sim_node and closed_loop.run drop the same frames, so a run through the
+    nodes compares with the ROS-free run start by start (before, the simulator drew its own)."""
+    for seed in (3, 23004):
+        expected = cl.frame_drops(cl.LoopConfig(drop_rate=0.2, drop_burst=5, seed=seed), 400)
+        start = frame_loss.burst_first_step(seed, 400) * 0.15  # as evaluate_pipeline.py sets it
+        sim = FrameDrops(rate=0.2, burst=5, burst_start=start, seed=seed)
+        assert [sim.dropped(k, 0.15) for k in range(400)] == expected.tolist()
+        assert 60 < expected.sum() < 100
+    late = FrameDrops(rate=0.2, seed=3)  # asked first for a late frame: the same draws
+    assert [late.dropped(k, 0.15) for k in (900, *range(400))][1:] == list(
+        cl.frame_drops(cl.LoopConfig(drop_rate=0.2, seed=3), 400)
+    )
 
 
 def test_a_burst_drops_k_frames_in_a_row_once_from_its_start():

@@ -20,7 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ibvs_ilqg_ros.common import paper_scenario
+from ibvs_ilqg_ros.common import frame_loss, paper_scenario
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
 from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
@@ -145,12 +145,12 @@ def camera_sees(state: np.ndarray, cfg: LoopConfig) -> bool:
 def frame_drops(cfg: LoopConfig, n_steps: int) -> np.ndarray:
     """Which frames are missing (bool per step), drawn from their own stream of ``seed`` so
     the noise of a run with and without drops is the same: each with ``drop_rate``, and with
-    ``drop_burst`` K, K in a row from a step drawn in 5..60 (the manoeuvre)."""
-    rng = np.random.default_rng([cfg.seed, 7919])
-    drops = rng.random(n_steps) < cfg.drop_rate
+    ``drop_burst`` K, K in a row from a step drawn in 5..60 (the manoeuvre). The draws are
+    sim_node's for the same seed (``common/frame_loss.py``)."""
+    drops = frame_loss.frame_draws(cfg.seed, n_steps) < cfg.drop_rate
     drops[0] = False  # the first image starts the approach
     if cfg.drop_burst > 0:
-        k0 = int(rng.integers(5, 61))
+        k0 = frame_loss.burst_first_step(cfg.seed, n_steps)
         drops[k0 : k0 + cfg.drop_burst] = True
     return drops
 

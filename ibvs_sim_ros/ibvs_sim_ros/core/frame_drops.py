@@ -1,9 +1,11 @@
 """Which camera frames go missing: at random, at a rate, and in one burst.
 
 A real camera (or its link) loses frames: the image of a step is never published while the
-robot moves on. Each frame is dropped with probability ``rate``, drawn from a generator seeded
-by ``(seed, step)``, so whether frame k is dropped does not depend on how often or in which
-order it is asked (a lock-step start repeat asks again for frame 0); and the ``burst`` frames
+robot moves on. Each frame is dropped with probability ``rate``: frame k when the k-th draw of
+the seed's stream is below it (``ibvs_ilqg_ros/ibvs_ilqg_ros/common/frame_loss.py``, the draws of
+the ROS-free loop: with the same seed both lose the same frames), so whether frame k is dropped
+does not depend on how often or in which order it is asked (a lock-step start repeat asks again
+for frame 0); and the ``burst`` frames
 from the first step at or after ``burst_start`` seconds of simulated time are dropped as one
 burst. Frame 0 is never dropped: the lock-step start gate waits for its answer. No rclpy.
 """
@@ -15,8 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# A third word of the seed keeps these draws apart from any other stream of the same seed.
-_STREAM = 0x0D509
+from ibvs_ilqg_ros.common.frame_loss import frame_draws
 
 
 @dataclass(frozen=True)
@@ -29,6 +30,10 @@ class FrameDrops:
     burst_start: float = 0.0
     seed: int = 0
     _base: int = field(init=False, repr=False, compare=False, default=0)
+    # the draws of frames 0.. so far (grown on demand: each a prefix of any longer draw)
+    _draws: np.ndarray = field(
+        init=False, repr=False, compare=False, default_factory=lambda: np.empty(0)
+    )
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate) and 0.0 <= self.rate < 1.0):
@@ -53,4 +58,6 @@ class FrameDrops:
             return True
         if self.rate <= 0.0:
             return False
-        return bool(np.random.default_rng([self._base, step, _STREAM]).random() < self.rate)
+        if step >= len(self._draws):
+            object.__setattr__(self, '_draws', frame_draws(self._base, max(2 * step, 512)))
+        return bool(self._draws[step] < self.rate)
