@@ -121,6 +121,16 @@ def test_the_simulator_loses_the_frames_the_ros_free_loop_loses():
     )
 
 
+def test_a_delayed_command_sent_between_two_steps_acts_from_its_time():
+    f = CommandFilter(Limits(), timeout=10.0, delay=0.15)
+    f.receive(0.4, 0.0, now=1.0)
+    f.receive(0.9, 0.1, now=1.075)  # a late frame's answer, half a period on
+    assert f.segments(1.0, 1.15) == [pytest.approx((0.15, 0.0, 0.0))]
+    pieces = f.segments(1.15, 1.3)
+    assert pieces == [pytest.approx((0.075, 0.4, 0.0)), pytest.approx((0.075, 0.9, 0.1))]
+    assert f.segments(1.3, 1.45) == [pytest.approx((0.15, 0.9, 0.1))]
+
+
 def test_a_burst_drops_k_frames_in_a_row_once_from_its_start():
     d = FrameDrops(burst=5, burst_start=1.5)
     drops = [k for k in range(100) if d.dropped(k, 0.15)]
@@ -221,6 +231,20 @@ def test_lockstep_waits_half_a_period_into_a_dropped_frame_for_its_late_answer(r
     assert 4 not in steps_seen and 5 in steps_seen  # the next frame on the grid again
     v = [conventions.u_from_twist(m.twist.twist.linear.x, m.twist.twist.angular.z)[0] for m in odom]
     assert v[5] == pytest.approx(0.9)  # the late answer acts until frame 5 answers
+
+
+def test_a_late_answer_under_a_delay_acts_within_the_next_step(rclpy_context):
+    """With ``cmd_delay`` one period, the answer to a dropped frame (sent half a period in)
+    acts half a period into the next step, as in the ROS-free plant (before, the simulator
+    held each step's first command and the answer never acted: the next one replaced it)."""
+    late: list[int] = []
+    _, odom, counts = _lockstep_with_drops(
+        rclpy_context, 8, late, frame_drop_burst=1, frame_drop_burst_start=0.6, cmd_delay=0.15
+    )
+    assert counts['lockstep_timeouts'] == 0 and len(late) == 1
+    v = [conventions.u_from_twist(m.twist.twist.linear.x, m.twist.twist.angular.z)[0] for m in odom]
+    # image k's answer 0.1 (k + 1) acts from step k + 1; the late one (0.9) from step 5.5
+    np.testing.assert_allclose(v[2:8], [0.1, 0.2, 0.3, 0.4, 0.9, 0.5])
 
 
 def test_random_drops_in_lockstep_neither_stall_nor_time_out(rclpy_context):

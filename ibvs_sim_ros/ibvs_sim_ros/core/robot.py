@@ -106,3 +106,18 @@ class CommandFilter:
         self._queue = self._queue[len(acting) - 1 :]  # older ones never act again
         v, w, _ = clamp_to_limits(acting[-1][1], acting[-1][2], self.limits)
         return v, w
+
+    def segments(self, t0: float, t1: float) -> list[tuple[float, float, float]]:
+        """The commands over ``[t0, t1)`` as ``(duration, v, w)`` pieces: a delayed command
+        that starts to act inside the interval (one sent between two steps: a late frame's
+        answer, or steps of a jittered length) acts from then, as a base's does and as the
+        ROS-free plant has it (``ibvs_ilqg_ros/ibvs_ilqg_ros/core/actuation.py``), not from
+        the next step."""
+        acts = {a + self.delay for a, _, _ in self._queue}
+        cuts = sorted(c for c in acts if t0 + 1e-9 < c < t1 - 1e-9)
+        pieces, t = [], t0
+        for c in [*cuts, t1]:
+            if c > t:
+                pieces.append((c - t, *self.command(t)))
+            t = c
+        return pieces

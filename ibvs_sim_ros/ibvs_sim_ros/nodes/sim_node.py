@@ -597,10 +597,14 @@ class SimNode(Node):
             self.t_ns += step_ns
 
     def integrate(self, ns: int, stopped: bool = False) -> None:
-        """Move the robot ``ns`` nanoseconds under the command in effect now (zero when
-        ``stopped``)."""
-        v, w = (0.0, 0.0) if stopped else self.filter.command(self.now_ns() * 1e-9)
-        self.sim.step(v, w, ns * 1e-9)
+        """Move the robot ``ns`` nanoseconds under the commands in effect, each delayed
+        command from when it acts (zero when ``stopped``)."""
+        if stopped:
+            self.sim.step(0.0, 0.0, ns * 1e-9)
+            return
+        t0 = self.now_ns() * 1e-9
+        for dt, v, w in self.filter.segments(t0, t0 + ns * 1e-9):
+            self.sim.step(v, w, dt)
 
     def on_cmd(self, cmd: Twist | TwistStamped) -> None:
         """Take a command; in lock-step it answers the current image and triggers a step.
