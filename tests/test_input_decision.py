@@ -49,6 +49,24 @@ def test_missing_or_stale_inputs_hold_or_wait():
     assert (d.verdict, d.reason) == (Verdict.STALE, WALL_STALE_ODOM)
 
 
+def test_a_lost_feature_is_held_by_the_late_frames_cycle_not_by_the_watchdog():
+    """With missing frames stepped (frame_late > 0) the watchdog leaves a feature lost on the
+    node clock to the late frame's cycle, whose zero answers a lock-step simulator: two zeros
+    for one missing frame answered the next image out of turn (runs varied with the timing)."""
+    f, o = inputs()
+    late = decide(True, f, o, True, DEFAULTS, 10.6, 100.6, 100.45)  # a late frame's cycle
+    assert (late.verdict, late.reason) == (Verdict.STALE, STALE_FEATURE)
+    watchdog = decide(False, f, o, True, DEFAULTS, 10.6, 100.6, 100.45)
+    assert (watchdog.verdict, watchdog.reason) == (Verdict.IDLE, STALE_FEATURE)
+    for changes, answered in (({'frame_late': 0.0}, 100.45), ({'trigger': 'timer'}, 100.45),
+                              ({}, -np.inf)):  # fmt: skip
+        d = decide(False, f, o, True, {**DEFAULTS, **changes}, 10.6, 100.6, answered)
+        assert (d.verdict, d.reason) == (Verdict.STALE, STALE_FEATURE), changes
+    # a stopped clock is still the watchdog's to catch (wall time)
+    d = decide(False, f, o, True, DEFAULTS, 10.0, 101.0, 100.0)
+    assert d.verdict == Verdict.STALE and 'wall time' in d.reason
+
+
 def test_a_refused_input_wins_and_the_answered_feature_again_is_a_repeat():
     f, o = inputs()
     d = decide(True, f, o, True, DEFAULTS, 10.0, 100.0, 100.0, fault=('odometry', 'tilted'))

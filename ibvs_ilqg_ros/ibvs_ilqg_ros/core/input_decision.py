@@ -191,11 +191,24 @@ def decide(
             since_wall,
         )
     if problem is not None:
+        if not solve and problem == STALE_FEATURE and steps_late_frames(values, answer_wall):
+            # a lost feature's missing frames are late frames: their own cycles hold, each with
+            # the answer a lock-step simulator waits for; a zero from the watchdog as well
+            # would answer the next image out of turn (the run then depends on the timing)
+            return Decision(Verdict.IDLE, problem)
         if solve or problem in (STALE_FEATURE, WALL_STALE_FEATURE):
             return Decision(Verdict.STALE, problem)
         # watchdog: nothing was commanded yet, or each feature gets its own answer
         return Decision(Verdict.WAITING, problem)
     return Decision(Verdict.FRESH if solve else Verdict.IDLE)
+
+
+def steps_late_frames(values: Mapping[str, Any], answer_wall: float) -> bool:
+    """Whether the node steps each missing frame (``frame_late`` > 0, one answer per feature)
+    once it has answered one: a lost feature then shows at the next late frame's cycle."""
+    return (
+        values['trigger'] == 'on_feature' and values['frame_late'] > 0.0 and answer_wall > -math.inf
+    )
 
 
 def measurement(
