@@ -59,7 +59,7 @@ def approach(
     return out
 
 
-@pytest.mark.parametrize('pitch_deg', [-3.0, 3.0, 5.0, 8.0])
+@pytest.mark.parametrize('pitch_deg', [-4.0, 4.0, 5.0, 8.0])
 def test_the_pitch_of_a_synthetic_approach_is_found(pitch_deg):
     out = approach(pitch_deg, w=0.05)
     assert math.degrees(out.pitch) == pytest.approx(pitch_deg, abs=0.3)
@@ -68,8 +68,8 @@ def test_the_pitch_of_a_synthetic_approach_is_found(pitch_deg):
 
 def test_a_level_camera_stays_level_and_a_small_pitch_is_found_but_not_used():
     assert approach(0.0).used == 0.0
-    small = approach(1.5, w=0.05)  # within the deadband: the level model is kept
-    assert math.degrees(small.pitch) == pytest.approx(1.5, abs=0.3) and small.used == 0.0
+    small = approach(2.5, w=0.05)  # within the deadband: the level model is kept
+    assert math.degrees(small.pitch) == pytest.approx(2.5, abs=0.3) and small.used == 0.0
     noisy = approach(5.0, noise_px=0.5, seed=3)
     assert math.degrees(noisy.pitch) == pytest.approx(5.0, abs=0.75)
 

@@ -39,17 +39,17 @@ class PitchSettings:
     gain_prior_std: float = 0.1  # the linear gain fitted with it: 1 within this
     pixel_sigma: float = 1.0  # px: a measured pixel's noise
     # used only beyond this and beyond 3 standard deviations: a level camera stays level. A
-    # level camera's own model errors (a height told 10 % high, a focal length 5 % off, 1 px
-    # noise) move the estimate by up to 1.25 deg, and levelling with a pitch 1 deg wrong moves
-    # the plan's image rows by as many pixels as the margin; a pitch below 2 deg costs the
+    # level camera's own model errors read as a pitch (a height told 10 % high with a focal
+    # length 5 % short: -2 to -2.5 deg, steadily), and levelling with a pitch 1 deg wrong
+    # moves the plan's image rows by as many pixels as the margin; a pitch of 2 deg costs the
     # level model little (docs/robust_mode.md)
-    deadband_deg: float = 2.0
+    deadband_deg: float = 3.0
     min_travel: float = 0.5  # m: the window's robot has moved at least this before it counts
     min_rows: int = 20  # and the window holds at least this many measurements
     # a pitch is used once its estimate has stayed beyond the deadband, within one
     # pitch_step of itself, for this many measurements in a row: a short window of noisy,
     # lagged images can fit a wrong pitch sharply for a step or two
-    persist: int = 15
+    persist: int = 5
 
     def __post_init__(self) -> None:
         checks = (
