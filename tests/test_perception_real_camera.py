@@ -14,7 +14,7 @@ from conftest import REPO
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.geometry import pose_from_paper_state
 from ibvs_ilqg_ros.perception.feature import DetectorConfig
-from ibvs_ilqg_ros.perception.measurement import FeaturePerception
+from ibvs_ilqg_ros.perception.measurement import FeaturePerception, ideal_centroid
 from ibvs_ilqg_ros.perception.tracking import AMBIGUOUS, TRACKED, GateConfig, motion_shift
 from ibvs_sim_ros.core.sim_config import build_simulator
 
@@ -82,6 +82,46 @@ def test_rendered_through_the_lens_and_undistorted_back_to_the_ideal_pixel(model
         errors.append(np.hypot(out.measurement.u - px, out.measurement.v - py))
     assert max(offsets) > 5.0
     assert max(errors) < 0.05, errors
+
+
+def test_a_large_disc_through_the_lens_is_measured_in_the_ideal_image():
+    # 1280 x 720, the paper's field of view: a 12 px disc near the corners, where the lens
+    # bends it most; the centroid of its raw image, undistorted, is off by the bend
+    cfg = sim_cfg(
+        distortion_coeffs=LENSES['plumb_bob'],
+        width=1280,
+        height=720,
+        fx=-1085.0,
+        fy=-1085.0,
+        cx=640.0,
+        cy=360.0,
+        disc_radius_px=12.0,
+    )
+    sim = build_simulator(cfg)
+    cam = sim.camera.model
+    ideal, raw_centroid = [], []
+    for px, py in [(60.0, 30.0), (1220.0, 40.0), (640.0, 300.0), (90.0, 200.0), (1180.0, 250.0)]:
+        x, y = cam.normalize(px, py)
+        sim.pose = pose_from_paper_state(np.array([x, y, 0.0]), sim.features[0], sim.h)
+        out = FeaturePerception('disc', detector()).update(sim.image(), cam)
+        assert out.status == TRACKED
+        m = out.measurement
+        ideal.append(np.hypot(m.u - px, m.v - py))
+        ru, rv = cam.undistort(m.raw_u, m.raw_v)
+        raw_centroid.append(np.hypot(ru - px, rv - py))
+    assert max(raw_centroid) > 0.04, raw_centroid  # the bias the ideal moments remove
+    assert max(ideal) < 0.02, ideal
+
+
+def test_ideal_centroid_without_a_lens_is_the_weighted_mean():
+    rng = np.random.default_rng(0)
+    weights = rng.uniform(0.0, 1.0, (7, 9))
+    cam = PinholeCamera(500.0, 500.0, 320.0, 240.0, 640, 480, 'plumb_bob', (1e-12,))
+    u, v = ideal_centroid(cam, weights, (100, 50))
+    rows, cols = np.mgrid[0:7, 0:9]
+    assert u == pytest.approx(100 + (weights * cols).sum() / weights.sum(), abs=1e-6)
+    assert v == pytest.approx(50 + (weights * rows).sum() / weights.sum(), abs=1e-6)
+    assert all(np.isnan(ideal_centroid(cam, np.zeros((3, 3)), (0, 0))))
 
 
 def run_sequence(sim, perception, frames: int, v: float, w: float):

@@ -19,7 +19,7 @@ fields of a ``sensor_msgs/Image`` into an array and refuses every inconsistent m
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import cv2
@@ -166,6 +166,11 @@ class Blob:
     circularity: float  # 4 pi A / P^2 of its outer contour, 1 for a disc
     contrast: float  # grey levels between the blob's mean and its surroundings
     bbox: tuple[int, int, int, int]  # x, y, width, height in the image
+    # the grey-level weights the centroid is the mean of, and the image pixel of their (0, 0):
+    # through a lens the same weights are measured again in the ideal image
+    # (measurement.ideal_centroid)
+    weights: np.ndarray | None = field(default=None, compare=False, repr=False)
+    weights_origin: tuple[int, int] = (0, 0)
 
 
 def _otsu(gray: np.ndarray) -> tuple[int, float]:
@@ -249,7 +254,16 @@ def _measure(
     v = wy0 + float(weight.sum(axis=1, dtype=np.float64) @ np.arange(weight.shape[0])) / m00
     if not (math.isfinite(u) and math.isfinite(v)):
         return None
-    return Blob(float(u), float(v), area, float(min(circularity, 1.0)), contrast, (x0, y0, cw, ch))
+    return Blob(
+        float(u),
+        float(v),
+        area,
+        float(min(circularity, 1.0)),
+        contrast,
+        (x0, y0, cw, ch),
+        weight,
+        (wx0, wy0),
+    )
 
 
 def _blobs_in(

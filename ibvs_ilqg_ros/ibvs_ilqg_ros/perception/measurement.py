@@ -3,8 +3,11 @@
 The feature is a disc (:class:`tracking.GatedTracker`) or an ArUco marker
 (:class:`marker.MarkerDetector`). Its raw pixel is undistorted with the camera's lens model
 (``common/camera.py``: ``cv2.undistortPoints``), so the controller's pixel bounds and target,
-which are in the ideal image of eq (1), hold whatever the lens. A marker's centre is taken
-from its undistorted corners. No rclpy import.
+which are in the ideal image of eq (1), hold whatever the lens. A disc is measured in the ideal
+image (:func:`ideal_centroid`): the lens bends it, and the centroid of its raw image is not
+the raw image of its centre (by 0.07 px p99 for a 12 px disc at 1280 x 720 behind
+[-0.30, 0.10, ...], docs/benchmarks.md). A marker's centre is taken from its undistorted
+corners. No rclpy import.
 """
 
 from __future__ import annotations
@@ -32,6 +35,46 @@ from ibvs_ilqg_ros.perception.tracking import (
 )
 
 FEATURE_TYPES = ('disc', 'aruco')
+
+
+def ideal_centroid(
+    camera: PinholeCamera, weights: np.ndarray, origin: tuple[int, int]
+) -> tuple[float, float]:
+    """The centroid in the ideal image of grey-level ``weights`` measured in the raw image
+    (``weights[0, 0]`` at raw pixel ``origin``).
+
+    Each raw pixel is the square between its corners (pixel centres at integers); the lens
+    maps it to a quadrilateral of the ideal image (its corners through ``camera.undistort``).
+    A pixel's weight is the share of it the feature covers, so the feature's ideal centroid is
+    the mean of the quadrilaterals' centroids weighted by weight times area: the moments of
+    the feature where the controller's pixels are, not its raw centroid moved by the lens.
+    """
+    h, w = weights.shape
+    x0, y0 = origin
+    cu, cv = np.meshgrid(np.arange(w + 1) + (x0 - 0.5), np.arange(h + 1) + (y0 - 0.5))
+    iu, iv = camera.undistort(cu, cv)
+    corners = np.stack((iu, iv), axis=-1)
+    a, b = corners[:-1, :-1], corners[:-1, 1:]
+    c, d = corners[1:, 1:], corners[1:, :-1]
+
+    def triangle(p, q, r):  # signed area and centroid
+        e1, e2 = q - p, r - p
+        area = 0.5 * (e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])
+        return area, (p + q + r) / 3.0
+
+    a1, c1 = triangle(a, b, c)
+    a2, c2 = triangle(a, c, d)
+    area = a1 + a2
+    with np.errstate(invalid='ignore', divide='ignore'):
+        centre = (a1[..., None] * c1 + a2[..., None] * c2) / area[..., None]
+    mass = weights.astype(np.float64) * np.abs(area)
+    total = float(mass.sum())
+    if not total > 0.0:
+        return math.nan, math.nan
+    ok = mass > 0.0
+    u = float((mass[ok] * centre[ok][:, 0]).sum()) / total
+    v = float((mass[ok] * centre[ok][:, 1]).sum()) / total
+    return u, v
 
 
 @dataclass(frozen=True)
@@ -98,7 +141,12 @@ class FeaturePerception:
         if r.blob is None:
             return Outcome(None, r.status, r.candidates)
         b = r.blob
-        u, v = (b.u, b.v) if camera is None else (float(c) for c in camera.undistort(b.u, b.v))
+        if camera is None:
+            u, v = b.u, b.v
+        elif camera.distorted and b.weights is not None:
+            u, v = ideal_centroid(camera, b.weights, b.weights_origin)
+        else:
+            u, v = (float(c) for c in camera.undistort(b.u, b.v))
         if not (math.isfinite(u) and math.isfinite(v)):
             return Outcome(None, NOT_FOUND, r.candidates)
         return Outcome(Measurement(u, v, b.u, b.v, b.area, b.bbox), TRACKED, r.candidates)
