@@ -213,6 +213,9 @@ def bench_node(n: int) -> dict:
 LENSES = {'none': [0.0] * 5, 'plumb_bob': [-0.30, 0.10, 0.001, -0.001, -0.02]}
 SIZES = {'640x480': (640, 480, 1.0), '1280x720': (1280, 720, 2.0)}  # same field of view
 T = 0.15  # s per frame: one control period
+# A marker counts where its black square is at least this many px across in both directions
+# (seen at a grazing angle it is many times wider than tall), with its margin in the image.
+MARKER_MIN_PX = 20.0
 
 
 def sim_defaults() -> dict:
@@ -227,18 +230,20 @@ def perception_defaults() -> dict:
 
 def marker_extent(sim) -> tuple[float, float] | None:
     """Horizontal and vertical extent (px) of the marker's black square in the raw image;
-    None unless all of it is in front of the camera and inside the image."""
+    None unless all of the printed marker (the square and its white margin of a cell, which
+    a detector needs around it) is in front of the camera and inside the image."""
     cam = sim.camera.model
     c = sim.marker_corners()  # the printed square, its white quiet zone included
-    centre = c.mean(axis=0)
-    n = marker_cells(sim)
-    sq = centre + (c - centre) * n / (n + 2)  # the black square inside the quiet zone
-    if np.any(sq[:, 2] <= 0.05):
+    if np.any(c[:, 2] <= 0.05):
         return None
-    u, v = cam.project_rays(sq[:, 0] / sq[:, 2], sq[:, 1] / sq[:, 2])
+    u, v = cam.project_rays(c[:, 0] / c[:, 2], c[:, 1] / c[:, 2])
     inside = u.min() >= 1 and v.min() >= 1 and u.max() <= cam.width - 2
     if not (inside and v.max() <= cam.height - 2):
         return None
+    centre = c.mean(axis=0)
+    n = marker_cells(sim)
+    sq = centre + (c - centre) * n / (n + 2)  # the black square inside the quiet zone
+    u, v = cam.project_rays(sq[:, 0] / sq[:, 2], sq[:, 1] / sq[:, 2])
     return float(np.ptp(u)), float(np.ptp(v))
 
 
@@ -281,6 +286,7 @@ def bench_scene(args, size: str) -> dict:
     }
     errors, elapsed, found_at = [], 0.0, []
     extents = []
+    small: list[tuple[float, bool]] = []  # aruco: (smallest extent px, found) of whole markers
     for seq in range(args.sequences):
         start = [rng.uniform(-0.45, 0.45), rng.uniform(0.12, 0.45), rng.uniform(-0.4, 0.4)]
         sim = sized_simulator(
@@ -308,9 +314,11 @@ def bench_scene(args, size: str) -> dict:
             margin = 8 * zoom
             if visible:
                 visible = margin <= raw[0] <= width - margin and margin <= raw[1] <= height - margin
+            whole = None  # aruco: the smallest extent of a marker wholly in the image
             if visible and args.feature_type == 'aruco':
                 ext = marker_extent(sim)
-                visible = ext is not None and ext[0] >= 20.0
+                whole = None if ext is None else min(ext)
+                visible = ext is not None and min(ext) >= MARKER_MIN_PX
                 if visible:
                     extents.append(ext)
             if first and args.feature_type == 'disc':
@@ -330,6 +338,9 @@ def bench_scene(args, size: str) -> dict:
                 if not np.hypot(m.u - iu, m.v - iv) <= 3.0:
                     counts['false_lock'] += 1
                     counts['false_lock_unseen'] += 1
+            if whole is not None:
+                iu, iv = cam.project(truth[0], truth[1])
+                small.append((whole, m is not None and bool(np.hypot(m.u - iu, m.v - iv) <= 3.0)))
             if visible:
                 counts['visible'] += 1
                 iu, iv = cam.project(truth[0], truth[1])
@@ -377,6 +388,15 @@ def bench_scene(args, size: str) -> dict:
             out['marker_extent_px_min'] = [float(ex[:, 0].min()), float(ex[:, 1].min())]
         if found_at:
             out['found_depth_m_max'] = float(max(found_at))
+        # detection of the whole markers by the smallest extent of their black square
+        out['detection_by_extent_px'] = {
+            f'{lo}-{hi}': (
+                sum(f for e, f in small if lo <= e < hi)
+                / max(1, sum(lo <= e < hi for e, _ in small)),
+                sum(lo <= e < hi for e, _ in small),
+            )
+            for lo, hi in ((0, 10), (10, 20), (20, 30), (30, 10000))
+        }
     return out
 
 

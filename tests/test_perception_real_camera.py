@@ -200,9 +200,63 @@ def test_the_marker_centre_is_found_and_undistorted(lens):
     iu, iv = cam.project(s[0], s[1])
     raw = sim.feature_pixel()
     # the raw centre is where the lens put it; the published one is back in the ideal image
-    # (to the corner detector's accuracy at this grazing view: docs/benchmarks.md)
     assert lens == 'none' or np.hypot(raw[0] - iu, raw[1] - iv) > 5.0
-    assert np.hypot(out.measurement.u - iu, out.measurement.v - iv) < 3.5
+    assert np.hypot(out.measurement.u - iu, out.measurement.v - iv) < 0.5
+
+
+def whole_markers(lens: str, count: int):
+    """Seeded simulator views of the marker wholly in the image, its black square >= 20 px
+    across both ways (seen at a grazing angle, 3-8 times wider than tall)."""
+    coeffs = LENSES['plumb_bob'] if lens == 'plumb_bob' else [0.0] * 5
+    rng = np.random.default_rng(11)
+    sim = build_simulator(
+        sim_cfg(scene='cluttered', feature_type='aruco', distortion_coeffs=coeffs, seed=5)
+    )
+    cam = sim.camera.model
+    while count:
+        state = [rng.uniform(-0.45, 0.45), rng.uniform(0.25, 0.45), rng.uniform(-0.4, 0.4)]
+        sim.pose = pose_from_paper_state(np.array(state), sim.features[0], sim.h)
+        c = sim.marker_corners()  # the printed square, margin included
+        u, v = cam.project_rays(c[:, 0] / c[:, 2], c[:, 1] / c[:, 2])
+        if not (u.min() >= 1 and v.min() >= 1 and u.max() <= 638 and v.max() <= 478):
+            continue
+        square = c.mean(axis=0) + (c - c.mean(axis=0)) * 6 / 8  # 4x4 bits and border: 6 cells
+        su, sv = cam.project_rays(square[:, 0] / square[:, 2], square[:, 1] / square[:, 2])
+        if min(np.ptp(su), np.ptp(sv)) < 20.0:
+            continue
+        count -= 1
+        s = sim.ground_truth()
+        yield sim, np.array(cam.project(s[0], s[1]))
+
+
+@pytest.mark.parametrize('lens', ['none', 'plumb_bob'])
+def test_the_marker_centre_from_its_edges_is_sub_pixel_at_grazing_views(lens):
+    from ibvs_ilqg_ros.perception.marker import MarkerConfig, MarkerDetector, diagonal_centre
+
+    detector_only, errors = [], []
+    md = MarkerDetector(MarkerConfig())
+    for sim, centre in whole_markers(lens, 8):
+        cam, img = sim.camera.model, sim.image()
+        out = FeaturePerception('aruco', detector()).update(img, cam)
+        assert out.status == TRACKED
+        errors.append(np.hypot(*(np.array([out.measurement.u, out.measurement.v]) - centre)))
+        c = md.corners(img)
+        c = np.column_stack(cam.undistort(c[:, 0], c[:, 1]))
+        detector_only.append(np.hypot(*(np.array(diagonal_centre(c)) - centre)))
+    assert max(detector_only) > 0.5  # the detector's corners alone: up to pixels off
+    assert max(errors) < 0.5, errors
+
+
+def test_ideal_pixel_map_is_the_undistortion():
+    from ibvs_ilqg_ros.perception.marker import ideal_pixel_map
+
+    cam = PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480, 'plumb_bob', LENSES['plumb_bob'])
+    iu, iv = ideal_pixel_map(cam)
+    assert iu.shape == (480, 640)
+    for u, v in [(0, 0), (639, 479), (320, 240), (17, 400)]:
+        eu, ev = cam.undistort(float(u), float(v))
+        assert iu[v, u] == pytest.approx(float(eu), abs=1e-9)
+        assert iv[v, u] == pytest.approx(float(ev), abs=1e-9)
 
 
 def test_another_marker_id_is_not_the_feature():

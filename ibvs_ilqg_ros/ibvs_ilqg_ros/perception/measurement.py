@@ -23,6 +23,7 @@ from ibvs_ilqg_ros.perception.marker import (
     MarkerConfig,
     MarkerDetector,
     diagonal_centre,
+    edge_corners,
     polygon_area,
 )
 from ibvs_ilqg_ros.perception.tracking import (
@@ -155,9 +156,11 @@ class FeaturePerception:
         corners = self.marker.corners(gray)
         if corners is None:
             return Outcome(None, NOT_FOUND, 0)
-        ideal = corners
-        if camera is not None:
-            ideal = np.column_stack(camera.undistort(corners[:, 0], corners[:, 1]))
+        ideal = edge_corners(gray, corners, camera, self.marker.cells)
+        if ideal is None:  # no edge where the detector put a side: its corners as they are
+            ideal = corners
+            if camera is not None:
+                ideal = np.column_stack(camera.undistort(corners[:, 0], corners[:, 1]))
         centre = diagonal_centre(ideal)
         raw_centre = diagonal_centre(corners)
         if centre is None or raw_centre is None:
