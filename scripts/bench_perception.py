@@ -12,7 +12,9 @@ in view (its image moves across the field, blurred by the motion), each from a s
 start and with its own scene seed; perception is ``FeaturePerception`` as perception_node
 runs it (given the robot's velocities since the last frame, as the node takes them from
 cmd_vel). Per visible frame (disc: its
-centre 8 px inside the image; aruco: the whole marker inside and at least 20 px across):
+centre 8 px inside the image; aruco: the printed marker, its white margin included, inside the
+image and its black square at least ``MARKER_MIN_PX`` across in both directions; the
+detection of every whole marker by that size is reported too, ``detection_by_extent_px``):
 ``detection_rate`` (a measurement within 3 px of the true ideal pixel), ``false_lock_rate``
 (one farther: a distractor or the floor; counted after the first lock, and in frames where
 the feature is out of view too, over the visible frames), ``error_px``

@@ -29,7 +29,11 @@ sim_node.scene=cluttered`` (repeatable, ``NODE.PARAM=VALUE``, the value read as 
 lens (``sim_node.distortion_coeffs=[-0.3,0.1,0.001,-0.001,-0.02]``) or the marker
 (``sim_node.feature_type=aruco`` with ``perception_node.feature_type=aruco``).
 ``--initial-pixel`` gives perception_node the feature's raw pixel at each start (how a user
-resolves a first frame with look-alikes of the disc).
+resolves a first frame with look-alikes of the disc). ``--max-start-depth M`` keeps, of the
+same draw of starts, the first ``--n`` whose feature is at most M m ahead (a marker flat on
+the floor is decoded only so far). A run whose first frame is never answered (the feature is
+never found) is stopped after ``STALL_TIMEOUTS`` repeats of it beyond the start-up's and
+failed as stalled.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
 from ibvs_ilqg_ros.node_support.ros_params import load_defaults
 from ibvs_ilqg_ros.tools import evaluation as ev
-from ibvs_ilqg_ros.tools.lockstep_run import run_lockstep
+from ibvs_ilqg_ros.tools.lockstep_run import START_GRACE, run_lockstep
 from ibvs_sim_ros.core.simulator import pitched
 
 T = 0.15
@@ -120,6 +124,14 @@ def main(argv: list[str] | None = None) -> int:
         action='store_true',
         help="perception_node.initial_pixel = the feature's raw pixel at each start",
     )
+    ap.add_argument(
+        '--max-start-depth',
+        type=float,
+        default=None,
+        metavar='M',
+        help='only the starts whose feature is at most M m ahead (h = 1 m: y >= 1 / M), '
+        'e.g. within the distance a marker is decoded from',
+    )
     args = ap.parse_args(argv)
     node_sets: dict[str, dict] = {'sim_node': {}, 'perception_node': {}}
     for item in args.node_set:
@@ -140,8 +152,16 @@ def main(argv: list[str] | None = None) -> int:
     target = np.asarray(cl.PAPER_TARGET)
     target_px = pixels(target, bounds)
     starts, cats = ev.starts_from(args, bounds)
+    if args.max_start_depth is not None and not args.paper_start:
+        # the same draw, only the starts within reach of the feature (h / y <= the depth)
+        pool, pool_cats = ev.starts_from(
+            argparse.Namespace(**{**vars(args), 'n': 50 * args.n}), bounds
+        )
+        near = [i for i, s in enumerate(pool) if 1.0 / s[1] <= args.max_start_depth][: args.n]
+        starts, cats = pool[near], [pool_cats[i] for i in near]
     max_steps = int(round(args.time_limit / T))
     out: dict = {
+        'max_start_depth': args.max_start_depth,
         'command': 'scripts/evaluate_pipeline.py ' + ' '.join(argv or sys.argv[1:]),
         'loop': 'ros lock-step',
         'starts': args.starts if not args.paper_start else 'paper',
@@ -236,7 +256,9 @@ def main(argv: list[str] | None = None) -> int:
                     'solve_ms': r.solve_ms,
                     'steps': len(states),
                     'lockstep_timeouts': r.timeouts,
-                    'stalled': r.timeouts >= STALL_TIMEOUTS,
+                    'stalled': r.timeouts >= STALL_TIMEOUTS
+                    or r.start_repeats >= STALL_TIMEOUTS + START_GRACE,
+                    'start_repeats': r.start_repeats,
                     'dropped_frames': r.dropped_frames,
                     'first_command': list(r.commands[0]) if r.commands else None,
                     'simulator': unknown,  # sim_node's values of the effects not told

@@ -9,13 +9,14 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 import rclpy
 import ros_harness
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import PointStamped, Twist, Vector3
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, Image
@@ -102,6 +103,33 @@ def rig(rclpy_context):
     r = Rig(rclpy_context)
     yield r
     r.close()
+
+
+def test_a_command_that_arrived_with_an_image_predicts_that_image(rig):
+    # lock-step: the controller's command moves the robot to the next frame; both are pending
+    # when the node next runs, and the gate must predict the frame with that command
+    cmd_pub = rig.peer.create_publisher(Twist, conventions.CMD_VEL, 10)
+    assert rig.spin_until(lambda: rig.node._cmd_sub is not None, 5.0), 'cmd_vel subscribed'
+    rig.pub_info.publish(info_msg(PAPER_K))
+    img = feature_image(320.0, 300.0, PAPER_K)
+    assert rig.send(image_msg(img, 'mono8', 1, 0))
+    assert rig.send(image_msg(img, 'mono8', 1, 100_000_000))  # the newer subscription's
+    assert rig.spin_until(lambda: rig.node._retiring is None, 3.0)
+    seen = []
+    update = rig.node.perception.update
+
+    def spy(gray, camera, motion=None):
+        seen.append(motion)
+        return update(gray, camera, motion)
+
+    rig.node.perception.update = spy
+    for k, (lin, ang) in enumerate([(0.3, 0.2), (-0.5, 0.7), (0.8, -0.4)]):
+        cmd_pub.publish(Twist(linear=Vector3(x=lin), angular=Vector3(z=ang)))
+        rig.pub_image.publish(image_msg(img, 'mono8', 2 + k, 0))
+        time.sleep(0.2)  # both delivered before the node runs (not a synchronisation)
+        assert rig.spin_until(lambda n=k: len(seen) > n, 3.0)
+        v, w = conventions.u_from_twist(lin, ang)
+        assert seen[k] is not None and seen[k][:2] == pytest.approx((v, w)), (k, seen)
 
 
 @pytest.mark.parametrize('K', [PAPER_K, REAL_K], ids=['paper_negative_f', 'real_positive_f'])

@@ -191,6 +191,12 @@ class PerceptionNode(Node):
         self._generation = 0  # of the image subscription, one more per switch
         self._taken: tuple[tuple[int, int], int] | None = None  # (stamp, generation) last taken
         self.resubscriptions = 0
+        # the robot's velocities: the disc tracker's gate follows the motion they cause; made
+        # before the image subscription, so odometry stamped with a frame is taken before it
+        # (an executor takes a node's ready messages in the order of its subscriptions)
+        self._odom: deque[tuple[float, float, float]] = deque(maxlen=64)  # (stamp, v, w)
+        self._prev_image_stamp: float | None = None
+        self.create_subscription(Odometry, conventions.ODOM, self._on_odom, 10)
         self._subscribe_images()
         if self._param('image_reliability') == 'auto':  # follow the publishers' QoS
             self.create_timer(
@@ -199,10 +205,6 @@ class PerceptionNode(Node):
         self.create_subscription(
             CameraInfo, conventions.CAMERA_INFO, self._on_camera_info, qos_profile_sensor_data
         )
-        # the robot's velocities: the disc tracker's gate follows the motion they cause
-        self._odom: deque[tuple[float, float, float]] = deque(maxlen=64)  # (stamp, v, w)
-        self._prev_image_stamp: float | None = None
-        self.create_subscription(Odometry, conventions.ODOM, self._on_odom, 10)
         # ... and the commands being executed (newer than odometry: they cause the next frame's
         # motion); cmd_vel is Twist or TwistStamped, taken from its first publisher's type
         self._cmd: tuple[float, float, float] | None = None  # (time.monotonic(), v, w)
@@ -246,8 +248,9 @@ class PerceptionNode(Node):
             return None
         return all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
 
-    def _subscribe_images(self) -> None:
-        """Create the image subscription, or replace it when the wanted reliability changed.
+    def _subscribe_images(self, force: bool = False) -> None:
+        """Create the image subscription, or replace it when the wanted reliability changed
+        (or ``force``: the same QoS, a subscription newer than the others).
 
         Make before break: the new subscription is created first and the old one is destroyed
         only once the new one has delivered an image (:meth:`_on_image_from`), so a switch
@@ -255,13 +258,17 @@ class PerceptionNode(Node):
         once. Frames that still never arrive are counted in ``lost_frames`` as any others.
         """
         reliable = self._want_reliable()
-        if self._image_sub is not None and (reliable is None or reliable == self._image_reliable):
+        same = reliable is None or reliable == self._image_reliable
+        if self._image_sub is not None and same and not force:
             return
-        reliable = bool(reliable)
+        reliable = self._image_reliable if reliable is None else bool(reliable)
         if self._retiring is not None:  # a switch still under way: its old one goes now
             self.destroy_subscription(self._retiring)
             self._retiring = None
         old, self._retiring = self._image_sub, self._image_sub
+        if force and same and old is not None:  # the same QoS: no frame to bridge
+            self.destroy_subscription(old)
+            self._retiring = None
         self._image_reliable = reliable
         self._generation += 1
         qos = self.image_qos(reliable)
@@ -277,7 +284,7 @@ class PerceptionNode(Node):
             )
         except Exception:  # noqa: BLE001 - an rmw without the message-lost event
             self._image_sub = self.create_subscription(Image, conventions.IMAGE, on_image, qos)
-        if old is not None:
+        if old is not None and not same:
             self.resubscriptions += 1
             self.get_logger().info(
                 f'image publishers are {"all reliable" if reliable else "not all reliable"}: '
@@ -404,6 +411,12 @@ class PerceptionNode(Node):
             return
         self.destroy_timer(self._cmd_timer)
         self._cmd_sub = self.create_subscription(kind, conventions.CMD_VEL, self._on_cmd, 10)
+        # an executor takes a node's ready messages in the order of its subscriptions: the
+        # image subscription made again after this one, a command that arrived with the image
+        # it moved the robot to is taken first (else the gate predicts the frame with the
+        # command before it, and loses the disc or locks onto a look-alike). At once, not
+        # make-before-break: the old subscription would take the next frame first.
+        self._subscribe_images(force=True)
 
     def _on_cmd(self, msg: Twist | TwistStamped) -> None:
         t = msg.twist if isinstance(msg, TwistStamped) else msg
@@ -428,6 +441,8 @@ class PerceptionNode(Node):
         return v, w, stamp - prev
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
+        if self._cmd_sub is None:  # frames flow: cmd_vel taken before the first command
+            self._subscribe_cmd()
         self._info_stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
         try:
             self.camera = PinholeCamera.from_camera_info(

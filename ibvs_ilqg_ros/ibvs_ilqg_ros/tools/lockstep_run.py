@@ -34,6 +34,10 @@ from ibvs_ilqg_ros.tools.orchestration import (
     write_params,
 )
 
+# Repeats of the first frame that are start-up (the nodes connecting, the controller loading
+# its solver) before they count towards ``max_timeouts``.
+START_GRACE = 3
+
 
 @dataclass
 class LockstepResult:
@@ -44,6 +48,7 @@ class LockstepResult:
     solve_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
     timeouts: int = 0  # lock-step steps taken without an answer
+    start_repeats: int = 0  # times the first frame was published again, never answered
     dropped_frames: int = 0  # steps whose image the simulator did not publish
 
 
@@ -56,8 +61,10 @@ def run_lockstep(
 ) -> LockstepResult:
     """Run the three nodes with ``params`` (per node name) until ``done(states)``,
     ``max_steps`` ground-truth states or, with ``max_timeouts``, that many lock-step timeouts
-    (the pipeline stopped answering: perception lost the feature, the controller holds); the
-    nodes and the context are destroyed afterwards."""
+    (the pipeline stopped answering: perception lost the feature, the controller holds) or
+    as many repeats of the unanswered first frame beyond the first ``START_GRACE`` (the
+    feature is never found: a marker too far to decode); the nodes and the context are
+    destroyed afterwards."""
     ctx = Context()
     rclpy.init(context=ctx)
     out = LockstepResult()
@@ -95,11 +102,18 @@ def run_lockstep(
             len(out.states) < max_steps
             and not done(out.states)
             and time.monotonic() - t0 < wall_limit_s
-            and (max_timeouts is None or sim.counts['lockstep_timeouts'] < max_timeouts)
+            and (
+                max_timeouts is None
+                or (
+                    sim.counts['lockstep_timeouts'] < max_timeouts
+                    and sim.counts['start_repeats'] < max_timeouts + START_GRACE
+                )
+            )
         ):
             executor.spin_once(timeout_sec=0.05)
         out.timeouts = int(nodes[0].counts['lockstep_timeouts'])
         out.dropped_frames = int(nodes[0].counts['dropped_frames'])
+        out.start_repeats = int(nodes[0].counts['start_repeats'])
     finally:
         for n in nodes:
             executor.remove_node(n)
