@@ -175,6 +175,34 @@ def test_a_first_frame_with_look_alikes_is_ambiguous_and_initial_pixel_resolves_
     assert np.hypot(out.measurement.raw_u - hint[0], out.measurement.raw_v - hint[1]) < 0.5
 
 
+def test_a_disc_out_of_view_at_the_start_is_found_where_it_enters():
+    # initial_pixel is where the disc is in the first frame, here left of the image; the robot
+    # turns it into view, and the hint moves with that motion until the first lock
+    sim = build_simulator(sim_cfg(scene='cluttered', initial_state=[0.7, 0.25, 0.0], seed=3))
+    hint = sim.feature_pixel()
+    assert hint[0] < 0.0
+    w = -0.3
+    probe = build_simulator(sim_cfg(scene='cluttered', initial_state=[0.7, 0.25, 0.0], seed=3))
+    probe.step(0.0, w, 0.15)
+    if probe.feature_pixel()[0] < hint[0]:
+        w = -w  # the turn that brings it in
+    perception = FeaturePerception('disc', detector(), GateConfig(12.0, 5, initial_pixel=hint))
+    cam = sim.camera.model
+    motion, inside, correct = None, 0, 0
+    for _ in range(25):
+        out = perception.update(sim.image(), cam, motion)
+        raw, s = sim.feature_pixel(), sim.ground_truth()
+        if 30.0 <= raw[0] <= 610.0:
+            inside += 1
+            iu, iv = cam.project(s[0], s[1])
+            m = out.measurement
+            correct += m is not None and np.hypot(m.u - iu, m.v - iv) < 1.0
+        sim.step(0.0, w, 0.15)
+        motion = (0.0, w, 0.15)
+    assert inside >= 5
+    assert correct >= inside - 1  # the frame it enters may still be cut by the border
+
+
 def test_the_plain_scene_locks_at_once():
     sim = build_simulator(sim_cfg())
     out = FeaturePerception('disc', detector()).update(sim.image(), sim.camera.model)

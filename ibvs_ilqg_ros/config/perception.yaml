@@ -26,7 +26,7 @@ perception_node:
     feature_type: disc         # disc (blob tracker) | aruco (the marker of aruco_id)
     aruco_id: 0
     aruco_dictionary: 4X4_50   # OpenCV DICT_4X4_50
-    initial_pixel: [-1.0, -1.0]  # raw pixel (u, v) of the disc at the first lock; negative = none
+    initial_pixel: [-1.0, -1.0]  # raw pixel (u, v) of the disc in the first frame (moved with the robot until the first lock); negative = none
     gate_px: 2000.0            # px around the predicted position a detection must lie in; wider than
                                # the image: any jump followed. Among look-alikes of the disc: 12
     max_coast: 5               # frames without a detection over which the gate grows by gate_px

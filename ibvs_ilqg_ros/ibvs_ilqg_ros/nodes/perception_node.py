@@ -86,8 +86,8 @@ FEATURE_PARAMS = [
     ),
     Param(
         'initial_pixel',
-        'raw pixel (u, v) near which the disc is at the first lock; negative = none (a first '
-        'frame with several candidates is then reported ambiguous)',
+        'raw pixel (u, v) of the disc in the first frame, moved with the robot until the first '
+        'lock; negative = none (a first frame with several candidates is then ambiguous)',
         -1.0,
         1e5,
     ),

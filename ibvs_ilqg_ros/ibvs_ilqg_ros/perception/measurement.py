@@ -134,6 +134,8 @@ class FeaturePerception:
             return self._marker(gray, camera)
         shift = (0.0, 0.0)
         pred = self.tracker.predicted()
+        if pred is None:  # not locked yet: the initial pixel moves with the robot too
+            pred = self.tracker.pending_hint()
         if pred is not None and camera is not None and motion is not None:
             lin, ang, dt = motion
             if all(math.isfinite(c) for c in motion):

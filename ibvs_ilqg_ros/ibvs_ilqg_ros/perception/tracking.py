@@ -6,7 +6,9 @@ one is the feature:
 
 - *Acquisition* (no lock): the whole frame's candidates. One: locked. None: not found. Several:
   **ambiguous** (reported, nothing is picked), unless ``initial_pixel`` says where the feature
-  is (the candidate nearest it within the gate is taken).
+  is (the candidate nearest it within the gate is taken). ``initial_pixel`` is where the
+  feature is in the first frame: until the first lock it is moved with the robot's motion as
+  a prediction is (a feature out of view at the start is found where it enters).
 - *Tracking*: the next position is predicted from the robot's motion since the last frame
   (the velocities of the commands being executed, or odometry's: :func:`motion_shift`) plus
   the rest of the track's image velocity (what that model misses); only candidates within
@@ -106,6 +108,13 @@ class GatedTracker:
         """Drop the lock (e.g. a new image size); the initial pixel applies again."""
         self.reset_lock()
         self.locked_once = False
+        self.hint_moved = np.zeros(2)  # the robot's motion's shift of the initial pixel
+
+    def pending_hint(self) -> np.ndarray | None:
+        """Where the initial pixel's feature should be now (None: no hint, or it is spent)."""
+        if self.locked_once or self.gate.initial_pixel is None:
+            return None
+        return np.asarray(self.gate.initial_pixel, dtype=float) + self.hint_moved
 
     @property
     def locked(self) -> bool:
@@ -121,6 +130,8 @@ class GatedTracker:
         """The feature in this mono8 frame; ``turn_px``: the shift the robot's motion since the
         previous frame predicts for the feature (:func:`motion_shift`)."""
         if self.last is None:
+            if self.pending_hint() is not None:
+                self.hint_moved = self.hint_moved + np.asarray(turn_px, dtype=float)
             return self._acquire(gray)
         self.turn = self.turn + np.asarray(turn_px, dtype=float)
         pred = self.predicted()
@@ -160,7 +171,7 @@ class GatedTracker:
 
     def _acquire(self, gray: np.ndarray) -> TrackResult:
         blobs = _search_frame(gray, self.config)
-        hint = None if self.locked_once else self.gate.initial_pixel
+        hint = self.pending_hint()
         if hint is not None:
             near = [
                 b for b in blobs if math.hypot(b.u - hint[0], b.v - hint[1]) <= self.gate.gate_px
