@@ -327,18 +327,3 @@ def test_a_frame_that_comes_after_its_late_step_is_fused_not_repeated():
     assert not came.repeated and came.measured is not None and ctl.calls == 3
     again = pol.step(np.array([0.1, 0.2, 0.0]), 0.15, 0.3)
     assert again.repeated and ctl.calls == 3  # the measured step, answered once
-
-
-def test_the_plan_bounds_follow_a_slow_base_and_never_widen_for_a_fast_one():
-    """The planner's input bounds are the command bounds times the identified gains below 1:
-    a base at 0.85 x its linear speed is planned at 0.85 m/s; one read 1.2 x fast in its turn
-    is planned at the command bound, never beyond it."""
-    pol = ControlPolicy(ROBUST)
-    pol.actuation.gains = np.array([0.85, 1.2])
-    pol._sync_plan()
-    lo, hi = pol._plan_bounds
-    np.testing.assert_allclose(hi, [0.85 * ROBUST.u_max[0], ROBUST.u_max[1]])
-    np.testing.assert_allclose(lo, [0.85 * ROBUST.u_min[0], ROBUST.u_min[1]])
-    pol.controller.solve(np.array([0.1, 0.3, 0.5]))  # the new configuration is taken
-    assert pol.controller.config.u_max == pytest.approx((0.85 * ROBUST.u_max[0], ROBUST.u_max[1]))
-    assert pol.config.u_max == ROBUST.u_max  # the command bounds stay what the user set

@@ -556,12 +556,10 @@ class ControlPolicy:
 
     def _sync_plan(self) -> None:
         """The plan in the base's executed velocities: its input bounds are the command bounds
-        times the identified gains where below 1 (to 1 %), so a base that drives at 0.85 x is
-        planned at 0.85 x its top speed, not commanded beyond the bound and clipped; a gain
-        above 1 never widens them (a gain misread high, as the images of an unlevelled
-        pitched camera read, planned the feature out of the image). The planner takes a new
-        configuration only when that changes (``Planner.set_config`` keeps the warm start)."""
-        g = np.minimum(np.round(self.actuation.gains, 2), 1.0)
+        times the identified gains (to 1 %), so a base that drives at 0.85 x is planned at
+        0.85 x its top speed, not commanded beyond the bound and clipped; the planner takes a
+        new configuration only when that changes (``Planner.set_config`` keeps the warm start)."""
+        g = np.round(self.actuation.gains, 2)
         key = (*g.tolist(), self._pitch_used)
         if key == self._plan_key:
             return
