@@ -137,20 +137,3 @@ def test_a_level_camera_never_levels_with_a_pitch():
     )
     assert r.success and len(used) == len(r.records)
     assert set(used) == {0.0}
-
-
-def test_the_linear_gain_waits_for_the_pitch_to_settle():
-    """A camera pitched 5 deg, a base that drives as told: the unlevelled images read as a base
-    much faster than it is; the policy plans with the told speed until the pitch is levelled."""
-    policy = deployed_policy()
-    loop = cl.LoopConfig(camera_pitch_deg=5.0, time_limit_s=4.0)
-    seen: list[tuple[float, float, bool]] = []
-
-    def watch(k, rec):
-        est, pitch = policy.base_estimate(), policy.pitch_estimate()
-        seen.append((est.linear_used, float(policy.actuation.gains[0]), pitch.settled))
-
-    cl.run(policy, (-0.147, 0.269, -0.554), loop, progress=watch)
-    assert any(used > 1.2 for used, _, _ in seen)  # what the images alone say
-    assert all(gain == 1.0 for _, gain, settled in seen if not settled)
-    assert any(settled for _, _, settled in seen)

@@ -77,8 +77,6 @@ class PitchEstimate:
     pitch_std: float
     used: float
     samples: int
-    # fitted, and either within the deadband (level) or levelled with: the images read right
-    settled: bool = False
 
     def diagnostics(self) -> dict[str, str]:
         """Key-value pairs for a diagnostic status (deg)."""
@@ -135,8 +133,7 @@ class PitchEstimator:
             self._streak.append(est.used)
             if len(self._streak) >= self.s.persist:
                 self._used = est.used
-        level = est.used == 0.0 and math.isfinite(est.pitch_std)
-        return replace(est, used=self._used, settled=level or self._used != 0.0)
+        return replace(est, used=self._used)
 
     def estimate(self) -> PitchEstimate:
         return self._estimate

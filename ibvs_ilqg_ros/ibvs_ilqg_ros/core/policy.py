@@ -350,11 +350,7 @@ class ControlPolicy:
             return None
         self.base.update(stamp, z)
         est = self.base.estimate()
-        # the advance is read from levelled images: until the pitch is settled (kept level or
-        # levelled) a pitched camera's images read as a base up to 1.5 x fast
-        settled = self.pitch is None or self.pitch.estimate().settled
-        linear = est.linear_used if settled else 1.0
-        self.actuation.gains = np.array([linear, est.angular_used])
+        self.actuation.gains = np.array([est.linear_used, est.angular_used])
         if abs(est.delay_used - self.actuation.delay) > 1e-12:
             self.actuation.set_delay(est.delay_used)
         return est
