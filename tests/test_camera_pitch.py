@@ -51,10 +51,8 @@ def approach(
         assert s is not None
         xm, ym = pitched_from_level(s[0], s[1], math.radians(pitch_deg))
         xm, ym = (float(v) + noise_px / abs(F) * rng.standard_normal() for v in (xm, ym))
-        out = est.update(xm, ym, s[2])
-        nxt = integrate_unicycle(pose, 0.8, w, T)
-        est.move(np.array([nxt.X - pose.X, nxt.Z - pose.Z]))
-        pose = nxt
+        out = est.update(xm, ym, s[2], np.array([pose.X, pose.Z]))  # travel from the origin
+        pose = integrate_unicycle(pose, 0.8, w, T)
     assert out is not None
     return out
 
@@ -77,7 +75,7 @@ def test_a_level_camera_stays_level_and_a_small_pitch_is_found_but_not_used():
 def test_standing_still_says_nothing_of_the_pitch():
     est = PitchEstimator(PitchSettings(), H, F)
     for _ in range(30):
-        out = est.update(0.1, 0.05, 0.0)
+        out = est.update(0.1, 0.05, 0.0, np.zeros(2))
     assert out.used == 0.0 and math.isinf(out.pitch_std)
 
 
@@ -85,8 +83,9 @@ def test_a_feature_above_the_horizon_rules_out_the_pitches_that_cannot_see_it():
     """Seen 2 deg above the principal row, the camera is pitched down by more than 2 deg."""
     est = PitchEstimator(PitchSettings(min_travel=0.0), H, F)
     for k in range(25):
-        out = est.update(0.0, -math.tan(math.radians(2.0)), 0.0)
-        est.move(np.array([0.0, 1e-3 * k]))
+        out = est.update(
+            0.0, -math.tan(math.radians(2.0)), 0.0, np.array([0.0, 5e-4 * k * (k - 1)])
+        )
     assert math.degrees(out.pitch) > 2.0
 
 

@@ -104,20 +104,16 @@ class PitchEstimator:
     def reset(self) -> None:
         """A new approach: forget the window (the pitch is found again from the motion)."""
         self._rows: deque[tuple[float, float, float, float, float]] = deque(maxlen=self.s.window)
-        self._travel = np.zeros(2)  # executed displacement since the reset (gain 1), world
         self._estimate = LEVEL
         self._streak: list[float] = []  # the last estimates beyond the deadband, in a row
         self._used = 0.0
 
-    def move(self, displacement: np.ndarray) -> None:
-        """The base's executed displacement (world X, Z; before the linear gain) since the
-        last row."""
-        self._travel += np.asarray(displacement, dtype=float)
-
-    def update(self, x: float, y: float, theta: float) -> PitchEstimate:
-        """A measured feature (normalised, as the camera sees it) and odometry's heading."""
+    def update(self, x: float, y: float, theta: float, travel: np.ndarray) -> PitchEstimate:
+        """A measured feature (normalised, as the camera sees it), odometry's heading and the
+        base's executed travel (world X, Z; before the linear gain) since any fixed origin
+        (``BaseEstimator.travel``: only its changes over the window count)."""
         if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta):
-            self._rows.append((x, y, theta, float(self._travel[0]), float(self._travel[1])))
+            self._rows.append((x, y, theta, float(travel[0]), float(travel[1])))
             self._estimate = self._persisted(self._fit())
         return self._estimate
 

@@ -214,7 +214,6 @@ class ControlPolicy:
         if settings.identify_base and settings.identify_pitch:
             self.pitch = PitchEstimator(settings.pitch, config.h, config.fy)
         self._pitch_used = 0.0  # rad: the pitch the measurements are levelled with
-        self._travel_seen = np.zeros(2)  # the base's travel the pitch estimator has had
         self._target = np.asarray(config.target, dtype=float)
         self._u_min, self._u_max = np.array(config.u_min), np.array(config.u_max)
         self._plan_bounds = (self._u_min, self._u_max)  # in the base's executed units
@@ -244,7 +243,6 @@ class ControlPolicy:
         if self.pitch is not None:
             self.pitch.reset()
             self._level(0.0)
-        self._travel_seen = np.zeros(2)
         if self.goal is not None:  # else the last approach's goal would hold the next one
             self.goal.reset()
         self.fallback = PlanFallback()
@@ -337,9 +335,7 @@ class ControlPolicy:
         pitch is taken (from the next measurement on) once it moved by PITCH_STEP."""
         if self.pitch is None or self.base is None:
             return None
-        self.pitch.move(self.base.travel - self._travel_seen)
-        self._travel_seen = self.base.travel.copy()
-        est = self.pitch.update(float(raw[0]), float(raw[1]), float(raw[2]))
+        est = self.pitch.update(float(raw[0]), float(raw[1]), float(raw[2]), self.base.travel)
         if abs(est.used - self._pitch_used) >= PITCH_STEP or est.used == 0.0 != self._pitch_used:
             self._level(est.used)
         return est
