@@ -118,6 +118,10 @@ def node_proc(name: str, params: dict[str, Any], out: Path, tag: str = '') -> Pr
     return Proc(name + tag, cmd, out / 'logs')
 
 
+def _seconds(stamp: Any) -> float:
+    return stamp.sec + 1e-9 * stamp.nanosec
+
+
 # --- the probe ---------------------------------------------------------------------------
 class Probe:
     """This process's node (system time): what the nodes send, and what the tests inject."""
@@ -129,6 +133,10 @@ class Probe:
         self.cmds: list[tuple[float, float, float]] = []  # wall, v, w
         self.odoms: list[tuple[float, float, float]] = []  # wall, v, w of the base
         self.diags: list[tuple[float, DiagnosticStatus]] = []
+        # the senders' stamps (their clocks: simulated in lock-step): counts compared by
+        # stamp do not depend on when this process's executor took each message
+        self.odom_stamps: list[float] = []
+        self.diag_stamps: list[tuple[float, DiagnosticStatus]] = []
         self.raw: dict[str, list[tuple[float, bytes]]] = {}
         reliable = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
         self.sub_cmd = self.node.create_subscription(
@@ -138,7 +146,7 @@ class Probe:
         self.node.create_subscription(
             DiagnosticArray,
             conventions.DIAGNOSTICS,
-            lambda m: self.diags.extend((time.monotonic(), s) for s in m.status),
+            self._on_diagnostics,
             reliable,
         )
         self.pubs: dict[str, Any] = {}
@@ -146,7 +154,13 @@ class Probe:
     def _on_cmd(self, msg: Twist) -> None:
         self.cmds.append((time.monotonic(), *conventions.u_from_twist(msg.linear.x, msg.angular.z)))
 
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        now, stamp = time.monotonic(), _seconds(msg.header.stamp)
+        self.diags.extend((now, s) for s in msg.status)
+        self.diag_stamps.extend((stamp, s) for s in msg.status)
+
     def _on_odom(self, msg: Odometry) -> None:
+        self.odom_stamps.append(_seconds(msg.header.stamp))
         t = msg.twist.twist
         self.odoms.append((time.monotonic(), *conventions.u_from_twist(t.linear.x, t.angular.z)))
 
@@ -740,22 +754,24 @@ def case_large_images(
     try:
 
         def perception_frames() -> list[tuple[float, int]]:
+            """(stamp, frames received) of each of perception's statuses."""
             return [
                 (t, int({kv.key: kv.value for kv in s.values}.get('frames', 0)))
-                for t, s in probe.diags
+                for t, s in probe.diag_stamps
                 if s.name.endswith('perception_node: feature')
             ]
 
         def odoms_until(t: float) -> int:
-            return sum(1 for o in probe.odoms if o[0] <= t)
+            return sum(1 for stamp in probe.odom_stamps if stamp <= t)
 
         # frames received (perception's count, on its /diagnostics) against the sim's steps
-        # (odometry, one per step, counted here) at the arrival of the same status
+        # (odometry, one per step) stamped up to the same status's stamp: by the nodes'
+        # clocks, so a late turn of this process's executor does not count steps twice
         probe.spin_until(lambda: any(f > 0 for _, f in perception_frames()), 30.0)
         probe.spin_for(1.0)
-        t_start = time.monotonic()
+        n_before = len(perception_frames())
         probe.spin_for(15.0)
-        window = [(t, f) for t, f in perception_frames() if t >= t_start]
+        window = perception_frames()[n_before:]
         if len(window) < 2:
             row.reason = 'perception sent no status'
             return row
