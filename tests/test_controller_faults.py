@@ -60,11 +60,12 @@ def _refused(rig: Rig, what: str, fragment: str) -> None:
     assert 'np.' not in reason
 
 
-def _pixel_feature(rig: Rig, px: float, py: float, stamp=None) -> None:
+def _pixel_feature(rig: Rig, px: float, py: float, stamp=None, odom_stamp=None) -> None:
+    """A feature at pixel (px, py), after odometry stamped ``odom_stamp`` (default: its own)."""
     n = len(rig.cmds)
     msg = PointStamped()
     msg.header.stamp = stamp or rig.stamp()
-    rig.odom(conventions.yaw_from_theta(START[2]), msg.header.stamp)
+    rig.odom(conventions.yaw_from_theta(START[2]), odom_stamp or msg.header.stamp)
     msg.point.x, msg.point.y = px, py
     rig.feature_pub.publish(msg)
     assert rig.spin_until(lambda: len(rig.cmds) > n), 'no answer to the feature'
@@ -96,7 +97,9 @@ def test_feature_stamp_far_from_the_clock_is_refused(rig, offset_s):
         now = rig.io.get_clock().now().nanoseconds + int(offset_s * 1e9)
         stamp = PointStamped().header.stamp
         stamp.sec, stamp.nanosec = now // 10**9, now % 10**9
-    _pixel_feature(rig, 320.0, 240.0, stamp)
+    # odometry stamped by the clock: only the feature is impossible (odometry with the same
+    # stamp is refused too, and which refusal the hold names would depend on arrival order)
+    _pixel_feature(rig, 320.0, 240.0, stamp, odom_stamp=rig.stamp())
     _refused(rig, 'feature', 'from the node clock')
     _recovers(rig)
 
