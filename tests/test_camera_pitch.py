@@ -136,3 +136,27 @@ def test_a_level_camera_never_levels_with_a_pitch():
     )
     assert r.success and len(used) == len(r.records)
     assert set(used) == {0.0}
+
+
+def test_the_measurement_of_the_step_that_takes_a_pitch_is_levelled_with_it():
+    """The step on which the pitch is taken plans with the levelled camera's rows and target,
+    so its measurement and estimate are levelled with the new pitch too (not the old one);
+    the base's linear gain, read from positions of the old camera model, starts afresh."""
+    policy = deployed_policy()
+    loop = cl.LoopConfig(camera_pitch_deg=5.0, time_limit_s=60.0)
+    start = paper_state(Pose(-0.5, -13.0, 0.1), FEATURE, loop.h)
+    taken: list[tuple] = []
+
+    def progress(k, rec):
+        used = policy.pitch_estimate().used
+        if used != 0.0 and not taken:
+            taken.append((rec.measured.copy(), policy._last, used, policy.base_estimate()))
+
+    cl.run(policy, start, loop, progress=progress)
+    assert taken, 'the pitch was never taken'
+    raw, step, used, base = taken[0]
+    level = np.array(level_from_pitched(raw[0], raw[1], used), dtype=float)
+    assert abs(level[1] - raw[1]) > 0.01  # the levelling moves this measurement
+    np.testing.assert_allclose(step.measured[:2], level, atol=1e-12)
+    np.testing.assert_allclose(step.estimate[:2], level, atol=1e-9)  # the filter restarted
+    assert base.linear_gain == 1.0 and base.linear_used == 1.0

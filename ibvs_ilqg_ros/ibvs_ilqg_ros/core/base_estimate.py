@@ -155,6 +155,17 @@ class BaseEstimator:
         self._gap = (t, theta) if math.isfinite(theta) else None
         self._last = None
 
+    def relevelled(self, t: float, theta: float) -> None:
+        """The camera model the positions are reconstructed with changed at the measurement
+        of ``t`` (the camera's pitch identified): the advances measured so far are in the old
+        model's units (a pitched camera read as level reads as a base 1.4 x fast), so the
+        linear gain's evidence is forgotten and no advance spans the change. The heading's
+        evidence (odometry) and the travel are kept."""
+        self._sxx[:, 0] = 0.0
+        self._sxy[:, 0] = 0.0
+        self._syy[0] = 0.0
+        self.break_interval(t, theta)
+
     def record(self, t: float, u: np.ndarray) -> None:
         """A command sent at ``t`` (what the base was told, before its gains)."""
         while self._cmds and self._cmds[-1][0] >= t - _EPS:

@@ -330,9 +330,35 @@ class ControlPolicy:
         x, y = level_from_pitched(z[0], z[1], self._pitch_used)
         return np.array([float(x), float(y), z[2]])
 
+    def _prepared(self, raw: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """The measurement levelled, at the farthest depth the plan knows when it is in the
+        horizon band (``far``), its heading within pi of the target's; None when impossible."""
+        z = self._levelled(raw)
+        far = False
+        y_min, band = self.config.y_min, self.settings.horizon_band
+        if z.shape == (3,) and band > 0.0 and y_min - band < z[1] < y_min:
+            z[1], far = y_min, True  # beyond the farthest depth the plan knows: at it
+        if z.shape != (3,) or not (np.all(np.isfinite(z)) and z[1] > 0.0):
+            return None, far
+        z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
+        return z, far
+
+    def _refuse(self, raw: np.ndarray, stamp: float, now: float) -> PolicyStep:
+        """An impossible measurement: zero, and the next one starts the estimate afresh."""
+        self.forget_estimate()
+        z = self._levelled(raw)
+        return self._finish(
+            PolicyStep(
+                np.zeros(2), BAD_MEASUREMENT, stamp, None, None, None, None,
+                math.nan, math.nan, False,
+                failure=f'measurement {z.tolist()}: needs 3 finite numbers with y > 0',
+            ),
+            now,
+        )  # fmt: skip
+
     def _identify_pitch(self, raw: np.ndarray) -> PitchEstimate | None:
         """Feed the pitch estimator the camera's own measurement and the base's travel; a new
-        pitch is taken (from the next measurement on) once it moved by PITCH_STEP."""
+        pitch is taken (for this measurement on) once it moved by PITCH_STEP."""
         if self.pitch is None or self.base is None:
             return None
         est = self.pitch.update(float(raw[0]), float(raw[1]), float(raw[2]), self.base.travel)
@@ -377,24 +403,18 @@ class ControlPolicy:
         if z is None:
             return self._dead_reckon(stamp, now)
         raw = np.array(z, dtype=float)
-        z = self._levelled(raw)
-        far = False
-        y_min, band = self.config.y_min, self.settings.horizon_band
-        if z.shape == (3,) and band > 0.0 and y_min - band < z[1] < y_min:
-            z[1], far = y_min, True  # beyond the farthest depth the plan knows: at it
-        if z.shape != (3,) or not (np.all(np.isfinite(z)) and z[1] > 0.0):
-            self.forget_estimate()
-            return self._finish(
-                PolicyStep(
-                    np.zeros(2), BAD_MEASUREMENT, stamp, None, None, None, None,
-                    math.nan, math.nan, False,
-                    failure=f'measurement {z.tolist()}: needs 3 finite numbers with y > 0',
-                ),
-                now,
-            )  # fmt: skip
-        z[2] = self._target[2] + wrap_angle(float(z[2]) - self._target[2])
+        z, far = self._prepared(raw)
+        if z is None:
+            return self._refuse(raw, stamp, now)
         base = self._identify(z, stamp) if not far else self._no_identify(stamp, z[2])
+        levelled_with = self._pitch_used
         pitch = self._identify_pitch(raw)
+        if self._pitch_used != levelled_with:  # this measurement too, as the plan now sees
+            if self.base is not None:
+                self.base.relevelled(stamp, float(raw[2]))
+            z, far = self._prepared(raw)
+            if z is None:
+                return self._refuse(raw, stamp, now)
         est = self._estimate(z, stamp)
         self._measured_stamp = stamp
         return self._control(est, stamp, now, z, base, measured=True, pitch=pitch)
