@@ -79,13 +79,25 @@ def test_standing_still_says_nothing_of_the_pitch():
     assert out.used == 0.0 and math.isinf(out.pitch_std)
 
 
+def test_a_base_standing_still_after_its_approach_leaves_the_estimate_as_it_was():
+    """Copies of one position fill no window: only motion (or a turn) adds a measurement."""
+    est = PitchEstimator(PitchSettings(), H, F)
+    travel = np.array([0.0, 0.0])
+    for k in range(40):  # 0.1 m a step
+        travel = np.array([0.0, 0.1 * k])
+        moving = est.update(0.1, 0.5 - 0.005 * k, 0.0, travel)
+    for _ in range(200):  # at rest (a 1 mm creep), the image as it was
+        still = est.update(0.1, 0.5 - 0.005 * 39, 0.0, travel + np.array([0.0, 1e-3]))
+    assert still == moving
+    turned = est.update(0.1, 0.5 - 0.005 * 39, 0.05, travel)
+    assert turned.samples == moving.samples + 1
+
+
 def test_a_feature_above_the_horizon_rules_out_the_pitches_that_cannot_see_it():
     """Seen 2 deg above the principal row, the camera is pitched down by more than 2 deg."""
     est = PitchEstimator(PitchSettings(min_travel=0.0), H, F)
     for k in range(25):
-        out = est.update(
-            0.0, -math.tan(math.radians(2.0)), 0.0, np.array([0.0, 5e-4 * k * (k - 1)])
-        )
+        out = est.update(0.0, -math.tan(math.radians(2.0)), 0.0, np.array([0.0, 0.02 * k]))
     assert math.degrees(out.pitch) > 2.0
 
 

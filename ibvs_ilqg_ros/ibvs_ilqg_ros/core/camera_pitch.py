@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import level_from_pitched
 
 
@@ -50,6 +51,12 @@ class PitchSettings:
     # pitch_step of itself, for this many measurements in a row: a short window of noisy,
     # lagged images can fit a wrong pitch sharply for a step or two
     persist: int = 5
+    # a measurement joins the window only once the base has moved this far or turned this
+    # much since the last one that did: standing still it says nothing of the pitch, and a
+    # window filled with copies of one position fits the few moving rows left with a noise
+    # scale of copies (a level camera held at its goal once drifted to -4.5 deg, used)
+    row_travel: float = 0.01  # m
+    row_turn: float = 0.01  # rad
 
     def __post_init__(self) -> None:
         checks = (
@@ -63,6 +70,8 @@ class PitchSettings:
             ('min_travel', self.min_travel >= 0.0),
             ('min_rows', self.min_rows >= 5),
             ('persist', self.persist >= 1),
+            ('row_travel', self.row_travel >= 0.0),
+            ('row_turn', self.row_turn >= 0.0),
         )
         for name, ok in checks:
             if not ok:
@@ -112,9 +121,16 @@ class PitchEstimator:
         """A measured feature (normalised, as the camera sees it), odometry's heading and the
         base's executed travel (world X, Z; before the linear gain) since any fixed origin
         (``BaseEstimator.travel``: only its changes over the window count)."""
-        if math.isfinite(x) and math.isfinite(y) and math.isfinite(theta):
-            self._rows.append((x, y, theta, float(travel[0]), float(travel[1])))
-            self._estimate = self._persisted(self._fit())
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(theta)):
+            return self._estimate
+        tx, tz = float(travel[0]), float(travel[1])
+        if self._rows:
+            last = self._rows[-1]
+            still = math.hypot(tx - last[3], tz - last[4]) < self.s.row_travel
+            if still and abs(wrap_angle(theta - last[2])) < self.s.row_turn:
+                return self._estimate  # standing still: no new evidence
+        self._rows.append((x, y, theta, tx, tz))
+        self._estimate = self._persisted(self._fit())
         return self._estimate
 
     def _persisted(self, est: PitchEstimate) -> PitchEstimate:
