@@ -41,6 +41,9 @@ controller_node:
                                # plan's Euler model, eq 9, errs by up to ~10 px per fast step)
     margin_growth: 0.1         # robust: the margin grows by this share of the planned pixel
                                # distance from the current feature (calibration error scales)
+    feature_radius: 0.0        # robust: m of ground around the feature point kept in the
+                               # image (a 0.5 m marker flat on the ground: 0.36, with a
+                               # margin below 23 px for the paper's target; 0: a point)
     y_min: 0.02                # robust: smallest normalised y of a predicted state
     al_mu: 0.1                 # robust: augmented-Lagrangian penalty, first outer iteration
     al_phi: 10.0               # robust: penalty growth per outer iteration

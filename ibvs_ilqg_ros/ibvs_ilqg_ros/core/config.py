@@ -141,6 +141,14 @@ class ControllerConfig:
         0.0,
         1.0,
     )
+    feature_radius: float = _p(
+        0.0,
+        'robust: radius of the ground disc around the feature point kept inside the margins '
+        "(a marker flat on the ground: its black square's half-diagonal; 0: a point)",
+        0.0,
+        2.0,
+        unit='m',
+    )
     y_min: float = _p(
         ImageBounds.y_min,
         'robust: smallest normalised y of a predicted state (depth at most h / y_min)',
@@ -277,7 +285,16 @@ class ControllerConfig:
     def image_bounds(self) -> ImageBounds:
         """The pixel bounds of the visibility constraints (visibility.py)."""
         return ImageBounds(
-            self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.margin, self.y_min
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.width,
+            self.height,
+            self.margin,
+            self.y_min,
+            self.feature_radius,
+            self.h,
         )
 
     def replace(self, **changes: object) -> ControllerConfig:

@@ -12,6 +12,21 @@ length they allow ``y <= 0``. The constraints
 are linear in the state ``(x, y, theta)``, so the Jacobian is constant and the Gauss-Newton
 Hessians below are exact. Everything is vectorised over the horizon: states ``(M, 3)``.
 
+A feature with an extent (a marker flat on the ground): ``feature_radius = r > 0`` keeps every
+ground point within ``r`` of the feature point inside the margins, not the centre alone. A
+ground offset ``(dX, dZ)`` (camera axes, ``dX^2 + dZ^2 <= r^2``) is seen at
+``x' = (x + u) / (1 + w)``, ``y' = y / (1 + w)`` with ``(u, w) = (dX, dZ) y / h``, a disc of
+radius ``rho = r y / h``. For ``1 + w > 0`` the column bound ``x' <= E`` is
+``x + u - E w <= E``, for every point of the disc exactly when ``x + rho sqrt(1 + E^2) <= E``
+(the disc's support in the direction ``(1, -E)``); a row bound ``y' <= E`` likewise needs
+``y + rho |E| <= E`` (and alike for ``>=``). With ``rho = (r / h) y`` each is linear in the
+state: pixel row ``i`` gains ``|f| (r / h) n_i y``, ``n_i = sqrt(1 + E_i^2)`` for a column
+edge and ``|E_i|`` for a row edge, ``E_i`` the normalised coordinate of the edge
+(:func:`extent_coefficients`). The rows are exact for the disc (necessary and sufficient, a
+square marker of half-diagonal ``r`` in any orientation inside it), and they imply
+``rho < 1`` (the upper row bound ``y (1 + (r / h) E) <= E`` does), so ``1 + w > 0`` holds
+wherever they do: every point of the disc is in front of the camera.
+
 The controller solves with them through ``constrained.py`` (:func:`pixel_constraints` gives the
 rows ``C e <= d``). Two penalty forms are kept here with their derivatives, as measured in
 docs/robust_mode.md:
@@ -44,7 +59,9 @@ N_CONSTRAINTS = 5
 class ImageBounds:
     """Intrinsics (eq 1, focal lengths of either sign), image size and margin, all in pixels.
 
-    ``y_min`` (normalised) bounds the depth ``zc = h / y <= h / y_min``.
+    ``y_min`` (normalised) bounds the depth ``zc = h / y <= h / y_min``. ``feature_radius``
+    (m): the ground disc around the feature point kept inside the margins, ``h`` (m) the
+    camera's height above it (0: a point feature; the rows are then as without them).
     """
 
     fx: float = paper_scenario.CAMERA.fx  # defaults: the paper's camera
@@ -55,9 +72,23 @@ class ImageBounds:
     height: float = float(paper_scenario.CAMERA.height)
     margin: float = 10.0
     y_min: float = 0.02
+    feature_radius: float = 0.0
+    h: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ('fx', 'fy', 'cx', 'cy', 'width', 'height', 'margin', 'y_min'):
+        names = (
+            'fx',
+            'fy',
+            'cx',
+            'cy',
+            'width',
+            'height',
+            'margin',
+            'y_min',
+            'feature_radius',
+            'h',
+        )
+        for name in names:
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f'ImageBounds.{name} must be finite, got {getattr(self, name)}')
         for name in ('fx', 'fy'):
@@ -74,6 +105,11 @@ class ImageBounds:
             )
         if self.y_min <= 0.0:
             raise ValueError(f'ImageBounds.y_min must be > 0 (finite depth), got {self.y_min}')
+        if self.feature_radius < 0.0 or self.h <= 0.0:
+            raise ValueError(
+                f'ImageBounds feature_radius must be >= 0 and h > 0 (m), got '
+                f'{self.feature_radius}, {self.h}'
+            )
 
     @property
     def K(self) -> np.ndarray:
@@ -93,12 +129,28 @@ def pixel_distance(state: np.ndarray, target: np.ndarray, bounds: ImageBounds) -
     return float(np.linalg.norm(pixels(state, bounds) - pixels(target, bounds)))
 
 
+def extent_coefficients(bounds: ImageBounds) -> np.ndarray:
+    """How far (px per unit of normalised ``y``) each pixel row tightens for the feature's
+    extent, ``(4,)`` in row order: ``|f| (r / h) n_i`` (module docstring); zeros for ``r = 0``."""
+    k = bounds.feature_radius / bounds.h
+    m = bounds.margin
+    xa, xb = (m - bounds.cx) / bounds.fx, (bounds.width - m - bounds.cx) / bounds.fx
+    ya, yb = (m - bounds.cy) / bounds.fy, (bounds.height - m - bounds.cy) / bounds.fy
+    ax, ay = abs(bounds.fx) * k, abs(bounds.fy) * k
+    return np.array(
+        [ax * math.hypot(1.0, xa), ax * math.hypot(1.0, xb), ay * abs(ya), ay * abs(yb)]
+    )
+
+
 def constraints(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
-    """``c(X)`` in px, shape ``(M, 5)`` (one state: ``(5,)``); feasible where all entries <= 0."""
+    """``c(X)`` in px, shape ``(M, 5)`` (one state: ``(5,)``); feasible where all entries <= 0.
+
+    With ``feature_radius > 0`` the pixel rows are those of the extent's edges (module
+    docstring); with 0 nothing is added."""
     s = np.asarray(states, dtype=float)
     p = pixels(s, bounds)
     m = bounds.margin
-    return np.stack(
+    c = np.stack(
         (
             m - p[..., 0],
             p[..., 0] - (bounds.width - m),
@@ -108,14 +160,20 @@ def constraints(states: np.ndarray, bounds: ImageBounds) -> np.ndarray:
         ),
         axis=-1,
     )
+    if bounds.feature_radius > 0.0:
+        c[..., :4] += s[..., 1, None] * extent_coefficients(bounds)
+    return c
 
 
 def jacobian(bounds: ImageBounds) -> np.ndarray:
     """``dc/dX`` ``(5, 3)``, the same at every state (the constraints are linear in X)."""
     fx, fy = bounds.fx, bounds.fy
-    return np.array(
+    J = np.array(
         [[-fx, 0.0, 0.0], [fx, 0.0, 0.0], [0.0, -fy, 0.0], [0.0, fy, 0.0], [0.0, -abs(fy), 0.0]]
     )
+    if bounds.feature_radius > 0.0:
+        J[:4, 1] += extent_coefficients(bounds)
+    return J
 
 
 def tube_offsets(bounds: ImageBounds, origin: ArrayLike, growth: float) -> np.ndarray:
@@ -128,17 +186,23 @@ def tube_offsets(bounds: ImageBounds, origin: ArrayLike, growth: float) -> np.nd
     the image. On the side the feature moves towards, the row stays linear:
     ``p <= (hi + growth p0) / (1 + growth)`` (and alike for the low side); the other side's
     row cannot bind beyond ``p0``. Returns the offsets ``(5,)`` to add to ``c(X)`` (>= 0 where
-    ``p0`` lies inside the margin; the depth row is untouched).
+    ``p0`` lies inside the margin; the depth row is untouched). A feature with an extent
+    (``feature_radius > 0``): ``p0`` of each row is its extent's edge at the origin.
     """
     g = float(growth)
     if g <= 0.0:
         return np.zeros(N_CONSTRAINTS)
-    p0 = pixels(np.asarray(origin, dtype=float)[:3], bounds)
+    s0 = np.asarray(origin, dtype=float)[:3]
+    p0 = pixels(s0, bounds)
+    p0_lo = p0_hi = p0
+    if bounds.feature_radius > 0.0:
+        ext = s0[1] * extent_coefficients(bounds)
+        p0_lo, p0_hi = p0 - ext[[0, 2]], p0 + ext[[1, 3]]
     m = bounds.margin
     lo = np.array([m, m])
     hi = np.array([bounds.width - m, bounds.height - m])
-    lo_t = (lo + g * p0) / (1.0 + g)
-    hi_t = (hi + g * p0) / (1.0 + g)
+    lo_t = (lo + g * p0_lo) / (1.0 + g)
+    hi_t = (hi + g * p0_hi) / (1.0 + g)
     return np.array([lo_t[0] - lo[0], hi[0] - hi_t[0], lo_t[1] - lo[1], hi[1] - hi_t[1], 0.0])
 
 

@@ -125,6 +125,9 @@ class IpoptReference:
         image_bounds: ImageBounds | None = None,
         options: dict | None = None,
     ) -> None:
+        if image_bounds is not None and image_bounds.feature_radius > 0.0:
+            # its pixel rows are bounds on single decision variables; the extent's couple x, y
+            raise ValueError('IpoptReference: feature_radius > 0 is not modelled, only a point')
         self.config = config
         self.image_bounds = image_bounds
         self.N = config.N
