@@ -226,6 +226,24 @@ def test_the_plan_keeps_the_marker_whole_where_the_point_plan_cuts_it():
     assert worst[0.0] > 1.0
 
 
+def test_a_target_whose_extent_breaks_the_rows_is_refused_with_the_camera():
+    """At the paper's target (2.86 m ahead, 50 px from the edge, turned 45 deg) the 0.5 m
+    marker's near corner is 23 px from the edge: the default 25 px margin cannot hold it."""
+    camera = PinholeCamera(-542.5, -542.5, 320.0, 240.0, 640, 480)
+    values = {'target_type': 'pixel', 'target_px': 320.0, 'target_py': 240.0 - 542.5 * 0.35}
+    with pytest.raises(ValueError, match='feature_radius = 0.36 m with margin = 25 px'):
+        deployed_policy({**values, 'feature_radius': 0.36}, camera=camera)
+    policy = deployed_policy({**values, 'feature_radius': 0.36, 'margin': 15.0}, camera=camera)
+    assert (
+        vis.pixel_bound_excess(np.asarray(policy.config.target), policy.config.image_bounds()) < 0
+    )
+    # a point feature is never refused for it (the target 50 px from the edge, 25 px margin)
+    assert deployed_policy(values, camera=camera).config.feature_radius == 0.0
+    # the near corner of the marker at the target, seen from the target state
+    corner = marker_corners(np.asarray(policy.config.target), PAPER, 0.0)
+    assert 22.0 < corner[:, 1].min() < 24.0
+
+
 def test_bad_radius_is_refused_naming_the_field():
     with pytest.raises(ValueError, match='feature_radius'):
         ControllerConfig(feature_radius=-0.1)

@@ -37,6 +37,7 @@ from ibvs_ilqg_ros.core.config import (
 from ibvs_ilqg_ros.core.input_checks import input_bounds_problem
 from ibvs_ilqg_ros.core.policy import ControlPolicy, PolicySettings
 from ibvs_ilqg_ros.core.supervisor import GoalTolerance
+from ibvs_ilqg_ros.core.visibility import pixel_bound_excess
 
 NODE_NAME = 'controller_node'
 DEPLOYED_MODE = 'robust'  # the node's mode unless told otherwise (docs/robust_mode.md)
@@ -200,13 +201,23 @@ def build_config(
         x, y = camera.normalize(values['target_px'], values['target_py'])
     changes['target'] = (float(x), float(y), float(values['target_theta']))
     try:
-        return ControllerConfig(**changes)
+        config = ControllerConfig(**changes)
     except ValueError as exc:
         if values['target_type'] == 'pixel' and 'target' in str(exc):
             raise ValueError(
                 f'target pixel ({values["target_px"]}, {values["target_py"]}) gives {exc}'
             ) from None
         raise
+    if config.feature_radius > 0.0 and camera is not None:
+        # the extent's rows must hold at the target, or the plan can never reach it
+        excess = pixel_bound_excess(np.asarray(config.target), config.image_bounds())
+        if excess > 0.0:
+            raise ValueError(
+                f'feature_radius = {plain(config.feature_radius)} m with margin = '
+                f'{plain(config.margin)} px: at the target the feature extends {excess:.1f} px '
+                'beyond the margin (a smaller margin or feature_radius)'
+            )
+    return config
 
 
 def goal_tolerance(values: Mapping[str, Any]) -> GoalTolerance:
