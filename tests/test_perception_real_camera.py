@@ -326,12 +326,9 @@ def test_the_scene_is_the_same_for_the_same_seed():
     assert not np.array_equal(a.image(), c.image())
 
 
-def test_a_pitched_camera_is_refused_with_the_scene_the_marker_or_a_lens():
-    for changes in (
-        {'scene': 'cluttered'},
-        {'feature_type': 'aruco'},
-        {'distortion_coeffs': LENSES['plumb_bob']},
-    ):
+def test_a_pitched_camera_is_refused_with_the_cluttered_scene_or_a_lens():
+    for changes in ({'scene': 'cluttered'}, {'distortion_coeffs': LENSES['plumb_bob']}):
         with pytest.raises(ValueError, match='camera_pitch'):
             build_simulator(sim_cfg(camera_pitch=5.0, **changes))
     build_simulator(sim_cfg(camera_pitch=5.0))  # the plain scene of a point disc: drawn
+    build_simulator(sim_cfg(camera_pitch=5.0, feature_type='aruco'))  # and of the marker

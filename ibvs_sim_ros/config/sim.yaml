@@ -62,8 +62,10 @@ sim_node:
     distractors: 3            # cluttered: ground blobs of the feature's size and brightness
     occlusion: 0.0            # fraction of the feature's image width behind a bar, 0 = none
     exposure_s: 0.005         # cluttered: s of exposure, motion blur from the robot's motion
-    # feature: disc, or an ArUco marker flat on the ground centred on the first feature
+    # feature: disc, or an ArUco marker centred on the first feature
     feature_type: disc        # disc | aruco
     aruco_id: 0
     aruco_dictionary: 4X4_50  # DICT_4X4_50 of OpenCV
     marker_size_m: 0.5        # m, side of the marker's black square
+    marker_orientation: flat  # flat (on the ground) | upright (standing on the floor)
+    marker_heading: 0.7853981633974483   # upright: faces a camera at this heading (rad), pi/4

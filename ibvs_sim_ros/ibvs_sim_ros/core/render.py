@@ -193,6 +193,8 @@ def render(
 # --- a camera in a room: lens, floor, light, clutter, sensor --------------------------------
 SCENES = ('plain', 'cluttered')
 FEATURE_TYPES = ('disc', 'aruco')
+# flat: the marker on the ground; upright: standing, facing the heading marker_heading
+MARKER_ORIENTATIONS = ('flat', 'upright')
 # The cluttered scene (grey levels): a floor textured at a few cm (mean +- texture, seen in
 # perspective), a light gradient across the image, and the sensor's read and shot noise
 # (variance READ_NOISE^2 + SHOT_GAIN * signal).

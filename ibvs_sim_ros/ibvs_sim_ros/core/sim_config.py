@@ -32,12 +32,10 @@ def validate(cfg: dict[str, Any]) -> None:
     if len(f) < 2 or len(f) % 2:
         raise ValueError(f'parameter features = {f!r}: needs X, Z pairs (an even count >= 2)')
     lens = any(float(c) != 0.0 for c in cfg['distortion_coeffs'])
-    if cfg['camera_pitch'] != 0.0 and (
-        cfg['scene'] != 'plain' or cfg['feature_type'] != 'disc' or lens
-    ):
+    if cfg['camera_pitch'] != 0.0 and (cfg['scene'] != 'plain' or lens):
         raise ValueError(
-            f'parameter camera_pitch = {cfg["camera_pitch"]}: the cluttered scene, the marker '
-            'and a lens are rendered for a level camera only; use camera_pitch 0'
+            f'parameter camera_pitch = {cfg["camera_pitch"]}: the cluttered scene and a lens '
+            'are rendered for a level camera only; use camera_pitch 0'
         )
     if cfg['camera_pitch'] != 0.0 and cfg['disc_radius_m'] > 0.0:
         raise ValueError(
@@ -86,6 +84,8 @@ def build_simulator(cfg: dict[str, Any]) -> Simulator:
         aruco_id=int(cfg['aruco_id']),
         aruco_dictionary=cfg['aruco_dictionary'],
         marker_size_m=float(cfg['marker_size_m']),
+        marker_orientation=cfg['marker_orientation'],
+        marker_heading=float(cfg['marker_heading']),
         distractors=int(cfg['distractors']) if cfg['scene'] == 'cluttered' else 0,
         occlusion=float(cfg['occlusion']),
         exposure_s=float(cfg['exposure_s']) if cfg['scene'] == 'cluttered' else 0.0,

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ibvs_ilqg_ros.common import paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.common.conventions import wrap_angle
 from ibvs_ilqg_ros.common.geometry import (
@@ -28,6 +29,7 @@ from ibvs_ilqg_ros.common.markers import aruco_dictionary
 from ibvs_sim_ros.core.render import (
     ENCODINGS,
     FEATURE_TYPES,
+    MARKER_ORIENTATIONS,
     SCENES,
     Lens,
     floor_texture,
@@ -66,6 +68,10 @@ class Camera:
     aruco_id: int = 0
     aruco_dictionary: str = '4X4_50'
     marker_size_m: float = 0.5
+    # flat on the ground, or upright (vertical, its centre on the feature) facing a camera at
+    # the paper heading marker_heading (rad): its normal along that camera's optical axis
+    marker_orientation: str = 'flat'
+    marker_heading: float = paper_scenario.TARGET[2]
     distractors: int = 0
     occlusion: float = 0.0
     exposure_s: float = 0.0
@@ -91,6 +97,13 @@ class Camera:
             )
         if self.feature_type == 'aruco':
             aruco_dictionary(self.aruco_dictionary)  # ValueError naming it
+        if self.marker_orientation not in MARKER_ORIENTATIONS:
+            raise ValueError(
+                f'marker_orientation must be one of {MARKER_ORIENTATIONS}, '
+                f'got {self.marker_orientation!r}'
+            )
+        if not np.isfinite(self.marker_heading):
+            raise ValueError(f'marker_heading must be finite, got {self.marker_heading}')
         self.model = PinholeCamera(
             float(self.K[0, 0]),
             float(self.K[1, 1]),
@@ -205,17 +218,51 @@ class Simulator:
             np.atleast_2d(camera_point(self.pose, self.features, self.h)), self.camera.pitch_deg
         )
 
-    def marker_corners(self, pose: Pose | None = None) -> np.ndarray:
-        """Camera-frame corners (4, 3) of the marker's printed square (quiet zone included),
-        flat on the ground and centred on the first feature, in the texture's corner order."""
+    def marker_half_m(self) -> float:
+        """Half the side (m) of the marker's printed square (its quiet zone of a cell included)."""
         c = self.camera
         cells = aruco_dictionary(c.aruco_dictionary).markerSize + 2
-        half = 0.5 * c.marker_size_m * (cells + 2) / cells
+        return 0.5 * c.marker_size_m * (cells + 2) / cells
+
+    def floor_drop_m(self) -> float:
+        """How far (m) the floor is below the feature plane: an upright marker stands on the
+        floor, so its lower edge is there (its centre, the feature, stays ``h`` below the
+        camera); zero for a disc or a flat marker, which lie on it."""
+        c = self.camera
+        if c.feature_type == 'aruco' and c.marker_orientation == 'upright':
+            return self.marker_half_m()
+        return 0.0
+
+    def marker_corners(self, pose: Pose | None = None) -> np.ndarray:
+        """Camera-frame corners (4, 3) of the marker's printed square (quiet zone included),
+        centred on the first feature, in the texture's corner order, in the (pitched) camera's
+        axes. Flat: on the ground, its edges along world X and Z; upright: vertical, its
+        normal along the optical axis of a camera at heading ``marker_heading`` (which sees it
+        face-on, its top edge up)."""
+        c = self.camera
+        half = self.marker_half_m()
         X, Z = self.features[0, :2]
-        world = np.array(
-            [[X - half, Z + half], [X + half, Z + half], [X + half, Z - half], [X - half, Z - half]]
-        )
-        return np.atleast_2d(camera_point(pose or self.pose, world, self.h))
+        if c.marker_orientation == 'upright':
+            # that camera's x axis on the ground (geometry.py): (cos, -sin) of its heading
+            ax, az = half * np.cos(c.marker_heading), -half * np.sin(c.marker_heading)
+            world = np.array(
+                [
+                    [X - ax, Z - az, half],
+                    [X + ax, Z + az, half],
+                    [X + ax, Z + az, -half],
+                    [X - ax, Z - az, -half],
+                ]
+            )
+        else:
+            world = np.array(
+                [
+                    [X - half, Z + half],
+                    [X + half, Z + half],
+                    [X + half, Z - half],
+                    [X - half, Z - half],
+                ]
+            )
+        return pitched(np.atleast_2d(camera_point(pose or self.pose, world, self.h)), c.pitch_deg)
 
     def _blur_px(self) -> tuple[float, float]:
         """Image displacement of the first feature over the exposure (the robot's motion)."""
@@ -238,14 +285,15 @@ class Simulator:
         """The camera image now; draws the noise of this frame from the run's generator."""
         c = self.camera
         if not c.simple:
+            floor = self.h + self.floor_drop_m()  # the camera above the floor
             return render_scene(
                 c,
                 c.model,
                 self._lens,
                 self.pose,
-                self.h,
+                floor,
                 self.camera_points()[:1],
-                np.atleast_2d(camera_point(self.pose, self.distractors, self.h))
+                np.atleast_2d(camera_point(self.pose, self.distractors, floor))
                 if len(self.distractors)
                 else np.zeros((0, 3)),
                 self.marker_corners() if c.feature_type == 'aruco' else None,

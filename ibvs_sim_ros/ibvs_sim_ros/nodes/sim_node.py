@@ -43,7 +43,7 @@ from ibvs_ilqg_ros.node_support.ros_params import (
     watch_parameters,
 )
 from ibvs_ilqg_ros.node_support.topic_types import TypeWatch, type_name
-from ibvs_sim_ros.core.render import FEATURE_TYPES, SCENES
+from ibvs_sim_ros.core.render import FEATURE_TYPES, MARKER_ORIENTATIONS, SCENES
 from ibvs_sim_ros.core.robot import CommandFilter, Verdict
 from ibvs_sim_ros.core.sim_config import (
     LENS_MODELS,
@@ -214,7 +214,7 @@ PARAMS = [
     Param(
         'camera_pitch',
         'the camera pitched down by this (deg) about its x axis; ground truth stays the level '
-        "camera's (a point disc only: disc_radius_m 0)",
+        "camera's (the plain scene, no lens; point discs or the marker: disc_radius_m 0)",
         -44.0,
         44.0,
     ),
@@ -276,7 +276,7 @@ PARAMS = [
     ),
     Param(
         'feature_type',
-        'disc (disc_radius_px / disc_radius_m) or aruco (a marker flat on the ground)',
+        'disc (disc_radius_px / disc_radius_m) or aruco (a marker, see marker_orientation)',
         choices=FEATURE_TYPES,
         read_only=True,
     ),
@@ -292,6 +292,21 @@ PARAMS = [
         "side (m) of the marker's black square, centred on the first feature",
         0.01,
         100.0,
+        read_only=True,
+    ),
+    Param(
+        'marker_orientation',
+        'flat: the marker on the ground; upright: standing on the floor, vertical, its centre '
+        'on the first feature, facing a camera at marker_heading',
+        choices=MARKER_ORIENTATIONS,
+        read_only=True,
+    ),
+    Param(
+        'marker_heading',
+        'upright: the paper heading (rad) of a camera that sees the marker face-on (its '
+        "normal along that camera's optical axis); the paper's theta* = pi/4",
+        -math.pi,
+        math.pi,
         read_only=True,
     ),
 ]
