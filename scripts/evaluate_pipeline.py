@@ -31,9 +31,11 @@ lens (``sim_node.distortion_coeffs=[-0.3,0.1,0.001,-0.001,-0.02]``) or the marke
 ``--initial-pixel`` gives perception_node the feature's raw pixel at each start (how a user
 resolves a first frame with look-alikes of the disc). ``--max-start-depth M`` keeps, of the
 same draw of starts, the first ``--n`` whose feature is at most M m ahead (a marker flat on
-the floor is decoded only so far). A run whose first frame is never answered (the feature is
-never found) is stopped after ``STALL_TIMEOUTS`` repeats of it beyond the start-up's and
-failed as stalled.
+the floor is decoded only so far); ``--max-view-angle DEG`` the first whose line of sight to
+the feature (heading ``theta + atan(x)``) is within DEG of an upright marker's normal
+(sim_node's ``marker_heading``): seen more edge-on it is not decoded. A run whose first
+frame is never answered (the feature is never found) is stopped after ``STALL_TIMEOUTS``
+repeats of it beyond the start-up's and failed as stalled.
 """
 
 from __future__ import annotations
@@ -132,6 +134,14 @@ def main(argv: list[str] | None = None) -> int:
         help='only the starts whose feature is at most M m ahead (h = 1 m: y >= 1 / M), '
         'e.g. within the distance a marker is decoded from',
     )
+    ap.add_argument(
+        '--max-view-angle',
+        type=float,
+        default=None,
+        metavar='DEG',
+        help='only the starts whose line of sight to the feature is within DEG of an upright '
+        "marker's normal (sim_node marker_heading)",
+    )
     args = ap.parse_args(argv)
     node_sets: dict[str, dict] = {'sim_node': {}, 'perception_node': {}}
     for item in args.node_set:
@@ -152,16 +162,33 @@ def main(argv: list[str] | None = None) -> int:
     target = np.asarray(cl.PAPER_TARGET)
     target_px = pixels(target, bounds)
     starts, cats = ev.starts_from(args, bounds)
-    if args.max_start_depth is not None and not args.paper_start:
-        # the same draw, only the starts within reach of the feature (h / y <= the depth)
+    filters = args.max_start_depth is not None or args.max_view_angle is not None
+    if filters and not args.paper_start:
+        # the same draw, only the starts within reach of the feature (h / y <= the depth) and
+        # seen within the angle of the upright marker's normal
         pool, pool_cats = ev.starts_from(
             argparse.Namespace(**{**vars(args), 'n': 50 * args.n}), bounds
         )
-        near = [i for i, s in enumerate(pool) if 1.0 / s[1] <= args.max_start_depth][: args.n]
+        facing = float(
+            node_sets['sim_node'].get(
+                'marker_heading',
+                load_defaults('ibvs_sim_ros', 'sim.yaml', 'sim_node')['marker_heading'],
+            )
+        )
+
+        def kept(s: np.ndarray) -> bool:
+            if args.max_start_depth is not None and not 1.0 / s[1] <= args.max_start_depth:
+                return False
+            sight = s[2] + math.atan(s[0]) - facing
+            angle = abs(math.degrees(conventions.wrap_angle(sight)))
+            return args.max_view_angle is None or angle <= args.max_view_angle
+
+        near = [i for i, s in enumerate(pool) if kept(s)][: args.n]
         starts, cats = pool[near], [pool_cats[i] for i in near]
     max_steps = int(round(args.time_limit / T))
     out: dict = {
         'max_start_depth': args.max_start_depth,
+        'max_view_angle': args.max_view_angle,
         'command': 'scripts/evaluate_pipeline.py ' + ' '.join(argv or sys.argv[1:]),
         'loop': 'ros lock-step',
         'starts': args.starts if not args.paper_start else 'paper',
