@@ -4,6 +4,8 @@ detection, false locks and error in the simulator's scenes, lenses and feature t
     bash scripts/env.sh python scripts/bench_perception.py [--frames 2000] [--out FILE.json]
     bash scripts/env.sh python scripts/bench_perception.py --scene cluttered \
         --feature-type disc --distortion plumb_bob --sequences 40 --out FILE.json
+    bash scripts/env.sh python scripts/bench_perception.py --scene plain --feature-type aruco \
+        --marker-orientation upright --marker-heading 0 --far-limit 14 --out FILE.json
 
 Scene figures (``--scene``, ``--feature-type``, ``--distortion``, at 640 x 480 and 1280 x 720):
 ``--sequences`` runs of ``--seq-frames`` frames of the simulator (``Simulator.image``, the
@@ -20,6 +22,11 @@ detection of every whole marker by that size is reported too, ``detection_by_ext
 the feature is out of view too, over the visible frames), ``error_px``
 (median / p99 / max of the correct ones) and ``fps`` of the perception alone; the first frame
 is also run without ``initial_pixel`` to count ambiguous first frames (reported, not picked).
+The marker lies flat or stands upright (``--marker-orientation``, sim_node's
+``marker_orientation``), facing ``--marker-heading`` (the starts' headings are within 0.4 rad
+of 0, so heading 0 sees an upright marker within about 47 deg of its normal); the robot turns
+back at 2 m and at ``--far-limit`` m (default 9.1 m), the starts from 2.2 m to 8.3 m or to
+``--far-limit`` when it is given (``found_depth_m_max``: the farthest correct one).
 
 Core: ``FeatureTracker.update`` / ``detect`` on one core (OpenCV single-threaded, the process
 pinned to one CPU when the OS allows it) over pre-rendered simulator frames of a disc moving
@@ -278,6 +285,9 @@ def bench_scene(args, size: str) -> dict:
     det = DetectorConfig.from_dict(pc)
     marker = MarkerConfig(pc['aruco_dictionary'], int(pc['aruco_id']))
     rng = np.random.default_rng(args.seed)
+    # h = 1 m: y = 1 / depth; the starts from 2.2 m to 8.3 m or to far_limit
+    y_far = 0.11 if args.far_limit is None else 1.0 / args.far_limit
+    y_start = 0.12 if args.far_limit is None else y_far
     counts = {
         'frames': 0,
         'visible': 0,
@@ -290,12 +300,14 @@ def bench_scene(args, size: str) -> dict:
     extents = []
     small: list[tuple[float, bool]] = []  # aruco: (smallest extent px, found) of whole markers
     for seq in range(args.sequences):
-        start = [rng.uniform(-0.45, 0.45), rng.uniform(0.12, 0.45), rng.uniform(-0.4, 0.4)]
+        start = [rng.uniform(-0.45, 0.45), rng.uniform(y_start, 0.45), rng.uniform(-0.4, 0.4)]
         sim = sized_simulator(
             args,
             size,
             feature_type=args.feature_type,
             marker_size_m=args.marker_size,
+            marker_orientation=args.marker_orientation,
+            **({} if args.marker_heading is None else {'marker_heading': args.marker_heading}),
             initial_state=start,
             seed=args.seed * 1000 + seq,
         )
@@ -359,8 +371,8 @@ def bench_scene(args, size: str) -> dict:
             v = 0.5 * np.sin(2 * np.pi * k * T / (1.5 * period))
             if truth is not None and truth[1] > 0.5 and v > 0:
                 v = -v  # not closer than 2 m
-            if truth is not None and truth[1] < 0.11 and v < 0:
-                v = -v  # not farther than 9 m
+            if truth is not None and truth[1] < y_far and v < 0:
+                v = -v  # not farther than far_limit (9 m)
             w = steer(sim, x_goal, v)
             sim.step(v, w, T)
             motion = (v, w, T)
@@ -385,6 +397,9 @@ def bench_scene(args, size: str) -> dict:
     }
     if args.feature_type == 'aruco':
         out['marker_size_m'] = args.marker_size
+        out['marker_orientation'] = args.marker_orientation
+        out['marker_heading'] = sim.camera.marker_heading
+        out['far_limit_m'] = 1.0 / y_far
         if extents:
             ex = np.array(extents)
             out['marker_extent_px_min'] = [float(ex[:, 0].min()), float(ex[:, 1].min())]
@@ -519,6 +534,15 @@ def main() -> int:
     parser.add_argument('--sequences', type=int, default=40, help='scene: sequences per size')
     parser.add_argument('--seq-frames', type=int, default=60, help='scene: frames per sequence')
     parser.add_argument('--marker-size', type=float, default=0.5, help='aruco: black square (m)')
+    parser.add_argument(
+        '--marker-orientation', choices=('flat', 'upright'), default='flat', help='aruco'
+    )
+    parser.add_argument(
+        '--marker-heading', type=float, default=None, help='aruco upright: faces this heading'
+    )
+    parser.add_argument(
+        '--far-limit', type=float, default=None, help='scene: turn back beyond (m; 9.1)'
+    )
     parser.add_argument('--threshold-mode', default=None, help='scene: override the yaml mode')
     parser.add_argument('--gate-px', type=float, default=None, help='scene: override gate_px')
     parser.add_argument('--seed', type=int, default=0, help='scene: seed of starts and scenes')
