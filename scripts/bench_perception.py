@@ -26,7 +26,9 @@ The marker lies flat or stands upright (``--marker-orientation``, sim_node's
 ``marker_orientation``), facing ``--marker-heading`` (the starts' headings are within 0.4 rad
 of 0, so heading 0 sees an upright marker within about 47 deg of its normal); the robot turns
 back at 2 m and at ``--far-limit`` m (default 9.1 m), the starts from 2.2 m to 8.3 m or to
-``--far-limit`` when it is given (``found_depth_m_max``: the farthest correct one).
+``--far-limit`` when it is given (``found_depth_m_max``: the farthest correct one of the
+counted frames, so at most where the black square is MARKER_MIN_PX across;
+``found_depth_m_max_whole``: of every whole marker, any size).
 
 Core: ``FeatureTracker.update`` / ``detect`` on one core (OpenCV single-threaded, the process
 pinned to one CPU when the OS allows it) over pre-rendered simulator frames of a disc moving
@@ -299,6 +301,7 @@ def bench_scene(args, size: str) -> dict:
     errors, elapsed, found_at = [], 0.0, []
     extents = []
     small: list[tuple[float, bool]] = []  # aruco: (smallest extent px, found) of whole markers
+    found_whole: list[float] = []  # aruco: depths (m) of the correct ones among whole markers
     for seq in range(args.sequences):
         start = [rng.uniform(-0.45, 0.45), rng.uniform(y_start, 0.45), rng.uniform(-0.4, 0.4)]
         sim = sized_simulator(
@@ -355,6 +358,8 @@ def bench_scene(args, size: str) -> dict:
             if whole is not None:
                 iu, iv = cam.project(truth[0], truth[1])
                 small.append((whole, m is not None and bool(np.hypot(m.u - iu, m.v - iv) <= 3.0)))
+                if small[-1][1]:
+                    found_whole.append(1.0 / truth[1])
             if visible:
                 counts['visible'] += 1
                 iu, iv = cam.project(truth[0], truth[1])
@@ -405,6 +410,8 @@ def bench_scene(args, size: str) -> dict:
             out['marker_extent_px_min'] = [float(ex[:, 0].min()), float(ex[:, 1].min())]
         if found_at:
             out['found_depth_m_max'] = float(max(found_at))
+        if found_whole:  # of any size: not capped by MARKER_MIN_PX
+            out['found_depth_m_max_whole'] = float(max(found_whole))
         # detection of the whole markers by the smallest extent of their black square
         out['detection_by_extent_px'] = {
             f'{lo}-{hi}': (
@@ -500,6 +507,7 @@ def main_scene(args) -> int:
             f'{r["error_px"]["max"]:.3f} px, {r["fps"]:.0f} frames/s'
             + (
                 f', found up to {r.get("found_depth_m_max", 0):.1f} m'
+                f' ({r.get("found_depth_m_max_whole", 0):.1f} m at any size)'
                 if 'marker_size_m' in r
                 else ''
             )
