@@ -164,3 +164,24 @@ def test_upright_corners_follow_the_world_not_the_robot():
     )
     start = pose_from_paper_state(np.array([0.1, 0.2, 0.2]), sim.features[0], sim.h)
     np.testing.assert_allclose(sim.marker_corners(start), before, atol=1e-12)
+
+
+def test_from_the_paper_start_an_upright_marker_is_found_and_a_flat_one_is_not():
+    """10 m ahead, the camera 1 m above the feature plane: the flat 0.5 m marker's printed
+    square is about 54 x 3.6 px, the upright one about 38 x 39 px."""
+    found = {}
+    for orientation, extent in (('flat', (54.3, 3.6)), ('upright', (38.4, 38.7))):
+        sim = build_simulator(
+            sim_cfg(marker_orientation=orientation, initial_state=list(paper_scenario.START))
+        )
+        cam = sim.camera.model
+        c = sim.marker_corners()
+        uv = np.column_stack(cam.project_rays(c[:, 0] / c[:, 2], c[:, 1] / c[:, 2]))
+        np.testing.assert_allclose(np.ptp(uv, axis=0), extent, atol=0.1)
+        out = FeaturePerception('aruco', detector()).update(sim.image(), cam)
+        found[orientation] = out.measurement
+    assert found['flat'] is None
+    m = found['upright']
+    truth = build_simulator(sim_cfg(initial_state=list(paper_scenario.START))).ground_truth()
+    iu, iv = paper_scenario.CAMERA.project(truth[0], truth[1])
+    assert m is not None and np.hypot(m.u - iu, m.v - iv) < 0.3
