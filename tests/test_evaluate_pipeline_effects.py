@@ -43,3 +43,38 @@ def test_speed_scale_and_dropped_frames_reach_the_simulator(tmp_path):
 def test_what_the_simulator_cannot_do_is_refused(args, says):
     proc = run_script('evaluate_pipeline.py', '--paper-start', *args, timeout=120)
     assert proc.returncode == 2 and says in proc.stderr
+
+
+def test_max_view_angle_keeps_the_starts_facing_the_marker(tmp_path):
+    """No mode run (``--modes ,``): the starts alone, of the same draw."""
+    import math
+
+    def starts(*extra: str) -> list[list[float]]:
+        out = tmp_path / 's.json'
+        proc = run_script(
+            'evaluate_pipeline.py',
+            '--n',
+            '6',
+            '--seed',
+            '0',
+            '--modes',
+            ',',
+            '--json',
+            str(out),
+            *extra,
+            timeout=120,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return json.loads(out.read_text())['start_states']
+
+    def off_normal(s: list[float], facing: float) -> float:
+        return abs(math.degrees(math.remainder(s[2] + math.atan(s[0]) - facing, 2 * math.pi)))
+
+    every = starts()
+    assert max(off_normal(s, math.pi / 4) for s in every) > 30.0  # the draw has some beyond
+    kept = starts('--max-view-angle', '30')
+    assert len(kept) == 6 and all(off_normal(s, math.pi / 4) <= 30.0 for s in kept)
+    facing_pi_4 = [s for s in every if off_normal(s, math.pi / 4) <= 30.0]
+    assert kept[: len(facing_pi_4)] == facing_pi_4  # the same draw, in order
+    facing = starts('--max-view-angle', '30', '--node-set', 'sim_node.marker_heading=0.0')
+    assert all(off_normal(s, 0.0) <= 30.0 for s in facing) and facing != kept
