@@ -144,6 +144,22 @@ def test_perception_and_sim_stop_cleanly_under_a_flood_of_images(io):
         kill(*sims, perception)
 
 
+@pytest.mark.slow  # processes
+def test_a_crashed_node_prints_its_threads_stacks(io):
+    """A segmentation fault (a C extension's, as one sim_node stop once ended in) prints the
+    Python stack of every thread to the node's stderr, not only exit code -11."""
+    sim = start('sim_node', '-p', 'mode:=simtime', '-p', 'speed:=0.0')
+    try:
+        io.count(Odometry, conventions.ODOM)
+        assert io.spin_until(lambda: io.heard[conventions.ODOM] >= 5, 20.0), 'no odometry'
+        out = stop(sim, signal.SIGSEGV)
+        assert sim.returncode == -signal.SIGSEGV, out
+        assert 'Fatal Python error: Segmentation fault' in out, out
+        assert 'most recent call first' in out, out
+    finally:
+        kill(sim)
+
+
 def test_stop_signals_record_the_signal_and_restore_the_handlers():
     before = signal.getsignal(signal.SIGINT)
     with StopSignals() as stop_signals:

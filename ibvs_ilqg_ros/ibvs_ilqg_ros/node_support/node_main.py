@@ -186,6 +186,10 @@ def run(
     """rclpy.init without rclpy's signal handlers, make the node, spin it until SIGINT/SIGTERM,
     destroy it, shut the context down. An exception (a bad parameter) propagates after that.
     A stop that takes longer than ``grace_s`` ends the process (:class:`StopSignals`)."""
+    # a crash in a C extension (the middleware, OpenCV) then prints every thread's Python
+    # stack to stderr, the node's log, instead of a bare exit code -11
+    if not faulthandler.is_enabled():
+        faulthandler.enable(all_threads=True)
     with StopSignals(grace_s) as stop:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         node = None
