@@ -412,7 +412,7 @@ class ControlPolicy:
         if self._pitch_used != levelled_with:  # this measurement too, as the plan now sees
             if self.base is not None:
                 self.base.relevelled(stamp, float(raw[2]))
-            z, far = self._prepared(raw)
+            z, _ = self._prepared(raw)  # the base has read this step already
             if z is None:
                 return self._refuse(raw, stamp, now)
         est = self._estimate(z, stamp)
