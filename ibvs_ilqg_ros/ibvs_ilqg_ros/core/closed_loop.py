@@ -22,7 +22,7 @@ import numpy as np
 
 from ibvs_ilqg_ros.common import frame_loss, paper_scenario
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized, wrap_angle
-from ibvs_ilqg_ros.common.geometry import paper_state, pose_from_paper_state
+from ibvs_ilqg_ros.common.geometry import paper_state, pitched_from_level, pose_from_paper_state
 from ibvs_ilqg_ros.core.actuation import Actuation
 from ibvs_ilqg_ros.core.config import ControllerConfig
 from ibvs_ilqg_ros.core.feature_filter import FEATURE
@@ -124,13 +124,11 @@ def camera_pixels(state: np.ndarray, cfg: LoopConfig) -> tuple[float, float] | N
     x, y = float(state[0]), float(state[1])
     if cfg.camera_pitch_deg == 0.0:
         xn, yn = x, y
-    else:  # the level camera's ray (x, y, 1), seen from axes pitched down by phi
-        phi = math.radians(cfg.camera_pitch_deg)
-        c, s = math.cos(phi), math.sin(phi)
-        zp = s * y + c
-        if zp <= 1e-9:
-            return None
-        xn, yn = x / zp, (c * y - s) / zp
+    else:  # the level camera's ray (x, y, 1), seen from axes pitched down
+        px, py = pitched_from_level(x, y, math.radians(cfg.camera_pitch_deg))
+        if not (math.isfinite(px) and math.isfinite(py)):
+            return None  # behind the pitched camera
+        xn, yn = float(px), float(py)
     dx, dy = cfg.principal_offset_px
     return b.cx + dx + b.fx * xn, b.cy + dy + b.fy * yn
 
