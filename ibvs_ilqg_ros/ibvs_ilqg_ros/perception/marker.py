@@ -104,14 +104,16 @@ def ideal_pixel_map(camera: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
     return iu, iv
 
 
-def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray]):
-    """Intersection of two lines (point, direction); None when parallel."""
+def _intersect(
+    l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarray], tol: float = 1e-9
+):
+    """Intersection of two lines (point, direction); None when parallel (``|d x e| < tol``)."""
     (p, d), (q, e) = l1, l2
     den = d[0] * e[1] - d[1] * e[0]
-    if abs(den) < 1e-9:
+    if abs(den) < tol:
         return None
     r = q - p
-    return p + d * (r[0] * e[1] - r[1] * e[0]) / den
+    return p + (r[0] * e[1] - r[1] * e[0]) / den * d
 
 
 def edge_corners(
@@ -209,14 +211,8 @@ def edge_corners(
 def diagonal_centre(corners: np.ndarray) -> tuple[float, float] | None:
     """Intersection of the diagonals (0-2, 1-3) of a quadrilateral; None when parallel."""
     p0, p1, p2, p3 = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    d1, d2 = p2 - p0, p3 - p1
-    den = d1[0] * d2[1] - d1[1] * d2[0]
-    if abs(den) < 1e-12:
-        return None
-    r = p1 - p0
-    t = (r[0] * d2[1] - r[1] * d2[0]) / den
-    c = p0 + t * d1
-    return float(c[0]), float(c[1])
+    c = _intersect((p0, p2 - p0), (p1, p3 - p1), tol=1e-12)
+    return None if c is None else (float(c[0]), float(c[1]))
 
 
 def polygon_area(corners: np.ndarray) -> float:
