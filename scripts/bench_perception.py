@@ -260,9 +260,9 @@ def marker_extent(sim) -> tuple[float, float] | None:
 
 def marker_cells(sim) -> int:
     """Cells across the marker's black square (its bits and border)."""
-    from ibvs_ilqg_ros.common.markers import aruco_dictionary
+    from ibvs_ilqg_ros.common.markers import square_cells
 
-    return aruco_dictionary(sim.camera.aruco_dictionary).markerSize + 2
+    return square_cells(sim.camera.aruco_dictionary)
 
 
 def steer(sim, x_goal: float, v: float) -> float:

@@ -19,6 +19,12 @@ def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, f'DICT_{name}'))
 
 
+def square_cells(name: str) -> int:
+    """Cells across a marker's black square of dictionary ``name``: its bits and a border cell
+    on each side (``generateImageMarker`` with ``borderBits=1``)."""
+    return aruco_dictionary(name).markerSize + 2
+
+
 def check_marker_id(name: str, marker_id: int) -> None:
     """ValueError unless ``marker_id`` is an id of dictionary ``name``."""
     n = aruco_dictionary(name).bytesList.shape[0]

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from ibvs_ilqg_ros.common.camera import PinholeCamera
-from ibvs_ilqg_ros.common.markers import aruco_dictionary, check_marker_id
+from ibvs_ilqg_ros.common.markers import aruco_dictionary, check_marker_id, square_cells
 
 # Edge refinement: the part of a side fitted (its ends are near the other sides' edges), the
 # band around the side searched (a share of a cell, within px bounds: it must not reach the
@@ -56,7 +56,7 @@ class MarkerDetector:
         # margin's, which has no bits, and a near marker is missed
         params.minMarkerDistanceRate = 0.01
         self._detector = cv2.aruco.ArucoDetector(aruco_dictionary(config.dictionary), params)
-        self.cells = aruco_dictionary(config.dictionary).markerSize + 2  # bits and border
+        self.cells = square_cells(config.dictionary)
 
     def corners(self, gray: np.ndarray) -> np.ndarray | None:
         """The (4, 2) corners of the marker with the configured id, or None."""

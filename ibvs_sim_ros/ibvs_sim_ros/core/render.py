@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from ibvs_ilqg_ros.common.conventions import pixel_to_normalized
-from ibvs_ilqg_ros.common.markers import aruco_dictionary, check_marker_id
+from ibvs_ilqg_ros.common.markers import aruco_dictionary, check_marker_id, square_cells
 
 ENCODINGS = ('mono8', 'bgr8', 'rgb8')
 # Points closer than this in front of the camera (m) are treated as behind it.
@@ -215,7 +215,7 @@ def marker_texture(dictionary: str, marker_id: int, cell_px: int = 8) -> np.ndar
     a white quiet zone of one cell on each side (the marker's printed square)."""
     check_marker_id(dictionary, marker_id)
     d = aruco_dictionary(dictionary)
-    cells = d.markerSize + 2
+    cells = square_cells(dictionary)
     img = cv2.aruco.generateImageMarker(d, marker_id, cells * cell_px, borderBits=1)
     img = cv2.copyMakeBorder(
         img, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255

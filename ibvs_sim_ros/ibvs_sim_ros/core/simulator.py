@@ -25,7 +25,7 @@ from ibvs_ilqg_ros.common.geometry import (
     odom_pose,
     paper_state,
 )
-from ibvs_ilqg_ros.common.markers import aruco_dictionary
+from ibvs_ilqg_ros.common.markers import aruco_dictionary, square_cells
 from ibvs_sim_ros.core.render import (
     ENCODINGS,
     FEATURE_TYPES,
@@ -221,7 +221,7 @@ class Simulator:
     def marker_half_m(self) -> float:
         """Half the side (m) of the marker's printed square (its quiet zone of a cell included)."""
         c = self.camera
-        cells = aruco_dictionary(c.aruco_dictionary).markerSize + 2
+        cells = square_cells(c.aruco_dictionary)
         return 0.5 * c.marker_size_m * (cells + 2) / cells
 
     def floor_drop_m(self) -> float:
