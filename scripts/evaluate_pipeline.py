@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ibvs_ilqg_ros.common import conventions, frame_loss
+from ibvs_ilqg_ros.common import conventions, frame_loss, paper_scenario
 from ibvs_ilqg_ros.common.camera import PinholeCamera
 from ibvs_ilqg_ros.core import closed_loop as cl
 from ibvs_ilqg_ros.core.visibility import ImageBounds, pixels
@@ -177,7 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         )
 
         def kept(s: np.ndarray) -> bool:
-            if args.max_start_depth is not None and not 1.0 / s[1] <= args.max_start_depth:
+            depth = paper_scenario.HEIGHT / s[1]  # the starts' camera height (zc = h / y)
+            if args.max_start_depth is not None and not depth <= args.max_start_depth:
                 return False
             sight = s[2] + math.atan(s[0]) - facing
             angle = abs(math.degrees(conventions.wrap_angle(sight)))
